@@ -1,0 +1,8 @@
+//! `voxcast compare` (not yet implemented).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("'compare' is not implemented yet")
+}

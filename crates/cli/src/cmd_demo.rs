@@ -1,0 +1,8 @@
+//! `voxcast demo` (not yet implemented).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("'demo' is not implemented yet")
+}

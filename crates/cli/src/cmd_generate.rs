@@ -1,0 +1,8 @@
+//! `voxcast generate` (not yet implemented).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("'generate' is not implemented yet")
+}

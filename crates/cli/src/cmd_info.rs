@@ -1,0 +1,8 @@
+//! `voxcast info` (not yet implemented).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("'info' is not implemented yet")
+}

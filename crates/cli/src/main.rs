@@ -1,0 +1,56 @@
+//! `voxcast`: the command-line front end. Thin: parses arguments, calls the library crates, and
+//! prints one line a person can act on when something is wrong.
+
+mod cmd_compare;
+mod cmd_convert;
+mod cmd_demo;
+mod cmd_generate;
+mod cmd_info;
+mod cmd_render;
+mod cmd_verify;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "voxcast", version, about = "Render volumes larger than memory, on the CPU")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Convert a raw file (or any importable volume) into a Voxcast dataset.
+    Convert(cmd_convert::Args),
+    /// Describe a dataset: dimensions, levels, bricks, value range, size.
+    Info(cmd_info::Args),
+    /// Check every checksum of a dataset.
+    Verify(cmd_verify::Args),
+    /// Write a deterministic synthetic raw volume.
+    Generate(cmd_generate::Args),
+    /// Render a dataset (or a raw file) to a PNG.
+    Render(cmd_render::Args),
+    /// PSNR between two images (thesis equation 6.1).
+    Compare(cmd_compare::Args),
+    /// Generate, convert and render the embedded default volume to demo.png.
+    Demo(cmd_demo::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Convert(a) => cmd_convert::run(a),
+        Command::Info(a) => cmd_info::run(a),
+        Command::Verify(a) => cmd_verify::run(a),
+        Command::Generate(a) => cmd_generate::run(a),
+        Command::Render(a) => cmd_render::run(a),
+        Command::Compare(a) => cmd_compare::run(a),
+        Command::Demo(a) => cmd_demo::run(a),
+    };
+    if let Err(e) = result {
+        // One line: the whole cause chain, outermost first.
+        let msg = e.chain().map(|c| c.to_string()).collect::<Vec<_>>().join(": ");
+        eprintln!("voxcast: error: {msg}");
+        std::process::exit(1);
+    }
+}

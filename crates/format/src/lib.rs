@@ -1,0 +1,38 @@
+//! The principal type in this crate is a [`Header`], which together with the [`Geometry`] it
+//! implies describes a Voxcast dataset completely: the pyramid of levels, the bricks of each
+//! level, the implicit min/max octree of [`Node`]s and where each brick lives in the data file.
+//!
+//! This crate does no I/O. It encodes and decodes the metadata file byte for byte as specified in
+//! `docs/format.md`, and answers geometric questions in O(1): which brick holds a voxel, where a
+//! node's record is, which voxel of a brick sits at a Morton index.
+//!
+//! ```
+//! use voxcast_format::{Geometry, DType};
+//! let g = Geometry::new([300, 200, 100], 64).unwrap();
+//! assert_eq!(g.level_count(), 4);
+//! assert_eq!(g.level(0).bricks, [5, 4, 2]);
+//! assert_eq!(g.level(3).bricks, [1, 1, 1]);
+//! assert_eq!(DType::U16.size(), 2);
+//! ```
+
+mod dtype;
+mod error;
+mod geometry;
+mod header;
+mod morton;
+mod node;
+
+pub use dtype::{DType, Voxel};
+pub use error::FormatError;
+pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
+pub use header::{Header, Layout, HEADER_BYTES, MAGIC, VERSION};
+pub use morton::{morton_decode, morton_encode, BrickIndexer};
+pub use node::{Node, NODE_BYTES, NOT_STORED};
+
+/// Alignment of every brick in the data file, in bytes.
+pub const PAGE: u64 = 4096;
+
+/// CRC32C (Castagnoli) of `bytes`, the checksum used for every brick and the metadata.
+pub fn checksum(bytes: &[u8]) -> u32 {
+    crc32c::crc32c(bytes)
+}

@@ -1,0 +1,23 @@
+//! The principal type in this crate is a [`TreeVolume`]: a converted dataset (the brick pyramid
+//! and its min/max octree), memory-mapped so the OS page cache holds the working set. A
+//! [`RawVolume`] maps a plain row-major raw file, the thesis's baseline. Both have trilinear
+//! samplers ([`sampler`], and vectorised ones in [`simd`]).
+//!
+//! The converter ([`convert`]) turns any [`VolumeSource`] into a dataset in one streaming pass
+//! with bounded memory; [`generate`] writes deterministic synthetic volumes for tests and benchmarks.
+
+mod dataset;
+mod error;
+mod mapped;
+mod raw;
+pub mod sampler;
+pub mod source;
+mod tree;
+
+pub use dataset::{DatasetPaths, DATA_FILE, META_FILE};
+pub use error::VolumeError;
+pub use mapped::MappedFile;
+pub use raw::RawVolume;
+pub use source::{Endian, RawSource, VolumeSource};
+pub use tree::{Brick, TreeVolume};
+pub use voxcast_format as format;

@@ -1,0 +1,129 @@
+//! Where the converter's voxels come from: any [`VolumeSource`] (a raw file here; the importers
+//! crate adds NRRD, NIfTI, TIFF, Zarr and DICOM).
+
+use crate::VolumeError;
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use voxcast_format::DType;
+
+/// Byte order of voxels in a source file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Endian {
+    #[default]
+    Little,
+    Big,
+}
+
+/// A volume the converter can read box by box, from any thread.
+///
+/// `read_box` fills `out` with the voxels of `[origin, origin+size)` in row-major order (x
+/// fastest), as little-endian values of `dtype()`. Sources that can only be read in order
+/// (compressed streams) report `sequential() == true`; the converter then reads whole z-slabs in
+/// increasing z.
+pub trait VolumeSource: Send + Sync {
+    fn dims(&self) -> [u64; 3];
+    fn dtype(&self) -> DType;
+    /// Physical voxel size; `[1,1,1]` when the source does not say.
+    fn spacing(&self) -> [f64; 3] {
+        [1.0; 3]
+    }
+    /// Physical position of voxel (0,0,0).
+    fn origin(&self) -> [f64; 3] {
+        [0.0; 3]
+    }
+    fn sequential(&self) -> bool {
+        false
+    }
+    /// Bytes of input this source reads in total (for throughput reports).
+    fn input_bytes(&self) -> u64;
+    fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError>;
+}
+
+/// Bytes of a raw file holding `dims` voxels of `dtype` after `header` bytes, checked.
+pub fn raw_len(dims: [u64; 3], dtype: DType, header: u64) -> Result<u64, VolumeError> {
+    let overflow = || VolumeError::Invalid(format!("dimensions {dims:?} of {dtype} overflow 64 bits"));
+    if dims.contains(&0) {
+        return Err(VolumeError::Invalid(format!("dimensions {dims:?} contain a zero")));
+    }
+    dims.iter()
+        .try_fold(dtype.size() as u64, |acc, &d| acc.checked_mul(d))
+        .and_then(|v| v.checked_add(header))
+        .ok_or_else(overflow)
+}
+
+/// A raw file: `dims` voxels of `dtype`, x fastest, after `header_bytes` bytes.
+pub struct RawSource {
+    file: File,
+    path: PathBuf,
+    dims: [u64; 3],
+    dtype: DType,
+    endian: Endian,
+    header_bytes: u64,
+    spacing: [f64; 3],
+}
+
+impl RawSource {
+    /// Open a raw file, checking that its length is exactly what `dims`, `dtype` and
+    /// `header_bytes` require.
+    pub fn open(path: &Path, dims: [u64; 3], dtype: DType, endian: Endian, header_bytes: u64) -> Result<RawSource, VolumeError> {
+        let needed = raw_len(dims, dtype, header_bytes)?;
+        let file = File::open(path).map_err(VolumeError::io(path))?;
+        let meta = file.metadata().map_err(VolumeError::io(path))?;
+        if !meta.is_file() {
+            return Err(VolumeError::Invalid(format!("{} is not a regular file", path.display())));
+        }
+        if meta.len() != needed {
+            return Err(VolumeError::InputSize { dims, dtype, header: header_bytes, needed, actual: meta.len() });
+        }
+        Ok(RawSource { file, path: path.to_path_buf(), dims, dtype, endian, header_bytes, spacing: [1.0; 3] })
+    }
+
+    pub fn with_spacing(mut self, spacing: [f64; 3]) -> RawSource {
+        self.spacing = spacing;
+        self
+    }
+}
+
+impl VolumeSource for RawSource {
+    fn dims(&self) -> [u64; 3] {
+        self.dims
+    }
+    fn dtype(&self) -> DType {
+        self.dtype
+    }
+    fn spacing(&self) -> [f64; 3] {
+        self.spacing
+    }
+    fn input_bytes(&self) -> u64 {
+        self.dims.iter().product::<u64>() * self.dtype.size() as u64
+    }
+    fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        let vs = self.dtype.size() as u64;
+        let [w, h, _] = self.dims;
+        let row = (size[0] * vs) as usize;
+        debug_assert_eq!(out.len(), row * (size[1] * size[2]) as usize);
+        let full_rows = origin[0] == 0 && size[0] == w;
+        let mut chunks = out.chunks_exact_mut(if full_rows { row * size[1] as usize } else { row });
+        for z in origin[2]..origin[2] + size[2] {
+            if full_rows {
+                // Whole rows of a whole y-range are contiguous: one read per z-plane.
+                let off = self.header_bytes + ((z * h + origin[1]) * w) * vs;
+                let dst = chunks.next().unwrap();
+                self.file.read_exact_at(dst, off).map_err(VolumeError::io(&self.path))?;
+            } else {
+                for y in origin[1]..origin[1] + size[1] {
+                    let off = self.header_bytes + ((z * h + y) * w + origin[0]) * vs;
+                    let dst = chunks.next().unwrap();
+                    self.file.read_exact_at(dst, off).map_err(VolumeError::io(&self.path))?;
+                }
+            }
+        }
+        if self.endian == Endian::Big && vs > 1 {
+            for v in out.chunks_exact_mut(vs as usize) {
+                v.reverse();
+            }
+        }
+        Ok(())
+    }
+}
