@@ -8,6 +8,7 @@ mod cmd_generate;
 mod cmd_info;
 mod cmd_render;
 mod cmd_verify;
+mod import_args;
 
 use clap::{Parser, Subcommand};
 

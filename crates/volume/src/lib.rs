@@ -6,11 +6,14 @@
 //! The converter ([`convert`]) turns any [`VolumeSource`] into a dataset in one streaming pass
 //! with bounded memory; [`generate`] writes deterministic synthetic volumes for tests and benchmarks.
 
+pub mod convert;
 mod dataset;
 mod error;
+pub mod generate;
 mod mapped;
 mod raw;
 pub mod sampler;
+pub mod simd;
 pub mod source;
 mod tree;
 
@@ -18,6 +21,6 @@ pub use dataset::{DatasetPaths, DATA_FILE, META_FILE};
 pub use error::VolumeError;
 pub use mapped::MappedFile;
 pub use raw::RawVolume;
-pub use source::{Endian, RawSource, VolumeSource};
+pub use source::{Endian, MemorySource, RawSource, VolumeSource};
 pub use tree::{Brick, TreeVolume};
 pub use voxcast_format as format;

@@ -127,3 +127,52 @@ impl VolumeSource for RawSource {
         Ok(())
     }
 }
+
+/// An in-memory volume (tests, Python arrays that fit in memory).
+pub struct MemorySource {
+    pub dims: [u64; 3],
+    pub dtype: DType,
+    pub spacing: [f64; 3],
+    /// Row-major little-endian voxels, exactly `dims` product times the voxel size.
+    pub bytes: Vec<u8>,
+}
+
+impl MemorySource {
+    /// Wrap typed voxels (x fastest). Panics if `voxels.len()` is not the product of `dims`.
+    pub fn from_voxels<T: voxcast_format::Voxel>(dims: [u64; 3], voxels: &[T]) -> MemorySource {
+        assert_eq!(voxels.len() as u64, dims.iter().product::<u64>(), "voxel count does not match dims");
+        let mut bytes = vec![0u8; std::mem::size_of_val(voxels)];
+        for (v, out) in voxels.iter().zip(bytes.chunks_exact_mut(T::DTYPE.size())) {
+            v.write_le(out);
+        }
+        MemorySource { dims, dtype: T::DTYPE, spacing: [1.0; 3], bytes }
+    }
+}
+
+impl VolumeSource for MemorySource {
+    fn dims(&self) -> [u64; 3] {
+        self.dims
+    }
+    fn dtype(&self) -> DType {
+        self.dtype
+    }
+    fn spacing(&self) -> [f64; 3] {
+        self.spacing
+    }
+    fn input_bytes(&self) -> u64 {
+        self.bytes.len() as u64
+    }
+    fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        let vs = self.dtype.size();
+        let [w, h, _] = self.dims.map(|d| d as usize);
+        let row = size[0] as usize * vs;
+        let mut dst = out.chunks_exact_mut(row);
+        for z in origin[2] as usize..(origin[2] + size[2]) as usize {
+            for y in origin[1] as usize..(origin[1] + size[1]) as usize {
+                let off = ((z * h + y) * w + origin[0] as usize) * vs;
+                dst.next().unwrap().copy_from_slice(&self.bytes[off..off + row]);
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,1 @@
+//! Deterministic synthetic volumes (in progress).

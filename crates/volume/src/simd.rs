@@ -1,0 +1,1 @@
+//! Vectorised trilinear samplers (in progress).
