@@ -39,7 +39,10 @@ impl DType {
     }
 
     pub fn from_code(code: u8) -> Result<DType, FormatError> {
-        DType::ALL.into_iter().find(|d| d.code() == code).ok_or(FormatError::BadDType(code))
+        DType::ALL
+            .into_iter()
+            .find(|d| d.code() == code)
+            .ok_or(FormatError::BadDType(code))
     }
 
     pub const fn name(self) -> &'static str {

@@ -8,9 +8,17 @@ pub enum FormatError {
     #[error("unsupported format version {0} (this build reads version {1})")]
     UnsupportedVersion(u32, u32),
     #[error("metadata checksum mismatch in {what}: stored {stored:#010x}, computed {computed:#010x}")]
-    Checksum { what: &'static str, stored: u32, computed: u32 },
+    Checksum {
+        what: &'static str,
+        stored: u32,
+        computed: u32,
+    },
     #[error("metadata is truncated: {what} needs {needed} bytes, file has {actual}")]
-    Truncated { what: &'static str, needed: u64, actual: u64 },
+    Truncated {
+        what: &'static str,
+        needed: u64,
+        actual: u64,
+    },
     #[error("invalid dimensions {0:?}: every dimension must be at least 1 and the voxel count must fit in 64 bits")]
     BadDims([u64; 3]),
     #[error("unknown voxel type code {0}")]
@@ -26,7 +34,12 @@ pub enum FormatError {
     #[error("invalid header field {field}: {why}")]
     BadField { field: &'static str, why: String },
     #[error("node {index} (level {level}, brick {brick:?}): {why}")]
-    BadNode { index: u64, level: u32, brick: [u64; 3], why: String },
+    BadNode {
+        index: u64,
+        level: u32,
+        brick: [u64; 3],
+        why: String,
+    },
     #[error("size overflow computing {0}")]
     Overflow(&'static str),
 }

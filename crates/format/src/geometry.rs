@@ -46,7 +46,12 @@ impl Geometry {
         if !BRICK_SIZES.contains(&brick) {
             return Err(FormatError::BadBrickSize(brick));
         }
-        if dims.contains(&0) || dims[0].checked_mul(dims[1]).and_then(|p| p.checked_mul(dims[2])).is_none() {
+        if dims.contains(&0)
+            || dims[0]
+                .checked_mul(dims[1])
+                .and_then(|p| p.checked_mul(dims[2]))
+                .is_none()
+        {
             return Err(FormatError::BadDims(dims));
         }
         let cells = brick - 1;
@@ -55,8 +60,14 @@ impl Geometry {
         let mut first_node: u64 = 0;
         loop {
             let bricks = d.map(|n| bricks_for(n, cells));
-            let level = LevelGeometry { dims: d, bricks, first_node };
-            first_node = first_node.checked_add(level.brick_count()).ok_or(FormatError::Overflow("node count"))?;
+            let level = LevelGeometry {
+                dims: d,
+                bricks,
+                first_node,
+            };
+            first_node = first_node
+                .checked_add(level.brick_count())
+                .ok_or(FormatError::Overflow("node count"))?;
             levels.push(level);
             if bricks == [1, 1, 1] {
                 break;
@@ -66,7 +77,11 @@ impl Geometry {
             }
             d = d.map(|n| (n - 1).div_ceil(2) + 1);
         }
-        Ok(Geometry { brick, levels, node_count: first_node })
+        Ok(Geometry {
+            brick,
+            levels,
+            node_count: first_node,
+        })
     }
 
     /// Brick edge B in voxels.

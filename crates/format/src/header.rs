@@ -53,7 +53,10 @@ impl FromStr for Layout {
         match s {
             "morton" => Ok(Layout::Morton),
             "linear" | "row-major" => Ok(Layout::Linear),
-            _ => Err(FormatError::BadField { field: "layout", why: format!("'{s}' is not morton or linear") }),
+            _ => Err(FormatError::BadField {
+                field: "layout",
+                why: format!("'{s}' is not morton or linear"),
+            }),
         }
     }
 }
@@ -143,7 +146,11 @@ impl Header {
     /// Decode and validate a header; `meta_len` is the metadata file's length.
     pub fn decode(b: &[u8]) -> Result<(Header, Geometry), FormatError> {
         if b.len() < HEADER_BYTES {
-            return Err(FormatError::Truncated { what: "header", needed: HEADER_BYTES as u64, actual: b.len() as u64 });
+            return Err(FormatError::Truncated {
+                what: "header",
+                needed: HEADER_BYTES as u64,
+                actual: b.len() as u64,
+            });
         }
         if b[0..8] != MAGIC {
             return Err(FormatError::BadMagic);
@@ -155,11 +162,18 @@ impl Header {
         let stored = le_u32(b, HEADER_BYTES - 4);
         let computed = checksum(&b[..HEADER_BYTES - 4]);
         if stored != computed {
-            return Err(FormatError::Checksum { what: "header", stored, computed });
+            return Err(FormatError::Checksum {
+                what: "header",
+                stored,
+                computed,
+            });
         }
         let bad = |field: &'static str, why: String| FormatError::BadField { field, why };
         if le_u32(b, 12) != HEADER_BYTES as u32 {
-            return Err(bad("header_bytes", format!("{} (expected {HEADER_BYTES})", le_u32(b, 12))));
+            return Err(bad(
+                "header_bytes",
+                format!("{} (expected {HEADER_BYTES})", le_u32(b, 12)),
+            ));
         }
         let dtype = DType::from_code(b[16])?;
         let layout = Layout::from_code(b[17])?;
@@ -181,11 +195,17 @@ impl Header {
         }
         let geometry = Geometry::new(dims, brick)?;
         if b[19] as usize != geometry.level_count() {
-            return Err(bad("level_count", format!("{} but the dimensions imply {}", b[19], geometry.level_count())));
+            return Err(bad(
+                "level_count",
+                format!("{} but the dimensions imply {}", b[19], geometry.level_count()),
+            ));
         }
         let node_count = le_u64(b, 88);
         if node_count != geometry.node_count() {
-            return Err(bad("node_count", format!("{node_count} but the dimensions imply {}", geometry.node_count())));
+            return Err(bad(
+                "node_count",
+                format!("{node_count} but the dimensions imply {}", geometry.node_count()),
+            ));
         }
         let (value_min, value_max) = (le_f64(b, 72), le_f64(b, 80));
         let empty = value_min == f64::INFINITY && value_max == f64::NEG_INFINITY;
@@ -206,13 +226,24 @@ impl Header {
             octree_crc: le_u32(b, 120),
         };
         if le_u64(b, 112) != header.raw_bytes() {
-            return Err(bad("raw_bytes", format!("{} but the dimensions imply {}", le_u64(b, 112), header.raw_bytes())));
+            return Err(bad(
+                "raw_bytes",
+                format!("{} but the dimensions imply {}", le_u64(b, 112), header.raw_bytes()),
+            ));
         }
-        let max_data = header.stored_bricks.checked_mul(header.brick_bytes()).ok_or(FormatError::Overflow("data size"))?;
+        let max_data = header
+            .stored_bricks
+            .checked_mul(header.brick_bytes())
+            .ok_or(FormatError::Overflow("data size"))?;
         if header.data_bytes != max_data || header.stored_bricks > geometry.node_count() {
             return Err(bad(
                 "data_bytes",
-                format!("{} for {} stored bricks of {} bytes", header.data_bytes, header.stored_bricks, header.brick_bytes()),
+                format!(
+                    "{} for {} stored bricks of {} bytes",
+                    header.data_bytes,
+                    header.stored_bricks,
+                    header.brick_bytes()
+                ),
             ));
         }
         Ok((header, geometry))
@@ -232,14 +263,24 @@ impl Header {
     /// page-aligned and inside the data file, no brick stored twice, ranges well formed.
     pub fn decode_octree(&self, geometry: &Geometry, b: &[u8]) -> Result<Vec<Node>, FormatError> {
         let count = geometry.node_count();
-        let needed = count.checked_mul(NODE_BYTES as u64).ok_or(FormatError::Overflow("octree size"))?;
+        let needed = count
+            .checked_mul(NODE_BYTES as u64)
+            .ok_or(FormatError::Overflow("octree size"))?;
         if (b.len() as u64) < needed {
-            return Err(FormatError::Truncated { what: "octree", needed, actual: b.len() as u64 });
+            return Err(FormatError::Truncated {
+                what: "octree",
+                needed,
+                actual: b.len() as u64,
+            });
         }
         let bytes = &b[..needed as usize];
         let computed = checksum(bytes);
         if computed != self.octree_crc {
-            return Err(FormatError::Checksum { what: "octree", stored: self.octree_crc, computed });
+            return Err(FormatError::Checksum {
+                what: "octree",
+                stored: self.octree_crc,
+                computed,
+            });
         }
         let brick_bytes = self.brick_bytes();
         let mut nodes = Vec::with_capacity(count as usize);
@@ -249,15 +290,26 @@ impl Header {
             let n = Node::decode(chunk);
             let fail = |why: String| {
                 let (level, brick) = geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
-                FormatError::BadNode { index: i as u64, level: level as u32, brick, why }
+                FormatError::BadNode {
+                    index: i as u64,
+                    level: level as u32,
+                    brick,
+                    why,
+                }
             };
             if n.offset != NOT_STORED {
                 if n.offset % PAGE != 0 || n.offset % brick_bytes != 0 {
                     return Err(fail(format!("brick offset {} is not brick-aligned", n.offset)));
                 }
-                let end = n.offset.checked_add(brick_bytes).ok_or(FormatError::Overflow("brick end"))?;
+                let end = n
+                    .offset
+                    .checked_add(brick_bytes)
+                    .ok_or(FormatError::Overflow("brick end"))?;
                 if end > self.data_bytes {
-                    return Err(fail(format!("brick ends at byte {end}, past the data size {}", self.data_bytes)));
+                    return Err(fail(format!(
+                        "brick ends at byte {end}, past the data size {}",
+                        self.data_bytes
+                    )));
                 }
                 let slot = (n.offset / brick_bytes) as usize;
                 if used[slot] {
@@ -368,8 +420,14 @@ mod tests {
     fn truncation_is_an_error() {
         let (h, g, nodes) = sample();
         let bytes = h.encode(&g);
-        assert!(matches!(Header::decode(&bytes[..100]), Err(FormatError::Truncated { .. })));
+        assert!(matches!(
+            Header::decode(&bytes[..100]),
+            Err(FormatError::Truncated { .. })
+        ));
         let (oct, _) = Header::encode_octree(&nodes);
-        assert!(matches!(h.decode_octree(&g, &oct[..oct.len() - 1]), Err(FormatError::Truncated { .. })));
+        assert!(matches!(
+            h.decode_octree(&g, &oct[..oct.len() - 1]),
+            Err(FormatError::Truncated { .. })
+        ));
     }
 }

@@ -38,6 +38,10 @@ pub fn morton_decode(m: u32) -> [u32; 3] {
 /// either layout, with one table lookup per axis: `index = x[u] + y[v] + z[w]`.
 #[derive(Debug, Clone)]
 pub struct BrickIndexer {
+    /// The layout the tables encode.
+    pub layout: Layout,
+    /// Brick edge B.
+    pub edge: u32,
     pub x: Vec<u32>,
     pub y: Vec<u32>,
     pub z: Vec<u32>,
@@ -48,11 +52,15 @@ impl BrickIndexer {
         let r = 0..brick;
         match layout {
             Layout::Morton => BrickIndexer {
+                layout,
+                edge: brick,
                 x: r.clone().map(|i| morton_encode(i, 0, 0)).collect(),
                 y: r.clone().map(|i| morton_encode(0, i, 0)).collect(),
                 z: r.map(|i| morton_encode(0, 0, i)).collect(),
             },
             Layout::Linear => BrickIndexer {
+                layout,
+                edge: brick,
                 x: r.clone().collect(),
                 y: r.clone().map(|i| i * brick).collect(),
                 z: r.map(|i| i * brick * brick).collect(),
