@@ -15,7 +15,9 @@ pub struct DatasetPaths {
 
 impl DatasetPaths {
     pub fn new(dir: impl AsRef<Path>) -> DatasetPaths {
-        DatasetPaths { dir: dir.as_ref().to_path_buf() }
+        DatasetPaths {
+            dir: dir.as_ref().to_path_buf(),
+        }
     }
     pub fn meta(&self) -> PathBuf {
         self.dir.join(META_FILE)

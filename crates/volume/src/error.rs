@@ -12,9 +12,23 @@ pub enum VolumeError {
     #[error("{path}: data file is {actual} bytes but the metadata requires {needed}")]
     DataTooShort { path: PathBuf, needed: u64, actual: u64 },
     #[error("{path}: brick checksum mismatch at node {node} (level {level}, brick {brick:?}, offset {offset}): stored {stored:#010x}, computed {computed:#010x}")]
-    BrickChecksum { path: PathBuf, node: u64, level: usize, brick: [u64; 3], offset: u64, stored: u32, computed: u32 },
+    BrickChecksum {
+        path: PathBuf,
+        node: u64,
+        level: usize,
+        brick: [u64; 3],
+        offset: u64,
+        stored: u32,
+        computed: u32,
+    },
     #[error("input is {actual} bytes but {dims:?} {dtype} after a {header} byte header needs {needed}")]
-    InputSize { dims: [u64; 3], dtype: voxcast_format::DType, header: u64, needed: u64, actual: u64 },
+    InputSize {
+        dims: [u64; 3],
+        dtype: voxcast_format::DType,
+        header: u64,
+        needed: u64,
+        actual: u64,
+    },
     #[error("{0}")]
     Invalid(String),
     #[error("{0}")]

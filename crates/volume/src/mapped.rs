@@ -31,7 +31,10 @@ impl MappedFile {
             // SAFETY: see the function's documentation above.
             Some(unsafe { MmapOptions::new().map(&file) }.map_err(VolumeError::io(path))?)
         };
-        Ok(MappedFile { map, path: path.to_path_buf() })
+        Ok(MappedFile {
+            map,
+            path: path.to_path_buf(),
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -81,7 +84,11 @@ impl MappedFile {
         let mut vec = vec![0u8; pages];
         // SAFETY: the range lies inside our live mapping and `vec` has one byte per page.
         let rc = unsafe {
-            libc::mincore(m.as_ptr().add(start as usize) as *mut libc::c_void, (end - start) as usize, vec.as_mut_ptr())
+            libc::mincore(
+                m.as_ptr().add(start as usize) as *mut libc::c_void,
+                (end - start) as usize,
+                vec.as_mut_ptr(),
+            )
         };
         if rc != 0 {
             return 0;

@@ -19,7 +19,13 @@ impl RawVolume {
         let needed = crate::source::raw_len(dims, dtype, header_bytes)?;
         let map = MappedFile::open(path)?;
         if map.len() != needed {
-            return Err(VolumeError::InputSize { dims, dtype, header: header_bytes, needed, actual: map.len() });
+            return Err(VolumeError::InputSize {
+                dims,
+                dtype,
+                header: header_bytes,
+                needed,
+                actual: map.len(),
+            });
         }
         if header_bytes % dtype.size() as u64 != 0 {
             return Err(VolumeError::Invalid(format!(
@@ -27,7 +33,12 @@ impl RawVolume {
                 dtype.size()
             )));
         }
-        Ok(RawVolume { map, dims, dtype, header_bytes })
+        Ok(RawVolume {
+            map,
+            dims,
+            dtype,
+            header_bytes,
+        })
     }
     pub fn dims(&self) -> [u64; 3] {
         self.dims

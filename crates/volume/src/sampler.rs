@@ -59,7 +59,12 @@ impl TreeVolume {
     pub fn sample<T: Voxel>(&self, level: usize, p: [f32; 3]) -> f32 {
         let (node, local) = self.locate(level, p);
         let n = &self.nodes()[node];
-        sample_brick_ref(self.brick::<T>(n), self.indexer(), self.geometry().brick() as usize, local)
+        sample_brick_ref(
+            self.brick::<T>(n),
+            self.indexer(),
+            self.geometry().brick() as usize,
+            local,
+        )
     }
 
     /// Trilinear sample at normalized coordinates `n` in `[0,1]^3` (0 = first voxel, 1 = last).

@@ -66,17 +66,40 @@ pub struct RawSource {
 impl RawSource {
     /// Open a raw file, checking that its length is exactly what `dims`, `dtype` and
     /// `header_bytes` require.
-    pub fn open(path: &Path, dims: [u64; 3], dtype: DType, endian: Endian, header_bytes: u64) -> Result<RawSource, VolumeError> {
+    pub fn open(
+        path: &Path,
+        dims: [u64; 3],
+        dtype: DType,
+        endian: Endian,
+        header_bytes: u64,
+    ) -> Result<RawSource, VolumeError> {
         let needed = raw_len(dims, dtype, header_bytes)?;
         let file = File::open(path).map_err(VolumeError::io(path))?;
         let meta = file.metadata().map_err(VolumeError::io(path))?;
         if !meta.is_file() {
-            return Err(VolumeError::Invalid(format!("{} is not a regular file", path.display())));
+            return Err(VolumeError::Invalid(format!(
+                "{} is not a regular file",
+                path.display()
+            )));
         }
         if meta.len() != needed {
-            return Err(VolumeError::InputSize { dims, dtype, header: header_bytes, needed, actual: meta.len() });
+            return Err(VolumeError::InputSize {
+                dims,
+                dtype,
+                header: header_bytes,
+                needed,
+                actual: meta.len(),
+            });
         }
-        Ok(RawSource { file, path: path.to_path_buf(), dims, dtype, endian, header_bytes, spacing: [1.0; 3] })
+        Ok(RawSource {
+            file,
+            path: path.to_path_buf(),
+            dims,
+            dtype,
+            endian,
+            header_bytes,
+            spacing: [1.0; 3],
+        })
     }
 
     pub fn with_spacing(mut self, spacing: [f64; 3]) -> RawSource {
@@ -140,12 +163,21 @@ pub struct MemorySource {
 impl MemorySource {
     /// Wrap typed voxels (x fastest). Panics if `voxels.len()` is not the product of `dims`.
     pub fn from_voxels<T: voxcast_format::Voxel>(dims: [u64; 3], voxels: &[T]) -> MemorySource {
-        assert_eq!(voxels.len() as u64, dims.iter().product::<u64>(), "voxel count does not match dims");
+        assert_eq!(
+            voxels.len() as u64,
+            dims.iter().product::<u64>(),
+            "voxel count does not match dims"
+        );
         let mut bytes = vec![0u8; std::mem::size_of_val(voxels)];
         for (v, out) in voxels.iter().zip(bytes.chunks_exact_mut(T::DTYPE.size())) {
             v.write_le(out);
         }
-        MemorySource { dims, dtype: T::DTYPE, spacing: [1.0; 3], bytes }
+        MemorySource {
+            dims,
+            dtype: T::DTYPE,
+            spacing: [1.0; 3],
+            bytes,
+        }
     }
 }
 

@@ -40,15 +40,28 @@ impl TreeVolume {
                 meta.len()
             )));
         }
-        let nodes = header.decode_octree(&geometry, &meta[HEADER_BYTES..]).map_err(VolumeError::format(&meta_path))?;
+        let nodes = header
+            .decode_octree(&geometry, &meta[HEADER_BYTES..])
+            .map_err(VolumeError::format(&meta_path))?;
         let data_path = paths.data();
         let data = MappedFile::open(&data_path)?;
         if data.len() < header.data_bytes {
-            return Err(VolumeError::DataTooShort { path: data_path, needed: header.data_bytes, actual: data.len() });
+            return Err(VolumeError::DataTooShort {
+                path: data_path,
+                needed: header.data_bytes,
+                actual: data.len(),
+            });
         }
         data.advise_random();
         let indexer = BrickIndexer::new(header.brick as u32, header.layout);
-        Ok(TreeVolume { header, geometry, nodes, data, indexer, paths })
+        Ok(TreeVolume {
+            header,
+            geometry,
+            nodes,
+            data,
+            indexer,
+            paths,
+        })
     }
 
     pub fn header(&self) -> &Header {
