@@ -1,6 +1,7 @@
 //! `voxcast`: the command-line front end. Thin: parses arguments, calls the library crates, and
 //! prints one line a person can act on when something is wrong.
 
+mod cmd_bench;
 mod cmd_compare;
 mod cmd_convert;
 mod cmd_demo;
@@ -8,6 +9,7 @@ mod cmd_generate;
 mod cmd_info;
 mod cmd_render;
 mod cmd_verify;
+mod cmd_view;
 mod import_args;
 
 use clap::{Parser, Subcommand};
@@ -35,6 +37,11 @@ enum Command {
     Compare(cmd_compare::Args),
     /// Generate, convert and render the embedded default volume to demo.png.
     Demo(cmd_demo::Args),
+    /// Serve an interactive viewer for a dataset in the browser.
+    View(cmd_view::Args),
+    /// Benchmarks: machine limits, sampler throughput (see docs/benchmarks.md).
+    #[command(subcommand)]
+    Bench(cmd_bench::Bench),
 }
 
 fn main() {
@@ -47,6 +54,8 @@ fn main() {
         Command::Render(a) => cmd_render::run(a),
         Command::Compare(a) => cmd_compare::run(a),
         Command::Demo(a) => cmd_demo::run(a),
+        Command::View(a) => cmd_view::run(a),
+        Command::Bench(b) => cmd_bench::run(b),
     };
     if let Err(e) = result {
         // One line: the whole cause chain, outermost first.

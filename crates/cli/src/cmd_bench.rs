@@ -1,0 +1,67 @@
+//! `voxcast bench ...`: the measurements behind docs/benchmarks.md. Each prints a table and, with
+//! `--json FILE`, writes the raw results.
+
+use anyhow::{Context, Result};
+use serde_json::json;
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand)]
+pub enum Bench {
+    /// Machine limits: memory bandwidth, cold sequential read of a file, tight trilinear loop.
+    Limits(LimitsArgs),
+}
+
+#[derive(clap::Args)]
+pub struct LimitsArgs {
+    /// A large file to read cold (evicted from the page cache first); skipped when absent.
+    #[arg(long)]
+    file: Option<PathBuf>,
+    /// Runs per figure (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    runs: usize,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+pub fn run(b: Bench) -> Result<()> {
+    match b {
+        Bench::Limits(a) => limits(a),
+    }
+}
+
+fn limits(a: LimitsArgs) -> Result<()> {
+    let threads = rayon_threads();
+    let bw1 = voxcast_bench::memory_bandwidth(1, a.runs);
+    let bwn = voxcast_bench::memory_bandwidth(threads, a.runs);
+    println!("memory read bandwidth: {bw1:.1} GB/s (1 thread), {bwn:.1} GB/s ({threads} threads)");
+    let cold = match &a.file {
+        Some(f) => {
+            let r = voxcast_bench::cold_read(f).with_context(|| format!("cold read of {}", f.display()))?;
+            println!(
+                "cold sequential read: {:.2} GB/s ({} bytes in {:.2} s; {} bytes resident before)",
+                r.gb_per_s, r.bytes, r.seconds, r.resident_before
+            );
+            Some(r)
+        }
+        None => None,
+    };
+    let rates = voxcast_bench::sampler_throughput(a.runs);
+    for r in &rates {
+        println!("trilinear u16 64^3 in cache, 1 thread, {:>6} {:>7}: {:8.1} M samples/s", r.layout, r.kernel, r.msamples_per_s);
+    }
+    if let Some(path) = a.json {
+        let v = json!({
+            "machine": voxcast_bench::machine(),
+            "memory_gb_per_s": { "1": bw1, threads.to_string(): bwn },
+            "cold_read": cold,
+            "sampler": rates,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
