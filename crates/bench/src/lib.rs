@@ -33,14 +33,19 @@ pub fn median(v: &mut [f64]) -> f64 {
 pub fn memory_bandwidth(threads: usize, runs: usize) -> f64 {
     let words = (1usize << 30) / 8;
     let buf: Vec<u64> = (0..words as u64).collect();
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("thread pool");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool");
     let chunk = words / threads;
     let mut rates: Vec<f64> = (0..runs)
         .map(|_| {
             let t0 = Instant::now();
             let total: u64 = pool.install(|| {
                 use rayon::prelude::*;
-                buf.par_chunks(chunk).map(|c| c.iter().fold(0u64, |a, &b| a.wrapping_add(b))).sum()
+                buf.par_chunks(chunk)
+                    .map(|c| c.iter().fold(0u64, |a, &b| a.wrapping_add(b)))
+                    .sum()
             });
             black_box(total);
             (words * 8) as f64 / t0.elapsed().as_secs_f64() / 1e9
@@ -92,8 +97,16 @@ pub fn cold_read(path: &Path) -> std::io::Result<ColdRead> {
         bytes += n as u64;
     }
     let seconds = t0.elapsed().as_secs_f64();
-    Ok(ColdRead { bytes, resident_before, seconds, gb_per_s: bytes as f64 / seconds / 1e9 })
+    Ok(ColdRead {
+        bytes,
+        resident_before,
+        seconds,
+        gb_per_s: bytes as f64 / seconds / 1e9,
+    })
 }
+
+/// A timed closure returning a checksum (so the work is not optimised away).
+type Kernel<'a> = Box<dyn Fn() -> f32 + 'a>;
 
 /// Samples per second of one kernel.
 #[derive(Debug, Clone, Serialize)]
@@ -109,7 +122,9 @@ pub struct SamplerRate {
 pub fn sampler_throughput(runs: usize) -> Vec<SamplerRate> {
     let edge = 64usize;
     let n = edge * edge * edge;
-    let data: Vec<u16> = (0..n as u32).map(|i| (i.wrapping_mul(2654435761) >> 16) as u16).collect();
+    let data: Vec<u16> = (0..n as u32)
+        .map(|i| (i.wrapping_mul(2654435761) >> 16) as u16)
+        .collect();
     let m = (edge - 1) as f32;
     let steps = 100usize;
     let mut pos = vec![([0f32; 16], [0f32; 16], [0f32; 16]); steps];
@@ -126,7 +141,7 @@ pub fn sampler_throughput(runs: usize) -> Vec<SamplerRate> {
     let mut out = Vec::new();
     for layout in [Layout::Morton, Layout::Linear] {
         let ix = BrickIndexer::new(edge as u32, layout);
-        let mut kernels: Vec<(&str, Box<dyn Fn() -> f32>)> = vec![
+        let mut kernels: Vec<(&str, Kernel)> = vec![
             (
                 "scalar",
                 Box::new(|| {
@@ -170,7 +185,11 @@ pub fn sampler_throughput(runs: usize) -> Vec<SamplerRate> {
                     samples / t0.elapsed().as_secs_f64() / 1e6
                 })
                 .collect();
-            out.push(SamplerRate { kernel: name.to_string(), layout: layout.name().into(), msamples_per_s: median(&mut rates) });
+            out.push(SamplerRate {
+                kernel: name.to_string(),
+                layout: layout.name().into(),
+                msamples_per_s: median(&mut rates),
+            });
         }
     }
     out
@@ -189,7 +208,8 @@ fn tight_loop(data: &[u16], ix: &BrickIndexer, pos: &[([f32; 16], [f32; 16], [f3
                 // SAFETY: u, v, w <= 62 so u+1 etc. index the 64-entry tables, and table sums are
                 // below 64^3 = data.len().
                 let at = |a: usize, b: usize, c: usize| unsafe {
-                    *data.get_unchecked((ix.x.get_unchecked(a) + ix.y.get_unchecked(b) + ix.z.get_unchecked(c)) as usize)
+                    *data
+                        .get_unchecked((ix.x.get_unchecked(a) + ix.y.get_unchecked(b) + ix.z.get_unchecked(c)) as usize)
                         as f32
                 };
                 let c00 = at(u, v, w) + (at(u + 1, v, w) - at(u, v, w)) * fx;
@@ -209,12 +229,21 @@ fn tight_loop(data: &[u16], ix: &BrickIndexer, pos: &[([f32; 16], [f32; 16], [f3
 pub fn machine() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
         .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let mem = std::fs::read_to_string("/proc/meminfo")
         .ok()
-        .and_then(|s| s.lines().next().and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<u64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .next()
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|k| k.parse::<u64>().ok())
+        })
         .map(|kb| format!("{:.1} GiB", kb as f64 / (1 << 20) as f64))
         .unwrap_or_default();
     let simd = SimdLevel::detect().name();

@@ -9,6 +9,26 @@ use std::path::PathBuf;
 pub enum Bench {
     /// Machine limits: memory bandwidth, cold sequential read of a file, tight trilinear loop.
     Limits(LimitsArgs),
+    /// Drop a dataset's (or any file's) pages from the page cache and confirm with mincore.
+    Evict(PathArgs),
+    /// Bytes of a dataset (or any file) resident in the page cache (mincore).
+    Resident(PathArgs),
+}
+
+#[derive(clap::Args)]
+pub struct PathArgs {
+    /// A dataset directory or a file.
+    path: PathBuf,
+}
+
+/// The files of a dataset directory, or the file itself.
+fn files_of(path: &std::path::Path) -> Vec<PathBuf> {
+    if path.is_dir() {
+        let d = voxcast_volume::DatasetPaths::new(path);
+        vec![d.meta(), d.data()]
+    } else {
+        vec![path.to_path_buf()]
+    }
 }
 
 #[derive(clap::Args)]
@@ -27,6 +47,28 @@ pub struct LimitsArgs {
 pub fn run(b: Bench) -> Result<()> {
     match b {
         Bench::Limits(a) => limits(a),
+        Bench::Evict(a) => {
+            let mut left = 0;
+            for f in files_of(&a.path) {
+                left += voxcast_bench::evict(&f).with_context(|| format!("evicting {}", f.display()))?;
+            }
+            println!("{left} bytes still resident");
+            if left > 0 {
+                anyhow::bail!(
+                    "{left} bytes of {} stayed in the page cache (dirty or locked pages?)",
+                    a.path.display()
+                );
+            }
+            Ok(())
+        }
+        Bench::Resident(a) => {
+            let mut total = 0;
+            for f in files_of(&a.path) {
+                total += voxcast_bench::resident(&f).with_context(|| format!("mincore on {}", f.display()))?;
+            }
+            println!("{total}");
+            Ok(())
+        }
     }
 }
 
@@ -48,7 +90,10 @@ fn limits(a: LimitsArgs) -> Result<()> {
     };
     let rates = voxcast_bench::sampler_throughput(a.runs);
     for r in &rates {
-        println!("trilinear u16 64^3 in cache, 1 thread, {:>6} {:>7}: {:8.1} M samples/s", r.layout, r.kernel, r.msamples_per_s);
+        println!(
+            "trilinear u16 64^3 in cache, 1 thread, {:>6} {:>7}: {:8.1} M samples/s",
+            r.layout, r.kernel, r.msamples_per_s
+        );
     }
     if let Some(path) = a.json {
         let v = json!({
@@ -57,7 +102,8 @@ fn limits(a: LimitsArgs) -> Result<()> {
             "cold_read": cold,
             "sampler": rates,
         });
-        std::fs::write(&path, serde_json::to_string_pretty(&v)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
 }

@@ -1,8 +1,157 @@
-//! `voxcast convert` (not yet implemented).
+//! `voxcast convert`: a raw file (or any importable volume) to a dataset, streaming.
+
+use crate::import_args::ImportArgs;
+use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_size, parse_spacing, Bar};
+use anyhow::{bail, Context};
+use std::path::PathBuf;
+use voxcast_volume::convert::{cancel_on_interrupt, convert, ConvertOptions};
+use voxcast_volume::format::{DType, Layout};
+use voxcast_volume::{Endian, RawSource, VolumeSource};
+
+/// Byte order of a raw input.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum EndianArg {
+    #[default]
+    Little,
+    Big,
+}
+
+/// Voxel order inside a brick.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LayoutArg {
+    /// Morton (Z-order) curve.
+    #[default]
+    Morton,
+    /// Row-major (x fastest).
+    Linear,
+}
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The input: a raw file (give --dims and --dtype) or a volume the importers recognise.
+    pub input: PathBuf,
+    /// Output dataset directory.
+    #[arg(short = 'o', long = "output", value_name = "OUT")]
+    pub output: PathBuf,
+    /// Raw input: voxels per axis, W,H,D (x fastest in the file).
+    #[arg(long, value_name = "W,H,D", value_parser = parse_dims)]
+    pub dims: Option<[u64; 3]>,
+    /// Raw input: voxel type (u8, i8, u16, i16, u32, f32).
+    #[arg(long, value_parser = parse_dtype)]
+    pub dtype: Option<DType>,
+    /// Raw input: byte order.
+    #[arg(long, value_enum, default_value_t = EndianArg::Little)]
+    pub endian: EndianArg,
+    /// Raw input: physical voxel size x,y,z (default 1,1,1).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_spacing)]
+    pub spacing: Option<[f64; 3]>,
+    /// Raw input: bytes to skip at the start of the file.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub header_bytes: u64,
+    /// Brick edge in voxels: 16, 32, 64, 128 or 256.
+    #[arg(long, default_value_t = 64)]
+    pub brick: u64,
+    /// Voxel order inside a brick.
+    #[arg(long, value_enum, default_value_t = LayoutArg::Morton)]
+    pub layout: LayoutArg,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Memory budget for tiles and scratch (K/M/G/T suffixes, powers of 1024).
+    #[arg(long, value_name = "BYTES", default_value = "1G", value_parser = parse_size)]
+    pub memory: u64,
+    /// Replace an existing dataset at OUT.
+    #[arg(long)]
+    pub force: bool,
+    #[command(flatten)]
+    pub import: ImportArgs,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("'convert' is not implemented yet")
+fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
+    if let (Some(dims), Some(dtype)) = (a.dims, a.dtype) {
+        let endian = match a.endian {
+            EndianArg::Little => Endian::Little,
+            EndianArg::Big => Endian::Big,
+        };
+        let src = RawSource::open(&a.input, dims, dtype, endian, a.header_bytes)?;
+        return Ok(Box::new(src.with_spacing(a.spacing.unwrap_or([1.0; 3]))));
+    }
+    if !a.input.exists() {
+        bail!("{}: no such file or directory", a.input.display());
+    }
+    match voxcast_io::open(&a.input, &a.import.options())? {
+        Some(src) => {
+            if a.spacing.is_some() || a.header_bytes != 0 || a.dims.is_some() || a.dtype.is_some() {
+                bail!(
+                    "{} is a structured volume; --dims, --dtype, --spacing and --header-bytes apply only to raw files",
+                    a.input.display()
+                );
+            }
+            Ok(src)
+        }
+        None => {
+            let missing = match (a.dims.is_some(), a.dtype.is_some()) {
+                (false, false) => "--dims W,H,D and --dtype",
+                (false, true) => "--dims W,H,D",
+                _ => "--dtype",
+            };
+            bail!(
+                "{} is not a recognised volume format; to read it as a raw file give {missing}",
+                a.input.display()
+            )
+        }
+    }
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let source = open_source(&a)?;
+    let opts = ConvertOptions {
+        brick: a.brick,
+        layout: match a.layout {
+            LayoutArg::Morton => Layout::Morton,
+            LayoutArg::Linear => Layout::Linear,
+        },
+        threads: a.threads,
+        memory_budget: a.memory,
+        force: a.force,
+    };
+    if a.threads == Some(0) {
+        bail!("--threads must be at least 1");
+    }
+    cancel_on_interrupt();
+    let bar = Bar::new("converting");
+    let result = convert(source.as_ref(), &a.output, &opts, &bar);
+    bar.finish();
+    let r = result.with_context(|| format!("converting {}", a.input.display()))?;
+    let d = source.dims();
+    println!(
+        "{} -> {}: {}x{}x{} {} in {} levels, {} bricks of {}^3",
+        a.input.display(),
+        r.out_dir.display(),
+        d[0],
+        d[1],
+        d[2],
+        source.dtype(),
+        r.levels.len(),
+        r.total_bricks(),
+        a.brick
+    );
+    println!(
+        "input {}, output {} ({:.1}% of raw), homogeneous bricks {:.1}%",
+        human_bytes(r.input_bytes),
+        human_bytes(r.output_bytes()),
+        r.percent_of_raw(),
+        r.constant_percent()
+    );
+    let rss = r
+        .peak_rss
+        .map(|b| format!(", peak memory {}", human_bytes(b)))
+        .unwrap_or_default();
+    println!(
+        "time {:.2} s, {:.1} MB/s, {} threads{rss}",
+        r.seconds,
+        r.mb_per_s(),
+        r.threads
+    );
+    Ok(())
 }

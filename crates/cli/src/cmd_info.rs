@@ -1,8 +1,102 @@
-//! `voxcast info` (not yet implemented).
+//! `voxcast info`: describe a dataset (dimensions, type, levels, bricks, value range, size).
+
+use crate::progress::human_bytes;
+use anyhow::Context;
+use serde_json::json;
+use std::path::PathBuf;
+use voxcast_volume::TreeVolume;
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The dataset directory.
+    pub dataset: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("'info' is not implemented yet")
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let tv = TreeVolume::open(&a.dataset).with_context(|| format!("{} is not a valid dataset", a.dataset.display()))?;
+    let h = tv.header();
+    let g = tv.geometry();
+    let meta_bytes = h.meta_bytes(g);
+    let output = meta_bytes + h.data_bytes;
+    let raw = h.raw_bytes();
+    let levels: Vec<_> = g
+        .levels()
+        .iter()
+        .enumerate()
+        .map(|(l, lg)| {
+            let nodes = &tv.nodes()[lg.first_node as usize..(lg.first_node + lg.brick_count()) as usize];
+            let constant = nodes.iter().filter(|n| n.is_constant()).count() as u64;
+            let homogeneous = nodes.iter().filter(|n| n.is_homogeneous()).count() as u64;
+            (l, *lg, constant, homogeneous)
+        })
+        .collect();
+    let total = g.node_count();
+    let constant: u64 = levels.iter().map(|l| l.2).sum();
+    let pct = |n: u64, d: u64| 100.0 * n as f64 / d.max(1) as f64;
+    let range = (h.value_min <= h.value_max).then_some((h.value_min, h.value_max));
+    if a.json {
+        let v = json!({
+            "path": a.dataset.display().to_string(),
+            "dims": h.dims,
+            "dtype": h.dtype.name(),
+            "spacing": h.spacing,
+            "origin": h.origin,
+            "brick": h.brick,
+            "layout": h.layout.name(),
+            "value_range": range.map(|r| [r.0, r.1]),
+            "levels": levels.iter().map(|(l, lg, c, hom)| json!({
+                "level": l, "dims": lg.dims, "bricks": lg.bricks, "brick_count": lg.brick_count(),
+                "constant": c, "stored": lg.brick_count() - c, "subtree_homogeneous": hom,
+            })).collect::<Vec<_>>(),
+            "bricks": total,
+            "stored_bricks": h.stored_bricks,
+            "constant_bricks": constant,
+            "constant_percent": pct(constant, total),
+            "meta_bytes": meta_bytes,
+            "data_bytes": h.data_bytes,
+            "raw_bytes": raw,
+            "percent_of_raw": pct(output, raw),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("dataset    {}", a.dataset.display());
+    println!("dims       {} x {} x {} {}", h.dims[0], h.dims[1], h.dims[2], h.dtype);
+    println!("spacing    {} x {} x {}", h.spacing[0], h.spacing[1], h.spacing[2]);
+    println!("bricks     {}^3, {} layout", h.brick, h.layout);
+    match range {
+        Some((lo, hi)) => println!("values     {lo} .. {hi}"),
+        None => println!("values     (no finite value)"),
+    }
+    println!("levels     {}", levels.len());
+    for (l, lg, c, _) in &levels {
+        println!(
+            "  level {l:<2} {:>6} x {:>6} x {:>6} voxels, {:>4} x {:>4} x {:>4} = {:>8} bricks, {:>5.1}% homogeneous",
+            lg.dims[0],
+            lg.dims[1],
+            lg.dims[2],
+            lg.bricks[0],
+            lg.bricks[1],
+            lg.bricks[2],
+            lg.brick_count(),
+            pct(*c, lg.brick_count())
+        );
+    }
+    println!(
+        "homogeneous {:.1}% of {total} bricks ({} stored)",
+        pct(constant, total),
+        h.stored_bricks
+    );
+    println!(
+        "size       {} (metadata {}, data {}) = {:.1}% of raw {}",
+        human_bytes(output),
+        human_bytes(meta_bytes),
+        human_bytes(h.data_bytes),
+        pct(output, raw),
+        human_bytes(raw)
+    );
+    Ok(())
 }

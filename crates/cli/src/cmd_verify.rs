@@ -1,8 +1,34 @@
-//! `voxcast verify` (not yet implemented).
+//! `voxcast verify`: check the metadata checksums (on open) and every brick's CRC32C.
+
+use crate::progress::{human_bytes, Bar};
+use anyhow::Context;
+use std::path::PathBuf;
+use std::time::Instant;
+use voxcast_volume::convert::Progress;
+use voxcast_volume::TreeVolume;
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The dataset directory.
+    pub dataset: PathBuf,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("'verify' is not implemented yet")
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let t = Instant::now();
+    let tv = TreeVolume::open(&a.dataset).with_context(|| format!("{} is not a valid dataset", a.dataset.display()))?;
+    let bar = Bar::new("verifying");
+    bar.set_total(tv.header().data_bytes);
+    let result = tv.verify(&|n| bar.advance(n));
+    bar.finish();
+    let bytes = result?;
+    let s = t.elapsed().as_secs_f64();
+    let stored = tv.header().stored_bricks;
+    println!(
+        "{}: ok, metadata and {stored} stored bricks ({}) checked in {:.2} s, {:.2} GB/s",
+        a.dataset.display(),
+        human_bytes(bytes),
+        s,
+        bytes as f64 / 1e9 / s.max(1e-9)
+    );
+    Ok(())
 }

@@ -209,7 +209,8 @@ impl Header {
         }
         let (value_min, value_max) = (le_f64(b, 72), le_f64(b, 80));
         let empty = value_min == f64::INFINITY && value_max == f64::NEG_INFINITY;
-        if !empty && !(value_min.is_finite() && value_max.is_finite() && value_min <= value_max) {
+        let finite = value_min.is_finite() && value_max.is_finite() && value_min <= value_max;
+        if !empty && !finite {
             return Err(bad("value range", format!("[{value_min}, {value_max}]")));
         }
         let header = Header {
@@ -298,7 +299,7 @@ impl Header {
                 }
             };
             if n.offset != NOT_STORED {
-                if n.offset % PAGE != 0 || n.offset % brick_bytes != 0 {
+                if !n.offset.is_multiple_of(PAGE) || !n.offset.is_multiple_of(brick_bytes) {
                     return Err(fail(format!("brick offset {} is not brick-aligned", n.offset)));
                 }
                 let end = n

@@ -1,1 +1,1125 @@
-//! The streaming converter (in progress).
+//! The streaming converter: any [`VolumeSource`] to a dataset (brick pyramid + min/max octree) in
+//! one pass with bounded memory.
+//!
+//! The principal function is [`convert`]. Level 0 is read tile by tile (a box of bricks plus the
+//! shared border layer, full-width x-y slabs when they fit the memory budget) by a reader thread
+//! while a pool of workers turns the previous tile into bricks: reorder to the dataset's layout,
+//! pad by replication, min/max, constant check, CRC32C, and a positioned write at an offset taken
+//! from an atomic counter (only stored bricks take space). Each coarser level is then filtered
+//! from the finer level's bricks, read back from the temporary data file, the same way. The
+//! octree stays in memory and is written last.
+//!
+//! # Memory
+//! With `t` worker threads, brick edge `B`, voxel size `s` bytes and a tile of `X*Y*Z` voxels
+//! (border included), the converter holds at most
+//!
+//! * level 0: `2*X*Y*Z*s` (two tile buffers: one being read, one being bricked) + `X*Y*s` (the
+//!   shared z-plane carried between full slabs) + `t*B^3*s` (one brick per worker);
+//! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
+//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 2*B^3*s)` (filter planes in f64 and brick scratch);
+//!
+//! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
+//! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
+//! converting and 48 more while its bytes are encoded; that part grows with the volume (1/7 of
+//! a brick count) and is not counted against the budget. When even a one-brick tile does not
+//! fit, the thread count is reduced, and then [`convert`] refuses with the numbers.
+//!
+//! # Atomicity
+//! The dataset is written into a sibling temporary directory `.NAME.voxcast-tmp-PID-N`, data
+//! file first (fsynced), then metadata (fsynced), then the directory is fsynced and renamed to
+//! its final name and the parent fsynced. Any error, or a cancellation, removes the temporary
+//! directory; a killed run leaves one behind, which the next conversion in the same parent
+//! removes once its process id is no longer alive.
+
+use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
+use rayon::prelude::*;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::Instant;
+use voxcast_format::{
+    checksum, BrickIndexer, DType, Geometry, Header, Layout, Node, Voxel, BRICK_SIZES, NODE_BYTES, NOT_STORED,
+};
+
+/// Receives the converter's progress, from any thread. Every method has a no-op default.
+pub trait Progress: Sync {
+    /// The total amount of work, in voxel bytes over all levels.
+    fn set_total(&self, _bytes: u64) {}
+    /// `bytes` more of the total are done.
+    fn advance(&self, _bytes: u64) {}
+    /// Polled between tiles; returning true stops the conversion (the output is removed).
+    fn cancelled(&self) -> bool {
+        false
+    }
+}
+
+/// A [`Progress`] that ignores everything.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoProgress;
+
+impl Progress for NoProgress {}
+
+/// How to convert.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConvertOptions {
+    /// Brick edge B in voxels: 16, 32, 64, 128 or 256 (default 64).
+    pub brick: u64,
+    /// Order of voxels inside a brick (default Morton).
+    pub layout: Layout,
+    /// Worker threads; `None` uses every core.
+    pub threads: Option<usize>,
+    /// Bytes the converter may hold for tiles and scratch (default 1 GiB); see the module docs.
+    pub memory_budget: u64,
+    /// Replace an existing dataset at the output path.
+    pub force: bool,
+}
+
+impl Default for ConvertOptions {
+    fn default() -> Self {
+        ConvertOptions {
+            brick: 64,
+            layout: Layout::Morton,
+            threads: None,
+            memory_budget: 1 << 30,
+            force: false,
+        }
+    }
+}
+
+/// Brick counts of one level of a finished conversion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LevelReport {
+    /// Voxels per axis.
+    pub dims: [u64; 3],
+    /// Bricks at this level.
+    pub bricks: u64,
+    /// Bricks written to the data file.
+    pub stored: u64,
+    /// Bricks not stored because all their voxels are identical.
+    pub constant: u64,
+}
+
+/// What [`convert`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConvertReport {
+    /// Where the dataset now is.
+    pub out_dir: PathBuf,
+    /// Bytes of voxels read from the source (its level-0 size).
+    pub input_bytes: u64,
+    /// Length of the metadata file.
+    pub meta_bytes: u64,
+    /// Length of the data file.
+    pub data_bytes: u64,
+    /// Per level, finest first.
+    pub levels: Vec<LevelReport>,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Worker threads used.
+    pub threads: usize,
+    /// Level-0 tile, in bricks per axis.
+    pub tile_bricks: [u64; 3],
+    /// Peak resident memory of this process so far (VmHWM), when the OS tells.
+    pub peak_rss: Option<u64>,
+}
+
+impl ConvertReport {
+    /// Metadata plus data bytes.
+    pub fn output_bytes(&self) -> u64 {
+        self.meta_bytes + self.data_bytes
+    }
+    /// Output size as a percentage of the raw input.
+    pub fn percent_of_raw(&self) -> f64 {
+        100.0 * self.output_bytes() as f64 / self.input_bytes.max(1) as f64
+    }
+    /// Bricks over all levels.
+    pub fn total_bricks(&self) -> u64 {
+        self.levels.iter().map(|l| l.bricks).sum()
+    }
+    /// Bricks (all levels) not stored because they are constant.
+    pub fn constant_bricks(&self) -> u64 {
+        self.levels.iter().map(|l| l.constant).sum()
+    }
+    /// Percentage of bricks that are constant (homogeneous).
+    pub fn constant_percent(&self) -> f64 {
+        100.0 * self.constant_bricks() as f64 / self.total_bricks().max(1) as f64
+    }
+    /// Input megabytes (10^6) per second.
+    pub fn mb_per_s(&self) -> f64 {
+        self.input_bytes as f64 / 1e6 / self.seconds.max(1e-9)
+    }
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_interrupt(_sig: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Make SIGINT and SIGTERM cancel a running [`convert`] cleanly (its temporary output is removed
+/// and it returns [`VolumeError::Cancelled`]) instead of killing the process. For command-line
+/// tools; call once before converting.
+pub fn cancel_on_interrupt() {
+    let handler = on_interrupt as extern "C" fn(libc::c_int);
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, handler as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, handler as libc::sighandler_t);
+    }
+}
+
+/// Peak resident set size of this process in bytes (Linux `VmHWM`), if readable.
+pub fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Convert `source` into a dataset directory `out_dir`. See the module docs for the streaming,
+/// memory and atomicity guarantees. Fails without leaving anything at `out_dir` (an existing
+/// dataset there is kept unless `opts.force`, and replaced only when the new one is complete).
+pub fn convert(
+    source: &dyn VolumeSource,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+) -> Result<ConvertReport, VolumeError> {
+    match source.dtype() {
+        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress),
+        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress),
+        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress),
+        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress),
+        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress),
+        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress),
+    }
+}
+
+/// The temporary output directory; removed on drop unless committed.
+struct TempDir {
+    path: PathBuf,
+    committed: bool,
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+const TMP_TAG: &str = ".voxcast-tmp-";
+const OLD_TAG: &str = ".voxcast-old-";
+
+fn fsync_dir(path: &Path) -> Result<(), VolumeError> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(VolumeError::io(path))
+}
+
+/// Remove `.*.voxcast-tmp-PID-*` and `.*.voxcast-old-PID-*` entries of `parent` whose process is gone.
+fn remove_stale(parent: &Path) {
+    let Ok(entries) = std::fs::read_dir(parent) else { return };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if !name.starts_with('.') {
+            continue;
+        }
+        let Some(rest) = name.split(TMP_TAG).nth(1).or_else(|| name.split(OLD_TAG).nth(1)) else {
+            continue;
+        };
+        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+fn parent_and_name(out_dir: &Path) -> Result<(PathBuf, String), VolumeError> {
+    let name = out_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .ok_or_else(|| VolumeError::Invalid(format!("output path {} has no usable file name", out_dir.display())))?
+        .to_string();
+    let parent = match out_dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    Ok((parent, name))
+}
+
+/// Free bytes for unprivileged users on the filesystem holding `dir`.
+fn free_space(dir: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: `c` is a valid NUL-terminated path and `st` is a plain-data out parameter.
+    unsafe {
+        let mut st: libc::statvfs = std::mem::zeroed();
+        if libc::statvfs(c.as_ptr(), &mut st) != 0 {
+            return None;
+        }
+        Some((st.f_bavail as u64).saturating_mul(st.f_frsize as u64))
+    }
+}
+
+fn writable(dir: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_bytes()) else {
+        return false;
+    };
+    // SAFETY: `c` is a valid NUL-terminated path.
+    unsafe { libc::access(c.as_ptr(), libc::W_OK) == 0 }
+}
+
+fn is_empty_dir(p: &Path) -> bool {
+    std::fs::read_dir(p).map(|mut d| d.next().is_none()).unwrap_or(false)
+}
+
+/// Per-node results the converter keeps while running.
+struct Octree<T> {
+    nodes: Vec<Node>,
+    /// The value of a constant brick (unused for stored ones).
+    consts: Vec<T>,
+}
+
+/// What a worker learned about one brick.
+struct BrickResult<T> {
+    node: usize,
+    node_rec: Node,
+    value: T,
+}
+
+/// Everything the level builders share.
+struct Ctx<'a> {
+    geometry: &'a Geometry,
+    indexer: BrickIndexer,
+    brick: u64,
+    data: &'a File,
+    data_path: &'a Path,
+    next_offset: AtomicU64,
+    brick_bytes: u64,
+    progress: &'a dyn Progress,
+    threads: usize,
+    budget: u64,
+}
+
+impl Ctx<'_> {
+    fn check_cancel(&self) -> Result<(), VolumeError> {
+        if INTERRUPTED.load(Ordering::Relaxed) || self.progress.cancelled() {
+            Err(VolumeError::Cancelled)
+        } else {
+            Ok(())
+        }
+    }
+}
+
+/// Reads a box of one level's voxels into a row-major (x fastest) typed buffer.
+trait BoxReader<T>: Sync {
+    fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError>;
+}
+
+/// Level 0: the user's source, with the f32 policy applied (+-Inf clamped to +-f32::MAX).
+struct SourceReader<'a> {
+    source: &'a dyn VolumeSource,
+}
+
+impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
+    fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
+        self.source.read_box(origin, size, bytemuck::cast_slice_mut(out))?;
+        if cfg!(target_endian = "big") {
+            for v in out.iter_mut() {
+                *v = T::from_le_slice(bytemuck::bytes_of(v));
+            }
+        }
+        if T::DTYPE.is_float() {
+            let f: &mut [f32] = bytemuck::cast_slice_mut(out);
+            for v in f.iter_mut() {
+                if v.is_infinite() {
+                    *v = v.signum() * f32::MAX;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// An already written level, read back brick by brick from the temporary data file.
+struct LevelReader<'a, T> {
+    ctx: &'a Ctx<'a>,
+    level: usize,
+    tree: &'a Octree<T>,
+}
+
+impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
+    fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
+        let g = self.ctx.geometry;
+        let lg = g.level(self.level);
+        let c = self.ctx.brick - 1;
+        let b = self.ctx.brick as usize;
+        let hi = [0, 1, 2].map(|a| origin[a] + size[a] - 1);
+        // Brick i owns voxels i*c ..= i*c+c-1 (the last brick owns through the end), so the
+        // owned ranges partition each axis and every output voxel is written exactly once.
+        let owned = |a: usize, i: u64| -> (u64, u64) {
+            let lo = i * c;
+            let end = if i + 1 == lg.bricks[a] {
+                lg.dims[a] - 1
+            } else {
+                lo + c - 1
+            };
+            (lo.max(origin[a]), end.min(hi[a]))
+        };
+        let range = |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=(hi[a] / c).min(lg.bricks[a] - 1);
+        let plane = (size[0] * size[1]) as usize;
+        // Split the output into the z-ranges owned by each brick layer: contiguous chunks.
+        let mut chunks: Vec<(u64, &mut [T])> = Vec::new();
+        let mut rest = out;
+        for bz in range(2) {
+            let (z0, z1) = owned(2, bz);
+            let (head, tail) = rest.split_at_mut(((z1 - z0 + 1) as usize) * plane);
+            chunks.push((bz, head));
+            rest = tail;
+        }
+        chunks.into_par_iter().try_for_each(|(bz, chunk)| {
+            let (z0, z1) = owned(2, bz);
+            let mut scratch: Vec<T> = Vec::new();
+            for by in range(1) {
+                let (y0, y1) = owned(1, by);
+                for bx in range(0) {
+                    let (x0, x1) = owned(0, bx);
+                    let ni = g.node_index(self.level, [bx, by, bz]) as usize;
+                    let node = &self.tree.nodes[ni];
+                    let bo = g.brick_origin([bx, by, bz]);
+                    if node.offset == NOT_STORED {
+                        let v = self.tree.consts[ni];
+                        for z in z0..=z1 {
+                            for y in y0..=y1 {
+                                let row = ((z - z0) * size[1] + (y - origin[1])) * size[0];
+                                let s = (row + x0 - origin[0]) as usize;
+                                chunk[s..s + (x1 - x0 + 1) as usize].fill(v);
+                            }
+                        }
+                        continue;
+                    }
+                    scratch.resize(b * b * b, T::default());
+                    self.ctx
+                        .data
+                        .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
+                        .map_err(VolumeError::io(self.ctx.data_path))?;
+                    if cfg!(target_endian = "big") {
+                        for v in scratch.iter_mut() {
+                            *v = T::from_le_slice(bytemuck::bytes_of(v));
+                        }
+                    }
+                    let ix = &self.ctx.indexer;
+                    for z in z0..=z1 {
+                        let iz = ix.z[(z - bo[2]) as usize];
+                        for y in y0..=y1 {
+                            let iyz = iz + ix.y[(y - bo[1]) as usize];
+                            let row = (((z - z0) * size[1] + (y - origin[1])) * size[0]) as usize;
+                            for x in x0..=x1 {
+                                chunk[row + (x - origin[0]) as usize] =
+                                    scratch[(iyz + ix.x[(x - bo[0]) as usize]) as usize];
+                            }
+                        }
+                    }
+                }
+            }
+            Ok::<(), VolumeError>(())
+        })
+    }
+}
+
+/// Level l+1 from level l: the separable (1/4, 1/2, 1/4) filter, clamped at the edges, in f64.
+struct CoarseReader<'a, T> {
+    fine: LevelReader<'a, T>,
+    fine_dims: [u64; 3],
+}
+
+/// Local fine taps (2j-1, 2j, 2j+1 clamped) for coarse indices `o .. o+n`, relative to `fine_lo`.
+fn taps(o: u64, n: u64, fine_n: u64, fine_lo: u64) -> Vec<[usize; 3]> {
+    (o..o + n)
+        .map(|j| {
+            let t = |d: i64| ((2 * j as i64 + d).clamp(0, fine_n as i64 - 1) as u64 - fine_lo) as usize;
+            [t(-1), t(0), t(1)]
+        })
+        .collect()
+}
+
+/// The filter along one axis, in the order every implementation uses: (a/4 + b/2) + c/4.
+#[inline(always)]
+fn tap3(a: f64, b: f64, c: f64) -> f64 {
+    (0.25 * a + 0.5 * b) + 0.25 * c
+}
+
+/// The fine box (level l) needed for the coarse box `[origin, origin+size)` at level l+1.
+fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) -> ([u64; 3], [u64; 3]) {
+    let lo = [0, 1, 2].map(|a| (2 * origin[a]).saturating_sub(1).min(fine_dims[a] - 1));
+    let hi = [0, 1, 2].map(|a| (2 * (origin[a] + size[a] - 1) + 1).min(fine_dims[a] - 1));
+    (lo, [0, 1, 2].map(|a| hi[a] - lo[a] + 1))
+}
+
+impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
+    fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
+        let (flo, fsize) = fine_box(origin, size, self.fine_dims);
+        let mut fine = vec![T::default(); (fsize[0] * fsize[1] * fsize[2]) as usize];
+        self.fine.read(flo, fsize, &mut fine)?;
+        self.fine.ctx.check_cancel()?;
+        let tx = taps(origin[0], size[0], self.fine_dims[0], flo[0]);
+        let ty = taps(origin[1], size[1], self.fine_dims[1], flo[1]);
+        let tz = taps(origin[2], size[2], self.fine_dims[2], flo[2]);
+        let (cx, cy) = (size[0] as usize, size[1] as usize);
+        let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
+        out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+            || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy]),
+            |(xpass, plane, acc), (k, dst)| {
+                for (t, &fz) in tz[k].iter().enumerate() {
+                    let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
+                    // Filter along x every fine row of this fine plane.
+                    for y in 0..fy {
+                        let row = &fplane[y * fx..(y + 1) * fx];
+                        for (i, tp) in tx.iter().enumerate() {
+                            xpass[y * cx + i] = tap3(row[tp[0]].to_f64(), row[tp[1]].to_f64(), row[tp[2]].to_f64());
+                        }
+                    }
+                    // Then along y.
+                    for (j, tp) in ty.iter().enumerate() {
+                        for i in 0..cx {
+                            plane[j * cx + i] =
+                                tap3(xpass[tp[0] * cx + i], xpass[tp[1] * cx + i], xpass[tp[2] * cx + i]);
+                        }
+                    }
+                    // Then along z, accumulated in the same order as `tap3`.
+                    match t {
+                        0 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a = 0.25 * p),
+                        1 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.5 * p),
+                        _ => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.25 * p),
+                    }
+                }
+                for (d, a) in dst.iter_mut().zip(acc.iter()) {
+                    *d = T::from_f64(*a);
+                }
+            },
+        );
+        Ok(())
+    }
+}
+
+/// A tile: a box of bricks at one level.
+#[derive(Debug, Clone, Copy)]
+struct Tile {
+    b0: [u64; 3],
+    b1: [u64; 3],
+}
+
+/// The voxel box a tile needs: from its first brick's origin to its last brick's last voxel.
+fn tile_box(t: &Tile, dims: [u64; 3], c: u64) -> ([u64; 3], [u64; 3]) {
+    let lo = t.b0.map(|b| b * c);
+    let hi = [0, 1, 2].map(|a| ((t.b1[a] - 1) * c + c).min(dims[a] - 1));
+    (lo, [0, 1, 2].map(|a| hi[a] - lo[a] + 1))
+}
+
+/// Bytes a tile of `tb` bricks per axis costs at `level` (see the module docs).
+fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, threads: u64) -> u64 {
+    let c = brick - 1;
+    let s = [0, 1, 2].map(|a| (tb[a] * c + 1).min(dims[a]));
+    let vox = s[0] * s[1] * s[2];
+    let brick_scratch = brick * brick * brick * vs;
+    if level == 0 {
+        2 * vox * vs + s[0] * s[1] * vs + threads * brick_scratch
+    } else {
+        let fine = [0, 1, 2].map(|a| 2 * s[a] + 1);
+        let fvox = fine[0] * fine[1] * fine[2];
+        2 * (vox + fvox) * vs + threads * (4 * s[0] * (2 * s[1] + 1) * 8 + 2 * brick_scratch)
+    }
+}
+
+/// Choose a tile (bricks per axis) for `level` within the budget: whole slabs first, then fewer
+/// rows, then fewer columns; several brick layers when slabs are small.
+fn plan_tile(ctx: &Ctx<'_>, level: usize, threads: u64, whole_slabs: bool) -> Option<[u64; 3]> {
+    let lg = ctx.geometry.level(level);
+    let vs = (ctx.brick_bytes / (ctx.brick * ctx.brick * ctx.brick)).max(1);
+    let cost = |tb: [u64; 3]| tile_cost(level, tb, lg.dims, ctx.brick, vs, threads);
+    let mut tb = [lg.bricks[0], lg.bricks[1], 1];
+    while cost(tb) > ctx.budget {
+        if whole_slabs {
+            return None;
+        } else if tb[1] > 1 {
+            tb[1] = tb[1].div_ceil(2);
+        } else if tb[0] > 1 {
+            tb[0] = tb[0].div_ceil(2);
+        } else {
+            return None;
+        }
+    }
+    // Grow in z while the tile is small, so small volumes still give every worker bricks.
+    while tb[0] == lg.bricks[0] && tb[1] == lg.bricks[1] && tb[2] < lg.bricks[2] {
+        let next = [tb[0], tb[1], (tb[2] * 2).min(lg.bricks[2])];
+        if tb[0] * tb[1] * tb[2] >= 8 * threads || cost(next) > ctx.budget / 4 {
+            break;
+        }
+        tb = next;
+    }
+    Some(tb)
+}
+
+/// Turn a row-major box of a level's voxels into one brick in the dataset layout, padding by
+/// replication (clamping to the level's last voxel).
+fn make_brick<T: Voxel>(
+    (data, box_lo, box_size): (&[T], [u64; 3], [u64; 3]),
+    dims: [u64; 3],
+    brick_lo: [u64; 3],
+    ix: &BrickIndexer,
+    b: usize,
+    out: &mut [T],
+) {
+    let clamp = |a: usize, i: usize| ((brick_lo[a] + i as u64).min(dims[a] - 1) - box_lo[a]) as usize;
+    let xs: Vec<usize> = (0..b).map(|u| clamp(0, u)).collect();
+    let (sx, sy) = (box_size[0] as usize, box_size[1] as usize);
+    for w in 0..b {
+        let z = clamp(2, w);
+        for v in 0..b {
+            let y = clamp(1, v);
+            let row = &data[(z * sy + y) * sx..(z * sy + y + 1) * sx];
+            let base = ix.y[v] + ix.z[w];
+            for (u, &x) in xs.iter().enumerate() {
+                out[(base + ix.x[u]) as usize] = row[x];
+            }
+        }
+    }
+}
+
+/// Min/max/constant/CRC of a finished brick, and its write when it is not constant.
+fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result<BrickResult<T>, VolumeError> {
+    let first = brick[0];
+    let fb = first.bits();
+    let constant = brick.iter().all(|v| v.bits() == fb);
+    if constant {
+        let v = first.to_f64();
+        return Ok(BrickResult {
+            node,
+            node_rec: Node {
+                range_min: f64::INFINITY,
+                range_max: f64::NEG_INFINITY,
+                brick_min: v,
+                brick_max: v,
+                offset: NOT_STORED,
+                crc: 0,
+                flags: 0,
+            },
+            value: first,
+        });
+    }
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in brick.iter() {
+        let f = v.to_f64();
+        // NaN fails both comparisons and so is ignored.
+        if f < lo {
+            lo = f;
+        }
+        if f > hi {
+            hi = f;
+        }
+    }
+    if cfg!(target_endian = "big") {
+        for v in brick.iter_mut() {
+            let mut le = [0u8; 4];
+            v.write_le(&mut le);
+            *v = bytemuck::pod_read_unaligned(&le[..T::DTYPE.size()]);
+        }
+    }
+    let bytes: &[u8] = bytemuck::cast_slice(brick);
+    let crc = checksum(bytes);
+    let offset = ctx.next_offset.fetch_add(ctx.brick_bytes, Ordering::Relaxed);
+    ctx.data
+        .write_all_at(bytes, offset)
+        .map_err(|e| write_error(ctx.data_path, e))?;
+    Ok(BrickResult {
+        node,
+        node_rec: Node {
+            range_min: f64::INFINITY,
+            range_max: f64::NEG_INFINITY,
+            brick_min: lo,
+            brick_max: hi,
+            offset,
+            crc,
+            flags: 0,
+        },
+        value: T::default(),
+    })
+}
+
+fn write_error(path: &Path, e: std::io::Error) -> VolumeError {
+    if e.raw_os_error() == Some(libc::ENOSPC) {
+        VolumeError::Invalid(format!("{}: disk full while writing the dataset", path.display()))
+    } else {
+        VolumeError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        }
+    }
+}
+
+/// Build every brick of `level`, reading its voxels through `reader` tile by tile, on `pool`.
+fn build_level<T: Voxel>(
+    ctx: &Ctx<'_>,
+    pool: &rayon::ThreadPool,
+    level: usize,
+    reader: &dyn BoxReader<T>,
+    tb: [u64; 3],
+    carry_planes: bool,
+) -> Result<Vec<BrickResult<T>>, VolumeError> {
+    let g = ctx.geometry;
+    let lg = *g.level(level);
+    let c = ctx.brick - 1;
+    let b = ctx.brick as usize;
+    let vs = T::DTYPE.size() as u64;
+    let mut tiles = Vec::new();
+    for z in (0..lg.bricks[2]).step_by(tb[2] as usize) {
+        for y in (0..lg.bricks[1]).step_by(tb[1] as usize) {
+            for x in (0..lg.bricks[0]).step_by(tb[0] as usize) {
+                let b0 = [x, y, z];
+                let b1 = [0, 1, 2].map(|a| (b0[a] + tb[a]).min(lg.bricks[a]));
+                tiles.push(Tile { b0, b1 });
+            }
+        }
+    }
+    let whole_slabs = tb[0] == lg.bricks[0] && tb[1] == lg.bricks[1];
+    let carry = carry_planes && whole_slabs;
+    let stop = AtomicBool::new(false);
+    let mut all = Vec::with_capacity(lg.brick_count() as usize);
+    std::thread::scope(|s| -> Result<(), VolumeError> {
+        type Full<T> = Result<(Tile, Vec<T>), VolumeError>;
+        let (full_tx, full_rx) = mpsc::sync_channel::<Full<T>>(2);
+        let (empty_tx, empty_rx) = mpsc::channel::<Vec<T>>();
+        for _ in 0..2 {
+            let _ = empty_tx.send(Vec::new());
+        }
+        let tiles_r = &tiles;
+        let stop_r = &stop;
+        // The reader: fills tile buffers in order, at most two ahead of the workers (two buffers).
+        s.spawn(move || {
+            let mut last_plane: Option<(u64, Vec<T>)> = None;
+            for t in tiles_r {
+                if stop_r.load(Ordering::Relaxed) {
+                    return;
+                }
+                let Ok(mut buf) = empty_rx.recv() else { return };
+                let (lo, size) = tile_box(t, lg.dims, c);
+                let plane = (size[0] * size[1]) as usize;
+                buf.clear();
+                buf.resize(plane * size[2] as usize, T::default());
+                let r = (|| {
+                    ctx.check_cancel()?;
+                    match &last_plane {
+                        Some((z, p)) if carry && *z == lo[2] && size[2] > 1 => {
+                            // The slab shares its first plane with the previous one: reuse it, so a
+                            // sequential source is read strictly forward and nothing is read twice.
+                            buf[..plane].copy_from_slice(p);
+                            let rest = &mut buf[plane..];
+                            pool.install(|| {
+                                reader.read([lo[0], lo[1], lo[2] + 1], [size[0], size[1], size[2] - 1], rest)
+                            })?;
+                        }
+                        _ => pool.install(|| reader.read(lo, size, &mut buf))?,
+                    }
+                    if carry {
+                        let z = lo[2] + size[2] - 1;
+                        let src = &buf[buf.len() - plane..];
+                        match &mut last_plane {
+                            Some((lz, p)) => {
+                                *lz = z;
+                                p.clear();
+                                p.extend_from_slice(src);
+                            }
+                            None => last_plane = Some((z, src.to_vec())),
+                        }
+                    }
+                    Ok(())
+                })();
+                let failed = r.is_err();
+                if full_tx.send(r.map(|()| (*t, buf))).is_err() || failed {
+                    return;
+                }
+            }
+        });
+        let result = (|| {
+            for _ in 0..tiles.len() {
+                let msg = full_rx.recv().map_err(|_| VolumeError::Cancelled)?;
+                let (t, buf) = msg?;
+                ctx.check_cancel()?;
+                let (lo, size) = tile_box(&t, lg.dims, c);
+                let mut bricks = Vec::new();
+                for z in t.b0[2]..t.b1[2] {
+                    for y in t.b0[1]..t.b1[1] {
+                        for x in t.b0[0]..t.b1[0] {
+                            bricks.push([x, y, z]);
+                        }
+                    }
+                }
+                let results: Vec<BrickResult<T>> = pool.install(|| {
+                    bricks
+                        .par_iter()
+                        .map_init(
+                            || vec![T::default(); b * b * b],
+                            |scratch, &bi| {
+                                let node = g.node_index(level, bi) as usize;
+                                make_brick((&buf, lo, size), lg.dims, g.brick_origin(bi), &ctx.indexer, b, scratch);
+                                finish_brick(ctx, node, scratch)
+                            },
+                        )
+                        .collect::<Result<_, _>>()
+                })?;
+                all.extend(results);
+                // Progress in voxels this tile owns (the shared border counted once overall).
+                let own = [0, 1, 2].map(|a| {
+                    let start = t.b0[a] * c;
+                    let end = if t.b1[a] == lg.bricks[a] {
+                        lg.dims[a]
+                    } else {
+                        t.b1[a] * c
+                    };
+                    end - start
+                });
+                ctx.progress.advance(own[0] * own[1] * own[2] * vs);
+                let _ = empty_tx.send(buf);
+            }
+            Ok(())
+        })();
+        if result.is_err() {
+            stop.store(true, Ordering::Relaxed);
+        }
+        drop(empty_tx);
+        drop(full_rx);
+        result
+    })?;
+    Ok(all)
+}
+
+/// Fill ranges and SUBTREE_HOMOGENEOUS bottom-up.
+fn finish_octree<T: Voxel>(g: &Geometry, tree: &mut Octree<T>) {
+    for l in 0..g.level_count() {
+        let lg = *g.level(l);
+        for i in 0..lg.brick_count() {
+            let ni = (lg.first_node + i) as usize;
+            let pos = g.node_position(ni as u64).map(|p| p.1).unwrap_or([0; 3]);
+            let n = tree.nodes[ni];
+            let (mut lo, mut hi) = if n.brick_min.is_nan() {
+                (f64::INFINITY, f64::NEG_INFINITY)
+            } else {
+                (n.brick_min, n.brick_max)
+            };
+            let mut homogeneous = n.offset == NOT_STORED;
+            let bits = tree.consts[ni].bits();
+            for ch in g.children(l, pos) {
+                let ci = g.node_index(l - 1, ch) as usize;
+                let cn = &tree.nodes[ci];
+                lo = lo.min(cn.range_min);
+                hi = hi.max(cn.range_max);
+                homogeneous &= cn.is_homogeneous() && tree.consts[ci].bits() == bits;
+            }
+            let n = &mut tree.nodes[ni];
+            n.range_min = lo;
+            n.range_max = hi;
+            n.flags = if homogeneous { Node::SUBTREE_HOMOGENEOUS } else { 0 };
+        }
+    }
+}
+
+fn convert_typed<T: Voxel>(
+    source: &dyn VolumeSource,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+) -> Result<ConvertReport, VolumeError> {
+    let start = Instant::now();
+    if !BRICK_SIZES.contains(&opts.brick) {
+        return Err(voxcast_format::FormatError::BadBrickSize(opts.brick).into());
+    }
+    let dims = source.dims();
+    let geometry = Geometry::new(dims, opts.brick)?;
+    let spacing = source.spacing();
+    if spacing.iter().any(|s| !s.is_finite() || *s <= 0.0) {
+        return Err(voxcast_format::FormatError::BadSpacing(spacing).into());
+    }
+    let origin = source.origin();
+    if origin.iter().any(|o| !o.is_finite()) {
+        return Err(VolumeError::Invalid(format!("source origin {origin:?} is not finite")));
+    }
+    let threads = opts
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .max(1);
+
+    // Output location: refuse to clobber, check space, clean stale temporaries.
+    let (parent, name) = parent_and_name(out_dir)?;
+    if !parent.is_dir() {
+        return Err(VolumeError::Invalid(format!(
+            "output directory's parent {} does not exist",
+            parent.display()
+        )));
+    }
+    let exists = std::fs::symlink_metadata(out_dir).is_ok();
+    let replace_old = if exists {
+        let is_dataset = DatasetPaths::new(out_dir).exists();
+        if is_empty_dir(out_dir) {
+            false
+        } else if !is_dataset {
+            return Err(VolumeError::Invalid(format!(
+                "{} exists and is not a Voxcast dataset; not replacing it",
+                out_dir.display()
+            )));
+        } else if !opts.force {
+            return Err(VolumeError::Invalid(format!(
+                "{} already exists (use --force to replace it)",
+                out_dir.display()
+            )));
+        } else {
+            true
+        }
+    } else {
+        false
+    };
+    if !writable(&parent) {
+        return Err(VolumeError::Invalid(format!(
+            "cannot write to {}: {}",
+            parent.display(),
+            std::io::Error::last_os_error()
+        )));
+    }
+    remove_stale(&parent);
+    let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
+    let meta_bytes = voxcast_format::HEADER_BYTES as u64 + geometry.node_count() * NODE_BYTES as u64;
+    let worst = geometry
+        .node_count()
+        .checked_mul(brick_bytes)
+        .and_then(|d| d.checked_add(meta_bytes))
+        .ok_or(voxcast_format::FormatError::Overflow("output size"))?;
+    if let Some(free) = free_space(&parent) {
+        if worst > free {
+            return Err(VolumeError::Invalid(format!(
+                "not enough disk space in {}: the dataset may need up to {worst} bytes (every brick stored) but only {free} are free",
+                parent.display()
+            )));
+        }
+    }
+
+    let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let tmp_path = parent.join(format!(".{name}{TMP_TAG}{}-{n}", std::process::id()));
+    std::fs::create_dir(&tmp_path)
+        .map_err(|e| VolumeError::Invalid(format!("cannot create the output next to {}: {e}", out_dir.display())))?;
+    let mut tmp = TempDir {
+        path: tmp_path.clone(),
+        committed: false,
+    };
+    let data_path = tmp_path.join(DATA_FILE);
+    let data = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create_new(true)
+        .open(&data_path)
+        .map_err(VolumeError::io(&data_path))?;
+
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| VolumeError::Invalid(format!("cannot start {threads} worker threads: {e}")))?;
+    let ctx = Ctx {
+        geometry: &geometry,
+        indexer: BrickIndexer::new(opts.brick as u32, opts.layout),
+        brick: opts.brick,
+        data: &data,
+        data_path: &data_path,
+        next_offset: AtomicU64::new(0),
+        brick_bytes,
+        progress,
+        threads,
+        budget: opts.memory_budget,
+    };
+    let total: u64 = geometry
+        .levels()
+        .iter()
+        .map(|l| l.dims.iter().product::<u64>() * T::DTYPE.size() as u64)
+        .sum();
+    progress.set_total(total);
+    let node_count = geometry.node_count() as usize;
+    let mut tree = Octree {
+        nodes: vec![
+            Node {
+                range_min: f64::INFINITY,
+                range_max: f64::NEG_INFINITY,
+                brick_min: f64::INFINITY,
+                brick_max: f64::NEG_INFINITY,
+                offset: NOT_STORED,
+                crc: 0,
+                flags: 0,
+            };
+            node_count
+        ],
+        consts: vec![T::default(); node_count],
+    };
+
+    let mut tile0 = [1, 1, 1];
+    for level in 0..geometry.level_count() {
+        let whole_slabs = level == 0 && source.sequential();
+        // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
+        let mut plan = None;
+        let mut t = ctx.threads as u64;
+        while plan.is_none() && t >= 1 {
+            plan = plan_tile(&ctx, level, t, whole_slabs);
+            if plan.is_none() {
+                t /= 2;
+            }
+        }
+        let Some(tb) = plan else {
+            let lg = geometry.level(level);
+            let need = tile_cost(
+                level,
+                if whole_slabs {
+                    [lg.bricks[0], lg.bricks[1], 1]
+                } else {
+                    [1, 1, 1]
+                },
+                lg.dims,
+                opts.brick,
+                T::DTYPE.size() as u64,
+                1,
+            );
+            return Err(VolumeError::Invalid(format!(
+                "memory budget of {} bytes is too small: level {level} needs at least {need}{}",
+                opts.memory_budget,
+                if whole_slabs {
+                    " (this input can only be read in whole slabs)"
+                } else {
+                    ""
+                }
+            )));
+        };
+        if level == 0 {
+            tile0 = tb;
+        }
+        let run_threads = (t as usize).max(1);
+        let local_pool;
+        let pool_ref = if run_threads < ctx.threads {
+            local_pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(run_threads)
+                .build()
+                .map_err(|e| VolumeError::Invalid(format!("cannot start worker threads: {e}")))?;
+            &local_pool
+        } else {
+            &pool
+        };
+        let results = if level == 0 {
+            build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?
+        } else {
+            let reader = CoarseReader {
+                fine: LevelReader {
+                    ctx: &ctx,
+                    level: level - 1,
+                    tree: &tree,
+                },
+                fine_dims: geometry.level(level - 1).dims,
+            };
+            build_level::<T>(&ctx, pool_ref, level, &reader, tb, false)?
+        };
+        for r in results {
+            tree.nodes[r.node] = r.node_rec;
+            tree.consts[r.node] = r.value;
+        }
+    }
+    finish_octree(&geometry, &mut tree);
+
+    // Data first, durable; then metadata; then the directory.
+    let data_bytes = ctx.next_offset.load(Ordering::Relaxed);
+    data.sync_all().map_err(|e| write_error(&data_path, e))?;
+    drop(data);
+    let l0 = geometry.level(0);
+    let (mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for n in &tree.nodes[..l0.brick_count() as usize] {
+        vmin = vmin.min(n.range_min);
+        vmax = vmax.max(n.range_max);
+    }
+    let (octree_bytes, octree_crc) = Header::encode_octree(&tree.nodes);
+    let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
+    let header = Header {
+        dtype: T::DTYPE,
+        layout: opts.layout,
+        brick: opts.brick,
+        dims,
+        spacing,
+        origin,
+        value_min: vmin,
+        value_max: vmax,
+        stored_bricks: stored,
+        data_bytes,
+        octree_crc,
+    };
+    let meta_path = tmp_path.join(META_FILE);
+    {
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&meta_path)
+            .map_err(VolumeError::io(&meta_path))?;
+        f.write_all(&header.encode(&geometry))
+            .and_then(|()| f.write_all(&octree_bytes))
+            .map_err(|e| write_error(&meta_path, e))?;
+        f.sync_all().map_err(|e| write_error(&meta_path, e))?;
+    }
+    drop(octree_bytes);
+    fsync_dir(&tmp_path)?;
+
+    // Publish: move an old dataset aside, rename, fsync the parent, delete the old one.
+    let old_path = parent.join(format!(".{name}{OLD_TAG}{}-{n}", std::process::id()));
+    if replace_old {
+        std::fs::rename(out_dir, &old_path).map_err(VolumeError::io(out_dir))?;
+    } else if exists {
+        // An empty directory: rename() over it replaces it atomically.
+    }
+    if let Err(e) = std::fs::rename(&tmp_path, out_dir) {
+        if replace_old {
+            let _ = std::fs::rename(&old_path, out_dir);
+        }
+        return Err(VolumeError::Io {
+            path: out_dir.to_path_buf(),
+            source: e,
+        });
+    }
+    tmp.committed = true;
+    fsync_dir(&parent)?;
+    if replace_old {
+        let _ = std::fs::remove_dir_all(&old_path);
+    }
+
+    let levels = geometry
+        .levels()
+        .iter()
+        .map(|lg| {
+            let nodes = &tree.nodes[lg.first_node as usize..(lg.first_node + lg.brick_count()) as usize];
+            let constant = nodes.iter().filter(|n| n.offset == NOT_STORED).count() as u64;
+            LevelReport {
+                dims: lg.dims,
+                bricks: lg.brick_count(),
+                stored: lg.brick_count() - constant,
+                constant,
+            }
+        })
+        .collect();
+    Ok(ConvertReport {
+        out_dir: out_dir.to_path_buf(),
+        input_bytes: source.input_bytes(),
+        meta_bytes,
+        data_bytes,
+        levels,
+        seconds: start.elapsed().as_secs_f64(),
+        threads,
+        tile_bricks: tile0,
+        peak_rss: peak_rss(),
+    })
+}

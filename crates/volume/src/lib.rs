@@ -3,7 +3,7 @@
 //! [`RawVolume`] maps a plain row-major raw file, the thesis's baseline. Both have trilinear
 //! samplers ([`sampler`], and vectorised ones in [`simd`]).
 //!
-//! The converter ([`convert`]) turns any [`VolumeSource`] into a dataset in one streaming pass
+//! The converter ([`convert`](mod@convert)) turns any [`VolumeSource`] into a dataset in one streaming pass
 //! with bounded memory; [`generate`] writes deterministic synthetic volumes for tests and benchmarks.
 
 pub mod convert;
@@ -17,6 +17,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
+pub use convert::{convert, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, DATA_FILE, META_FILE};
 pub use error::VolumeError;
 pub use mapped::MappedFile;

@@ -27,7 +27,7 @@ impl RawVolume {
                 actual: map.len(),
             });
         }
-        if header_bytes % dtype.size() as u64 != 0 {
+        if !header_bytes.is_multiple_of(dtype.size() as u64) {
             return Err(VolumeError::Invalid(format!(
                 "--header-bytes {header_bytes} must be a multiple of the voxel size {} to sample the raw file directly",
                 dtype.size()

@@ -101,7 +101,7 @@ pub fn sample_brick_lanes_with<T: Voxel, const N: usize>(
     {
         let level = level.min(SimdLevel::detect());
         let bytes: &[u8] = bytemuck::cast_slice(data);
-        if level == SimdLevel::Avx512 && N % 16 == 0 {
+        if level == SimdLevel::Avx512 && N.is_multiple_of(16) {
             for c in (0..N).step_by(16) {
                 // SAFETY: AVX-512F is present (checked above); indices stay inside `bytes` because
                 // coordinates are clamped to [0, B-2] + 1 and reads are clamped to the slice end.
@@ -109,7 +109,7 @@ pub fn sample_brick_lanes_with<T: Voxel, const N: usize>(
             }
             return;
         }
-        if level >= SimdLevel::Avx2 && N % 8 == 0 && T::DTYPE != DType::U32 {
+        if level >= SimdLevel::Avx2 && N.is_multiple_of(8) && T::DTYPE != DType::U32 {
             for c in (0..N).step_by(8) {
                 // SAFETY: AVX2 and FMA are present (checked above); same bounds argument.
                 unsafe { x86::sample8::<T>(bytes, ix.layout, edge, &x[c..], &y[c..], &z[c..], &mut out[c..]) };
@@ -418,7 +418,7 @@ mod tests {
                 s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 let r = |k: u64| ((s >> k) & 0xffff) as f32 / 65535.0 * m;
                 // Include the exact far corner (the read that would pass the brick's end).
-                (x[i], y[i], z[i]) = if (i as u64 + round) % 5 == 0 {
+                (x[i], y[i], z[i]) = if (i as u64 + round).is_multiple_of(5) {
                     (m, m, m)
                 } else {
                     (r(10), r(26), r(42))
