@@ -1,8 +1,331 @@
-//! `voxcast render` (not yet implemented).
+//! `voxcast render`: a dataset (tree integrator) or a raw file (raw integrator) to a PNG.
+
+use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+use voxcast_render::{
+    render, render_raw, Camera, Lod, Projection, RenderSettings, RenderStats, RendererKind, TransferFunction,
+};
+use voxcast_volume::format::DType;
+use voxcast_volume::{DatasetPaths, RawVolume, TreeVolume};
+
+/// Which integrator walks the rays.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IntegratorArg {
+    /// Octree traversal of a dataset (skipping, homogeneous regions, LOD).
+    Tree,
+    /// Straight through a row-major raw file at full resolution (the baseline).
+    Raw,
+}
+
+/// Ray grouping.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RendererArg {
+    /// One ray at a time.
+    Scalar,
+    /// A vector of horizontally adjacent rays (16 with AVX-512, 8 with AVX2).
+    Simd,
+    /// 8x8 tiles of rays traversing together.
+    Packlet,
+}
+
+fn parse_pair(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("'{s}' is not lo,hi"))?;
+    match v[..] {
+        [lo, hi] if lo.is_finite() && hi.is_finite() && lo < hi => Ok([lo, hi]),
+        _ => Err(format!("'{s}' is not lo,hi with finite lo < hi")),
+    }
+}
+
+fn parse_triple(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("'{s}' is not three comma-separated numbers"))?;
+    match v[..] {
+        [a, b, c] if v.iter().all(|x| x.is_finite()) => Ok([a, b, c]),
+        _ => Err(format!("'{s}' is not three finite comma-separated numbers")),
+    }
+}
+
+fn parse_image_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once(['x', 'X', ','])
+        .ok_or_else(|| format!("'{s}' is not WxH"))?;
+    let p = |v: &str| v.trim().parse::<u32>().ok().filter(|&n| (1..=32768).contains(&n));
+    match (p(w), p(h)) {
+        (Some(w), Some(h)) => Ok((w, h)),
+        _ => Err(format!("'{s}' is not WxH with 1..32768 pixels per side")),
+    }
+}
+
+/// Camera, transfer function and integration options shared by `render` and `demo`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ViewArgs {
+    /// Image size in pixels.
+    #[arg(long, value_name = "WxH", value_parser = parse_image_size, default_value = "512x512")]
+    pub size: (u32, u32),
+    /// Orbit azimuth in degrees (from +x towards +y).
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_AZIMUTH, allow_negative_numbers = true)]
+    pub azimuth: f64,
+    /// Orbit elevation in degrees (towards +z).
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_ELEVATION, allow_negative_numbers = true)]
+    pub elevation: f64,
+    /// Eye distance from the target (world units; the volume's longest edge is 1).
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_DISTANCE)]
+    pub distance: f64,
+    /// Vertical field of view in degrees.
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_FOV)]
+    pub fov: f64,
+    /// Point looked at, in world coordinates.
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_triple, allow_hyphen_values = true)]
+    pub target: Option<[f64; 3]>,
+    /// Orthographic projection (parallel rays) instead of perspective.
+    #[arg(long)]
+    pub orthographic: bool,
+    /// Transfer function: a preset (gray, bone, hot, cool-warm, em), a thesis-format text file,
+    /// or a ParaView colour-map JSON file.
+    #[arg(long, value_name = "FILE|PRESET", default_value = "bone")]
+    pub tf: String,
+    /// Values mapped to TF keys 0 and 1 (default: the type's range; data min..max for floats).
+    #[arg(long, value_name = "LO,HI", value_parser = parse_pair, allow_hyphen_values = true)]
+    pub range: Option<[f64; 2]>,
+    /// Step in units of the finest voxel's smallest edge.
+    #[arg(long, default_value_t = 0.5)]
+    pub step: f32,
+    /// Early ray termination: stop when transmittance drops below this (0 = never).
+    #[arg(long, default_value_t = 0.01)]
+    pub termination: f32,
+    /// Level of detail quality Q (equation 4.3 with q = 1/Q): larger is finer and slower.
+    #[arg(long, conflicts_with_all = ["lossless", "level"])]
+    pub quality: Option<f32>,
+    /// Level 0 everywhere.
+    #[arg(long, conflicts_with = "level")]
+    pub lossless: bool,
+    /// One uniform level everywhere (0 = finest).
+    #[arg(long)]
+    pub level: Option<usize>,
+    /// Ray grouping.
+    #[arg(long, value_enum, default_value_t = RendererArg::Simd)]
+    pub renderer: RendererArg,
+    /// Background colour r,g,b in [0,1].
+    #[arg(long, value_name = "R,G,B", value_parser = parse_triple, default_value = "0,0,0")]
+    pub background: [f64; 3],
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Point-sample the TF instead of using the pre-integration table.
+    #[arg(long)]
+    pub no_preintegration: bool,
+    /// Do not skip nodes that are empty for the TF (for comparisons).
+    #[arg(long)]
+    pub no_skip: bool,
+    /// Step through homogeneous regions instead of one analytic step (for comparisons).
+    #[arg(long)]
+    pub no_homogeneous: bool,
+    /// Keep the level-0 step in coarse bricks (by default a level-l brick steps 2^l further).
+    #[arg(long)]
+    pub fixed_step: bool,
+    /// Do not prefetch the frame's bricks before rendering.
+    #[arg(long)]
+    pub no_prefetch: bool,
+    /// Print frame statistics (time, rays, samples, levels, bricks and bytes touched).
+    #[arg(long)]
+    pub stats: bool,
+    /// Print the statistics as JSON instead of text (implies --stats).
+    #[arg(long)]
+    pub stats_json: bool,
+}
+
+impl ViewArgs {
+    /// The camera these options describe.
+    pub fn camera(&self) -> Camera {
+        let mut c = Camera::orbit(
+            self.azimuth,
+            self.elevation,
+            self.distance,
+            self.target.unwrap_or([0.0; 3]),
+            self.fov,
+        );
+        if self.orthographic {
+            c.projection = Projection::Orthographic;
+        }
+        c
+    }
+
+    /// The frame settings these options describe.
+    pub fn settings(&self) -> Result<RenderSettings> {
+        if !(self.fov > 0.0 && self.fov < 180.0) {
+            bail!("--fov {} must be between 0 and 180 degrees", self.fov);
+        }
+        if !(self.distance.is_finite() && self.distance > 0.0) {
+            bail!("--distance {} must be a positive number", self.distance);
+        }
+        if self.background.iter().any(|v| !(0.0..=1.0).contains(v)) {
+            bail!("--background components must lie in [0,1]");
+        }
+        let lod = match (self.quality, self.lossless, self.level) {
+            (_, true, _) => Lod::Lossless,
+            (_, _, Some(l)) => Lod::Level(l),
+            (Some(q), _, _) => Lod::Quality(q),
+            _ => Lod::Quality(1.0),
+        };
+        Ok(RenderSettings {
+            width: self.size.0,
+            height: self.size.1,
+            step: self.step,
+            termination: self.termination,
+            lod,
+            renderer: match self.renderer {
+                RendererArg::Scalar => RendererKind::Scalar,
+                RendererArg::Simd => RendererKind::Simd,
+                RendererArg::Packlet => RendererKind::Packlet,
+            },
+            preintegration: !self.no_preintegration,
+            background: self.background.map(|v| v as f32),
+            threads: self.threads,
+            range: self.range,
+            skip_empty: !self.no_skip,
+            homogeneous: !self.no_homogeneous,
+            level_step: !self.fixed_step,
+            prefetch: !self.no_prefetch,
+            isa: None,
+        })
+    }
+
+    /// Print the stats as the options ask.
+    pub fn report(&self, stats: &RenderStats) {
+        if self.stats_json {
+            println!("{}", stats.to_json());
+        } else if self.stats {
+            print_stats(stats);
+        }
+    }
+}
+
+/// The human-readable `--stats` block.
+pub fn print_stats(s: &RenderStats) {
+    println!("time            {:.3} s (prefetch {:.3} s)", s.time_s, s.prefetch_s);
+    println!("rays            {}", s.rays);
+    println!(
+        "samples         {} ({:.1} per ray)",
+        s.samples,
+        s.samples as f64 / s.rays.max(1) as f64
+    );
+    println!("samples/s       {:.1} M", s.samples_per_s / 1e6);
+    println!("us per ray      {:.3}", s.us_per_ray);
+    println!(
+        "renderer        {:?} ({}, {} threads)",
+        s.renderer,
+        s.isa.name(),
+        s.threads
+    );
+    println!("value range     {} .. {}", s.range[0], s.range[1]);
+    println!("levels used     max {}, mean {:.2}", s.max_level, s.mean_level);
+    for l in &s.levels {
+        println!(
+            "  level {:<2}      {} bricks, {} touched, {} samples",
+            l.level,
+            l.bricks,
+            human_bytes(l.bytes),
+            l.samples
+        );
+    }
+    println!("nodes skipped   {} (empty for the TF)", s.nodes_skipped);
+    println!("homogeneous     {} (one analytic step)", s.nodes_homogeneous);
+    println!(
+        "prefetched      {} bricks, {}",
+        s.prefetched_bricks,
+        human_bytes(s.prefetched_bytes)
+    );
+}
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// A dataset directory, or a raw file (give --dims and --dtype).
+    pub input: PathBuf,
+    /// Output PNG.
+    #[arg(short = 'o', long = "output", value_name = "OUT.png")]
+    pub output: PathBuf,
+    /// Which integrator: tree for datasets, raw for raw files (default: from the input).
+    #[arg(long, value_enum)]
+    pub integrator: Option<IntegratorArg>,
+    /// Raw input: voxels per axis, W,H,D.
+    #[arg(long, value_name = "W,H,D", value_parser = parse_dims)]
+    pub dims: Option<[u64; 3]>,
+    /// Raw input: voxel type (u8, i8, u16, i16, u32, f32).
+    #[arg(long, value_parser = parse_dtype)]
+    pub dtype: Option<DType>,
+    /// Raw input: physical voxel size x,y,z (default 1,1,1).
+    #[arg(long, value_name = "X,Y,Z", value_parser = parse_spacing)]
+    pub spacing: Option<[f64; 3]>,
+    /// Raw input: bytes to skip at the start of the file.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub header_bytes: u64,
+    #[command(flatten)]
+    pub view: ViewArgs,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("'render' is not implemented yet")
+/// Render a dataset directory to `out`, returning the stats.
+pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
+    let vol = TreeVolume::open(dir).with_context(|| format!("cannot open dataset {}", dir.display()))?;
+    let tf = TransferFunction::load(&view.tf)?;
+    let (img, stats) = render(&vol, &view.camera(), &tf, &view.settings()?)?;
+    img.write_png(out)?;
+    Ok(stats)
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let is_dataset = DatasetPaths::new(&a.input).exists();
+    let integrator = a.integrator.unwrap_or(if is_dataset {
+        IntegratorArg::Tree
+    } else {
+        IntegratorArg::Raw
+    });
+    let stats = match integrator {
+        IntegratorArg::Tree => {
+            if !is_dataset {
+                bail!(
+                    "{} is not a dataset directory (no meta.vxm); convert it first, or render a raw file with --dims and --dtype",
+                    a.input.display()
+                );
+            }
+            render_dataset(&a.input, &a.view, &a.output)?
+        }
+        IntegratorArg::Raw => {
+            if is_dataset {
+                bail!(
+                    "the raw integrator reads raw files; {} is a dataset (use --integrator tree)",
+                    a.input.display()
+                );
+            }
+            let (Some(dims), Some(dtype)) = (a.dims, a.dtype) else {
+                bail!(
+                    "rendering the raw file {} needs --dims W,H,D and --dtype",
+                    a.input.display()
+                );
+            };
+            let vol = RawVolume::open(&a.input, dims, dtype, a.header_bytes)?;
+            let tf = TransferFunction::load(&a.view.tf)?;
+            let (img, stats) = render_raw(
+                &vol,
+                a.spacing.unwrap_or([1.0; 3]),
+                &a.view.camera(),
+                &tf,
+                &a.view.settings()?,
+            )?;
+            img.write_png(&a.output)?;
+            stats
+        }
+    };
+    a.view.report(&stats);
+    if !a.view.stats_json {
+        println!("wrote {}", a.output.display());
+    }
+    Ok(())
 }

@@ -1,1 +1,579 @@
-//! Rendering (placeholder).
+//! The principal function in this crate is [`render`]: it draws a [`TreeVolume`] seen by a
+//! [`Camera`] through a [`TransferFunction`] under [`RenderSettings`], and returns an RGB8
+//! [`Image`] and the frame's [`RenderStats`]. [`render_raw`] does the same for a plain raw file
+//! (the thesis's baseline integrator).
+//!
+//! Everything follows the conventions of DESIGN.md section 2 (camera, rays, step, value mapping,
+//! optical model, output), and `docs/rendering.md` documents every choice made beyond them.
+//!
+//! ```
+//! use voxcast_render::{Camera, Image, RenderSettings, TransferFunction};
+//! let tf = TransferFunction::preset("bone").unwrap();
+//! let cam = Camera::default();
+//! let settings = RenderSettings { width: 64, height: 48, ..Default::default() };
+//! let ray = cam.ray(32, 24, 64, 48);
+//! assert!((ray.dir[0].powi(2) + ray.dir[1].powi(2) + ray.dir[2].powi(2) - 1.0).abs() < 1e-12);
+//! assert_eq!(Image::new(settings.width, settings.height).pixels.len(), 64 * 48 * 3);
+//! # let _ = tf;
+//! ```
+
+// Lane loops index several arrays by the same lane on purpose: that is the shape the
+// vectoriser turns into SIMD code.
+#![allow(clippy::needless_range_loop)]
+
+pub mod camera;
+pub mod image;
+pub mod lanes;
+mod raw;
+mod trace;
+pub mod transfer;
+
+pub use camera::{Camera, Projection, Ray};
+pub use image::{psnr, ssim, Image};
+pub use lanes::Isa;
+pub use transfer::{TfTables, TransferFunction, PRESETS};
+
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+use thiserror::Error;
+use trace::{Counters, Frame, NodeSet, Packet};
+use voxcast_format::{DType, Voxel};
+use voxcast_volume::{RawVolume, TreeVolume, VolumeError};
+
+/// Errors of the rendering layer.
+#[derive(Debug, Error)]
+pub enum RenderError {
+    /// A transfer function file or preset could not be used.
+    #[error("transfer function: {0}")]
+    TransferFunction(String),
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// PNG encoding or decoding failed.
+    #[error("png: {0}")]
+    Png(String),
+    /// A setting is out of range.
+    #[error("{0}")]
+    Invalid(String),
+    /// The volume layer failed.
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+}
+
+/// How each ray picks its level.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum Lod {
+    /// Equation 4.3, `L = min(-log2(1 - alpha) * q, L_max)`, with `q = 1 / Q`: a larger `Q`
+    /// keeps rays at fine levels longer, so the image gets better as `Q` grows.
+    Quality(f32),
+    /// Level 0 everywhere.
+    Lossless,
+    /// One uniform level everywhere (the trivial-downsampling baseline).
+    Level(usize),
+}
+
+/// Which renderer groups rays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum RendererKind {
+    /// One ray at a time.
+    Scalar,
+    /// A vector of horizontally adjacent rays (16 with AVX-512, 8 otherwise).
+    Simd,
+    /// An 8x8 tile of rays traversing together, integrated one vector at a time.
+    Packlet,
+}
+
+impl std::str::FromStr for RendererKind {
+    type Err = RenderError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "scalar" => Ok(RendererKind::Scalar),
+            "simd" => Ok(RendererKind::Simd),
+            "packlet" => Ok(RendererKind::Packlet),
+            _ => Err(RenderError::Invalid(format!(
+                "unknown renderer '{s}' (scalar, simd or packlet)"
+            ))),
+        }
+    }
+}
+
+/// Everything about a frame except the volume, camera and transfer function.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RenderSettings {
+    /// Image width in pixels.
+    pub width: u32,
+    /// Image height in pixels.
+    pub height: u32,
+    /// Step in units of the finest voxel's smallest edge (default 0.5).
+    pub step: f32,
+    /// Early ray termination: stop once transmittance falls below this (default 0.01; 0 = never).
+    pub termination: f32,
+    /// Level of detail.
+    pub lod: Lod,
+    /// Ray grouping.
+    pub renderer: RendererKind,
+    /// Use the pre-integration table (default) or point-sample the TF.
+    pub preintegration: bool,
+    /// Background colour added behind the remaining transmittance.
+    pub background: [f32; 3],
+    /// Worker threads (`None`: all cores).
+    pub threads: Option<usize>,
+    /// Value range mapped to TF keys 0..1 (`None`: DESIGN.md's default).
+    pub range: Option<[f64; 2]>,
+    /// Skip nodes whose TF is zero on their value range.
+    pub skip_empty: bool,
+    /// Integrate homogeneous regions in one analytic step.
+    pub homogeneous: bool,
+    /// Step 2^l times further in a level-l brick.
+    pub level_step: bool,
+    /// Prefetch the frame's bricks (madvise WILLNEED) before the rays run.
+    pub prefetch: bool,
+    /// Force an instruction set (`None`: the best detected).
+    pub isa: Option<Isa>,
+}
+
+impl Default for RenderSettings {
+    fn default() -> Self {
+        RenderSettings {
+            width: 512,
+            height: 512,
+            step: 0.5,
+            termination: 0.01,
+            lod: Lod::Quality(1.0),
+            renderer: RendererKind::Simd,
+            preintegration: true,
+            background: [0.0; 3],
+            threads: None,
+            range: None,
+            skip_empty: true,
+            homogeneous: true,
+            level_step: true,
+            prefetch: true,
+            isa: None,
+        }
+    }
+}
+
+/// Bricks touched at one level.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LevelStats {
+    /// The level (0 = finest).
+    pub level: usize,
+    /// Distinct stored bricks read.
+    pub bricks: u64,
+    /// Their bytes.
+    pub bytes: u64,
+    /// Samples taken at this level.
+    pub samples: u64,
+}
+
+/// What a frame did; serialisable so the CLI's `--stats` and Python share one source.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RenderStats {
+    /// Wall time of the frame, prefetch included.
+    pub time_s: f64,
+    /// Time of the prefetch pass.
+    pub prefetch_s: f64,
+    /// Pixels (one primary ray each).
+    pub rays: u64,
+    /// Trilinear samples taken.
+    pub samples: u64,
+    /// `samples / time_s`.
+    pub samples_per_s: f64,
+    /// `time_s / rays` in microseconds.
+    pub us_per_ray: f64,
+    /// Per level: bricks, bytes and samples (levels with no samples omitted).
+    pub levels: Vec<LevelStats>,
+    /// The coarsest level sampled.
+    pub max_level: usize,
+    /// Mean level over samples.
+    pub mean_level: f64,
+    /// Nodes skipped as empty for the TF.
+    pub nodes_skipped: u64,
+    /// Nodes integrated in one analytic step (homogeneous or constant bricks).
+    pub nodes_homogeneous: u64,
+    /// Bricks the prefetch pass asked the kernel for.
+    pub prefetched_bricks: u64,
+    /// Their bytes.
+    pub prefetched_bytes: u64,
+    /// The renderer used.
+    pub renderer: RendererKind,
+    /// The instruction set of the lane loops.
+    pub isa: Isa,
+    /// Worker threads.
+    pub threads: usize,
+    /// The value range mapped to TF keys 0..1.
+    pub range: [f64; 2],
+}
+
+impl RenderStats {
+    /// The stats as pretty JSON.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+/// The value range of DESIGN.md: `--range` if given, else the TF's own (ParaView files), else
+/// the integer type's range, else the data's finite min..max (0..1 when there is none).
+pub fn value_range(settings: &RenderSettings, tf: &TransferFunction, dtype: DType, data: (f64, f64)) -> [f64; 2] {
+    if let Some(r) = settings.range {
+        return r;
+    }
+    if let Some(r) = tf.native_range {
+        return r;
+    }
+    if let Some((lo, hi)) = dtype.type_range() {
+        return [lo, hi];
+    }
+    if data.0 <= data.1 {
+        [data.0, data.1]
+    } else {
+        [0.0, 1.0]
+    }
+}
+
+fn check(settings: &RenderSettings) -> Result<(), RenderError> {
+    let bad = |s: String| Err(RenderError::Invalid(s));
+    if settings.width == 0 || settings.height == 0 || settings.width > 1 << 15 || settings.height > 1 << 15 {
+        return bad(format!(
+            "image size {}x{} must be 1..32768 per side",
+            settings.width, settings.height
+        ));
+    }
+    if !(settings.step.is_finite() && settings.step > 1e-4) {
+        return bad(format!("step {} must be a finite number above 0.0001", settings.step));
+    }
+    if !(0.0..1.0).contains(&settings.termination) {
+        return bad(format!("termination {} must be in [0, 1)", settings.termination));
+    }
+    if let Lod::Quality(q) = settings.lod {
+        if !(q.is_finite() && q > 0.0) {
+            return bad(format!("quality {q} must be a finite number above 0"));
+        }
+    }
+    if let Some(r) = settings.range {
+        if !(r[0].is_finite() && r[1].is_finite() && r[0] < r[1]) {
+            return bad(format!("range {},{} must be finite with lo < hi", r[0], r[1]));
+        }
+    }
+    if settings.threads == Some(0) {
+        return bad("threads must be at least 1".into());
+    }
+    Ok(())
+}
+
+/// World <-> index space of a volume (DESIGN.md section 2).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Space {
+    pub max_extent: f64,
+    pub half: [f64; 3],
+    pub spacing: [f64; 3],
+    pub hi: [f32; 3],
+    /// World length of one step.
+    pub dt: f32,
+}
+
+impl Space {
+    fn new(dims: [u64; 3], spacing: [f64; 3], step: f32) -> Space {
+        let e: [f64; 3] = std::array::from_fn(|a| (dims[a] - 1) as f64 * spacing[a]);
+        let max_extent = e.iter().cloned().fold(0.0, f64::max);
+        let smin = spacing.iter().cloned().fold(f64::INFINITY, f64::min);
+        Space {
+            max_extent,
+            half: e.map(|v| v / 2.0),
+            spacing,
+            hi: dims.map(|d| (d - 1) as f32),
+            dt: if max_extent > 0.0 {
+                (step as f64 * smin / max_extent) as f32
+            } else {
+                1.0
+            },
+        }
+    }
+    /// The ray in index space (`t` stays world length).
+    fn index_ray(&self, r: &Ray) -> ([f32; 3], [f32; 3]) {
+        let o = std::array::from_fn(|a| ((r.origin[a] * self.max_extent + self.half[a]) / self.spacing[a]) as f32);
+        let d = std::array::from_fn(|a| (r.dir[a] * self.max_extent / self.spacing[a]) as f32);
+        (o, d)
+    }
+}
+
+/// The rayon pool to run a frame on.
+fn with_pool<R: Send>(threads: Option<usize>, f: impl FnOnce() -> R + Send) -> Result<(R, usize), RenderError> {
+    match threads {
+        None => Ok((f(), rayon::current_num_threads())),
+        Some(n) => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .map_err(|e| RenderError::Invalid(format!("cannot start {n} threads: {e}")))?;
+            Ok((pool.install(f), n))
+        }
+    }
+}
+
+/// Tile edge in pixels (a multiple of every packet's width and height).
+const TILE: u32 = 32;
+
+/// Run `shade` on every packet of `pw x ph` pixels of every tile, in parallel over tiles, and
+/// assemble the image. `shade` fills lane colours (row-major within the packet).
+fn run_tiles<F>(w: u32, h: u32, pw: u32, ph: u32, levels: usize, shade: F) -> (Image, Counters)
+where
+    F: Fn(&[(u32, u32)], &mut [[f32; 3]], &mut Counters) + Sync,
+{
+    use rayon::prelude::*;
+    let tiles_x = w.div_ceil(TILE);
+    let tiles: Vec<(u32, u32)> = (0..h.div_ceil(TILE))
+        .flat_map(|ty| (0..tiles_x).map(move |tx| (tx, ty)))
+        .collect();
+    let results: Vec<(u32, u32, Vec<[f32; 3]>, Counters)> = tiles
+        .par_iter()
+        .map(|&(tx, ty)| {
+            let mut cn = Counters::new(levels);
+            let mut out = vec![[0f32; 3]; (TILE * TILE) as usize];
+            let mut pixels = Vec::with_capacity((pw * ph) as usize);
+            let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
+            for py in (0..TILE).step_by(ph as usize) {
+                for px in (0..TILE).step_by(pw as usize) {
+                    pixels.clear();
+                    for j in 0..ph {
+                        for i in 0..pw {
+                            pixels.push((tx * TILE + px + i, ty * TILE + py + j));
+                        }
+                    }
+                    if pixels[0].0 >= w || pixels[0].1 >= h {
+                        continue;
+                    }
+                    shade(&pixels, &mut colors, &mut cn);
+                    for (k, &(x, y)) in pixels.iter().enumerate() {
+                        if x < w && y < h {
+                            out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = colors[k];
+                        }
+                    }
+                }
+            }
+            (tx, ty, out, cn)
+        })
+        .collect();
+    let mut img = Image::new(w, h);
+    let mut total = Counters::new(levels);
+    for (tx, ty, out, cn) in results {
+        total.merge(&cn);
+        for j in 0..TILE {
+            for i in 0..TILE {
+                let (x, y) = (tx * TILE + i, ty * TILE + j);
+                if x < w && y < h {
+                    let c = out[(j * TILE + i) as usize];
+                    let p = ((y * w + x) * 3) as usize;
+                    for a in 0..3 {
+                        img.pixels[p + a] = image::to_u8(c[a]);
+                    }
+                }
+            }
+        }
+    }
+    (img, total)
+}
+
+/// Render a tree volume. The voxel type is dispatched once here to monomorphic code.
+pub fn render(
+    vol: &TreeVolume,
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<(Image, RenderStats), RenderError> {
+    check(settings)?;
+    match vol.header().dtype {
+        DType::U8 => render_typed::<u8>(vol, camera, tf, settings),
+        DType::I8 => render_typed::<i8>(vol, camera, tf, settings),
+        DType::U16 => render_typed::<u16>(vol, camera, tf, settings),
+        DType::I16 => render_typed::<i16>(vol, camera, tf, settings),
+        DType::U32 => render_typed::<u32>(vol, camera, tf, settings),
+        DType::F32 => render_typed::<f32>(vol, camera, tf, settings),
+    }
+}
+
+fn render_typed<T: Voxel>(
+    vol: &TreeVolume,
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<(Image, RenderStats), RenderError> {
+    let start = Instant::now();
+    let h = vol.header();
+    let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
+    let tables = TfTables::new(tf, range[0], range[1], settings.preintegration);
+    let space = Space::new(h.dims, h.spacing, settings.step);
+    let isa = settings.isa.unwrap_or_else(Isa::detect);
+    let levels = vol.geometry().level_count();
+    let touched = NodeSet::new(vol.nodes().len());
+    let frame = Frame {
+        vol,
+        tables: &tables,
+        settings,
+        isa,
+        dt: space.dt,
+        touched: &touched,
+        top: vol.top_level(),
+        lod_scale: match settings.lod {
+            Lod::Quality(q) => 1.0 / q,
+            _ => 0.0,
+        },
+    };
+    let cam_frame = camera.frame();
+    let (w, hgt) = (settings.width, settings.height);
+    let empty = space.max_extent <= 0.0;
+    let setup = |pk_set: &mut dyn FnMut(usize, [f32; 3], [f32; 3]), pixels: &[(u32, u32)]| {
+        for (k, &(x, y)) in pixels.iter().enumerate() {
+            if x < w && y < hgt && !empty {
+                let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, x, y, w, hgt));
+                pk_set(k, o, d);
+            }
+        }
+    };
+    // Prefetch pass: collect and request every brick the frame may read.
+    let prefetch_start = Instant::now();
+    let prefetched = NodeSet::new(if settings.prefetch { vol.nodes().len() } else { 0 });
+    let ((), threads) = with_pool(settings.threads, || {
+        if settings.prefetch && !empty {
+            let _ = run_tiles(w, hgt, 8, 1, levels, |pixels, _colors, _cn| {
+                let mut pk = Packet::<8>::new();
+                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
+                let mut left = pk.live_mask();
+                while left != 0 {
+                    let sign = pk.sign(left.trailing_zeros() as usize);
+                    let group = (0..8)
+                        .filter(|&i| left >> i & 1 != 0 && pk.sign(i) == sign)
+                        .fold(0u64, |m, i| m | 1 << i);
+                    trace::collect(&frame, &pk, frame.top, [0; 3], group, sign, &prefetched);
+                    left &= !group;
+                }
+            });
+        }
+    })?;
+    let prefetch_s = prefetch_start.elapsed().as_secs_f64();
+    let bg = settings.background;
+    macro_rules! shade_with {
+        ($n:literal, $w:literal) => {
+            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+                let mut pk = Packet::<$n>::new();
+                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
+                trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
+                for k in 0..$n {
+                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                }
+            }
+        };
+    }
+    let ((img, cn), _) = with_pool(settings.threads, || match (settings.renderer, isa.width()) {
+        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, shade_with!(1, 1)),
+        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, shade_with!(16, 16)),
+        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, shade_with!(8, 8)),
+        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, shade_with!(64, 16)),
+        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, shade_with!(64, 8)),
+    })?;
+    // Per-level brick and byte counts from the set of touched nodes.
+    let brick_bytes = h.brick_bytes();
+    let mut per_level: Vec<LevelStats> = (0..levels)
+        .map(|level| LevelStats {
+            level,
+            bricks: 0,
+            bytes: 0,
+            samples: cn.level_samples[level],
+        })
+        .collect();
+    for i in touched.iter() {
+        if let Some((l, _)) = vol.geometry().node_position(i as u64) {
+            per_level[l].bricks += 1;
+            per_level[l].bytes += brick_bytes;
+        }
+    }
+    let prefetched_bricks = prefetched.iter().count() as u64;
+    let stats = finish_stats(
+        start,
+        prefetch_s,
+        (w, hgt),
+        &cn,
+        per_level,
+        (prefetched_bricks, prefetched_bricks * brick_bytes),
+        (settings.renderer, isa, threads, range),
+    );
+    Ok((img, stats))
+}
+
+fn finish_stats(
+    start: Instant,
+    prefetch_s: f64,
+    (w, h): (u32, u32),
+    cn: &Counters,
+    per_level: Vec<LevelStats>,
+    prefetched: (u64, u64),
+    (renderer, isa, threads, range): (RendererKind, Isa, usize, [f64; 2]),
+) -> RenderStats {
+    let time_s = start.elapsed().as_secs_f64();
+    let rays = w as u64 * h as u64;
+    let weighted: f64 = per_level.iter().map(|l| l.level as f64 * l.samples as f64).sum();
+    let max_level = per_level
+        .iter()
+        .filter(|l| l.samples > 0)
+        .map(|l| l.level)
+        .max()
+        .unwrap_or(0);
+    RenderStats {
+        time_s,
+        prefetch_s,
+        rays,
+        samples: cn.samples,
+        samples_per_s: cn.samples as f64 / time_s.max(1e-12),
+        us_per_ray: time_s * 1e6 / rays.max(1) as f64,
+        levels: per_level
+            .into_iter()
+            .filter(|l| l.samples > 0 || l.bricks > 0)
+            .collect(),
+        max_level,
+        mean_level: if cn.samples > 0 {
+            weighted / cn.samples as f64
+        } else {
+            0.0
+        },
+        nodes_skipped: cn.skipped,
+        nodes_homogeneous: cn.homogeneous,
+        prefetched_bricks: prefetched.0,
+        prefetched_bytes: prefetched.1,
+        renderer,
+        isa,
+        threads,
+        range,
+    }
+}
+
+/// Render a raw file directly (the thesis's baseline): every ray samples the row-major volume
+/// at level 0, no skipping, one ray at a time. `spacing` is the voxel size.
+pub fn render_raw(
+    vol: &RawVolume,
+    spacing: [f64; 3],
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<(Image, RenderStats), RenderError> {
+    check(settings)?;
+    if spacing.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        return Err(RenderError::Invalid(format!(
+            "spacing {spacing:?} must be finite and positive"
+        )));
+    }
+    match vol.dtype() {
+        DType::U8 => raw::render::<u8>(vol, spacing, camera, tf, settings),
+        DType::I8 => raw::render::<i8>(vol, spacing, camera, tf, settings),
+        DType::U16 => raw::render::<u16>(vol, spacing, camera, tf, settings),
+        DType::I16 => raw::render::<i16>(vol, spacing, camera, tf, settings),
+        DType::U32 => raw::render::<u32>(vol, spacing, camera, tf, settings),
+        DType::F32 => raw::render::<f32>(vol, spacing, camera, tf, settings),
+    }
+}

@@ -1,0 +1,168 @@
+//! The `render`, `compare` and `demo` commands, run as a user would.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn voxcast(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_voxcast"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("cannot run voxcast")
+}
+
+fn ok(args: &[&str], cwd: &Path) -> String {
+    let out = voxcast(args, cwd);
+    assert!(
+        out.status.success(),
+        "voxcast {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+fn psnr_of(compare_output: &str) -> f64 {
+    let line = compare_output
+        .lines()
+        .find(|l| l.starts_with("PSNR"))
+        .expect("no PSNR line");
+    let v = line.split_whitespace().nth(1).unwrap();
+    if v == "inf" {
+        f64::INFINITY
+    } else {
+        v.parse().unwrap()
+    }
+}
+
+#[test]
+fn raw_and_tree_renders_agree_and_compare_reports_psnr() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &[
+            "generate", "ct", "-o", "ct.raw", "--dims", "48,40,32", "--dtype", "u16", "--seed", "2",
+        ],
+        d,
+    );
+    ok(
+        &[
+            "convert", "ct.raw", "-o", "ct", "--dims", "48,40,32", "--dtype", "u16", "--brick", "16",
+        ],
+        d,
+    );
+    let common = [
+        "--size",
+        "40x32",
+        "--lossless",
+        "--azimuth",
+        "-60",
+        "--elevation",
+        "25",
+        "--tf",
+        "bone",
+    ];
+    let mut tree = vec!["render", "ct", "-o", "tree.png", "--stats"];
+    tree.extend(common);
+    let stats = ok(&tree, d);
+    for key in ["samples/s", "us per ray", "level 0", "nodes skipped", "homogeneous"] {
+        assert!(stats.contains(key), "--stats lacks '{key}':\n{stats}");
+    }
+    let mut raw = vec![
+        "render", "ct.raw", "-o", "raw.png", "--dims", "48,40,32", "--dtype", "u16",
+    ];
+    raw.extend(common);
+    ok(&raw, d);
+    let p = psnr_of(&ok(&["compare", "tree.png", "raw.png"], d));
+    assert!(p >= 50.0, "tree vs raw: {p} dB");
+    // A coarse uniform level is clearly worse than lossless.
+    let mut coarse = vec!["render", "ct", "-o", "coarse.png", "--level", "2", "--size", "40x32"];
+    coarse.extend(&common[3..]);
+    ok(&coarse, d);
+    let q = psnr_of(&ok(&["compare", "tree.png", "coarse.png", "--diff", "diff.png"], d));
+    assert!(q < p && q.is_finite(), "level 2 gave {q} dB");
+    assert!(d.join("diff.png").exists());
+    // JSON stats parse and carry the counters.
+    let json = ok(&["render", "ct", "-o", "j.png", "--size", "16x16", "--stats-json"], d);
+    assert!(
+        json.trim_start().starts_with('{') && json.contains("\"samples_per_s\""),
+        "{json}"
+    );
+}
+
+#[test]
+fn mistakes_get_one_clear_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("x.raw"), vec![0u8; 1000]).unwrap();
+    for (args, expect) in [
+        (vec!["render", "x.raw", "-o", "a.png"], "--dims"),
+        (
+            vec!["render", "x.raw", "-o", "a.png", "--dims", "10,10,11", "--dtype", "u8"],
+            "bytes",
+        ),
+        (
+            vec![
+                "render", "x.raw", "-o", "a.png", "--dims", "10,10,10", "--dtype", "u8", "--tf", "nope",
+            ],
+            "preset",
+        ),
+        (
+            vec![
+                "render",
+                "x.raw",
+                "-o",
+                "a.png",
+                "--dims",
+                "10,10,10",
+                "--dtype",
+                "u8",
+                "--integrator",
+                "tree",
+            ],
+            "dataset",
+        ),
+        (
+            vec![
+                "render", "x.raw", "-o", "a.png", "--dims", "10,10,10", "--dtype", "u8", "--step", "0",
+            ],
+            "step",
+        ),
+    ] {
+        let out = voxcast(&args, d);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(expect), "{args:?}: '{err}' does not mention {expect}");
+    }
+    // An all-zero raw volume renders as the background.
+    ok(
+        &[
+            "render",
+            "x.raw",
+            "-o",
+            "bg.png",
+            "--dims",
+            "10,10,10",
+            "--dtype",
+            "u8",
+            "--background",
+            "0,1,0",
+            "--size",
+            "8x8",
+        ],
+        d,
+    );
+    let img = voxcast_render::Image::read_png(&d.join("bg.png")).unwrap();
+    assert!(img.pixels.chunks(3).all(|p| p == [0, 255, 0]));
+}
+
+#[test]
+fn demo_writes_demo_png_in_the_current_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = ok(&["demo", "--voxels", "48", "--size", "64x48"], dir.path());
+    let png = dir.path().join("demo.png");
+    assert!(png.exists(), "{out}");
+    assert!(out.contains("demo.png"), "demo does not say where the file is:\n{out}");
+    let img = voxcast_render::Image::read_png(&png).unwrap();
+    assert_eq!((img.width, img.height), (64, 48));
+    assert!(img.pixels.iter().any(|&p| p > 50), "the demo image is black");
+}

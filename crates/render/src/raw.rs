@@ -1,0 +1,103 @@
+//! The raw integrator (the thesis's baseline): one ray at a time straight through a row-major
+//! raw file at full resolution, with the same sample grid, optics and termination as the tree
+//! integrator so a lossless tree render and a raw render of the same data agree.
+
+use crate::trace::{composite, grid, Counters, Packet};
+use crate::{
+    finish_stats, run_tiles, value_range, Camera, Image, LevelStats, RenderError, RenderSettings, RenderStats,
+};
+use crate::{Isa, Space, TfTables, TransferFunction};
+use std::time::Instant;
+use voxcast_format::Voxel;
+use voxcast_volume::RawVolume;
+
+/// Finite min and max of the voxels (`(+inf, -inf)` when there is none).
+fn finite_range<T: Voxel>(v: &[T]) -> (f64, f64) {
+    v.iter()
+        .map(|x| x.to_f64())
+        .filter(|x| x.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)))
+}
+
+pub(crate) fn render<T: Voxel>(
+    vol: &RawVolume,
+    spacing: [f64; 3],
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<(Image, RenderStats), RenderError> {
+    let start = Instant::now();
+    let dims = vol.dims();
+    let needs_data = settings.range.is_none() && tf.native_range.is_none() && T::DTYPE.is_float();
+    let data = if needs_data {
+        finite_range(vol.voxels::<T>())
+    } else {
+        (0.0, 0.0)
+    };
+    let range = value_range(settings, tf, T::DTYPE, data);
+    let tables = TfTables::new(tf, range[0], range[1], settings.preintegration);
+    let space = Space::new(dims, spacing, settings.step);
+    let cam_frame = camera.frame();
+    let (w, h) = (settings.width, settings.height);
+    let (thr, dt, bg) = (settings.termination, space.dt, settings.background);
+    let preint = settings.preintegration;
+    let shade = |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+        let (x, y) = pixels[0];
+        let mut pk = Packet::<1>::new();
+        if space.max_extent > 0.0 {
+            let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, x, y, w, h));
+            pk.set(0, o, d, space.hi);
+        }
+        let (t0, t1) = (pk.t0[0], pk.t1[0]);
+        let mut c = [0f32; 3];
+        let mut trans = 1f32;
+        if t0 < t1 {
+            let at = |t: f32| vol.sample::<T>(std::array::from_fn(|a| pk.o[a][0] + t * pk.d[a][0]));
+            let (mut next, _) = grid(t0, dt, t0, t1);
+            let mut prev = t0;
+            let mut sf = if preint { at(t0) } else { 0.0 };
+            let mut samples = preint as u64;
+            loop {
+                let exit = next >= t1;
+                if exit && !preint {
+                    break;
+                }
+                let pos = if exit { t1 } else { next };
+                let v = at(pos);
+                samples += 1;
+                let (e, len) = if preint {
+                    (tables.preint(sf, v), pos - prev)
+                } else {
+                    (tables.point(v), dt)
+                };
+                composite(&mut c, &mut trans, e, len);
+                sf = v;
+                prev = pos;
+                next += dt;
+                if exit || trans < thr {
+                    break;
+                }
+            }
+            cn.samples += samples;
+            cn.level_samples[0] += samples;
+        }
+        colors[0] = std::array::from_fn(|a| c[a] + trans * bg[a]);
+    };
+    let ((img, cn), threads) = crate::with_pool(settings.threads, || run_tiles(w, h, 1, 1, 1, shade))?;
+    let level = LevelStats {
+        level: 0,
+        bricks: 0,
+        bytes: 0,
+        samples: cn.samples,
+    };
+    let stats = finish_stats(
+        start,
+        0.0,
+        (w, h),
+        &cn,
+        vec![level],
+        (0, 0),
+        (settings.renderer, Isa::Portable, threads, range),
+    );
+    Ok((img, stats))
+}

@@ -1,0 +1,566 @@
+//! The tree integrator: recursive front-to-back octree traversal of a packet of rays
+//! (1 lane = scalar, 8 or 16 = SIMD, 64 = an 8x8 packlet), with empty-space skipping,
+//! analytic homogeneous regions, early ray termination and per-ray level of detail.
+//!
+//! Sampling along a ray follows one rule everywhere, so every path gives the same picture:
+//! the ray's sample grid is `t0 + k*h` from its entry `t0` into the volume box, with `h` the
+//! world step (times 2^l in a level-l brick when level steps are on). Point-sampled, each grid
+//! point inside a node contributes one step of length `h`. Pre-integrated, a node's interval
+//! `[ta, tb]` is cut at the grid points into segments, the first starting at `ta` and the last
+//! ending at `tb`: a segment never crosses a node boundary, so it always reads one brick, and
+//! skipping a node whose TF is zero on its value range is exact (the pre-integration segment
+//! restarts at the next node's entry).
+
+use crate::lanes::{exp_neg, sample_lanes, Isa};
+use crate::transfer::TfTables;
+use crate::{Lod, RenderSettings};
+use std::sync::atomic::{AtomicU64, Ordering};
+use voxcast_format::{BrickIndexer, Voxel};
+use voxcast_volume::simd::{sample_brick_lanes_with, SimdLevel};
+use voxcast_volume::{Brick, TreeVolume};
+
+/// Per-thread counters, merged into [`crate::RenderStats`].
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Counters {
+    pub samples: u64,
+    pub level_samples: Vec<u64>,
+    pub skipped: u64,
+    pub homogeneous: u64,
+}
+
+impl Counters {
+    pub fn new(levels: usize) -> Counters {
+        Counters {
+            level_samples: vec![0; levels],
+            ..Default::default()
+        }
+    }
+    pub fn merge(&mut self, o: &Counters) {
+        self.samples += o.samples;
+        for (a, b) in self.level_samples.iter_mut().zip(&o.level_samples) {
+            *a += b;
+        }
+        self.skipped += o.skipped;
+        self.homogeneous += o.homogeneous;
+    }
+}
+
+/// A set of node indices that many threads insert into (one bit per node).
+pub(crate) struct NodeSet {
+    bits: Vec<AtomicU64>,
+}
+
+impl NodeSet {
+    pub fn new(n: usize) -> NodeSet {
+        NodeSet {
+            bits: (0..n.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
+        }
+    }
+    /// Insert; true when it was not there before.
+    #[inline]
+    pub fn insert(&self, i: usize) -> bool {
+        let (w, b) = (i / 64, 1u64 << (i % 64));
+        if self.bits[w].load(Ordering::Relaxed) & b != 0 {
+            return false;
+        }
+        self.bits[w].fetch_or(b, Ordering::Relaxed) & b == 0
+    }
+    pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
+        self.bits.iter().enumerate().flat_map(|(w, a)| {
+            let v = a.load(Ordering::Relaxed);
+            (0..64).filter(move |b| v & (1 << b) != 0).map(move |b| w * 64 + b)
+        })
+    }
+}
+
+/// What one frame shares between all its packets.
+pub(crate) struct Frame<'a> {
+    pub vol: &'a TreeVolume,
+    pub tables: &'a TfTables,
+    pub settings: &'a RenderSettings,
+    pub isa: Isa,
+    /// World length of one level-0 step.
+    pub dt: f32,
+    pub touched: &'a NodeSet,
+    pub top: usize,
+    pub lod_scale: f32,
+}
+
+/// A packet of `N` rays in index space; `t` is world length along the ray.
+pub(crate) struct Packet<const N: usize> {
+    pub o: [[f32; N]; 3],
+    pub d: [[f32; N]; 3],
+    pub inv: [[f32; N]; 3],
+    /// Entry into and exit from the volume box (the grid anchor is `t0`).
+    pub t0: [f32; N],
+    pub t1: [f32; N],
+    pub c: [[f32; N]; 3],
+    pub trans: [f32; N],
+}
+
+impl<const N: usize> Packet<N> {
+    pub fn new() -> Self {
+        Packet {
+            o: [[0.0; N]; 3],
+            d: [[0.0; N]; 3],
+            inv: [[0.0; N]; 3],
+            t0: [0.0; N],
+            t1: [-1.0; N],
+            c: [[0.0; N]; 3],
+            trans: [1.0; N],
+        }
+    }
+
+    /// Set lane `i` from an index-space ray and clip it against the box `[0, hi]`.
+    pub fn set(&mut self, i: usize, o: [f32; 3], d: [f32; 3], hi: [f32; 3]) {
+        let mut t0 = 0f32;
+        let mut t1 = f32::INFINITY;
+        for a in 0..3 {
+            // Nudge zero components so slabs never compute 0 * inf.
+            let da = if d[a].abs() < 1e-20 {
+                1e-20f32.copysign(d[a])
+            } else {
+                d[a]
+            };
+            let inv = 1.0 / da;
+            self.o[a][i] = o[a];
+            self.d[a][i] = da;
+            self.inv[a][i] = inv;
+            let (p, q) = ((0.0 - o[a]) * inv, (hi[a] - o[a]) * inv);
+            t0 = t0.max(p.min(q));
+            t1 = t1.min(p.max(q));
+        }
+        self.t0[i] = t0;
+        self.t1[i] = t1;
+    }
+
+    /// Lanes that intersect the volume.
+    pub fn live_mask(&self) -> u64 {
+        (0..N).filter(|&i| self.t0[i] < self.t1[i]).fold(0, |m, i| m | 1 << i)
+    }
+
+    /// The direction-sign octant of lane `i` (bit a set when component a is negative).
+    pub fn sign(&self, i: usize) -> u8 {
+        (0..3).fold(0, |s, a| s | (((self.d[a][i] < 0.0) as u8) << a))
+    }
+}
+
+/// Interval of each lane of `mask` inside box `[lo, hi]`, clipped to the volume.
+#[inline(always)]
+fn intervals<const N: usize>(
+    pk: &Packet<N>,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    mask: u64,
+    ta: &mut [f32; N],
+    tb: &mut [f32; N],
+) -> u64 {
+    let mut active = 0u64;
+    for i in 0..N {
+        let mut a = pk.t0[i];
+        let mut b = pk.t1[i];
+        for ax in 0..3 {
+            let p = (lo[ax] - pk.o[ax][i]) * pk.inv[ax][i];
+            let q = (hi[ax] - pk.o[ax][i]) * pk.inv[ax][i];
+            a = a.max(p.min(q));
+            b = b.min(p.max(q));
+        }
+        ta[i] = a;
+        tb[i] = b;
+        if mask >> i & 1 != 0 && a < b {
+            active |= 1 << i;
+        }
+    }
+    active
+}
+
+/// Composite one step of extinction/colour `e` over world length `len` into lane `i`.
+#[inline(always)]
+pub(crate) fn composite(c: &mut [f32; 3], trans: &mut f32, e: [f32; 4], len: f32) {
+    let a = 1.0 - exp_neg(e[0] * len);
+    let w = *trans * a;
+    c[0] += w * e[1];
+    c[1] += w * e[2];
+    c[2] += w * e[3];
+    *trans -= w;
+}
+
+/// The level ray `i` wants at its current transmittance (equation 4.3 with q = 1/Q).
+#[inline]
+fn wanted_level(f: &Frame, trans: f32) -> usize {
+    match f.settings.lod {
+        Lod::Lossless => 0,
+        Lod::Level(l) => l.min(f.top),
+        Lod::Quality(_) => {
+            let l = (-trans.max(1e-30).log2() * f.lod_scale).min(f.top as f32);
+            l.max(0.0) as usize
+        }
+    }
+}
+
+/// Number of grid points `t0 + k h` (k >= 0 integer) in `[ta, tb)`, and the first of them.
+#[inline(always)]
+pub(crate) fn grid(t0: f32, h: f32, ta: f32, tb: f32) -> (f32, f32) {
+    let k = ((ta - t0) / h).ceil().max(0.0);
+    let mut first = t0 + k * h;
+    if first < ta {
+        first += h;
+    }
+    (first, ((tb - first) / h).ceil().max(0.0))
+}
+
+/// Traverse node (level `l`, brick `b`) with the lanes in `mask` (all sharing direction octant
+/// `sign`), front to back.
+pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
+    f: &Frame,
+    pk: &mut Packet<N>,
+    l: usize,
+    b: [u64; 3],
+    mask: u64,
+    sign: u8,
+    cn: &mut Counters,
+) {
+    let g = f.vol.geometry();
+    let node_index = g.node_index(l, b) as usize;
+    let node = &f.vol.nodes()[node_index];
+    let (lo, hi) = g.brick_box(l, b);
+    let (lo, hi) = (lo.map(|v| v as f32), hi.map(|v| v as f32));
+    let thr = f.settings.termination;
+    let mut ta = [0f32; N];
+    let mut tb = [0f32; N];
+    let mut active = intervals(pk, lo, hi, mask, &mut ta, &mut tb);
+    for i in 0..N {
+        if pk.trans[i] < thr {
+            active &= !(1 << i);
+        }
+    }
+    if active == 0 {
+        return;
+    }
+    // Skip: the TF is zero on this node's value range, so nothing here can emit or absorb.
+    if f.settings.skip_empty && f.tables.max_sigma(node.range_min, node.range_max) == 0.0 {
+        cn.skipped += 1;
+        return;
+    }
+    // Homogeneous subtree: one analytic step per lane.
+    if f.settings.homogeneous && node.is_homogeneous() {
+        cn.homogeneous += 1;
+        homogeneous(f, pk, node.brick_min as f32, &ta, &tb, active);
+        return;
+    }
+    // Which lanes integrate this brick and which need finer data.
+    let mut here = 0u64;
+    for i in 0..N {
+        if active >> i & 1 != 0 && (l == 0 || wanted_level(f, pk.trans[i]) >= l) {
+            here |= 1 << i;
+        }
+    }
+    let finer = active & !here;
+    if here != 0 {
+        if f.settings.homogeneous && node.is_constant() {
+            cn.homogeneous += 1;
+            homogeneous(f, pk, node.brick_min as f32, &ta, &tb, here);
+        } else {
+            f.touched.insert(node_index);
+            let origin = lo;
+            let brick = f.vol.brick::<T>(node);
+            integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);
+        }
+    }
+    if finer != 0 {
+        for c in 0..8u8 {
+            let c = c ^ sign;
+            let child = [
+                2 * b[0] + (c & 1) as u64,
+                2 * b[1] + (c >> 1 & 1) as u64,
+                2 * b[2] + (c >> 2) as u64,
+            ];
+            let fine = g.level(l - 1).bricks;
+            if child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2] {
+                visit::<T, N, W>(f, pk, l - 1, child, finer, sign, cn);
+            }
+        }
+    }
+}
+
+/// Integrate a region of one value `v` over each lane's `[ta, tb]` in one step.
+fn homogeneous<const N: usize>(f: &Frame, pk: &mut Packet<N>, v: f32, ta: &[f32; N], tb: &[f32; N], mask: u64) {
+    let e = f.tables.step(v, v);
+    for i in 0..N {
+        if mask >> i & 1 == 0 {
+            continue;
+        }
+        // Point-sampled, the stepped integral covers the grid points inside, each of length dt.
+        let len = if f.tables.preintegrated() {
+            tb[i] - ta[i]
+        } else {
+            grid(pk.t0[i], f.dt, ta[i], tb[i]).1 * f.dt
+        };
+        let mut c = [pk.c[0][i], pk.c[1][i], pk.c[2][i]];
+        composite(&mut c, &mut pk.trans[i], e, len);
+        for a in 0..3 {
+            pk.c[a][i] = c[a];
+        }
+    }
+}
+
+/// Step the lanes of `mask` through one brick, `W` lanes at a time.
+#[allow(clippy::too_many_arguments)]
+fn integrate<T: Voxel, const N: usize, const W: usize>(
+    f: &Frame,
+    pk: &mut Packet<N>,
+    brick: Brick<'_, T>,
+    origin: [f32; 3],
+    l: usize,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mask: u64,
+    cn: &mut Counters,
+) {
+    let h = if f.settings.level_step {
+        f.dt * (1u64 << l) as f32
+    } else {
+        f.dt
+    };
+    let args = BrickArgs {
+        brick,
+        ix: f.vol.indexer(),
+        edge: f.vol.geometry().brick() as usize,
+        origin,
+        inv_scale: 1.0 / (1u64 << l) as f32,
+        h,
+        thr: f.settings.termination,
+        tables: f.tables,
+        simd: match f.isa {
+            Isa::Avx512 => SimdLevel::Avx512,
+            Isa::Avx2 => SimdLevel::Avx2,
+            Isa::Portable => SimdLevel::Scalar,
+        },
+    };
+    for chunk in 0..N.div_ceil(W) {
+        let m = (mask >> (chunk * W)) & (u64::MAX >> (64 - W));
+        if m == 0 {
+            continue;
+        }
+        let base = chunk * W;
+        let mut s = Chunk::<W>::load(pk, base, ta, tb);
+        let n = match f.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the frame picked this instruction set only after detecting it at run time.
+            Isa::Avx512 => unsafe { chunk_avx512::<T, W>(&args, &mut s, m) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            Isa::Avx2 => unsafe { chunk_avx2::<T, W>(&args, &mut s, m) },
+            _ => chunk_body::<T, W>(&args, &mut s, m),
+        };
+        s.store(pk, base);
+        cn.samples += n;
+        cn.level_samples[l] += n;
+    }
+}
+
+struct BrickArgs<'a, T> {
+    brick: Brick<'a, T>,
+    ix: &'a BrickIndexer,
+    edge: usize,
+    origin: [f32; 3],
+    inv_scale: f32,
+    h: f32,
+    thr: f32,
+    tables: &'a TfTables,
+    simd: SimdLevel,
+}
+
+/// `W` lanes of a packet, copied out for the inner loop.
+struct Chunk<const W: usize> {
+    o: [[f32; W]; 3],
+    d: [[f32; W]; 3],
+    t0: [f32; W],
+    ta: [f32; W],
+    tb: [f32; W],
+    c: [[f32; W]; 3],
+    trans: [f32; W],
+}
+
+impl<const W: usize> Chunk<W> {
+    fn load<const N: usize>(pk: &Packet<N>, base: usize, ta: &[f32; N], tb: &[f32; N]) -> Self {
+        let lane = |v: &[f32; N], i: usize| if base + i < N { v[base + i] } else { 0.0 };
+        Chunk {
+            o: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.o[a], i))),
+            d: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.d[a], i))),
+            t0: std::array::from_fn(|i| lane(&pk.t0, i)),
+            ta: std::array::from_fn(|i| lane(ta, i)),
+            tb: std::array::from_fn(|i| lane(tb, i)),
+            c: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.c[a], i))),
+            trans: std::array::from_fn(|i| if base + i < N { pk.trans[base + i] } else { 0.0 }),
+        }
+    }
+    fn store<const N: usize>(&self, pk: &mut Packet<N>, base: usize) {
+        for i in 0..W.min(N - base) {
+            for a in 0..3 {
+                pk.c[a][base + i] = self.c[a][i];
+            }
+            pk.trans[base + i] = self.trans[i];
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,bmi1,bmi2")]
+unsafe fn chunk_avx512<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
+    chunk_body::<T, W>(a, s, mask)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+unsafe fn chunk_avx2<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
+    chunk_body::<T, W>(a, s, mask)
+}
+
+/// The hot loop: all lanes of `mask` step through the brick in lockstep. Each iteration samples
+/// every live lane once (vectorised), then composites. Returns the samples taken.
+#[inline(always)]
+fn chunk_body<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
+    let preint = a.tables.preintegrated();
+    let mut live = [false; W];
+    let mut next = [0f32; W];
+    let mut prev = [0f32; W];
+    let mut sf = [0f32; W];
+    let mut pos = [0f32; W];
+    let mut val = [0f32; W];
+    let mut samples = 0u64;
+    for i in 0..W {
+        live[i] = mask >> i & 1 != 0;
+        let (first, _) = grid(s.t0[i], a.h, s.ta[i], s.tb[i]);
+        next[i] = first;
+        prev[i] = s.ta[i];
+        pos[i] = s.ta[i];
+    }
+    let sample = |pos: &[f32; W], val: &mut [f32; W]| {
+        let mut x = [0f32; W];
+        let mut y = [0f32; W];
+        let mut z = [0f32; W];
+        for i in 0..W {
+            x[i] = (s.o[0][i] + pos[i] * s.d[0][i] - a.origin[0]) * a.inv_scale;
+            y[i] = (s.o[1][i] + pos[i] * s.d[1][i] - a.origin[1]) * a.inv_scale;
+            z[i] = (s.o[2][i] + pos[i] * s.d[2][i] - a.origin[2]) * a.inv_scale;
+        }
+        match a.brick {
+            // Whole vectors go to the volume crate's gather kernels; single lanes stay scalar.
+            Brick::Stored(data) if W.is_multiple_of(8) && a.simd != SimdLevel::Scalar => {
+                sample_brick_lanes_with::<T, W>(a.simd, data, a.ix, a.edge, &x, &y, &z, val)
+            }
+            Brick::Stored(data) => sample_lanes::<T, W>(data, a.ix, a.edge, &x, &y, &z, val),
+            Brick::Constant(v) => *val = [v; W],
+        }
+    };
+    if preint {
+        // The segment of every lane starts at its node entry.
+        sample(&pos, &mut sf);
+        samples += live.iter().filter(|l| **l).count() as u64;
+    }
+    loop {
+        let mut exit = [false; W];
+        let mut any = false;
+        for i in 0..W {
+            if preint {
+                exit[i] = next[i] >= s.tb[i];
+                pos[i] = if exit[i] { s.tb[i] } else { next[i] };
+            } else {
+                if next[i] >= s.tb[i] {
+                    live[i] = false;
+                }
+                pos[i] = next[i];
+            }
+            any |= live[i];
+        }
+        if !any {
+            break;
+        }
+        sample(&pos, &mut val);
+        for i in 0..W {
+            if !live[i] {
+                continue;
+            }
+            samples += 1;
+            let (e, len) = if preint {
+                (a.tables.preint(sf[i], val[i]), pos[i] - prev[i])
+            } else {
+                (a.tables.point(val[i]), a.h)
+            };
+            let mut c = [s.c[0][i], s.c[1][i], s.c[2][i]];
+            composite(&mut c, &mut s.trans[i], e, len);
+            for ax in 0..3 {
+                s.c[ax][i] = c[ax];
+            }
+            sf[i] = val[i];
+            prev[i] = pos[i];
+            next[i] += a.h;
+            if (preint && exit[i]) || s.trans[i] < a.thr {
+                live[i] = false;
+            }
+        }
+    }
+    samples
+}
+
+/// Trace one packet from the top of the octree; the lanes are split by direction octant so each
+/// group sees every node's children in a valid front-to-back order.
+pub(crate) fn trace<T: Voxel, const N: usize, const W: usize>(f: &Frame, pk: &mut Packet<N>, cn: &mut Counters) {
+    let live = pk.live_mask();
+    let mut left = live;
+    while left != 0 {
+        let first = left.trailing_zeros() as usize;
+        let sign = pk.sign(first);
+        let group = (0..N)
+            .filter(|&i| left >> i & 1 != 0 && pk.sign(i) == sign)
+            .fold(0u64, |m, i| m | 1 << i);
+        visit::<T, N, W>(f, pk, f.top, [0, 0, 0], group, sign, cn);
+        left &= !group;
+    }
+}
+
+/// The prefetch pass: the same traversal without sampling, assuming every ray stays fully
+/// transparent (so it never terminates early and, with `--quality`, wants level 0). Collects the
+/// stored bricks the rays could touch into `set`.
+pub(crate) fn collect<const N: usize>(
+    f: &Frame,
+    pk: &Packet<N>,
+    l: usize,
+    b: [u64; 3],
+    mask: u64,
+    sign: u8,
+    set: &NodeSet,
+) {
+    let g = f.vol.geometry();
+    let node_index = g.node_index(l, b) as usize;
+    let node = &f.vol.nodes()[node_index];
+    let (lo, hi) = g.brick_box(l, b);
+    let mut ta = [0f32; N];
+    let mut tb = [0f32; N];
+    let active = intervals(pk, lo.map(|v| v as f32), hi.map(|v| v as f32), mask, &mut ta, &mut tb);
+    if active == 0
+        || (f.settings.skip_empty && f.tables.max_sigma(node.range_min, node.range_max) == 0.0)
+        || (f.settings.homogeneous && node.is_homogeneous())
+    {
+        return;
+    }
+    if l == 0 || wanted_level(f, 1.0) >= l {
+        if !node.is_constant() && set.insert(node_index) {
+            f.vol.prefetch(node);
+        }
+        return;
+    }
+    for c in 0..8u8 {
+        let c = c ^ sign;
+        let child = [
+            2 * b[0] + (c & 1) as u64,
+            2 * b[1] + (c >> 1 & 1) as u64,
+            2 * b[2] + (c >> 2) as u64,
+        ];
+        let fine = g.level(l - 1).bricks;
+        if child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2] {
+            collect(f, pk, l - 1, child, active, sign, set);
+        }
+    }
+}
