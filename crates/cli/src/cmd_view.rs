@@ -1,8 +1,73 @@
-//! `voxcast view` (not yet implemented).
+//! `voxcast view`: serve the interactive viewer for a dataset (see docs/viewer.md).
+
+use anyhow::Context;
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::path::PathBuf;
+use voxcast_view::{Viewer, ViewerConfig};
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// The dataset directory (made by `voxcast convert`).
+    pub dataset: PathBuf,
+    /// Port to listen on (0: any free port).
+    #[arg(long, default_value_t = 0)]
+    pub port: u16,
+    /// Address to listen on. Anything but a loopback address lets other machines reach the
+    /// viewer (still behind the token) and accepts any Host name.
+    #[arg(long, default_value_t = IpAddr::V4(Ipv4Addr::LOCALHOST))]
+    pub bind: IpAddr,
+    /// Do not open a browser.
+    #[arg(long)]
+    pub no_browser: bool,
+    /// Most viewer sessions (browser tabs) open at once.
+    #[arg(long, default_value_t = 4)]
+    pub max_sessions: usize,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("'view' is not implemented yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = ViewerConfig {
+        bind: SocketAddr::new(args.bind, args.port),
+        max_sessions: args.max_sessions,
+        ..Default::default()
+    };
+    let dataset = args.dataset.clone();
+    Viewer::run_blocking(&args.dataset, config, |viewer| {
+        let url = viewer.url();
+        println!("voxcast view: serving {} at", dataset.display());
+        println!("    {url}");
+        if !viewer.local_addr().ip().is_loopback() {
+            println!(
+                "    (listening on {}; from another machine use its name with this port and token)",
+                viewer.local_addr()
+            );
+        }
+        println!(
+            "Through SSH: ssh -L {0}:127.0.0.1:{0} THIS-HOST, then open the URL above. Ctrl-C stops.",
+            viewer.local_addr().port()
+        );
+        if !args.no_browser {
+            open_browser(&url);
+        }
+    })
+    .with_context(|| format!("viewing {}", args.dataset.display()))
+}
+
+/// Open `url` in the user's browser when there is a display to show one on; silently skip
+/// otherwise (a headless server, an SSH session).
+fn open_browser(url: &str) {
+    let has_display = cfg!(target_os = "macos")
+        || std::env::var_os("DISPLAY").is_some()
+        || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    let opener = std::env::var("BROWSER")
+        .ok()
+        .filter(|b| !b.is_empty())
+        .or_else(|| has_display.then(|| if cfg!(target_os = "macos") { "open" } else { "xdg-open" }.to_string()));
+    if let Some(cmd) = opener {
+        let _ = std::process::Command::new(cmd)
+            .arg(url)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn();
+    }
 }

@@ -23,5 +23,5 @@ pub use error::VolumeError;
 pub use mapped::MappedFile;
 pub use raw::RawVolume;
 pub use source::{Endian, MemorySource, RawSource, VolumeSource};
-pub use tree::{Brick, TreeVolume};
+pub use tree::{Access, Brick, TreeVolume};
 pub use voxcast_format as format;

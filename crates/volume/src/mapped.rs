@@ -96,3 +96,109 @@ impl MappedFile {
         vec.iter().filter(|v| *v & 1 != 0).count() as u64 * page
     }
 }
+
+/// The plain-read store for a data file: no file mapping. Bricks are read with `pread` into
+/// private anonymous memory the first time they are asked for, and their checksum is checked
+/// then. A file that changes or shrinks after opening gives zeroed bricks and a recorded error,
+/// never SIGBUS. Memory grows with the bricks touched (at most the data file's size).
+pub struct ReadStore {
+    file: File,
+    path: PathBuf,
+    buf: Option<memmap2::MmapMut>,
+    brick_bytes: usize,
+    /// Per brick slot: 0 not loaded, 1 loading, 2 ready.
+    state: Vec<std::sync::atomic::AtomicU8>,
+    error: std::sync::Mutex<Option<String>>,
+}
+
+impl ReadStore {
+    pub fn open(path: &Path, len: u64, brick_bytes: u64) -> Result<ReadStore, VolumeError> {
+        let file = File::open(path).map_err(VolumeError::io(path))?;
+        let actual = file.metadata().map_err(VolumeError::io(path))?.len();
+        if actual < len {
+            return Err(VolumeError::DataTooShort {
+                path: path.to_path_buf(),
+                needed: len,
+                actual,
+            });
+        }
+        let buf = if len == 0 {
+            None
+        } else {
+            Some(
+                MmapOptions::new()
+                    .len(len as usize)
+                    .map_anon()
+                    .map_err(VolumeError::io(path))?,
+            )
+        };
+        let slots = (len / brick_bytes) as usize;
+        Ok(ReadStore {
+            file,
+            path: path.to_path_buf(),
+            buf,
+            brick_bytes: brick_bytes as usize,
+            state: (0..slots).map(|_| std::sync::atomic::AtomicU8::new(0)).collect(),
+            error: std::sync::Mutex::new(None),
+        })
+    }
+
+    /// The brick at byte `offset` (a multiple of the brick size inside the store), read and
+    /// checked against `crc` on first use.
+    pub fn brick(&self, offset: u64, crc: u32) -> &[u8] {
+        use std::os::unix::fs::FileExt;
+        use std::sync::atomic::Ordering;
+        let buf = self.buf.as_ref().expect("a stored brick implies a non-empty data file");
+        let slot = offset as usize / self.brick_bytes;
+        let start = slot * self.brick_bytes;
+        let state = &self.state[slot];
+        if state.load(Ordering::Acquire) != 2 {
+            if state
+                .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
+                .is_ok()
+            {
+                // SAFETY: state 1 makes this thread the only writer of this slot, and no reader
+                // looks at the slot before it becomes 2; the range lies inside `buf`.
+                let dst =
+                    unsafe { std::slice::from_raw_parts_mut(buf.as_ptr().add(start) as *mut u8, self.brick_bytes) };
+                let result = self.file.read_exact_at(dst, offset);
+                let problem = match result {
+                    Err(e) => Some(format!(
+                        "{}: reading brick at offset {offset}: {e}",
+                        self.path.display()
+                    )),
+                    Ok(()) if voxcast_format::checksum(dst) != crc => Some(format!(
+                        "{}: brick at offset {offset} fails its checksum",
+                        self.path.display()
+                    )),
+                    Ok(()) => None,
+                };
+                if let Some(p) = problem {
+                    dst.fill(0);
+                    self.error.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(p);
+                }
+                state.store(2, Ordering::Release);
+            } else {
+                while state.load(Ordering::Acquire) != 2 {
+                    std::thread::yield_now();
+                }
+            }
+        }
+        &buf[start..start + self.brick_bytes]
+    }
+
+    /// The first read or checksum error since opening, if any.
+    pub fn error(&self) -> Option<String> {
+        self.error.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// Bytes of bricks loaded so far.
+    pub fn loaded_bytes(&self) -> u64 {
+        let ready = self
+            .state
+            .iter()
+            .filter(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
+            .count();
+        (ready * self.brick_bytes) as u64
+    }
+}

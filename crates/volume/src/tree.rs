@@ -1,5 +1,6 @@
 //! The tree volume: a converted dataset, memory-mapped, with its octree in memory.
 
+use crate::mapped::ReadStore;
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
 use std::path::Path;
@@ -14,12 +15,29 @@ pub enum Brick<'a, T> {
     Constant(f32),
 }
 
+/// How a dataset's bricks are read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Access {
+    /// Memory-map the data file (the default): the page cache is the brick cache.
+    #[default]
+    Mmap,
+    /// Plain reads into private memory, each brick checksummed when first read: for network
+    /// filesystems and untrusted files (no SIGBUS if the file changes). Memory grows with the
+    /// bricks touched.
+    Read,
+}
+
+enum Store {
+    Mapped(MappedFile),
+    Read(ReadStore),
+}
+
 /// An opened dataset. Cheap to share between threads (`&TreeVolume` is `Sync`).
 pub struct TreeVolume {
     header: Header,
     geometry: Geometry,
     nodes: Vec<Node>,
-    data: MappedFile,
+    data: Store,
     indexer: BrickIndexer,
     paths: DatasetPaths,
 }
@@ -28,6 +46,11 @@ impl TreeVolume {
     /// Open and validate a dataset directory: header and octree checksums, every field, every
     /// brick address, and the data file's length. Brick checksums are checked by [`verify`](Self::verify).
     pub fn open(dir: impl AsRef<Path>) -> Result<TreeVolume, VolumeError> {
+        Self::open_with(dir, Access::Mmap)
+    }
+
+    /// [`open`](Self::open) with a choice of how bricks are read.
+    pub fn open_with(dir: impl AsRef<Path>, access: Access) -> Result<TreeVolume, VolumeError> {
         let paths = DatasetPaths::new(dir);
         let meta_path = paths.meta();
         let meta = std::fs::read(&meta_path).map_err(VolumeError::io(&meta_path))?;
@@ -44,15 +67,21 @@ impl TreeVolume {
             .decode_octree(&geometry, &meta[HEADER_BYTES..])
             .map_err(VolumeError::format(&meta_path))?;
         let data_path = paths.data();
-        let data = MappedFile::open(&data_path)?;
-        if data.len() < header.data_bytes {
-            return Err(VolumeError::DataTooShort {
-                path: data_path,
-                needed: header.data_bytes,
-                actual: data.len(),
-            });
-        }
-        data.advise_random();
+        let data = match access {
+            Access::Mmap => {
+                let data = MappedFile::open(&data_path)?;
+                if data.len() < header.data_bytes {
+                    return Err(VolumeError::DataTooShort {
+                        path: data_path,
+                        needed: header.data_bytes,
+                        actual: data.len(),
+                    });
+                }
+                data.advise_random();
+                Store::Mapped(data)
+            }
+            Access::Read => Store::Read(ReadStore::open(&data_path, header.data_bytes, header.brick_bytes())?),
+        };
         let indexer = BrickIndexer::new(header.brick as u32, header.layout);
         Ok(TreeVolume {
             header,
@@ -76,8 +105,37 @@ impl TreeVolume {
     pub fn paths(&self) -> &DatasetPaths {
         &self.paths
     }
-    pub fn data_file(&self) -> &MappedFile {
-        &self.data
+    /// The memory map of the data file (`None` in [`Access::Read`] mode).
+    pub fn data_file(&self) -> Option<&MappedFile> {
+        match &self.data {
+            Store::Mapped(m) => Some(m),
+            Store::Read(_) => None,
+        }
+    }
+
+    /// How bricks are read.
+    pub fn access(&self) -> Access {
+        match &self.data {
+            Store::Mapped(_) => Access::Mmap,
+            Store::Read(_) => Access::Read,
+        }
+    }
+
+    /// In [`Access::Read`] mode, the first read or checksum error met since opening (its brick
+    /// reads as zeros). Always `None` for a memory map, where such a change is undefined.
+    pub fn read_error(&self) -> Option<String> {
+        match &self.data {
+            Store::Mapped(_) => None,
+            Store::Read(r) => r.error(),
+        }
+    }
+
+    /// Bytes of the data file in memory: resident pages of the map (mincore), or bricks read.
+    pub fn resident_bytes(&self) -> u64 {
+        match &self.data {
+            Store::Mapped(m) => m.resident_bytes(0, m.len()),
+            Store::Read(r) => r.loaded_bytes(),
+        }
     }
     pub fn indexer(&self) -> &BrickIndexer {
         &self.indexer
@@ -99,8 +157,13 @@ impl TreeVolume {
         if node.is_constant() {
             return None;
         }
-        let start = node.offset as usize;
-        Some(&self.data.bytes()[start..start + self.header.brick_bytes() as usize])
+        match &self.data {
+            Store::Mapped(m) => {
+                let start = node.offset as usize;
+                Some(&m.bytes()[start..start + self.header.brick_bytes() as usize])
+            }
+            Store::Read(r) => Some(r.brick(node.offset, node.crc)),
+        }
     }
 
     /// A node's brick typed as `T`. `T` must be the dataset's voxel type.
@@ -116,8 +179,9 @@ impl TreeVolume {
 
     /// Ask the kernel to read a node's brick now (whole brick, asynchronously).
     pub fn prefetch(&self, node: &Node) {
-        if !node.is_constant() {
-            self.data.will_need(node.offset, self.header.brick_bytes());
+        match &self.data {
+            Store::Mapped(m) if !node.is_constant() => m.will_need(node.offset, self.header.brick_bytes()),
+            _ => {}
         }
     }
 
@@ -151,5 +215,80 @@ impl TreeVolume {
                 })
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::convert::{convert, ConvertOptions, NoProgress};
+    use crate::MemorySource;
+
+    fn dataset(dir: &Path) -> Vec<u16> {
+        let dims = [40u64, 33, 21];
+        let voxels: Vec<u16> = (0..dims.iter().product::<u64>())
+            .map(|i| (i * 7919 % 65521) as u16)
+            .collect();
+        let src = MemorySource::from_voxels(dims, &voxels);
+        let opts = ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        convert(&src, dir, &opts, &NoProgress).unwrap();
+        voxels
+    }
+
+    #[test]
+    fn plain_reads_sample_like_the_map() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("d.vxc");
+        dataset(&dir);
+        let mapped = TreeVolume::open(&dir).unwrap();
+        let read = TreeVolume::open_with(&dir, Access::Read).unwrap();
+        assert_eq!(read.access(), Access::Read);
+        assert_eq!(read.resident_bytes(), 0);
+        for l in 0..mapped.geometry().level_count() {
+            for p in [
+                [0.0, 0.0, 0.0],
+                [13.3, 7.9, 4.2],
+                [39.0, 32.0, 20.0],
+                [21.5, 16.25, 10.75],
+            ] {
+                assert_eq!(mapped.sample::<u16>(l, p), read.sample::<u16>(l, p));
+            }
+        }
+        assert!(read.resident_bytes() > 0);
+        assert_eq!(read.read_error(), None);
+    }
+
+    #[test]
+    fn plain_reads_survive_a_corrupted_and_truncated_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("d.vxc");
+        dataset(&dir);
+        let data = DatasetPaths::new(&dir).data();
+        // Flip one byte of the first brick: its first read reports the checksum, samples are zeros.
+        let mut bytes = std::fs::read(&data).unwrap();
+        bytes[100] ^= 0x40;
+        std::fs::write(&data, &bytes).unwrap();
+        let vol = TreeVolume::open_with(&dir, Access::Read).unwrap();
+        let first = vol.nodes().iter().position(|n| n.offset == 0).unwrap();
+        let (l, b) = vol.geometry().node_position(first as u64).unwrap();
+        let (lo, _) = vol.geometry().brick_box(l, b);
+        let p = lo.map(|v| v as f32 + 1.0);
+        assert_eq!(vol.sample::<u16>(l, p), 0.0);
+        assert!(vol.read_error().unwrap().contains("checksum"), "{:?}", vol.read_error());
+        // Shrink the file while it is open: reads fail cleanly (a map would SIGBUS here).
+        let vol = TreeVolume::open_with(&dir, Access::Read).unwrap();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&data)
+            .unwrap()
+            .set_len(0)
+            .unwrap();
+        for n in vol.nodes().iter().filter(|n| !n.is_constant()) {
+            assert!(vol.brick_bytes(n).unwrap().iter().all(|&b| b == 0));
+        }
+        assert!(vol.read_error().is_some());
     }
 }

@@ -1,0 +1,150 @@
+// End-to-end test of `voxcast view` in real headless Chromium.
+//
+// usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png
+//
+// Starts the viewer on a free port, opens the printed URL, drags (orbit), checks the image
+// changed and refined to a final PNG frame, edits the transfer function on its canvas, checks
+// the image changed again, and saves a screenshot. Prints the frame rate while dragging and the
+// time to refine. Ends with the line "N passed, N failed".
+import { spawn } from "node:child_process";
+import { existsSync } from "node:fs";
+import { chromium } from "playwright-core";
+
+const [binary, dataset, screenshot] = process.argv.slice(2);
+if (!binary || !dataset || !screenshot) {
+  console.error("usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png");
+  process.exit(2);
+}
+const browserPath = ["/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome"].find(existsSync);
+if (!browserPath) {
+  console.error("no chromium found (apt-get install -y chromium)");
+  process.exit(2);
+}
+
+let passed = 0;
+let failed = 0;
+function check(name, ok, detail = "") {
+  if (ok) passed++;
+  else failed++;
+  console.log(`${ok ? "ok  " : "FAIL"} ${name}${detail ? ` (${detail})` : ""}`);
+}
+
+// Start the viewer and read its URL.
+const server = spawn(binary, ["view", dataset, "--no-browser"], { stdio: ["ignore", "pipe", "inherit"] });
+const url = await new Promise((resolve, reject) => {
+  let out = "";
+  const timer = setTimeout(() => reject(new Error(`no URL from voxcast view: ${out}`)), 60000);
+  server.stdout.on("data", (d) => {
+    out += d;
+    const m = out.match(/http:\/\/\S+\?token=[0-9a-f]+/);
+    if (m) {
+      clearTimeout(timer);
+      resolve(m[0]);
+    }
+  });
+  server.on("exit", (code) => reject(new Error(`voxcast view exited with ${code}: ${out}`)));
+});
+check("voxcast view prints a URL with a token of at least 128 bits", /token=[0-9a-f]{32,}/.test(url), url.replace(/token=.*/, "token=..."));
+
+const browser = await chromium.launch({ executablePath: browserPath, args: ["--no-sandbox"] });
+try {
+  const page = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+  const errors = [];
+  page.on("pageerror", (e) => errors.push(String(e)));
+  page.on("console", (m) => m.type() === "error" && errors.push(m.text()));
+
+  // Without the token: 401.
+  const bare = await page.goto(url.replace(/\?token=.*/, ""));
+  check("the page without the token is refused", bare.status() === 401, `status ${bare.status()}`);
+
+  await page.goto(url);
+  errors.length = 0; // the refused load above logs its 401s
+  check("the token is dropped from the address bar", !page.url().includes("token="), page.url());
+  const frames = () => page.evaluate(() => window.voxcast.frames);
+  // Wait until the final frame of the newest request sent is on screen.
+  const waitFinal = () =>
+    page.waitForFunction(
+      () => {
+        const v = window.voxcast;
+        return v.lastMeta?.final && v.lastMeta.seq === v.lastSeqSent && !v.pendingInteractive;
+      },
+      null,
+      { timeout: 60000 },
+    );
+  // A digest of the canvas pixels (sum and a rolling hash over a sparse grid).
+  const digest = () =>
+    page.evaluate(() => {
+      const c = document.getElementById("image");
+      const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+      let h = 0;
+      let lit = 0;
+      for (let i = 0; i < d.length; i += 4 * 7) {
+        h = (h * 31 + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) >>> 0;
+        if (d[i] + d[i + 1] + d[i + 2] > 30) lit++;
+      }
+      return { h, lit };
+    });
+
+  await waitFinal();
+  const first = await digest();
+  check("the first final frame shows the volume", first.lit > 100, `${first.lit} lit samples`);
+
+  // Drag for about 1.5 s, like a user orbiting.
+  const box = await page.locator("#viewport").boundingBox();
+  const cx = box.x + box.width / 2;
+  const cy = box.y + box.height / 2;
+  const framesBefore = await frames();
+  await page.mouse.move(cx, cy);
+  await page.mouse.down();
+  const t0 = Date.now();
+  for (let i = 1; i <= 60; i++) {
+    await page.mouse.move(cx + i * 4, cy + Math.sin(i / 8) * 40);
+    await page.waitForTimeout(25);
+  }
+  const dragSeconds = (Date.now() - t0) / 1000;
+  const dragFrames = (await frames()) - framesBefore;
+  const fps = dragFrames / dragSeconds;
+  await page.mouse.up();
+  const tUp = Date.now();
+  await page.waitForTimeout(200); // the page sends its still request once the drag ends
+  await waitFinal();
+  const refine = (Date.now() - tUp) / 1000;
+  const afterDrag = await digest();
+  check("frames stream while dragging", dragFrames >= 5, `${dragFrames} frames in ${dragSeconds.toFixed(2)} s = ${fps.toFixed(1)} fps`);
+  check("the view refines to a final PNG frame within seconds of the drag", refine < 10, `${refine.toFixed(2)} s after mouse up`);
+  check("dragging changed the image", afterDrag.h !== first.h);
+  const dragMeta = await page.evaluate(() => window.voxcast.lastMeta);
+  console.log(`final frame: ${dragMeta.width}x${dragMeta.height} ${dragMeta.format}, render ${dragMeta.render_ms.toFixed(0)} ms`);
+
+  // Edit the transfer function: add a strongly opaque point on the opacity curve.
+  const tf = await page.locator("#tf").boundingBox();
+  await page.mouse.dblclick(tf.x + tf.width * 0.3, tf.y + tf.height * 0.1);
+  const points = await page.evaluate(() => window.voxcast.tf.sigma.length);
+  await page.waitForTimeout(200);
+  await waitFinal();
+  const afterTf = await digest();
+  check("the transfer-function edit added a point", points >= 2, `${points} opacity points`);
+  check("editing the transfer function changed the image", afterTf.h !== afterDrag.h);
+
+  // Wheel zoom.
+  await page.mouse.move(cx, cy);
+  await page.mouse.wheel(0, -400);
+  await page.waitForTimeout(300);
+  await waitFinal();
+  const zoomed = await page.evaluate(() => window.voxcast.view.distance);
+  check("the wheel zooms in", zoomed < 2.2, `distance ${zoomed.toFixed(2)}`);
+
+  const stats = await page.locator("#stats").textContent();
+  check("a stats line reports time, levels, bricks and bytes", /render \d+ ms/.test(stats) && /levels/.test(stats) && /bricks/.test(stats) && /MiB/.test(stats), stats);
+  check("no errors in the page", errors.length === 0, errors.join("; "));
+  await page.screenshot({ path: screenshot });
+  console.log(`screenshot: ${screenshot}`);
+  console.log(`measured: drag ${fps.toFixed(1)} fps, refine ${refine.toFixed(2)} s`);
+} catch (e) {
+  check("the end-to-end run completed", false, String(e));
+} finally {
+  await browser.close();
+  server.kill("SIGINT");
+}
+console.log(`${passed} passed, ${failed} failed`);
+process.exit(failed === 0 ? 0 : 1);

@@ -1,0 +1,189 @@
+//! The principal type in this crate is a [`Viewer`]: a small web server that shows one dataset in
+//! the browser, configured by a [`ViewerConfig`]. It is what `voxcast view` runs, on the machine
+//! that holds the data, opened locally or through an SSH tunnel.
+//!
+//! * [`security`]: the token, the Host check against DNS rebinding, the WebSocket Origin check.
+//! * [`protocol`]: the WebSocket messages and the transfer-function exchange format.
+//! * [`session`]: one render worker per session, latest request wins, progressive refinement.
+//! * [`server`]: the routes (axum) and the session loop.
+//! * [`histogram`]: the data's histogram for the transfer-function editor.
+//!
+//! The page (HTML, JavaScript, CSS in `web/`) is compiled into the binary; there is no build step
+//! and nothing is fetched from elsewhere. See `docs/viewer.md`.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), voxcast_view::ViewError> {
+//! use voxcast_view::{Viewer, ViewerConfig};
+//! let viewer = Viewer::start("/data/ct.vx", ViewerConfig::default()).await?;
+//! println!("open {}", viewer.url());
+//! viewer.serve(std::future::pending()).await
+//! # }
+//! ```
+
+pub mod histogram;
+pub mod protocol;
+pub mod security;
+pub mod server;
+pub mod session;
+
+use security::{HostPolicy, Token};
+use std::future::Future;
+use std::net::{Ipv4Addr, SocketAddr};
+use std::path::Path;
+use std::sync::Arc;
+use thiserror::Error;
+use voxcast_volume::{TreeVolume, VolumeError};
+
+/// Errors of the viewer.
+#[derive(Debug, Error)]
+pub enum ViewError {
+    /// The dataset could not be opened.
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+    /// The listening socket could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        /// The address.
+        addr: SocketAddr,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Serving failed.
+    #[error("server: {0}")]
+    Serve(std::io::Error),
+    /// The operating system's random source failed.
+    #[error("no random source for the token: {0}")]
+    Random(String),
+    /// A configuration value is unusable.
+    #[error("{0}")]
+    Config(String),
+    /// A client message is malformed or out of range.
+    #[error("{0}")]
+    Protocol(String),
+}
+
+/// How the viewer listens.
+#[derive(Debug, Clone)]
+pub struct ViewerConfig {
+    /// Listening address; port 0 picks a free port (default `127.0.0.1:0`).
+    pub bind: SocketAddr,
+    /// Which Host headers are accepted (`None`: loopback names only when `bind` is a loopback
+    /// address, any otherwise).
+    pub host_policy: Option<HostPolicy>,
+    /// Most WebSocket sessions open at once (default 4).
+    pub max_sessions: usize,
+    /// The token (`None`: a fresh random one).
+    pub token: Option<Token>,
+}
+
+impl Default for ViewerConfig {
+    fn default() -> Self {
+        ViewerConfig {
+            bind: SocketAddr::from((Ipv4Addr::LOCALHOST, 0)),
+            host_policy: None,
+            max_sessions: 4,
+            token: None,
+        }
+    }
+}
+
+/// A bound viewer, ready to [`serve`](Viewer::serve).
+pub struct Viewer {
+    listener: tokio::net::TcpListener,
+    state: Arc<server::AppState>,
+    addr: SocketAddr,
+}
+
+impl Viewer {
+    /// Open the dataset in `dir`, compute its histogram and bind the listener.
+    pub async fn start(dir: impl AsRef<Path>, config: ViewerConfig) -> Result<Viewer, ViewError> {
+        let dir = dir.as_ref();
+        let volume = TreeVolume::open(dir)?;
+        let name = dir
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| "dataset".into());
+        Viewer::with_volume(volume, name, config).await
+    }
+
+    /// Serve an already opened volume under a display name.
+    pub async fn with_volume(volume: TreeVolume, name: String, mut config: ViewerConfig) -> Result<Viewer, ViewError> {
+        if config.max_sessions == 0 {
+            return Err(ViewError::Config("max_sessions must be at least 1".into()));
+        }
+        let token = match config.token.clone() {
+            Some(t) => t,
+            None => Token::generate()?,
+        };
+        config.host_policy.get_or_insert(server::default_policy(&config.bind));
+        let listener = server::bind(config.bind).await?;
+        let addr = listener.local_addr().map_err(ViewError::Serve)?;
+        let state = server::AppState::new(volume, name, config, token, addr.port());
+        Ok(Viewer {
+            listener,
+            state: Arc::new(state),
+            addr,
+        })
+    }
+
+    /// The address listened on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The token.
+    pub fn token(&self) -> &Token {
+        &self.state.token
+    }
+
+    /// The URL to open, token included. For a wildcard bind (`0.0.0.0`) it names 127.0.0.1;
+    /// from another machine use this machine's name with the same port and token.
+    pub fn url(&self) -> String {
+        let ip = self.addr.ip();
+        let host = if ip.is_unspecified() {
+            "127.0.0.1".to_string()
+        } else if ip.is_ipv6() {
+            format!("[{ip}]")
+        } else {
+            ip.to_string()
+        };
+        format!(
+            "http://{host}:{}/?token={}",
+            self.addr.port(),
+            self.state.token.as_str()
+        )
+    }
+
+    /// Serve until `shutdown` completes.
+    pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ViewError> {
+        let app = server::router(self.state.clone());
+        axum::serve(self.listener, app)
+            .with_graceful_shutdown(shutdown)
+            .await
+            .map_err(ViewError::Serve)
+    }
+
+    /// Run the viewer on its own tokio runtime until Ctrl-C: `ready` is called once the
+    /// listener is bound (to print the URL and open a browser). For the CLI, which has no runtime.
+    pub fn run_blocking(
+        dir: impl AsRef<Path>,
+        config: ViewerConfig,
+        ready: impl FnOnce(&Viewer),
+    ) -> Result<(), ViewError> {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .map_err(ViewError::Serve)?;
+        rt.block_on(async {
+            let viewer = Viewer::start(dir, config).await?;
+            ready(&viewer);
+            viewer
+                .serve(async {
+                    let _ = tokio::signal::ctrl_c().await;
+                })
+                .await
+        })
+    }
+}

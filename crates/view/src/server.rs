@@ -1,0 +1,426 @@
+//! The HTTP and WebSocket server (axum on tokio).
+//!
+//! Every route goes through the guard middleware: the Host check (403), then the token (401). The page is
+//! served from strings compiled into the binary; the only dataset is the one the server was
+//! started with, so no request can name a file.
+
+use crate::histogram::{histogram, histogram_level, Histogram, MAX_HISTOGRAM_VOXELS};
+use crate::protocol::{parse_message, TfPoints, MAX_MESSAGE_BYTES};
+use crate::security::{cookie_name, cookie_value, host_allowed, origin_allowed, query_value, HostPolicy, Token};
+use crate::session::{run_worker, Mailbox, Outgoing};
+use crate::{ViewError, ViewerConfig};
+use axum::body::Bytes;
+use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use voxcast_render::{value_range, RenderSettings, TransferFunction, PRESETS};
+use voxcast_volume::TreeVolume;
+
+const INDEX_HTML: &str = include_str!("../web/index.html");
+const APP_JS: &str = include_str!("../web/app.js");
+const STYLE_CSS: &str = include_str!("../web/style.css");
+
+/// Largest HTTP request body (transfer-function files).
+pub const MAX_BODY_BYTES: usize = 1 << 20;
+/// A session whose client sent nothing (not even a pong) for this long is closed.
+pub const IDLE_TIMEOUT: Duration = Duration::from_secs(90);
+/// Interval of the server's pings.
+pub const PING_INTERVAL: Duration = Duration::from_secs(20);
+/// A single WebSocket send that takes longer than this ends the session (vanished client).
+pub const SEND_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// What the page learns about the dataset (`GET /api/info`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Info {
+    /// The dataset directory's last path component (the page never sees a full path).
+    pub name: String,
+    /// Level-0 voxels per axis.
+    pub dims: [u64; 3],
+    /// Voxel type.
+    pub dtype: String,
+    /// Brick edge.
+    pub brick: u64,
+    /// Levels in the pyramid.
+    pub levels: usize,
+    /// Voxel spacing.
+    pub spacing: [f64; 3],
+    /// Finite level-0 value range.
+    pub value_min: f64,
+    /// Finite level-0 value range.
+    pub value_max: f64,
+    /// The value range mapped to TF keys 0..1 by default.
+    pub default_range: [f64; 2],
+    /// Stored bricks and data bytes.
+    pub stored_bricks: u64,
+    /// Bytes of the data file.
+    pub data_bytes: u64,
+    /// Histogram over `default_range`.
+    pub histogram: Histogram,
+    /// Built-in transfer functions.
+    pub presets: BTreeMap<String, TfPoints>,
+    /// Cores available to the renderer.
+    pub cores: usize,
+    /// The renderer's instruction set.
+    pub isa: String,
+}
+
+/// Shared server state.
+pub struct AppState {
+    /// The dataset.
+    pub volume: Arc<TreeVolume>,
+    /// Configuration.
+    pub config: ViewerConfig,
+    /// The token.
+    pub token: Token,
+    /// The port the server listens on (names the cookie).
+    pub port: u16,
+    /// Dataset description, computed once.
+    pub info: Info,
+    /// Open WebSocket sessions.
+    pub sessions: AtomicUsize,
+}
+
+impl AppState {
+    /// Build the state: computes the histogram (a bounded read of one level).
+    pub fn new(volume: TreeVolume, name: String, config: ViewerConfig, token: Token, port: u16) -> AppState {
+        let h = volume.header();
+        let default_tf = TransferFunction::preset("gray").expect("built-in preset");
+        let range = value_range(
+            &RenderSettings::default(),
+            &default_tf,
+            h.dtype,
+            (h.value_min, h.value_max),
+        );
+        let level = histogram_level(&volume, MAX_HISTOGRAM_VOXELS);
+        let info = Info {
+            name,
+            dims: h.dims,
+            dtype: h.dtype.to_string(),
+            brick: h.brick,
+            levels: volume.geometry().level_count(),
+            spacing: h.spacing,
+            value_min: h.value_min,
+            value_max: h.value_max,
+            default_range: range,
+            stored_bricks: h.stored_bricks,
+            data_bytes: h.data_bytes,
+            histogram: histogram(&volume, level, range[0], range[1], 256),
+            presets: PRESETS
+                .iter()
+                .filter_map(|p| Some((p.to_string(), TfPoints::from_tf(&TransferFunction::preset(p)?))))
+                .collect(),
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            isa: voxcast_render::Isa::detect().name().to_string(),
+        };
+        AppState {
+            volume: Arc::new(volume),
+            config,
+            token,
+            port,
+            info,
+            sessions: AtomicUsize::new(0),
+        }
+    }
+}
+
+/// The router with every route and the guard.
+pub fn router(state: Arc<AppState>) -> Router {
+    Router::new()
+        .route("/", get(index))
+        .route(
+            "/app.js",
+            get(|| async { asset(APP_JS, "text/javascript; charset=utf-8") }),
+        )
+        .route(
+            "/style.css",
+            get(|| async { asset(STYLE_CSS, "text/css; charset=utf-8") }),
+        )
+        .route("/api/info", get(info))
+        .route("/api/tf/parse", post(tf_parse))
+        .route("/api/tf/export", post(tf_export))
+        .route("/ws", get(ws))
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(middleware::from_fn_with_state(state.clone(), guard))
+        .with_state(state)
+}
+
+fn plain(status: StatusCode, text: &str) -> Response {
+    (
+        status,
+        [(header::CONTENT_TYPE, "text/plain; charset=utf-8")],
+        text.to_string(),
+    )
+        .into_response()
+}
+
+/// Host check, token check, and security headers on every response.
+async fn guard(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let headers = req.headers();
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .map(str::to_string);
+    if !host_allowed(
+        st.config.host_policy.unwrap_or(HostPolicy::LoopbackOnly),
+        host.as_deref(),
+    ) {
+        return plain(
+            StatusCode::FORBIDDEN,
+            "403: this viewer answers only to loopback host names (start it with --bind to allow others)\n",
+        );
+    }
+    let from_query = req
+        .uri()
+        .query()
+        .and_then(|q| query_value(q, "token"))
+        .map(str::to_string);
+    let name = cookie_name(st.port);
+    let from_cookie = headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .find_map(|c| cookie_value(c, &name).map(str::to_string));
+    let from_header = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("token "))
+        .map(str::to_string);
+    let query_ok = from_query.as_deref().is_some_and(|t| st.token.matches(t));
+    let ok = query_ok || [from_cookie, from_header].iter().flatten().any(|t| st.token.matches(t));
+    if !ok {
+        return plain(
+            StatusCode::UNAUTHORIZED,
+            "401: open the URL with ?token= that `voxcast view` printed\n",
+        );
+    }
+    // First page load with the token in the URL: set the cookie and drop the token from the
+    // address bar (and from history).
+    if query_ok && req.method() == Method::GET && req.uri().path() == "/" {
+        let cookie = format!("{name}={}; Path=/; HttpOnly; SameSite=Strict", st.token.as_str());
+        let mut r = StatusCode::SEE_OTHER.into_response();
+        r.headers_mut().insert(header::LOCATION, HeaderValue::from_static("/"));
+        if let Ok(v) = HeaderValue::from_str(&cookie) {
+            r.headers_mut().insert(header::SET_COOKIE, v);
+        }
+        return r;
+    }
+    let mut resp = next.run(req).await;
+    let h = resp.headers_mut();
+    let csp = format!(
+        "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; \
+         connect-src 'self' ws://{}; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+        host.unwrap_or_default()
+    );
+    if let Ok(v) = HeaderValue::from_str(&csp) {
+        h.insert(header::CONTENT_SECURITY_POLICY, v);
+    }
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    resp
+}
+
+fn asset(body: &'static str, ctype: &'static str) -> Response {
+    ([(header::CONTENT_TYPE, ctype)], body).into_response()
+}
+
+async fn index() -> Response {
+    asset(INDEX_HTML, "text/html; charset=utf-8")
+}
+
+async fn info(State(st): State<Arc<AppState>>) -> Response {
+    axum::Json(&st.info).into_response()
+}
+
+#[derive(Serialize)]
+struct ErrorBody {
+    error: String,
+}
+
+fn bad_request(msg: String) -> Response {
+    (StatusCode::BAD_REQUEST, axum::Json(ErrorBody { error: msg })).into_response()
+}
+
+/// Parse a transfer-function file (the thesis's text format or ParaView JSON) into points.
+async fn tf_parse(body: Bytes) -> Response {
+    let Ok(text) = std::str::from_utf8(&body) else {
+        return bad_request("the file is not UTF-8 text".into());
+    };
+    let t = text.trim_start();
+    let parsed = if t.starts_with('[') || t.starts_with('{') {
+        TransferFunction::parse_paraview(text)
+    } else {
+        TransferFunction::parse_text(text)
+    };
+    match parsed {
+        Ok(tf) => axum::Json(TfPoints::from_tf(&tf)).into_response(),
+        Err(e) => bad_request(e.to_string()),
+    }
+}
+
+#[derive(Deserialize)]
+struct ExportQuery {
+    format: String,
+}
+
+/// Write points as a file: `?format=text` (thesis) or `?format=paraview`.
+async fn tf_export(State(st): State<Arc<AppState>>, Query(q): Query<ExportQuery>, body: Bytes) -> Response {
+    let pts: TfPoints = match serde_json::from_slice(&body) {
+        Ok(p) => p,
+        Err(e) => return bad_request(format!("not a transfer function: {e}")),
+    };
+    if let Err(e) = pts.to_tf() {
+        return bad_request(e.to_string());
+    }
+    match q.format.as_str() {
+        "text" => asset_owned(pts.to_text(), "text/plain; charset=utf-8"),
+        "paraview" => {
+            let range = pts.range.unwrap_or(st.info.default_range);
+            asset_owned(pts.to_paraview("voxcast", range), "application/json")
+        }
+        f => bad_request(format!("unknown format '{f}' (text or paraview)")),
+    }
+}
+
+fn asset_owned(body: String, ctype: &'static str) -> Response {
+    ([(header::CONTENT_TYPE, ctype)], body).into_response()
+}
+
+/// Counts a session while it lives.
+struct SessionSlot(Arc<AppState>);
+
+impl Drop for SessionSlot {
+    fn drop(&mut self) {
+        self.0.sessions.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// The WebSocket upgrade: Origin check, then the session cap.
+async fn ws(State(st): State<Arc<AppState>>, headers: HeaderMap, upgrade: WebSocketUpgrade) -> Response {
+    let origin = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok());
+    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok());
+    if !origin_allowed(origin, host) {
+        return plain(StatusCode::FORBIDDEN, "403: WebSocket from another origin\n");
+    }
+    let max = st.config.max_sessions;
+    let taken = st
+        .sessions
+        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1));
+    if taken.is_err() {
+        return plain(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "503: too many viewer sessions are open\n",
+        );
+    }
+    let slot = SessionSlot(st.clone());
+    upgrade
+        .max_message_size(MAX_MESSAGE_BYTES)
+        .max_frame_size(MAX_MESSAGE_BYTES)
+        .on_upgrade(move |socket| session(socket, slot))
+}
+
+async fn send(socket: &mut WebSocket, msg: Message) -> bool {
+    matches!(tokio::time::timeout(SEND_TIMEOUT, socket.send(msg)).await, Ok(Ok(())))
+}
+
+fn error_json(message: &str) -> Utf8Bytes {
+    serde_json::json!({"type": "error", "message": message})
+        .to_string()
+        .into()
+}
+
+/// One WebSocket session: requests in, frames out, until either side goes away.
+async fn session(mut socket: WebSocket, slot: SessionSlot) {
+    let st = slot.0.clone();
+    let mailbox = Arc::new(Mailbox::default());
+    let (tx, mut rx) = tokio::sync::watch::channel::<Option<Arc<Outgoing>>>(None);
+    let worker = {
+        let (vol, mb) = (st.volume.clone(), mailbox.clone());
+        std::thread::Builder::new()
+            .name("voxcast-view-session".into())
+            .spawn(move || run_worker(vol, mb, tx))
+    };
+    if worker.is_err() {
+        let _ = send(&mut socket, Message::Text(error_json("cannot start a render worker"))).await;
+        return;
+    }
+    let levels = st.volume.geometry().level_count();
+    let mut ping = tokio::time::interval(PING_INTERVAL);
+    let mut last_heard = tokio::time::Instant::now();
+    loop {
+        tokio::select! {
+            msg = socket.recv() => {
+                last_heard = tokio::time::Instant::now();
+                match msg {
+                    Some(Ok(Message::Text(text))) => match parse_message(text.as_str(), levels) {
+                        Ok(job) => mailbox.post(job),
+                        Err(e) => {
+                            if !send(&mut socket, Message::Text(error_json(&e.to_string()))).await {
+                                break;
+                            }
+                        }
+                    },
+                    Some(Ok(Message::Binary(_))) => {
+                        let _ = send(&mut socket, Message::Text(error_json("binary messages are not accepted"))).await;
+                        break;
+                    }
+                    Some(Ok(Message::Ping(_) | Message::Pong(_))) => {}
+                    Some(Ok(Message::Close(_))) | Some(Err(_)) | None => break,
+                }
+            }
+            changed = rx.changed() => {
+                if changed.is_err() {
+                    break;
+                }
+                let out = rx.borrow_and_update().clone();
+                let ok = match out.as_deref() {
+                    Some(Outgoing::Frame { meta, bytes }) => {
+                        send(&mut socket, Message::Text(meta.clone().into())).await
+                            && send(&mut socket, Message::Binary(bytes.clone().into())).await
+                    }
+                    Some(Outgoing::Error(e)) => send(&mut socket, Message::Text(error_json(e))).await,
+                    None => true,
+                };
+                if !ok {
+                    break;
+                }
+            }
+            _ = ping.tick() => {
+                if last_heard.elapsed() > IDLE_TIMEOUT || !send(&mut socket, Message::Ping(Bytes::new())).await {
+                    break;
+                }
+            }
+        }
+    }
+    // Closing the mailbox ends the worker after its current pass; the slot is freed when this
+    // function returns.
+    mailbox.close();
+    drop(slot);
+}
+
+/// Bind the listener (the port may be 0 for any free port).
+pub async fn bind(addr: SocketAddr) -> Result<tokio::net::TcpListener, ViewError> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| ViewError::Bind { addr, source: e })
+}
+
+/// A policy for a bind address: loopback binds accept only loopback Host names.
+pub fn default_policy(addr: &SocketAddr) -> HostPolicy {
+    if addr.ip().is_loopback() {
+        HostPolicy::LoopbackOnly
+    } else {
+        HostPolicy::Any
+    }
+}

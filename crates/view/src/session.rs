@@ -1,0 +1,428 @@
+//! One viewer session: a render worker thread fed by a latest-request-wins mailbox, producing
+//! progressively refined frames into a single-slot channel.
+//!
+//! Memory per session is bounded by construction: the mailbox holds at most one pending request
+//! (a newer one replaces it) and the frame channel at most one encoded frame (a newer frame
+//! replaces an unsent one, so a slow client skips frames instead of queueing them).
+//!
+//! Refinement: an interactive request (the user is dragging) is answered by one frame at a
+//! reduced resolution chosen so the frame takes about [`INTERACTIVE_BUDGET`]; a still request by
+//! a preview at that resolution when a full frame would be slow, then the full-resolution frame
+//! as PNG. Before each pass the worker checks for a newer request and drops the rest of the plan.
+
+use crate::protocol::Job;
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::watch;
+use voxcast_render::{render, Lod, RenderSettings, RenderStats};
+use voxcast_volume::TreeVolume;
+
+/// Target time of one interactive frame (render and encode), for at least 10 frames a second
+/// with room for transfer and display.
+pub const INTERACTIVE_BUDGET: Duration = Duration::from_millis(40);
+/// Smallest resolution scale used while moving.
+pub const MIN_SCALE: f64 = 0.08;
+/// A still view gets a preview first when the full frame is estimated to take longer than this.
+pub const PREVIEW_ABOVE: Duration = Duration::from_millis(250);
+/// JPEG quality of moving frames.
+pub const JPEG_QUALITY: u8 = 80;
+
+/// The pending request of a session; a newer request replaces an older one.
+pub struct Mailbox {
+    slot: Mutex<Option<Job>>,
+    ready: Condvar,
+    generation: AtomicU64,
+    closed: AtomicBool,
+}
+
+impl Default for Mailbox {
+    fn default() -> Self {
+        Mailbox {
+            slot: Mutex::new(None),
+            ready: Condvar::new(),
+            generation: AtomicU64::new(0),
+            closed: AtomicBool::new(false),
+        }
+    }
+}
+
+impl Mailbox {
+    /// Post a request, replacing any that has not started.
+    pub fn post(&self, job: Job) {
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        *slot = Some(job);
+        self.generation.fetch_add(1, Ordering::SeqCst);
+        self.ready.notify_one();
+    }
+
+    /// Stop the worker: it finishes the pass it is in and exits.
+    pub fn close(&self) {
+        self.closed.store(true, Ordering::SeqCst);
+        let _slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        self.ready.notify_all();
+    }
+
+    /// True once [`close`](Self::close) was called.
+    pub fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::SeqCst)
+    }
+
+    /// Requests posted so far.
+    pub fn generation(&self) -> u64 {
+        self.generation.load(Ordering::SeqCst)
+    }
+
+    /// Wait for the next request and the generation it was posted at; `None` when closed.
+    pub fn take(&self) -> Option<(Job, u64)> {
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if self.is_closed() {
+                return None;
+            }
+            if let Some(job) = slot.take() {
+                return Some((job, self.generation()));
+            }
+            slot = self.ready.wait(slot).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+}
+
+/// What the worker sends towards the page.
+#[derive(Debug, Clone)]
+pub enum Outgoing {
+    /// A frame: its JSON description and the encoded image.
+    Frame {
+        /// The `{"type":"frame",...}` message.
+        meta: String,
+        /// JPEG or PNG bytes.
+        bytes: Vec<u8>,
+    },
+    /// A request failed; the message for the page.
+    Error(String),
+}
+
+/// The description of one frame sent before its bytes.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameMeta {
+    /// Always `"frame"`.
+    #[serde(rename = "type")]
+    pub kind: &'static str,
+    /// The request's sequence number.
+    pub seq: u64,
+    /// True for the full-quality frame that ends a request's refinement.
+    #[serde(rename = "final")]
+    pub is_final: bool,
+    /// `"jpeg"` or `"png"`.
+    pub format: &'static str,
+    /// Rendered width.
+    pub width: u32,
+    /// Rendered height.
+    pub height: u32,
+    /// The resolution scale against the requested size.
+    pub scale: f64,
+    /// Render time in milliseconds (from the stats).
+    pub render_ms: f64,
+    /// Encoding time in milliseconds.
+    pub encode_ms: f64,
+    /// Encoded size in bytes.
+    pub bytes: usize,
+    /// The renderer's per-frame stats.
+    pub stats: RenderStats,
+}
+
+/// One pass of a refinement plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pass {
+    /// Resolution scale (1 = the requested size).
+    pub scale: f64,
+    /// Send as PNG and mark final.
+    pub is_final: bool,
+}
+
+/// The worker's running estimate of render cost, used to size interactive frames.
+#[derive(Debug, Clone, Copy)]
+pub struct Pacer {
+    /// Seconds per pixel of recent frames (exponentially smoothed).
+    pub seconds_per_pixel: f64,
+    /// The scale of the last interactive frame.
+    pub scale: f64,
+}
+
+impl Default for Pacer {
+    fn default() -> Self {
+        Pacer {
+            seconds_per_pixel: 2e-7,
+            scale: 0.5,
+        }
+    }
+}
+
+impl Pacer {
+    /// Account a frame of `pixels` that took `seconds`.
+    pub fn observe(&mut self, pixels: u64, seconds: f64) {
+        let spp = seconds / pixels.max(1) as f64;
+        // Small frames have a fixed cost (prefetch, pool start): weight them a little less.
+        self.seconds_per_pixel = 0.5 * self.seconds_per_pixel + 0.5 * spp;
+    }
+
+    /// The scale whose frame should take `budget` for a `w x h` request.
+    pub fn scale_for(&self, w: u32, h: u32, budget: Duration) -> f64 {
+        let pixels = w as f64 * h as f64;
+        let s = (budget.as_secs_f64() / (self.seconds_per_pixel * pixels).max(1e-12)).sqrt();
+        s.clamp(MIN_SCALE, 1.0)
+    }
+
+    /// The passes for a request.
+    pub fn plan(&mut self, job: &Job) -> Vec<Pass> {
+        let (w, h) = (job.settings.width, job.settings.height);
+        let s = self.scale_for(w, h, INTERACTIVE_BUDGET);
+        if job.interactive {
+            self.scale = s;
+            return vec![Pass {
+                scale: s,
+                is_final: false,
+            }];
+        }
+        let full = self.seconds_per_pixel * w as f64 * h as f64;
+        let mut passes = Vec::new();
+        if full > PREVIEW_ABOVE.as_secs_f64() && s < 1.0 {
+            passes.push(Pass {
+                scale: s,
+                is_final: false,
+            });
+        }
+        passes.push(Pass {
+            scale: 1.0,
+            is_final: true,
+        });
+        passes
+    }
+}
+
+/// The settings of one pass: the requested ones at `scale` of the size (at least 1 pixel). A
+/// reduced pass also takes twice the step and lets rays coarsen sooner: lossless becomes
+/// quality 1, and quality Q at most 1.
+pub fn pass_settings(base: &RenderSettings, pass: Pass) -> RenderSettings {
+    let mut s = base.clone();
+    if pass.scale < 1.0 {
+        s.width = ((base.width as f64 * pass.scale).round() as u32).max(1);
+        s.height = ((base.height as f64 * pass.scale).round() as u32).max(1);
+        s.step = (base.step * 2.0).min(64.0);
+        s.lod = match base.lod {
+            Lod::Lossless => Lod::Quality(1.0),
+            Lod::Quality(q) => Lod::Quality(q.min(1.0)),
+            l => l,
+        };
+    }
+    s
+}
+
+/// Encode RGB8 pixels as JPEG (`png == false`) or PNG.
+pub fn encode(pixels: &[u8], w: u32, h: u32, png: bool) -> Result<Vec<u8>, String> {
+    use image::ImageEncoder;
+    let mut out = Vec::new();
+    if png {
+        image::codecs::png::PngEncoder::new_with_quality(
+            &mut out,
+            image::codecs::png::CompressionType::Fast,
+            image::codecs::png::FilterType::Adaptive,
+        )
+        .write_image(pixels, w, h, image::ExtendedColorType::Rgb8)
+        .map_err(|e| e.to_string())?;
+    } else {
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
+            .write_image(pixels, w, h, image::ExtendedColorType::Rgb8)
+            .map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}
+
+/// Run one session's worker until its mailbox closes.
+pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Sender<Option<Arc<Outgoing>>>) {
+    let mut pacer = Pacer::default();
+    while let Some((job, generation)) = mailbox.take() {
+        for pass in pacer.plan(&job) {
+            if mailbox.generation() != generation || mailbox.is_closed() {
+                break;
+            }
+            let out = render_pass(&vol, &job, pass, &mut pacer);
+            frames.send_replace(Some(Arc::new(out)));
+        }
+    }
+}
+
+/// Render and encode one pass.
+pub fn render_pass(vol: &TreeVolume, job: &Job, pass: Pass, pacer: &mut Pacer) -> Outgoing {
+    let settings = pass_settings(&job.settings, pass);
+    let t0 = Instant::now();
+    let (img, stats) = match render(vol, &job.camera, &job.tf, &settings) {
+        Ok(r) => r,
+        Err(e) => return Outgoing::Error(e.to_string()),
+    };
+    let t1 = Instant::now();
+    let bytes = match encode(&img.pixels, img.width, img.height, pass.is_final) {
+        Ok(b) => b,
+        Err(e) => return Outgoing::Error(format!("encoding the frame failed: {e}")),
+    };
+    let encode_s = t1.elapsed().as_secs_f64();
+    pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s);
+    let meta = FrameMeta {
+        kind: "frame",
+        seq: job.seq,
+        is_final: pass.is_final,
+        format: if pass.is_final { "png" } else { "jpeg" },
+        width: img.width,
+        height: img.height,
+        scale: pass.scale,
+        render_ms: stats.time_s * 1e3,
+        encode_ms: encode_s * 1e3,
+        bytes: bytes.len(),
+        stats,
+    };
+    Outgoing::Frame {
+        meta: serde_json::to_string(&meta).unwrap_or_default(),
+        bytes,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use voxcast_render::{Camera, TransferFunction};
+
+    fn job(interactive: bool, w: u32, h: u32) -> Job {
+        Job {
+            seq: 1,
+            interactive,
+            camera: Camera::default(),
+            tf: TransferFunction::preset("gray").unwrap(),
+            settings: RenderSettings {
+                width: w,
+                height: h,
+                ..Default::default()
+            },
+        }
+    }
+
+    #[test]
+    fn the_mailbox_keeps_only_the_latest_request() {
+        let m = Mailbox::default();
+        let mut a = job(true, 10, 10);
+        a.seq = 1;
+        let mut b = a.clone();
+        b.seq = 2;
+        m.post(a);
+        m.post(b);
+        let (got, generation) = m.take().unwrap();
+        assert_eq!(got.seq, 2);
+        assert_eq!(generation, 2);
+        m.close();
+        assert!(m.take().is_none());
+    }
+
+    #[test]
+    fn close_wakes_a_waiting_worker() {
+        let m = Arc::new(Mailbox::default());
+        let m2 = m.clone();
+        let t = std::thread::spawn(move || m2.take().is_none());
+        std::thread::sleep(Duration::from_millis(20));
+        m.close();
+        assert!(t.join().unwrap());
+    }
+
+    #[test]
+    fn the_pacer_sizes_frames_to_the_budget() {
+        let mut p = Pacer {
+            seconds_per_pixel: 1e-6,
+            scale: 1.0,
+        };
+        // 60 ms at 1 us per pixel is 60,000 pixels: sqrt(60000 / 1e6) of a 1000x1000 request.
+        let s = p.scale_for(1000, 1000, Duration::from_millis(60));
+        assert!((s - 0.06f64.sqrt()).abs() < 1e-9, "{s}");
+        // Cheap frames run at full size, very slow ones at the floor.
+        assert_eq!(p.scale_for(10, 10, INTERACTIVE_BUDGET), 1.0);
+        p.seconds_per_pixel = 1.0;
+        assert_eq!(p.scale_for(1000, 1000, INTERACTIVE_BUDGET), MIN_SCALE);
+        // Observing converges to the measured cost.
+        for _ in 0..40 {
+            p.observe(1000, 1e-3);
+        }
+        assert!((p.seconds_per_pixel - 1e-6).abs() < 1e-9);
+    }
+
+    #[test]
+    fn plans_end_in_one_final_full_frame() {
+        let mut p = Pacer {
+            seconds_per_pixel: 1e-6,
+            scale: 1.0,
+        };
+        let moving = p.plan(&job(true, 1000, 1000));
+        assert_eq!(moving.len(), 1);
+        assert!(!moving[0].is_final && moving[0].scale < 1.0);
+        // A 1 s full frame gets a preview first.
+        let still = p.plan(&job(false, 1000, 1000));
+        assert_eq!(still.len(), 2);
+        assert_eq!(
+            still[1],
+            Pass {
+                scale: 1.0,
+                is_final: true
+            }
+        );
+        // A fast one goes straight to the final frame.
+        assert_eq!(
+            p.plan(&job(false, 50, 50)),
+            vec![Pass {
+                scale: 1.0,
+                is_final: true
+            }]
+        );
+    }
+
+    #[test]
+    fn reduced_passes_shrink_and_coarsen() {
+        let mut base = job(true, 801, 601).settings;
+        base.lod = Lod::Lossless;
+        let s = pass_settings(
+            &base,
+            Pass {
+                scale: 0.5,
+                is_final: false,
+            },
+        );
+        assert_eq!((s.width, s.height), (401, 301));
+        assert_eq!(s.lod, Lod::Quality(1.0));
+        assert_eq!(s.step, 2.0 * base.step);
+        let s = pass_settings(
+            &base,
+            Pass {
+                scale: 1.0,
+                is_final: true,
+            },
+        );
+        assert_eq!(s, base);
+        let tiny = pass_settings(
+            &base,
+            Pass {
+                scale: 1e-6,
+                is_final: false,
+            },
+        );
+        assert_eq!((tiny.width, tiny.height), (1, 1));
+    }
+
+    #[test]
+    fn encodings_decode_back() {
+        let (w, h) = (7u32, 5u32);
+        let pixels: Vec<u8> = (0..w * h * 3).map(|i| (i * 5 % 256) as u8).collect();
+        let png = encode(&pixels, w, h, true).unwrap();
+        let back = image::load_from_memory(&png).unwrap().to_rgb8();
+        assert_eq!(back.as_raw(), &pixels);
+        let jpeg = encode(&pixels, w, h, false).unwrap();
+        assert_eq!(&jpeg[..2], &[0xFF, 0xD8]);
+        let back = image::load_from_memory(&jpeg).unwrap();
+        assert_eq!((back.width(), back.height()), (w, h));
+    }
+}

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# The viewer's end-to-end test: real headless Chromium (Debian's chromium package) driven by
+# playwright-core, against `voxcast view` serving the demo dataset. Works on a fresh Debian
+# machine as root: installs chromium and node/npm with apt when missing.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+
+apt_install() {
+  if [ "$(id -u)" != 0 ]; then
+    echo "view.sh: $* missing; install it (Debian: apt-get install -y $*)" >&2
+    exit 1
+  fi
+  if [ -z "$(find /var/lib/apt/lists -maxdepth 1 -name '*Packages*' -print -quit 2>/dev/null)" ]; then
+    apt-get update -q
+  fi
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@" || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@"; }
+}
+
+command -v chromium >/dev/null || apt_install chromium
+command -v node >/dev/null || apt_install nodejs
+command -v npm >/dev/null || apt_install npm
+
+# playwright-core only (no browser download: it drives the system chromium).
+(cd crates/view/e2e && npm ci --no-audit --no-fund --silent)
+
+cargo build --release -p voxcast --quiet
+bin="$PWD/target/release/voxcast"
+work="${TMPDIR:-/tmp}/voxcast-view-e2e"
+mkdir -p "$work"
+# The demo dataset (a 192^3 u16 CT-like volume); reused when it is already there.
+"$bin" demo --dataset "$work/ct-192" -o "$work/demo.png" >/dev/null
+node crates/view/e2e/e2e.mjs "$bin" "$work/ct-192" "$work/viewer.png"
