@@ -7,7 +7,7 @@ use voxcast_render::{
     render, render_raw, Camera, Lod, Projection, RenderSettings, RenderStats, RendererKind, TransferFunction,
 };
 use voxcast_volume::format::DType;
-use voxcast_volume::{DatasetPaths, RawVolume, TreeVolume};
+use voxcast_volume::{Access, DatasetPaths, RawVolume, TreeVolume};
 
 /// Which integrator walks the rays.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -134,6 +134,10 @@ pub struct ViewArgs {
     /// Do not prefetch the frame's bricks before rendering.
     #[arg(long)]
     pub no_prefetch: bool,
+    /// Read bricks with plain reads (checksummed on first read) instead of a memory map: for
+    /// network filesystems and untrusted files.
+    #[arg(long)]
+    pub no_mmap: bool,
     /// Print frame statistics (time, rays, samples, levels, bricks and bytes touched).
     #[arg(long)]
     pub stats: bool,
@@ -273,9 +277,14 @@ pub struct Args {
 
 /// Render a dataset directory to `out`, returning the stats.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
-    let vol = TreeVolume::open(dir).with_context(|| format!("cannot open dataset {}", dir.display()))?;
+    let access = if view.no_mmap { Access::Read } else { Access::Mmap };
+    let vol =
+        TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
     let tf = TransferFunction::load(&view.tf)?;
     let (img, stats) = render(&vol, &view.camera(), &tf, &view.settings()?)?;
+    if let Some(e) = vol.read_error() {
+        bail!("{e}; no image written");
+    }
     img.write_png(out)?;
     Ok(stats)
 }
