@@ -278,8 +278,7 @@ pub struct Args {
 /// Render a dataset directory to `out`, returning the stats.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
-    let vol =
-        TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
+    let vol = TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
     let tf = TransferFunction::load(&view.tf)?;
     let (img, stats) = render(&vol, &view.camera(), &tf, &view.settings()?)?;
     if let Some(e) = vol.read_error() {

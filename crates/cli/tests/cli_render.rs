@@ -171,18 +171,35 @@ fn demo_writes_demo_png_in_the_current_directory() {
 fn no_mmap_renders_the_same_and_refuses_a_corrupt_brick() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    ok(&["generate", "em", "-o", "em.raw", "--dims", "40,36,30", "--dtype", "u8"], d);
-    ok(&["convert", "em.raw", "-o", "em", "--dims", "40,36,30", "--dtype", "u8", "--brick", "16"], d);
+    ok(
+        &["generate", "em", "-o", "em.raw", "--dims", "40,36,30", "--dtype", "u8"],
+        d,
+    );
+    ok(
+        &[
+            "convert", "em.raw", "-o", "em", "--dims", "40,36,30", "--dtype", "u8", "--brick", "16",
+        ],
+        d,
+    );
     let view = ["--size", "32x32", "--tf", "em", "--lossless"];
     ok(&[&["render", "em", "-o", "mapped.png"][..], &view].concat(), d);
-    ok(&[&["render", "em", "-o", "read.png", "--no-mmap"][..], &view].concat(), d);
-    assert_eq!(std::fs::read(d.join("mapped.png")).unwrap(), std::fs::read(d.join("read.png")).unwrap());
+    ok(
+        &[&["render", "em", "-o", "read.png", "--no-mmap"][..], &view].concat(),
+        d,
+    );
+    assert_eq!(
+        std::fs::read(d.join("mapped.png")).unwrap(),
+        std::fs::read(d.join("read.png")).unwrap()
+    );
     // Flip a byte in the first stored brick: plain reads check it and refuse to write an image.
     let data = d.join("em").join("data.vxd");
     let mut bytes = std::fs::read(&data).unwrap();
     bytes[17] ^= 0xff;
     std::fs::write(&data, bytes).unwrap();
-    let out = voxcast(&[&["render", "em", "-o", "bad.png", "--no-mmap"][..], &view].concat(), d);
+    let out = voxcast(
+        &[&["render", "em", "-o", "bad.png", "--no-mmap"][..], &view].concat(),
+        d,
+    );
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.lines().count(), 1, "{err}");
