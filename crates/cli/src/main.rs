@@ -46,6 +46,10 @@ enum Command {
 }
 
 fn main() {
+    // Behave like other Unix tools when the reader of stdout goes away (`voxcast info | head`):
+    // end quietly instead of panicking on a broken pipe.
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Convert(a) => cmd_convert::run(a),
