@@ -1,22 +1,198 @@
 //! The principal function in this crate is [`open`], which recognises a volume file (or folder) by
 //! its content and extension and returns a streaming [`VolumeSource`] for the converter.
+//!
+//! Formats: NRRD ([`nrrd`]), NIfTI-1/2 ([`nifti`]), TIFF stacks ([`mod@tiff`]), Zarr v2/v3 and
+//! OME-Zarr ([`zarr`]), DICOM series ([`dicom`]). Every reader parses headers with checked
+//! arithmetic and caps ([`limits`]); a hostile file gives an [`ImportError`], never a panic or a
+//! huge allocation.
+//!
+//! ```no_run
+//! let opts = voxcast_io::ImportOptions::default();
+//! let src = voxcast_io::open(std::path::Path::new("scan.nii.gz"), &opts)?.expect("a known format");
+//! println!("{:?} voxels of {}, spacing {:?}", src.dims(), src.dtype(), src.spacing());
+//! # Ok::<(), voxcast_io::ImportError>(())
+//! ```
 
-use std::path::Path;
+pub mod dicom;
+pub mod element;
+mod error;
+mod gunzip;
+pub mod limits;
+pub mod nifti;
+pub mod nrrd;
+mod region;
+pub mod select;
+pub mod tiff;
+pub mod zarr;
+
+pub use element::RescaleMode;
+pub use error::ImportError;
+pub use region::{RegionSource, Strided};
+
+use std::fs::File;
+use std::io::{BufReader, Read};
+use std::path::{Path, PathBuf};
 use voxcast_volume::VolumeSource;
 
-/// Options the user can give an importer (extra dimensions, array names, ...).
-#[derive(Debug, Clone, Default)]
-pub struct ImportOptions {}
+/// The formats [`open`] recognises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// NRRD, attached or detached.
+    Nrrd,
+    /// NIfTI-1 or NIfTI-2.
+    Nifti,
+    /// A multi-page TIFF or a folder of TIFF slices.
+    Tiff,
+    /// A Zarr v2/v3 array or (OME-)Zarr group.
+    Zarr,
+    /// A folder of DICOM slices.
+    Dicom,
+}
 
-/// Errors of the importers.
-#[derive(Debug, thiserror::Error)]
-pub enum ImportError {
-    #[error("{0}")]
-    Invalid(String),
+impl std::str::FromStr for Format {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Format, String> {
+        Ok(match s.to_ascii_lowercase().as_str() {
+            "nrrd" | "nhdr" => Format::Nrrd,
+            "nifti" | "nii" => Format::Nifti,
+            "tiff" | "tif" => Format::Tiff,
+            "zarr" | "ome-zarr" => Format::Zarr,
+            "dicom" | "dcm" => Format::Dicom,
+            other => return Err(format!("unknown format '{other}' (nrrd, nifti, tiff, zarr, dicom)")),
+        })
+    }
+}
+
+/// Options the user can give an importer (extra dimensions, array names, ...).
+#[derive(Debug, Clone)]
+pub struct ImportOptions {
+    /// Read this format instead of detecting one.
+    pub format: Option<Format>,
+    /// Zarr: the array to read (a path inside the store), instead of level 0 of the multiscale image.
+    pub array: Option<String>,
+    /// OME-Zarr: the multiscale level (dataset index) to read; 0, the finest, by default.
+    pub level: Option<u64>,
+    /// Index on the channel axis (vector components, colour samples, OME `c`).
+    pub channel: Option<u64>,
+    /// Index on the time axis (NIfTI dim 4, NRRD `time` kind, OME `t`).
+    pub time: Option<u64>,
+    /// Apply or keep value scalings (NIfTI `scl_*`, DICOM `Rescale*`).
+    pub rescale: RescaleMode,
+    /// Where compressed streams are decompressed to; `$TMPDIR` when `None`.
+    pub temp_dir: Option<PathBuf>,
+    /// Largest temporary file a decompressed stream may take.
+    pub max_temp_bytes: u64,
+}
+
+impl Default for ImportOptions {
+    fn default() -> Self {
+        ImportOptions {
+            format: None,
+            array: None,
+            level: None,
+            channel: None,
+            time: None,
+            rescale: RescaleMode::Apply,
+            temp_dir: None,
+            max_temp_bytes: u64::MAX,
+        }
+    }
+}
+
+/// The first `n` bytes of a file (fewer if it is shorter), decompressed when it is gzip.
+fn peek(path: &Path, n: u64) -> Result<(Vec<u8>, bool), ImportError> {
+    let f = File::open(path).map_err(ImportError::io(path))?;
+    let mut b = vec![];
+    (&f).take(n).read_to_end(&mut b).map_err(ImportError::io(path))?;
+    if b.starts_with(&[0x1f, 0x8b]) {
+        let mut d = vec![];
+        let f = File::open(path).map_err(ImportError::io(path))?;
+        // A corrupt stream is the reader's business: detection only needs what decodes.
+        let _ = flate2::read::MultiGzDecoder::new(BufReader::new(f))
+            .take(n)
+            .read_to_end(&mut d);
+        return Ok((d, true));
+    }
+    Ok((b, false))
+}
+
+/// Recognise the format of `path` from its content, then its name. `None` = not recognised.
+pub fn detect(path: &Path) -> Result<Option<Format>, ImportError> {
+    let meta = std::fs::metadata(path).map_err(ImportError::io(path))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    if meta.is_dir() {
+        if zarr::is_zarr(path) {
+            return Ok(Some(Format::Zarr));
+        }
+        let mut tiffs = 0usize;
+        let mut others = vec![];
+        for e in std::fs::read_dir(path)
+            .map_err(ImportError::io(path))?
+            .take(limits::MAX_SERIES_FILES)
+        {
+            let e = e.map_err(ImportError::io(path))?;
+            let n = e.file_name().to_string_lossy().to_ascii_lowercase();
+            if n.ends_with(".tif") || n.ends_with(".tiff") {
+                tiffs += 1;
+            } else if e.file_type().map(|t| t.is_file()).unwrap_or(false) && others.len() < 8 {
+                others.push(e.path());
+            }
+        }
+        if tiffs > 0 {
+            return Ok(Some(Format::Tiff));
+        }
+        for p in others {
+            if dicom::sniff(&peek(&p, 132)?.0) {
+                return Ok(Some(Format::Dicom));
+            }
+        }
+        return Err(ImportError::invalid(path, "folder holds no Zarr, TIFF or DICOM data"));
+    }
+    if name == "zarr.json" || name == ".zarray" || name == ".zgroup" || name == ".zattrs" {
+        return Ok(Some(Format::Zarr));
+    }
+    let (head, _) = peek(path, 600)?;
+    if head.starts_with(b"NRRD000") {
+        return Ok(Some(Format::Nrrd));
+    }
+    if nifti::sniff(&head) {
+        return Ok(Some(Format::Nifti));
+    }
+    if tiff::sniff(&head) {
+        return Ok(Some(Format::Tiff));
+    }
+    if dicom::sniff(&head) {
+        return Ok(Some(Format::Dicom));
+    }
+    let ext = [".nrrd", ".nhdr", ".nii", ".nii.gz", ".hdr", ".tif", ".tiff", ".dcm"];
+    if let Some(e) = ext.iter().find(|e| name.ends_with(*e)) {
+        return Err(ImportError::invalid(
+            path,
+            format!("named {e} but its content is not that format"),
+        ));
+    }
+    Ok(None)
 }
 
 /// Open `path` as an importable volume. `Ok(None)` means the format was not recognised (a raw
 /// file, which needs `--dims` and `--dtype`).
-pub fn open(_path: &Path, _opts: &ImportOptions) -> Result<Option<Box<dyn VolumeSource>>, ImportError> {
-    Ok(None)
+pub fn open(path: &Path, opts: &ImportOptions) -> Result<Option<Box<dyn VolumeSource>>, ImportError> {
+    let format = match opts.format {
+        Some(f) => f,
+        None => match detect(path)? {
+            Some(f) => f,
+            None => return Ok(None),
+        },
+    };
+    let src = match format {
+        Format::Nrrd => nrrd::open(path, opts)?,
+        Format::Nifti => nifti::open(path, opts)?,
+        Format::Tiff => tiff::open(path, opts)?,
+        Format::Zarr => zarr::open(path, opts)?,
+        Format::Dicom => dicom::open(path, opts)?,
+    };
+    Ok(Some(src))
 }

@@ -1,0 +1,430 @@
+//! Zarr v2 and v3 arrays and OME-Zarr 0.4/0.5 multiscale images, read chunk by chunk with
+//! `zarrs` (blosc, zstd, gzip, sharding, crc32c).
+//!
+//! A store folder that is an array is read as is. A group is read through its OME `multiscales`
+//! metadata: level 0 (the finest dataset) unless `--level N` is given, or any array named with
+//! `--array PATH`. Every path taken from the user or from metadata is checked here before it
+//! reaches the store: relative, `/`-separated, no empty, `.` or `..` components, no backslashes
+//! (the `zarrs` filesystem store does not check). Metadata files are capped at
+//! [`limits::MAX_HEADER_BYTES`]; an uncompressed chunk (or, for sharded arrays, an inner chunk)
+//! may hold at most [`limits::MAX_DECODED_UNIT`] bytes.
+//!
+//! Axes: OME `axes` (type or name), else zarr v3 `dimension_names` (`t`, `c`, `z`, `y`, `x`), else
+//! all spatial. The three spatial axes are x, y, z from fastest to slowest; `t` is chosen with
+//! `--time`, `c` with `--channel`. Spacing and origin come from the dataset's `scale` and
+//! `translation` transformations (times the multiscale's own, when present).
+
+use crate::element::{Decode, SrcType};
+use crate::error::ImportError;
+use crate::select::{select, Axis, AxisKind};
+use crate::{limits, ImportOptions};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use voxcast_format::DType;
+use voxcast_volume::{Endian, VolumeError, VolumeSource};
+use zarrs::array::{Array, ArrayBytes, ArraySubset};
+use zarrs::filesystem::FilesystemStore;
+
+/// Whether `dir` is a Zarr store (array or group, v2 or v3).
+pub fn is_zarr(dir: &Path) -> bool {
+    ["zarr.json", ".zarray", ".zgroup", ".zattrs"]
+        .iter()
+        .any(|f| dir.join(f).is_file())
+}
+
+/// Check a store key or array path: relative, `/`-separated, no empty, `.` or `..` components.
+pub fn validate_key(key: &str) -> Result<(), String> {
+    let k = key.trim_end_matches('/');
+    if k.is_empty() {
+        return Ok(());
+    }
+    if k.starts_with('/') || k.contains('\\') || k.contains('\0') || k.contains(':') {
+        return Err(format!(
+            "array path '{key}' must be relative, '/'-separated and without ':' or '\\'"
+        ));
+    }
+    if k.split('/').any(|c| c.is_empty() || c == "." || c == "..") {
+        return Err(format!("array path '{key}' has an empty, '.' or '..' component"));
+    }
+    Ok(())
+}
+
+/// Read a JSON metadata file, capped.
+fn read_json(path: &Path) -> Result<Option<Value>, ImportError> {
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
+        Err(_) => return Ok(None),
+    };
+    if meta.len() > limits::MAX_HEADER_BYTES {
+        return Err(ImportError::limit(
+            path,
+            format!("metadata of {} bytes exceeds the cap", meta.len()),
+        ));
+    }
+    let text = std::fs::read(path).map_err(ImportError::io(path))?;
+    serde_json::from_slice(&text)
+        .map(Some)
+        .map_err(|e| ImportError::invalid(path, format!("metadata is not JSON: {e}")))
+}
+
+/// A node's metadata: (is an array, array metadata, attributes).
+fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
+    if let Some(v) = read_json(&dir.join("zarr.json"))? {
+        let is_array = v["node_type"] == "array";
+        let attrs = v.get("attributes").cloned().unwrap_or(Value::Null);
+        return Ok((is_array, v, attrs));
+    }
+    let attrs = read_json(&dir.join(".zattrs"))?.unwrap_or(Value::Null);
+    match read_json(&dir.join(".zarray"))? {
+        Some(a) => Ok((true, a, attrs)),
+        None => Ok((false, Value::Null, attrs)),
+    }
+}
+
+/// The OME multiscales list of a group's attributes (0.4: top level; 0.5: under `ome`).
+fn multiscales(attrs: &Value) -> Option<&Value> {
+    attrs
+        .get("multiscales")
+        .or_else(|| attrs.get("ome").and_then(|o| o.get("multiscales")))
+}
+
+/// Element type from array metadata (v3 `data_type` name or v2 `dtype` string).
+fn src_type(path: &Path, meta: &Value) -> Result<SrcType, ImportError> {
+    let name = meta
+        .get("data_type")
+        .or_else(|| meta.get("dtype"))
+        .and_then(Value::as_str)
+        .ok_or_else(|| ImportError::invalid(path, "array metadata has no string data_type/dtype"))?;
+    let n = name.trim_start_matches(['<', '>', '|', '=']);
+    Ok(match n {
+        "uint8" | "u1" => SrcType::U8,
+        "int8" | "i1" => SrcType::I8,
+        "uint16" | "u2" => SrcType::U16,
+        "int16" | "i2" => SrcType::I16,
+        "uint32" | "u4" => SrcType::U32,
+        "int32" | "i4" => SrcType::I32,
+        "uint64" | "u8" => SrcType::U64,
+        "int64" | "i8" => SrcType::I64,
+        "float32" | "f4" => SrcType::F32,
+        "float64" | "f8" => SrcType::F64,
+        other => return Err(ImportError::unsupported(path, format!("zarr data type '{other}'"))),
+    })
+}
+
+fn axis_kind(name: &str, typ: Option<&str>) -> AxisKind {
+    match typ {
+        Some("time") => return AxisKind::Time,
+        Some("channel") => return AxisKind::Channel,
+        Some("space") => return AxisKind::Space,
+        _ => {}
+    }
+    match name.to_ascii_lowercase().as_str() {
+        "t" | "time" => AxisKind::Time,
+        "c" | "channel" | "ch" => AxisKind::Channel,
+        "x" | "y" | "z" => AxisKind::Space,
+        _ => AxisKind::Other,
+    }
+}
+
+/// Scale and translation of a list of coordinate transformations.
+fn transforms(v: Option<&Value>, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut scale = vec![1.0; n];
+    let mut trans = vec![0.0; n];
+    for t in v.and_then(Value::as_array).into_iter().flatten() {
+        let nums = |k: &str| -> Option<Vec<f64>> {
+            let a = t.get(k)?.as_array()?;
+            (a.len() == n).then(|| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect())
+        };
+        match t.get("type").and_then(Value::as_str) {
+            Some("scale") => {
+                if let Some(s) = nums("scale") {
+                    for i in 0..n {
+                        scale[i] *= s[i];
+                        trans[i] *= s[i];
+                    }
+                }
+            }
+            Some("translation") => {
+                if let Some(s) = nums("translation") {
+                    for i in 0..n {
+                        trans[i] += s[i];
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    (scale, trans)
+}
+
+/// A Zarr array as a [`VolumeSource`].
+pub struct ZarrSource {
+    array: Array<FilesystemStore>,
+    path: PathBuf,
+    /// Per array dimension (C order): `Some(k)` = spatial axis k (0 = x), `None` = fixed at `fixed[d]`.
+    spatial: Vec<Option<usize>>,
+    fixed: Vec<u64>,
+    dims: [u64; 3],
+    decode: Decode,
+    spacing: [f64; 3],
+    origin: [f64; 3],
+}
+
+impl VolumeSource for ZarrSource {
+    fn dims(&self) -> [u64; 3] {
+        self.dims
+    }
+    fn dtype(&self) -> DType {
+        self.decode.out
+    }
+    fn spacing(&self) -> [f64; 3] {
+        self.spacing
+    }
+    fn origin(&self) -> [f64; 3] {
+        self.origin
+    }
+    fn input_bytes(&self) -> u64 {
+        self.dims.iter().product::<u64>() * self.decode.src.size() as u64
+    }
+    fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        let d = self.dims;
+        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {
+            return Err(VolumeError::Invalid(format!(
+                "box {origin:?}+{size:?} is outside {d:?}"
+            )));
+        }
+        let ranges: Vec<std::ops::Range<u64>> = self
+            .spatial
+            .iter()
+            .zip(&self.fixed)
+            .map(|(s, &f)| match s {
+                Some(k) => origin[*k]..origin[*k] + size[*k],
+                None => f..f + 1,
+            })
+            .collect();
+        let err = |e: String| VolumeError::Invalid(format!("{}: {e}", self.path.display()));
+        let bytes: ArrayBytes<'static> = self
+            .array
+            .retrieve_array_subset(&ArraySubset::new_with_ranges(&ranges))
+            .map_err(|e| err(e.to_string()))?;
+        let raw = bytes.into_fixed().map_err(|e| err(e.to_string()))?;
+        let n = size.iter().product::<u64>() as usize;
+        if raw.len() != n * self.decode.src.size() {
+            return Err(err(format!("decoded {} bytes for {n} elements", raw.len())));
+        }
+        // zarrs decodes to native byte order, which `decode` was built for.
+        self.decode.run(&raw, 1, n, out);
+        Ok(())
+    }
+}
+
+/// Open a Zarr array or OME-Zarr image.
+pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, ImportError> {
+    let root = if path.is_file() {
+        path.parent().unwrap_or(Path::new(".")).to_path_buf()
+    } else {
+        path.to_path_buf()
+    };
+    let (root_is_array, _, root_attrs) = node(&root)?;
+    let ms = multiscales(&root_attrs).and_then(|m| m.get(0)).cloned();
+    let array_path = match (&opts.array, &ms) {
+        (Some(a), _) => {
+            if opts.level.is_some() {
+                return Err(ImportError::options(&root, "give --array or --level, not both"));
+            }
+            a.trim_matches('/').to_string()
+        }
+        (None, Some(m)) => {
+            let datasets = m
+                .get("datasets")
+                .and_then(Value::as_array)
+                .ok_or_else(|| ImportError::invalid(&root, "OME multiscales has no 'datasets' list"))?;
+            let level = opts.level.unwrap_or(0);
+            let ds = datasets.get(level as usize).ok_or_else(|| {
+                ImportError::options(
+                    &root,
+                    format!("--level {level} is out of range: {} levels", datasets.len()),
+                )
+            })?;
+            ds.get("path")
+                .and_then(Value::as_str)
+                .ok_or_else(|| ImportError::invalid(&root, "OME dataset has no 'path'"))?
+                .to_string()
+        }
+        (None, None) if root_is_array => {
+            if opts.level.is_some() {
+                return Err(ImportError::options(
+                    &root,
+                    "--level given but the store is a single array",
+                ));
+            }
+            String::new()
+        }
+        (None, None) => {
+            return Err(ImportError::options(
+                &root,
+                "the Zarr group has no OME multiscales metadata: name an array with --array PATH",
+            ))
+        }
+    };
+    validate_key(&array_path).map_err(|m| ImportError::invalid(&root, m))?;
+    let array_dir = if array_path.is_empty() {
+        root.clone()
+    } else {
+        root.join(&array_path)
+    };
+    let (is_array, meta, _) = node(&array_dir)?;
+    if !is_array {
+        return Err(ImportError::invalid(&array_dir, "is not a Zarr array"));
+    }
+    let src = src_type(&array_dir, &meta)?;
+    let store = FilesystemStore::new(&root).map_err(|e| ImportError::invalid(&root, e.to_string()))?;
+    let key = format!("/{array_path}");
+    let array = Array::open(Arc::new(store), &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
+    let shape = array.shape().to_vec();
+    let nd = shape.len();
+    if nd == 0 {
+        return Err(ImportError::invalid(&array_dir, "a zero-dimensional array"));
+    }
+    // Cap the decoded size of one chunk (the inner chunk for sharded arrays).
+    let chunk = meta
+        .get("chunks")
+        .or_else(|| meta.pointer("/chunk_grid/configuration/chunk_shape"))
+        .and_then(Value::as_array)
+        .cloned()
+        .unwrap_or_default();
+    let inner = meta
+        .get("codecs")
+        .and_then(Value::as_array)
+        .and_then(|c| c.iter().find(|c| c["name"] == "sharding_indexed"))
+        .and_then(|c| c.pointer("/configuration/chunk_shape"))
+        .and_then(Value::as_array)
+        .cloned();
+    let unit = inner.unwrap_or(chunk);
+    let unit_bytes = unit
+        .iter()
+        .try_fold(src.size() as u64, |a, v| v.as_u64().and_then(|v| a.checked_mul(v)));
+    match unit_bytes {
+        Some(b) if b <= limits::MAX_DECODED_UNIT => {}
+        _ => {
+            return Err(ImportError::limit(
+                &array_dir,
+                format!(
+                    "a chunk of {unit:?} {} elements exceeds the {} byte cap",
+                    src.name(),
+                    limits::MAX_DECODED_UNIT
+                ),
+            ))
+        }
+    }
+    // Axis meanings, C order.
+    let mut kinds = vec![AxisKind::Space; nd];
+    let ome_axes = ms
+        .as_ref()
+        .and_then(|m| m.get("axes"))
+        .and_then(Value::as_array)
+        .filter(|a| a.len() == nd);
+    let names = meta
+        .get("dimension_names")
+        .and_then(Value::as_array)
+        .filter(|a| a.len() == nd);
+    if let Some(axes) = ome_axes {
+        for (k, a) in kinds.iter_mut().zip(axes) {
+            *k = match a {
+                Value::String(s) => axis_kind(s, None),
+                o => axis_kind(
+                    o.get("name").and_then(Value::as_str).unwrap_or(""),
+                    o.get("type").and_then(Value::as_str),
+                ),
+            };
+        }
+    } else if let Some(names) = names {
+        for (k, n) in kinds.iter_mut().zip(names) {
+            if let Some(s) = n.as_str() {
+                *k = axis_kind(s, None);
+            }
+        }
+    }
+    // Fastest first for `select`.
+    let axes: Vec<Axis> = (0..nd)
+        .rev()
+        .map(|d| Axis {
+            size: shape[d],
+            kind: kinds[d],
+        })
+        .collect();
+    let sel = select(&array_dir, &axes, opts)?;
+    limits::check_dims(&array_dir, sel.layout.dims)?;
+    let mut spatial = vec![None; nd];
+    for (k, a) in sel.axes.iter().enumerate() {
+        if let Some(i) = a {
+            spatial[nd - 1 - i] = Some(k);
+        }
+    }
+    // The fixed index of each other axis, from the element offset `select` computed.
+    let mut fixed = vec![0u64; nd];
+    let mut rest = sel.layout.base;
+    for i in 0..nd {
+        let stride: u64 = shape[i + 1..].iter().product();
+        fixed[i] = rest / stride;
+        rest %= stride;
+    }
+    // Spacing and origin: the dataset's transformations, then the multiscale's.
+    let (mut spacing, mut origin) = ([1.0; 3], [0.0; 3]);
+    if let Some(m) = &ms {
+        let ds = m.get("datasets").and_then(Value::as_array).and_then(|d| {
+            d.iter()
+                .find(|d| d.get("path").and_then(Value::as_str) == Some(array_path.as_str()))
+        });
+        if let Some(ds) = ds {
+            let (s1, t1) = transforms(ds.get("coordinateTransformations"), nd);
+            let (s2, t2) = transforms(m.get("coordinateTransformations"), nd);
+            for (d, sp) in spatial.iter().enumerate() {
+                if let Some(k) = sp {
+                    spacing[*k] = s1[d] * s2[d];
+                    origin[*k] = t1[d] * s2[d] + t2[d];
+                }
+            }
+        }
+    }
+    limits::check_spacing(&array_dir, spacing, origin)?;
+    let native = if cfg!(target_endian = "big") {
+        Endian::Big
+    } else {
+        Endian::Little
+    };
+    let decode =
+        Decode::new(src, native, None, opts.rescale, None).map_err(|e| ImportError::unsupported(&array_dir, e.0))?;
+    Ok(Box::new(ZarrSource {
+        array,
+        path: array_dir,
+        spatial,
+        fixed,
+        dims: sel.layout.dims,
+        decode,
+        spacing,
+        origin,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_that_leave_the_store_are_refused() {
+        for bad in ["../x", "a/../b", "/abs", "a//b", "./a", "a\\b", "c:/x"] {
+            assert!(validate_key(bad).is_err(), "{bad}");
+        }
+        for good in ["", "0", "inner/vol", "s0/"] {
+            assert!(validate_key(good).is_ok(), "{good}");
+        }
+    }
+
+    #[test]
+    fn scale_and_translation_compose() {
+        let t = serde_json::json!([{"type": "scale", "scale": [2.0, 3.0]}, {"type": "translation", "translation": [1.0, 1.0]}]);
+        assert_eq!(transforms(Some(&t), 2), (vec![2.0, 3.0], vec![1.0, 1.0]));
+    }
+}

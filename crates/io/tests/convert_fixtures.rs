@@ -1,0 +1,120 @@
+//! Each fixture converted through `voxcast_volume::convert` gives the same dataset as the raw
+//! conversion of the same array: equal headers (dims, type, spacing), equal octrees (ranges,
+//! checksums, flags; offsets may differ) and equal level-0 samples. Skips without
+//! `VOXCAST_FIXTURES`.
+
+mod common;
+
+use common::{cases, fixtures};
+use voxcast_format::{DType, Voxel};
+use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
+use voxcast_volume::{Endian, RawSource, TreeVolume, VolumeSource};
+
+fn all_samples<T: Voxel>(t: &TreeVolume) -> Vec<u32> {
+    let d = t.header().dims;
+    let mut out = Vec::with_capacity(d.iter().product::<u64>() as usize);
+    for z in 0..d[2] {
+        for y in 0..d[1] {
+            for x in 0..d[0] {
+                out.push(t.sample::<T>(0, [x as f32, y as f32, z as f32]).to_bits());
+            }
+        }
+    }
+    out
+}
+
+fn samples(t: &TreeVolume) -> Vec<u32> {
+    match t.header().dtype {
+        DType::U8 => all_samples::<u8>(t),
+        DType::I8 => all_samples::<i8>(t),
+        DType::U16 => all_samples::<u16>(t),
+        DType::I16 => all_samples::<i16>(t),
+        DType::U32 => all_samples::<u32>(t),
+        DType::F32 => all_samples::<f32>(t),
+    }
+}
+
+#[test]
+fn converted_fixtures_equal_converted_raw() {
+    let Some(dir) = fixtures() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let opts = ConvertOptions {
+        brick: 16,
+        threads: Some(2),
+        ..Default::default()
+    };
+    let mut failures = vec![];
+    let cases = cases(&dir);
+    for (i, c) in cases.iter().enumerate() {
+        let src = match voxcast_io::open(&c.input, &c.opts) {
+            Ok(Some(s)) => s,
+            other => {
+                failures.push(format!(
+                    "{}: cannot open: {:?}",
+                    c.name,
+                    other.err().map(|e| e.to_string())
+                ));
+                continue;
+            }
+        };
+        let raw = RawSource::open(&c.raw, c.dims, c.dtype, Endian::Little, 0)
+            .unwrap()
+            .with_spacing(src.spacing());
+        let (a, b) = (
+            tmp.path().join(format!("{i}-import")),
+            tmp.path().join(format!("{i}-raw")),
+        );
+        if let Err(e) = convert(src.as_ref(), &a, &opts, &NoProgress) {
+            failures.push(format!("{}: converting the import: {e}", c.name));
+            continue;
+        }
+        convert(&raw as &dyn VolumeSource, &b, &opts, &NoProgress).unwrap();
+        let (ta, tb) = (TreeVolume::open(&a).unwrap(), TreeVolume::open(&b).unwrap());
+        let (ha, hb) = (ta.header(), tb.header());
+        if (ha.dims, ha.dtype, ha.spacing) != (hb.dims, hb.dtype, hb.spacing) {
+            failures.push(format!(
+                "{}: headers differ: {:?} vs {:?}",
+                c.name,
+                (ha.dims, ha.dtype),
+                (hb.dims, hb.dtype)
+            ));
+            continue;
+        }
+        if ha
+            .spacing
+            .iter()
+            .zip(&c.spacing)
+            .any(|(x, y)| (x - y).abs() > 1e-5 * y.abs())
+        {
+            failures.push(format!(
+                "{}: dataset spacing {:?}, expected {:?}",
+                c.name, ha.spacing, c.spacing
+            ));
+        }
+        let key = |n: &voxcast_format::Node| {
+            (
+                n.range_min.to_bits(),
+                n.range_max.to_bits(),
+                n.brick_min.to_bits(),
+                n.brick_max.to_bits(),
+                n.crc,
+                n.flags,
+            )
+        };
+        if ta.nodes().iter().map(key).ne(tb.nodes().iter().map(key)) {
+            failures.push(format!("{}: octrees differ", c.name));
+            continue;
+        }
+        // Real scans are large: their octree checksums already cover every stored voxel.
+        if c.dims.iter().product::<u64>() <= 1 << 20 && samples(&ta) != samples(&tb) {
+            failures.push(format!("{}: level-0 samples differ", c.name));
+        }
+    }
+    eprintln!("{} fixtures converted", cases.len());
+    assert!(
+        failures.is_empty(),
+        "{} failures:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+}

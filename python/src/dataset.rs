@@ -1,0 +1,183 @@
+//! `voxcast.open` and the `Dataset` class: a memory-mapped `TreeVolume`.
+
+use crate::errors::volume;
+use crate::util::{numpy_name, zyx};
+use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+use rayon::prelude::*;
+use std::path::PathBuf;
+use std::sync::Arc;
+use voxcast_format::{DType, Voxel};
+use voxcast_volume::TreeVolume;
+
+/// An opened Voxcast dataset (a directory holding `meta.vxm` and `data.vxd`), memory-mapped.
+///
+/// `shape` is numpy-style `(D, H, W)`, `spacing` is in the same axis order `(z, y, x)`, and
+/// `dims` is Voxcast's `(W, H, D)`. Points given to `sample` are `(x, y, z)` in level-0 index
+/// space: voxel `(x, y, z)` sits at the integer point, so `ds.sample([[x, y, z]])` at integers
+/// equals `array[z, y, x]` of the array that was converted.
+#[pyclass(frozen, module = "voxcast")]
+pub struct Dataset {
+    pub(crate) vol: Arc<TreeVolume>,
+    path: PathBuf,
+}
+
+/// Open a converted dataset directory. Raises `VoxcastError` when it is missing or invalid
+/// (checksums of the header and octree, every field and brick address are checked).
+#[pyfunction]
+pub fn open(py: Python<'_>, path: PathBuf) -> PyResult<Dataset> {
+    let vol = py.detach(|| TreeVolume::open(&path)).map_err(volume)?;
+    Ok(Dataset {
+        vol: Arc::new(vol),
+        path,
+    })
+}
+
+fn sample_all<T: Voxel>(vol: &TreeVolume, level: usize, pts: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; pts.len() / 3];
+    out.par_chunks_mut(4096).enumerate().for_each(|(c, o)| {
+        for (i, v) in o.iter_mut().enumerate() {
+            let j = (c * 4096 + i) * 3;
+            *v = vol.sample::<T>(level, [pts[j], pts[j + 1], pts[j + 2]]);
+        }
+    });
+    out
+}
+
+#[pymethods]
+impl Dataset {
+    /// Numpy-style shape `(D, H, W)` of level 0.
+    #[getter]
+    fn shape(&self) -> (u64, u64, u64) {
+        zyx(self.vol.header().dims)
+    }
+
+    /// Voxcast's dims `(W, H, D)` of level 0 (x fastest).
+    #[getter]
+    fn dims(&self) -> (u64, u64, u64) {
+        let d = self.vol.header().dims;
+        (d[0], d[1], d[2])
+    }
+
+    /// The voxel type as a `numpy.dtype`.
+    #[getter]
+    fn dtype<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        crate::util::np_dtype(py, &pyo3::types::PyString::new(py, numpy_name(self.vol.header().dtype)))
+    }
+
+    /// Voxel spacing in array axis order `(sz, sy, sx)`.
+    #[getter]
+    fn spacing(&self) -> (f64, f64, f64) {
+        zyx(self.vol.header().spacing)
+    }
+
+    /// Number of levels in the pyramid (level 0 is the finest, `levels - 1` a single brick).
+    #[getter]
+    fn levels(&self) -> usize {
+        self.vol.geometry().level_count()
+    }
+
+    /// Brick edge in voxels.
+    #[getter]
+    fn brick(&self) -> u64 {
+        self.vol.header().brick
+    }
+
+    /// The dataset directory.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.path.clone()
+    }
+
+    /// Everything the header and octree say, as a dict (shapes in `(z, y, x)` order).
+    fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let h = self.vol.header();
+        let g = self.vol.geometry();
+        let d = PyDict::new(py);
+        d.set_item("path", &self.path)?;
+        d.set_item("shape", zyx(h.dims))?;
+        d.set_item("dims", (h.dims[0], h.dims[1], h.dims[2]))?;
+        d.set_item("dtype", h.dtype.name())?;
+        d.set_item("brick", h.brick)?;
+        d.set_item("layout", h.layout.name())?;
+        d.set_item("levels", g.level_count())?;
+        d.set_item("spacing", zyx(h.spacing))?;
+        d.set_item("origin", zyx(h.origin))?;
+        let range = (h.value_min <= h.value_max).then_some((h.value_min, h.value_max));
+        d.set_item("value_range", range)?;
+        d.set_item("nodes", g.node_count())?;
+        d.set_item("stored_bricks", h.stored_bricks)?;
+        d.set_item("data_bytes", h.data_bytes)?;
+        d.set_item("meta_bytes", h.meta_bytes(g))?;
+        d.set_item("raw_bytes", h.raw_bytes())?;
+        let levels = PyList::empty(py);
+        for l in 0..g.level_count() {
+            let lg = g.level(l);
+            let ld = PyDict::new(py);
+            ld.set_item("level", l)?;
+            ld.set_item("shape", zyx(lg.dims))?;
+            ld.set_item("bricks", zyx(lg.bricks))?;
+            levels.append(ld)?;
+        }
+        d.set_item("level_info", levels)?;
+        Ok(d)
+    }
+
+    /// Trilinear samples at `points`, an `(..., 3)` array of level-0 index-space `(x, y, z)`
+    /// coordinates, read from the bricks of `level` (0 = full resolution). Points outside the
+    /// volume are clamped to it. Returns float32 of shape `points.shape[:-1]`.
+    #[pyo3(signature = (points, level=0))]
+    fn sample<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>, level: usize) -> PyResult<Bound<'py, PyAny>> {
+        let top = self.vol.top_level();
+        if level > top {
+            return Err(PyValueError::new_err(format!(
+                "level {level} does not exist: this dataset has levels 0..={top}"
+            )));
+        }
+        let kwargs = PyDict::new(py);
+        kwargs.set_item("dtype", "float32")?;
+        let arr = py
+            .import("numpy")?
+            .getattr("ascontiguousarray")?
+            .call((points,), Some(&kwargs))
+            .map_err(|e| PyValueError::new_err(format!("points must be an (N, 3) array of numbers: {e}")))?;
+        let arr = arr.cast::<PyArrayDyn<f32>>()?;
+        let shape = arr.shape().to_vec();
+        if shape.last() != Some(&3) {
+            return Err(PyValueError::new_err(format!(
+                "points must have shape (N, 3) with (x, y, z) in the last axis, got {shape:?}"
+            )));
+        }
+        let pts: Vec<f32> = arr.readonly().as_slice()?.to_vec();
+        if let Some(bad) = pts.iter().position(|v| !v.is_finite()) {
+            return Err(PyValueError::new_err(format!("point {} is not finite", bad / 3)));
+        }
+        let vol = &*self.vol;
+        let out = py.detach(|| match vol.header().dtype {
+            DType::U8 => sample_all::<u8>(vol, level, &pts),
+            DType::I8 => sample_all::<i8>(vol, level, &pts),
+            DType::U16 => sample_all::<u16>(vol, level, &pts),
+            DType::I16 => sample_all::<i16>(vol, level, &pts),
+            DType::U32 => sample_all::<u32>(vol, level, &pts),
+            DType::F32 => sample_all::<f32>(vol, level, &pts),
+        });
+        let flat = PyArray1::from_vec(py, out);
+        flat.reshape(&shape[..shape.len() - 1])
+            .map(|a| a.into_any())
+            .or_else(|_| Ok(flat.into_any()))
+    }
+
+    fn __repr__(&self) -> String {
+        let h = self.vol.header();
+        let (d, hh, w) = zyx(h.dims);
+        format!(
+            "<voxcast.Dataset {} shape=({d}, {hh}, {w}) dtype={} brick={} levels={}>",
+            self.path.display(),
+            h.dtype,
+            h.brick,
+            self.vol.geometry().level_count()
+        )
+    }
+}

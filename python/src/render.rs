@@ -1,0 +1,492 @@
+//! Rendering wrappers: `Camera`, `TransferFunction`, `Dataset.render` and PNG encoding.
+
+use crate::dataset::Dataset;
+use crate::errors::vx;
+use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyFileNotFoundError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyString};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
+use voxcast_render::{Camera as RCamera, Image, Isa, Lod, Projection, RenderSettings, TransferFunction as RTf};
+
+fn projection_arg(s: &str) -> PyResult<Projection> {
+    match s {
+        "perspective" => Ok(Projection::Perspective),
+        "orthographic" => Ok(Projection::Orthographic),
+        _ => Err(PyValueError::new_err(format!(
+            "projection='{s}' must be 'perspective' or 'orthographic'"
+        ))),
+    }
+}
+
+fn projection_name(p: Projection) -> &'static str {
+    match p {
+        Projection::Perspective => "perspective",
+        Projection::Orthographic => "orthographic",
+    }
+}
+
+fn finite3(v: (f64, f64, f64), what: &str) -> PyResult<[f64; 3]> {
+    let a = [v.0, v.1, v.2];
+    if a.iter().any(|x| !x.is_finite()) {
+        return Err(PyValueError::new_err(format!("{what} {a:?} must be finite")));
+    }
+    Ok(a)
+}
+
+fn check_fov(fov: f64) -> PyResult<()> {
+    if !(fov.is_finite() && fov > 0.0 && fov < 180.0) {
+        return Err(PyValueError::new_err(format!("fov {fov} must be in (0, 180) degrees")));
+    }
+    Ok(())
+}
+
+/// A look-at camera in world space (the volume is centred at the origin, longest edge 1;
+/// axes as in index space, up = +z for the orbit camera).
+#[pyclass(frozen, module = "voxcast")]
+#[derive(Clone)]
+pub struct Camera {
+    inner: RCamera,
+}
+
+#[pymethods]
+impl Camera {
+    /// A camera at `eye` looking at `target` with `up` as the up hint and a vertical field of
+    /// view of `fov` degrees.
+    #[new]
+    #[pyo3(signature = (eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), fov=DEFAULT_FOV, projection="perspective"))]
+    fn new(
+        eye: (f64, f64, f64),
+        target: (f64, f64, f64),
+        up: (f64, f64, f64),
+        fov: f64,
+        projection: &str,
+    ) -> PyResult<Camera> {
+        check_fov(fov)?;
+        let (eye, target, up) = (finite3(eye, "eye")?, finite3(target, "target")?, finite3(up, "up")?);
+        if eye == target {
+            return Err(PyValueError::new_err("eye and target must differ"));
+        }
+        Ok(Camera {
+            inner: RCamera {
+                eye,
+                target,
+                up,
+                fov_deg: fov,
+                projection: projection_arg(projection)?,
+            },
+        })
+    }
+
+    /// The orbit camera of DESIGN.md: `eye = target + distance * (cos el cos az, cos el sin az,
+    /// sin el)`, azimuth from +x towards +y, elevation towards +z, angles in degrees.
+    /// Defaults: azimuth 30, elevation 20, distance 2.2, fov 35.
+    #[staticmethod]
+    #[pyo3(signature = (azimuth=DEFAULT_AZIMUTH, elevation=DEFAULT_ELEVATION, distance=DEFAULT_DISTANCE,
+        fov=DEFAULT_FOV, target=(0.0, 0.0, 0.0), projection="perspective"))]
+    fn orbit(
+        azimuth: f64,
+        elevation: f64,
+        distance: f64,
+        fov: f64,
+        target: (f64, f64, f64),
+        projection: &str,
+    ) -> PyResult<Camera> {
+        check_fov(fov)?;
+        if !(distance.is_finite() && distance > 0.0 && azimuth.is_finite() && elevation.is_finite()) {
+            return Err(PyValueError::new_err(format!(
+                "orbit(azimuth={azimuth}, elevation={elevation}, distance={distance}): angles must be finite and distance > 0"
+            )));
+        }
+        let mut inner = RCamera::orbit(azimuth, elevation, distance, finite3(target, "target")?, fov);
+        inner.projection = projection_arg(projection)?;
+        Ok(Camera { inner })
+    }
+
+    /// Eye position `(x, y, z)` in world space.
+    #[getter]
+    fn eye(&self) -> (f64, f64, f64) {
+        let e = self.inner.eye;
+        (e[0], e[1], e[2])
+    }
+    /// Point looked at.
+    #[getter]
+    fn target(&self) -> (f64, f64, f64) {
+        let e = self.inner.target;
+        (e[0], e[1], e[2])
+    }
+    /// Up hint.
+    #[getter]
+    fn up(&self) -> (f64, f64, f64) {
+        let e = self.inner.up;
+        (e[0], e[1], e[2])
+    }
+    /// Vertical field of view in degrees.
+    #[getter]
+    fn fov(&self) -> f64 {
+        self.inner.fov_deg
+    }
+    /// "perspective" or "orthographic".
+    #[getter]
+    fn projection(&self) -> &'static str {
+        projection_name(self.inner.projection)
+    }
+
+    fn __repr__(&self) -> String {
+        let c = &self.inner;
+        format!(
+            "Camera(eye={:?}, target={:?}, up={:?}, fov={}, projection='{}')",
+            c.eye,
+            c.target,
+            c.up,
+            c.fov_deg,
+            projection_name(c.projection)
+        )
+    }
+}
+
+/// A piecewise-linear transfer function: colour and extinction (sigma, per unit of world
+/// length) over a normalized key in [0, 1] (0 maps to the low end of the value range, 1 to the
+/// high end).
+#[pyclass(frozen, module = "voxcast")]
+#[derive(Clone)]
+pub struct TransferFunction {
+    inner: RTf,
+}
+
+#[pymethods]
+impl TransferFunction {
+    /// Read a file: the thesis's text format (counts, `key r g b` lines, `key alpha` lines) or
+    /// ParaView colour-map JSON (`.json`, keys in data units).
+    #[staticmethod]
+    fn from_file(py: Python<'_>, path: PathBuf) -> PyResult<TransferFunction> {
+        if !path.is_file() {
+            return Err(PyFileNotFoundError::new_err(format!(
+                "transfer function file {} does not exist",
+                path.display()
+            )));
+        }
+        // `load` takes preset names first; a relative path is made explicit so it never is one.
+        let spec = if path.is_relative() {
+            Path::new(".").join(&path)
+        } else {
+            path
+        };
+        let spec = spec.to_string_lossy().into_owned();
+        let inner = py.detach(|| RTf::load(&spec)).map_err(vx)?;
+        Ok(TransferFunction { inner })
+    }
+
+    /// Build from points. `colors` is a sequence of `(key, r, g, b)` and `opacity` of
+    /// `(key, sigma)`; or give only `colors` as `(key, r, g, b, sigma)` rows. Keys in [0, 1],
+    /// colours in [0, 1], sigma >= 0. `range=(lo, hi)` makes that value range the default
+    /// mapping of keys 0 and 1 (otherwise the voxel type's range, or the data's for float32).
+    #[staticmethod]
+    #[pyo3(signature = (colors, opacity=None, range=None))]
+    fn from_points(
+        colors: Vec<Vec<f64>>,
+        opacity: Option<Vec<(f64, f64)>>,
+        range: Option<(f64, f64)>,
+    ) -> PyResult<TransferFunction> {
+        let width = if opacity.is_some() { 4 } else { 5 };
+        if let Some(row) = colors.iter().find(|r| r.len() != width) {
+            return Err(PyValueError::new_err(if width == 4 {
+                format!("colour point {row:?} must be (key, r, g, b)")
+            } else {
+                format!("point {row:?} must be (key, r, g, b, sigma) when opacity is not given")
+            }));
+        }
+        let sigma = match opacity {
+            Some(o) => o,
+            None => colors.iter().map(|r| (r[0], r[4])).collect(),
+        };
+        let colors = colors.iter().map(|r| (r[0], [r[1], r[2], r[3]])).collect();
+        let range = match range {
+            Some((lo, hi)) if lo.is_finite() && hi.is_finite() && lo < hi => Some([lo, hi]),
+            Some((lo, hi)) => {
+                return Err(PyValueError::new_err(format!(
+                    "range ({lo}, {hi}) must be finite with lo < hi"
+                )))
+            }
+            None => None,
+        };
+        let inner = RTf::new(colors, sigma, range).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        Ok(TransferFunction { inner })
+    }
+
+    /// A built-in preset by name (see `TransferFunction.presets()`).
+    #[staticmethod]
+    fn preset(name: &str) -> PyResult<TransferFunction> {
+        RTf::preset(name)
+            .map(|inner| TransferFunction { inner })
+            .ok_or_else(|| {
+                PyValueError::new_err(format!(
+                    "unknown preset '{name}' (presets: {})",
+                    voxcast_render::PRESETS.join(", ")
+                ))
+            })
+    }
+
+    /// Names of the built-in presets.
+    #[staticmethod]
+    fn presets() -> Vec<&'static str> {
+        voxcast_render::PRESETS.to_vec()
+    }
+
+    /// `[(key, (r, g, b)), ...]`, sorted by key.
+    #[getter]
+    fn colors(&self) -> Vec<(f64, (f64, f64, f64))> {
+        self.inner
+            .colors
+            .iter()
+            .map(|(k, c)| (*k, (c[0], c[1], c[2])))
+            .collect()
+    }
+    /// `[(key, sigma), ...]`, sorted by key.
+    #[getter]
+    fn opacity(&self) -> Vec<(f64, f64)> {
+        self.inner.sigma.clone()
+    }
+    /// The value range the keys map to by default, when the TF carries one (ParaView files).
+    #[getter]
+    fn range(&self) -> Option<(f64, f64)> {
+        self.inner.native_range.map(|r| (r[0], r[1]))
+    }
+    /// Colour `(r, g, b)` at normalized key `k`.
+    fn color_at(&self, k: f64) -> (f64, f64, f64) {
+        let c = self.inner.color(k);
+        (c[0], c[1], c[2])
+    }
+    /// Extinction at normalized key `k`.
+    fn sigma_at(&self, k: f64) -> f64 {
+        self.inner.sigma_at(k)
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "TransferFunction({} colour points, {} opacity points, range={:?})",
+            self.inner.colors.len(),
+            self.inner.sigma.len(),
+            self.inner.native_range
+        )
+    }
+}
+
+/// `tf=` of `render`: a `TransferFunction`, or a string naming a preset or a file.
+fn tf_arg(py: Python<'_>, tf: &Bound<'_, PyAny>) -> PyResult<RTf> {
+    if let Ok(t) = tf.cast::<TransferFunction>() {
+        return Ok(t.get().inner.clone());
+    }
+    let spec: String = if tf.is_instance_of::<PyString>() || tf.hasattr("__fspath__")? {
+        py.import("os")?.getattr("fspath")?.call1((tf,))?.extract()?
+    } else {
+        return Err(PyTypeError::new_err(
+            "tf must be a voxcast.TransferFunction, a preset name or a transfer function file",
+        ));
+    };
+    py.detach(|| RTf::load(&spec)).map_err(vx)
+}
+
+fn isa_arg(s: &str) -> PyResult<Isa> {
+    match s {
+        "avx512" => Ok(Isa::Avx512),
+        "avx2" => Ok(Isa::Avx2),
+        "portable" => Ok(Isa::Portable),
+        _ => Err(PyValueError::new_err(format!(
+            "isa='{s}' must be 'avx512', 'avx2' or 'portable'"
+        ))),
+    }
+}
+
+/// The transfer function `render` uses when none is given.
+const DEFAULT_TF: &str = "bone";
+
+static PNG_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// PNG bytes of `img`, via `Image::write_png` (the render crate has no in-memory encoder yet).
+fn png_bytes(img: &Image) -> PyResult<Vec<u8>> {
+    let n = PNG_COUNTER.fetch_add(1, Ordering::Relaxed);
+    let path = std::env::temp_dir().join(format!(".voxcast-png-{}-{n}.png", std::process::id()));
+    let result = img
+        .write_png(&path)
+        .map_err(vx)
+        .and_then(|()| std::fs::read(&path).map_err(|e| vx(format!("{}: {e}", path.display()))));
+    let _ = std::fs::remove_file(&path);
+    result
+}
+
+/// An (h, w, 3) uint8 numpy array as a render-crate `Image`.
+fn image_arg(pixels: &Bound<'_, PyAny>) -> PyResult<Image> {
+    let py = pixels.py();
+    let arr = py.import("numpy")?.getattr("ascontiguousarray")?.call1((pixels,))?;
+    let arr = arr
+        .cast::<PyArrayDyn<u8>>()
+        .map_err(|_| PyTypeError::new_err("an image must be a uint8 array of shape (h, w, 3)"))?;
+    let shape = arr.shape().to_vec();
+    if shape.len() != 3 || shape[2] != 3 || shape[0] == 0 || shape[1] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "an image must have shape (h, w, 3), got {shape:?}"
+        )));
+    }
+    let (h, w) = (u32::try_from(shape[0]), u32::try_from(shape[1]));
+    let (Ok(height), Ok(width)) = (h, w) else {
+        return Err(PyValueError::new_err("image too large"));
+    };
+    Ok(Image {
+        width,
+        height,
+        pixels: arr.readonly().as_slice()?.to_vec(),
+    })
+}
+
+/// PNG-encode an (h, w, 3) uint8 array (8-bit RGB, as `voxcast render` writes it).
+#[pyfunction]
+fn encode_png<'py>(py: Python<'py>, pixels: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyBytes>> {
+    let img = image_arg(pixels)?;
+    let bytes = py.detach(|| png_bytes(&img))?;
+    Ok(PyBytes::new(py, &bytes))
+}
+
+/// Write an (h, w, 3) uint8 array as an 8-bit RGB PNG file.
+#[pyfunction]
+fn write_png(py: Python<'_>, pixels: &Bound<'_, PyAny>, path: PathBuf) -> PyResult<()> {
+    let img = image_arg(pixels)?;
+    py.detach(|| img.write_png(&path)).map_err(vx)
+}
+
+/// Read a PNG file as an (h, w, 3) uint8 array.
+#[pyfunction]
+fn read_png<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny>> {
+    let img = py.detach(|| Image::read_png(&path)).map_err(vx)?;
+    let (h, w) = (img.height as usize, img.width as usize);
+    Ok(PyArray1::from_vec(py, img.pixels).reshape([h, w, 3])?.into_any())
+}
+
+/// PSNR in dB of two (h, w, 3) uint8 images (DESIGN.md's quality metric; inf when equal).
+#[pyfunction]
+fn psnr(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<f64> {
+    let (a, b) = (image_arg(a)?, image_arg(b)?);
+    py.detach(|| voxcast_render::psnr(&a, &b))
+        .map_err(|e| PyValueError::new_err(e.to_string()))
+}
+
+#[pymethods]
+impl Dataset {
+    /// Render the dataset and return an `Image`: a numpy (h, w, 3) uint8 array with `.stats`
+    /// (the dict `voxcast render --stats-json` prints), `.save(path)` and inline display in
+    /// Jupyter. The defaults are those of `voxcast render` (the default orbit camera,
+    /// `tf="bone"`, `size=(512, 512)`), so equal arguments give the CLI's image bit for bit.
+    ///
+    /// Level of detail: `quality=Q` (per-ray LOD, larger is finer, default 1), `lossless=True`
+    /// (level 0 everywhere) or `level=L` (one uniform level); give at most one. The GIL is
+    /// released while rendering.
+    #[pyo3(signature = (camera=None, tf=None, size=(512, 512), *, quality=None, lossless=false, level=None,
+        step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
+        range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn render<'py>(
+        &self,
+        py: Python<'py>,
+        camera: Option<&Bound<'py, PyAny>>,
+        tf: Option<&Bound<'py, PyAny>>,
+        size: (u32, u32),
+        quality: Option<f32>,
+        lossless: bool,
+        level: Option<usize>,
+        step: f32,
+        termination: f32,
+        renderer: &str,
+        preintegration: bool,
+        background: (f32, f32, f32),
+        range: Option<(f64, f64)>,
+        threads: Option<usize>,
+        skip_empty: bool,
+        homogeneous: bool,
+        level_step: bool,
+        prefetch: bool,
+        isa: Option<&str>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let cam = match camera {
+            None => RCamera::default(),
+            Some(c) => {
+                c.cast::<Camera>()
+                    .map_err(|_| PyTypeError::new_err("camera must be a voxcast.Camera (see Camera.orbit)"))?
+                    .get()
+                    .inner
+            }
+        };
+        let tf = match tf {
+            Some(t) => tf_arg(py, t)?,
+            None => RTf::preset(DEFAULT_TF).ok_or_else(|| vx("the default preset is missing"))?,
+        };
+        let lod = match (quality, lossless, level) {
+            (None, false, None) => Lod::Quality(1.0),
+            (Some(q), false, None) => Lod::Quality(q),
+            (None, true, None) => Lod::Lossless,
+            (None, false, Some(l)) => {
+                let top = self.vol.top_level();
+                if l > top {
+                    return Err(PyValueError::new_err(format!(
+                        "level {l} does not exist: this dataset has levels 0..={top}"
+                    )));
+                }
+                Lod::Level(l)
+            }
+            _ => {
+                return Err(PyValueError::new_err(
+                    "give at most one of quality=, lossless=True and level=",
+                ))
+            }
+        };
+        let background = [background.0, background.1, background.2];
+        if background.iter().any(|v| !(0.0..=1.0).contains(v)) {
+            return Err(PyValueError::new_err(format!(
+                "background {background:?} components must lie in [0, 1]"
+            )));
+        }
+        let settings = RenderSettings {
+            width: size.0,
+            height: size.1,
+            step,
+            termination,
+            lod,
+            renderer: renderer
+                .parse()
+                .map_err(|e: voxcast_render::RenderError| PyValueError::new_err(e.to_string()))?,
+            preintegration,
+            background,
+            threads,
+            range: range.map(|r| [r.0, r.1]),
+            skip_empty,
+            homogeneous,
+            level_step,
+            prefetch,
+            isa: isa.map(isa_arg).transpose()?,
+        };
+        let vol = &*self.vol;
+        let (img, stats) = py
+            .detach(|| voxcast_render::render(vol, &cam, &tf, &settings))
+            .map_err(|e| match e {
+                voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
+                e => vx(e),
+            })?;
+        let (h, w) = (img.height as usize, img.width as usize);
+        let pixels = PyArray1::from_vec(py, img.pixels).reshape([h, w, 3])?;
+        let stats = py.import("json")?.getattr("loads")?.call1((stats.to_json(),))?;
+        py.import("voxcast._image")?.getattr("Image")?.call1((pixels, stats))
+    }
+}
+
+/// Add the rendering classes and functions to the module.
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Camera>()?;
+    m.add_class::<TransferFunction>()?;
+    m.add("PRESETS", voxcast_render::PRESETS.to_vec())?;
+    m.add_function(wrap_pyfunction!(encode_png, m)?)?;
+    m.add_function(wrap_pyfunction!(write_png, m)?)?;
+    m.add_function(wrap_pyfunction!(read_png, m)?)?;
+    m.add_function(wrap_pyfunction!(psnr, m)?)?;
+    Ok(())
+}

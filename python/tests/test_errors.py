@@ -1,0 +1,125 @@
+"""Bad arguments raise clear Python exceptions carrying the reason."""
+
+import numpy as np
+import pytest
+import voxcast
+
+
+@pytest.fixture
+def ds(tmp_path, ramp):
+    voxcast.convert(ramp, tmp_path / "ds", brick=16)
+    return voxcast.open(tmp_path / "ds")
+
+
+def test_open_missing_or_invalid_dataset(tmp_path):
+    with pytest.raises(voxcast.VoxcastError, match="meta.vxm"):
+        voxcast.open(tmp_path / "nothing-here")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "meta.vxm").write_bytes(b"NOTVOXCAST" + b"\0" * 300)
+    (bad / "data.vxd").write_bytes(b"")
+    with pytest.raises(voxcast.VoxcastError):
+        voxcast.open(bad)
+
+
+def test_convert_argument_errors(tmp_path, ramp):
+    out = tmp_path / "o"
+    with pytest.raises(ValueError, match="3 dimensions"):
+        voxcast.convert(ramp[0], out)
+    with pytest.raises(ValueError, match="empty axis"):
+        voxcast.convert(np.zeros((0, 4, 4), np.uint8), out)
+    with pytest.raises(voxcast.VoxcastError, match="17"):
+        voxcast.convert(ramp, out, brick=17)
+    with pytest.raises(ValueError, match="layout"):
+        voxcast.convert(ramp, out, layout="hilbert")
+    with pytest.raises(ValueError, match="memory"):
+        voxcast.convert(ramp, out, memory="lots")
+    with pytest.raises(ValueError, match="threads"):
+        voxcast.convert(ramp, out, threads=0)
+    with pytest.raises(ValueError, match="spacing"):
+        voxcast.convert(ramp, out, spacing=(1.0, 0.0, 1.0))
+    with pytest.raises(TypeError, match="dtype="):
+        voxcast.convert(ramp.astype(np.int64), out)
+    with pytest.raises(TypeError, match="not a Voxcast voxel type"):
+        voxcast.convert(ramp, out, dtype=np.float64)
+    with pytest.raises(TypeError, match="callable"):
+        voxcast.convert(ramp, out, progress=3)
+    with pytest.raises(TypeError, match="source must be"):
+        voxcast.convert(object(), out)
+    with pytest.raises(TypeError, match="raw"):
+        voxcast.convert(ramp, out, shape=(1, 2, 3))
+    assert not out.exists()
+
+
+def test_convert_path_errors(tmp_path, ramp):
+    raw = tmp_path / "v.raw"
+    raw.write_bytes(ramp.tobytes()[:-2])
+    with pytest.raises(voxcast.VoxcastError, match=str(ramp.nbytes)):
+        voxcast.convert(raw, tmp_path / "o", shape=ramp.shape, dtype="u16")
+    with pytest.raises(TypeError, match="both shape"):
+        voxcast.convert(raw, tmp_path / "o", shape=ramp.shape)
+    with pytest.raises(voxcast.VoxcastError):
+        voxcast.convert(tmp_path / "missing.raw", tmp_path / "o", shape=ramp.shape, dtype="u16")
+    with pytest.raises(ValueError, match="endian"):
+        voxcast.convert(raw, tmp_path / "o", shape=ramp.shape, dtype="u16", endian="middle")
+
+
+def test_existing_output_needs_force(tmp_path, ramp):
+    out = tmp_path / "o"
+    voxcast.convert(ramp, out, brick=16)
+    with pytest.raises(voxcast.VoxcastError):
+        voxcast.convert(ramp, out, brick=16)
+    voxcast.convert(ramp[::-1].copy(), out, brick=16, force=True)
+    assert float(voxcast.open(out).sample([0, 0, 0])) == ramp[-1, 0, 0]
+
+
+class Failing:
+    shape = (40, 30, 30)
+    dtype = np.dtype(np.uint8)
+
+    def __getitem__(self, key):
+        if key[0].start > 0:
+            raise RuntimeError("the storage went away")
+        return np.zeros(tuple(s.stop - s.start for s in key), np.uint8)
+
+
+def test_errors_inside_the_source_propagate(tmp_path):
+    with pytest.raises(RuntimeError, match="storage went away"):
+        voxcast.convert(Failing(), tmp_path / "o", brick=16, memory="256K", threads=1)
+    assert not (tmp_path / "o").exists()
+
+
+class WrongShape:
+    shape = (20, 20, 20)
+    dtype = np.dtype(np.uint8)
+
+    def __getitem__(self, key):
+        return np.zeros((1, 1, 1), np.uint8)
+
+
+def test_a_source_returning_the_wrong_shape_is_reported(tmp_path):
+    with pytest.raises(ValueError, match="slicing"):
+        voxcast.convert(WrongShape(), tmp_path / "o", brick=16)
+
+
+def test_a_raising_progress_callback_stops_the_conversion(tmp_path, ramp):
+    def progress(done, total):
+        if done > 0:
+            raise KeyError("stop here")
+
+    with pytest.raises(KeyError, match="stop here"):
+        voxcast.convert(ramp, tmp_path / "o", brick=16, memory="64K", threads=1, progress=progress)
+    assert not (tmp_path / "o").exists()
+
+
+def test_sample_argument_errors(ds):
+    with pytest.raises(ValueError, match="level 9"):
+        ds.sample([[0, 0, 0]], level=9)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        ds.sample(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="not finite"):
+        ds.sample([[0, np.nan, 0]])
+    with pytest.raises(ValueError, match="numbers"):
+        ds.sample([["a", "b", "c"]])
+    with pytest.raises(OverflowError):
+        ds.sample([[0, 0, 0]], level=-1)
