@@ -21,19 +21,20 @@ fi
 source "$VENV/bin/activate"
 python -m pip install -q --disable-pip-version-check "maturin>=1.7,<2" "numpy>=1.21" "scipy>=1.7" "pytest>=7"
 
-# The extension builds in python/target (its own Cargo workspace and lock file, so it never
+# The extension builds in $CARGO_TARGET_DIR/python (its own Cargo workspace and lock file, so it never
 # waits on the main workspace's build lock); --no-build-isolation reuses the maturin above.
-CARGO_TARGET_DIR="$ROOT/python/target" python -m pip install -q --disable-pip-version-check \
+PYTARGET="${CARGO_TARGET_DIR:-$ROOT/target}/python"
+CARGO_TARGET_DIR="$PYTARGET" python -m pip install -q --disable-pip-version-check \
   --no-build-isolation --force-reinstall --no-deps "$ROOT/python"
 
 # The extension crate is outside the main workspace, so scripts/test.sh's fmt and clippy miss it.
 cargo fmt --manifest-path "$ROOT/python/Cargo.toml" -- --check
-CARGO_TARGET_DIR="$ROOT/python/target" cargo clippy -q --manifest-path "$ROOT/python/Cargo.toml" --all-targets -- -D warnings
+CARGO_TARGET_DIR="$PYTARGET" cargo clippy -q --manifest-path "$ROOT/python/Cargo.toml" --all-targets -- -D warnings
 
 # The CLI for the "Python render equals CLI render" test, in the workspace's target/ with the
 # test profile, so it reuses what scripts/test.sh's `cargo test --workspace` just compiled.
 cargo build -q --profile test -p voxcast
-export VOXCAST_CLI="$ROOT/target/debug/voxcast" VOXCAST_REQUIRE_CLI=1
+export VOXCAST_CLI="${CARGO_TARGET_DIR:-$ROOT/target}/debug/voxcast" VOXCAST_REQUIRE_CLI=1
 
 # From the repository root, so the source folder python/voxcast (no extension) is not imported.
 cd "$ROOT"

@@ -23,8 +23,9 @@ command -v npm >/dev/null || apt_install npm
 # playwright-core only (no browser download: it drives the system chromium).
 (cd crates/view/e2e && npm ci --no-audit --no-fund --silent)
 
-cargo build --release -p voxcast --quiet
-bin="$PWD/target/release/voxcast"
+# The test profile (optimised, see Cargo.toml) reuses what `cargo test --workspace` compiled.
+cargo build --profile test -p voxcast --quiet
+bin="${CARGO_TARGET_DIR:-$PWD/target}/debug/voxcast"
 work="${TMPDIR:-/tmp}/voxcast-view-e2e"
 mkdir -p "$work"
 # The demo dataset (a 192^3 u16 CT-like volume); reused when it is already there.
