@@ -219,3 +219,25 @@ def test_unrecognised_file_asks_for_shape_and_dtype(tmp_path):
         voxcast.convert(path, tmp_path / "o", format="hdf9")
     with pytest.raises(TypeError, match="select what to read"):
         voxcast.convert(np.zeros((2, 2, 2), np.uint8), tmp_path / "o", channel=1)
+
+
+def test_real_zarr_array_converts_chunk_by_chunk(tmp_path, noise):
+    zarr = pytest.importorskip("zarr")
+    z = zarr.open_array(str(tmp_path / "a.zarr"), mode="w", shape=noise.shape, chunks=(8, 16, 16), dtype=noise.dtype)
+    z[:] = noise
+    voxcast.convert(z, tmp_path / "z", brick=16, memory="1M", threads=1)
+    ds = voxcast.open(tmp_path / "z")
+    assert ds.shape == noise.shape
+    pts = random_points(noise.shape, 2000, seed=8)
+    np.testing.assert_allclose(ds.sample(pts), scipy_sample(noise, pts), atol=1e-5)
+
+
+def test_real_dask_array_converts_slab_by_slab(tmp_path, ramp):
+    da = pytest.importorskip("dask.array")
+    lazy = (da.from_array(ramp, chunks=(5, 29, 45)) // 3 + 7).astype(np.uint16)
+    voxcast.convert(lazy, tmp_path / "d", brick=16, memory="1M", threads=1)
+    ds = voxcast.open(tmp_path / "d")
+    assert ds.dtype == np.dtype(np.uint16)
+    pts = random_points(ramp.shape, 2000, seed=9)
+    want = scipy_sample((ramp // 3 + 7).astype(np.uint16), pts)
+    np.testing.assert_allclose(ds.sample(pts), want, rtol=1e-6, atol=1e-2)
