@@ -254,7 +254,9 @@ def main():
     ap.add_argument("--clean", action="store_true", help="delete --data afterwards")
     a = ap.parse_args()
     if a.figures[0] == "plot":
+        sys.path.insert(0, str(Path(__file__).parent))
         import plot
+
         plot.main(Path(a.figures[1]) if len(a.figures) > 1 else None)
         return
     if not VOXCAST.exists():

@@ -113,7 +113,7 @@ pub struct ViewArgs {
     /// Ray grouping.
     #[arg(long, value_enum, default_value_t = RendererArg::Simd)]
     pub renderer: RendererArg,
-    /// Background colour r,g,b in [0,1].
+    /// Background colour r,g,b, each between 0 and 1.
     #[arg(long, value_name = "R,G,B", value_parser = parse_triple, default_value = "0,0,0")]
     pub background: [f64; 3],
     /// Worker threads (default: all cores).

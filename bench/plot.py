@@ -1,0 +1,111 @@
+"""Plots (PNG, docs/img/bench/) and Markdown tables from a bench/results/<date>-<host>/ folder.
+
+    python3 bench/run.py plot bench/results/2026-12-13-host
+Needs matplotlib for the plots (tables are printed without it).
+"""
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+IMG = ROOT / "docs" / "img" / "bench"
+
+
+def load(d, name):
+    p = d / f"{name}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def table(head, rows):
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def main(d=None):
+    if d is None:
+        d = sorted((ROOT / "bench" / "results").iterdir())[-1]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        plt = None
+        print("(matplotlib not installed: tables only)", file=sys.stderr)
+    IMG.mkdir(parents=True, exist_ok=True)
+
+    conv = load(d, "convert")
+    if conv:
+        print("\n### Conversion (fig 6.6 / 6.7)\n")
+        print(table(["data", "brick", "time s", "MB/s", "% of raw", "peak RSS MiB"],
+                    [[r["kind"], r["brick"], f"{r['seconds']:.2f}", f"{r['mb_per_s']:.0f}",
+                      f"{r['percent_of_raw']:.1f}", f"{r['peak_rss_bytes'] / 2**20:.0f}"] for r in conv]))
+        if plt:
+            fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+            for kind in sorted({r["kind"] for r in conv}):
+                rs = [r for r in conv if r["kind"] == kind]
+                ax[0].plot([r["brick"] for r in rs], [r["percent_of_raw"] for r in rs], "o-", label=kind)
+                ax[1].plot([r["brick"] for r in rs], [r["seconds"] for r in rs], "o-", label=kind)
+            for a, t in zip(ax, ["structure size, % of raw", "conversion time, s"]):
+                a.set_xscale("log", base=2)
+                a.set_xlabel("brick edge")
+                a.set_title(t)
+                a.legend()
+            fig.tight_layout()
+            fig.savefig(IMG / "convert.png", dpi=90)
+
+    br = load(d, "bricks")
+    if br:
+        print("\n### Time per sample and per ray vs brick size (fig 6.1, 6.8, 6.9)\n")
+        print(table(["brick", "layout", "renderer", "ns/sample", "us/ray"],
+                    [[r["brick"], r["layout"], r["renderer"], f"{r['ns_per_sample']:.2f}", f"{r['us_per_ray']:.1f}"]
+                     for r in br]))
+        if plt:
+            fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+            for layout, a in zip(["morton", "linear"], ax):
+                for rend in ["scalar", "simd", "packlet"]:
+                    rs = [r for r in br if r["layout"] == layout and r["renderer"] == rend]
+                    a.plot([r["brick"] for r in rs], [r["ns_per_sample"] for r in rs], "o-", label=rend)
+                a.set_xscale("log", base=2)
+                a.set_title(f"{layout}: ns per sample")
+                a.set_xlabel("brick edge")
+                a.legend()
+            fig.tight_layout()
+            fig.savefig(IMG / "bricks.png", dpi=90)
+
+    vol = load(d, "volumes")
+    if vol:
+        print("\n### Time per sample vs volume size, raw vs 64^3 bricks (fig 6.2)\n")
+        rows = []
+        for r in vol:
+            t, w = r["tree"], r["raw"]
+            rows.append(["x".join(map(str, r["dims"])),
+                         f"{1e9 / w['warm']['samples_per_s']:.2f}", f"{1e9 / t['warm']['samples_per_s']:.2f}",
+                         f"{1e9 / w['cold']['samples_per_s']:.2f}", f"{1e9 / t['cold']['samples_per_s']:.2f}",
+                         f"{(t['cold']['samples_per_s'] / w['cold']['samples_per_s']):.1f}x",
+                         f"{t['working_set_bytes'] / 2**20:.0f} MiB @ {t['cold_mb_per_s']:.0f} MB/s"])
+        print(table(["volume", "raw warm ns/s", "bricks warm ns/s", "raw cold ns/s", "bricks cold ns/s",
+                     "bricks vs raw (cold)", "bricks working set"], rows))
+
+    lod = load(d, "lod")
+    if lod:
+        print("\n### LOD vs lossless and vs uniform levels (fig 6.4 / 6.5)\n")
+        rows = []
+        for e in lod:
+            ll = e["lossless"]
+            for q in e["quality"]:
+                rows.append([e["kind"], "x".join(map(str, e["dims"])), f"quality {q['quality']}", f"{q['psnr']:.1f}",
+                             f"{q['warm']['time_s'] * 1e3:.1f}", f"{ll['warm']['time_s'] / q['warm']['time_s']:.1f}x",
+                             f"{q['cold']['time_s'] * 1e3:.1f}", f"{ll['cold']['time_s'] / q['cold']['time_s']:.1f}x"])
+            for u in e["uniform"]:
+                rows.append([e["kind"], "x".join(map(str, e["dims"])), f"level {u['level']}", f"{u['psnr']:.1f}",
+                             f"{u['warm']['time_s'] * 1e3:.1f}", f"{ll['warm']['time_s'] / u['warm']['time_s']:.1f}x",
+                             f"{u['cold']['time_s'] * 1e3:.1f}", f"{ll['cold']['time_s'] / u['cold']['time_s']:.1f}x"])
+        print(table(["data", "volume", "setting", "PSNR dB", "warm ms", "speed-up warm", "cold ms", "speed-up cold"],
+                    rows))
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else None)
