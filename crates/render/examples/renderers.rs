@@ -2,10 +2,13 @@
 //!
 //! `cargo run --release -p voxcast-render --example renderers -- [DIR] [N] [RUNS]`
 //! builds a N^3 u16 `ct` and `em` dataset (64^3 bricks) under DIR (default /tmp/voxcast-renderers,
-//! N = 256), then renders each 256x256, lossless, with every renderer on 1 thread and on all cores.
+//! N = 256), then renders each 256x256, lossless, with every renderer (and, on AVX-512 hosts,
+//! the SIMD renderer with AVX2 kernels too) on 1 thread and on all cores. Runs are interleaved
+//! (every configuration once per round) so machine noise spreads over all of them; the table
+//! gives the median samples/s of RUNS rounds (default 5) and the SIMD / scalar ratio.
 
 use std::path::PathBuf;
-use voxcast_render::{render, Camera, Lod, RenderSettings, RendererKind, TransferFunction};
+use voxcast_render::{render, Camera, Isa, Lod, RenderSettings, RendererKind, TransferFunction};
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::format::DType;
 use voxcast_volume::generate::{Generator, Kind};
@@ -20,9 +23,31 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let dir = PathBuf::from(args.get(1).cloned().unwrap_or("/tmp/voxcast-renderers".into()));
     let n: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(256);
-    let runs: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(5);
+    let runs: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(5).max(1);
     std::fs::create_dir_all(&dir).unwrap();
     let cores = std::thread::available_parallelism().map(|c| c.get()).unwrap_or(1);
+    let isa = Isa::detect();
+    // (column name, renderer, instruction set)
+    let mut configs = vec![
+        ("scalar", RendererKind::Scalar, isa),
+        ("simd", RendererKind::Simd, isa),
+        ("packlet", RendererKind::Packlet, isa),
+    ];
+    if isa == Isa::Avx512 {
+        configs.push(("simd-avx2", RendererKind::Simd, Isa::Avx2));
+    }
+    if isa != Isa::Portable {
+        configs.push(("simd-portable", RendererKind::Simd, Isa::Portable));
+    }
+    println!(
+        "M samples/s, 256x256 lossless, median of {runs} interleaved runs, isa {}",
+        isa.name()
+    );
+    print!("{:<26}", "dataset, threads");
+    for (name, _, _) in &configs {
+        print!("{name:>14}");
+    }
+    println!("{:>14}{:>12}", "simd/scalar", "samples");
     for (kind, tf) in [(Kind::Ct, "bone"), (Kind::Em, "em")] {
         let out = dir.join(format!("{kind}-{n}"));
         if TreeVolume::open(&out).is_err() {
@@ -36,34 +61,30 @@ fn main() {
         let vol = TreeVolume::open(&out).unwrap();
         let tf = TransferFunction::preset(tf).unwrap();
         for threads in [1, cores] {
-            let kinds = [RendererKind::Scalar, RendererKind::Simd, RendererKind::Packlet];
-            let mut rates = vec![Vec::new(); 3];
-            let mut times = vec![Vec::new(); 3];
-            let mut samples = [0u64; 3];
+            let mut rates = vec![Vec::new(); configs.len()];
+            let mut samples = 0u64;
             for _ in 0..runs {
-                for (k, &renderer) in kinds.iter().enumerate() {
+                for (k, &(_, renderer, isa)) in configs.iter().enumerate() {
                     let s = RenderSettings {
                         width: 256,
                         height: 256,
                         lod: Lod::Lossless,
                         renderer,
+                        isa: Some(isa),
                         threads: Some(threads),
                         ..Default::default()
                     };
                     let (_, st) = render(&vol, &Camera::default(), &tf, &s).unwrap();
                     rates[k].push(st.samples_per_s / 1e6);
-                    times[k].push(st.time_s);
-                    samples[k] = st.samples;
+                    samples = st.samples;
                 }
             }
-            for (k, renderer) in kinds.iter().enumerate() {
-                println!(
-                    "{kind} {n}^3 u16, {threads} thread(s), {renderer:?}: median {:.1} M samples/s, {:.4} s, {} samples",
-                    median(rates[k].clone()),
-                    median(times[k].clone()),
-                    samples[k]
-                );
+            let med: Vec<f64> = rates.into_iter().map(median).collect();
+            print!("{:<26}", format!("{kind} {n}^3 u16, {threads}"));
+            for m in &med {
+                print!("{m:>14.1}");
             }
+            println!("{:>14.2}{samples:>12}", med[1] / med[0]);
         }
     }
 }

@@ -1,17 +1,21 @@
-//! Lane-parallel building blocks: a vectorisable exponential, the W-lane trilinear brick
-//! sampler, and the instruction-set dispatch (AVX-512, AVX2, portable) chosen once per frame.
+//! Lane-parallel building blocks: the exponential every kernel uses, a portable W-lane
+//! trilinear brick sampler, and the instruction-set choice (AVX-512, AVX2, portable) made once
+//! per frame. The brick kernels themselves live in `kernel.rs`.
 
 use serde::Serialize;
 use voxcast_format::{BrickIndexer, Voxel};
 
 /// `exp(-x)` for `x >= 0` (larger inputs flush towards 0), written so it vectorises: range
 /// reduction to `2^n * 2^f` with `|f| <= 1/2` and a degree-7 Taylor polynomial for `2^f`
-/// (relative error below 1e-6 + 1e-7 x, the f32 rounding of x itself, far under the 8-bit output's resolution). The scalar and the
-/// vector paths both use it, so renderers agree bit for bit on the optics.
+/// (relative error below 1e-6 + 1e-7 x, the f32 rounding of x itself, far under the 8-bit
+/// output's resolution). The vector kernels evaluate the same polynomial (with fused
+/// multiply-adds), so renderers agree on the optics to float rounding.
 #[inline(always)]
 pub fn exp_neg(x: f32) -> f32 {
     let y = (-x.clamp(0.0, 87.0)) * std::f32::consts::LOG2_E;
-    let n = y.round();
+    // Round to nearest even by the 1.5 * 2^23 trick (exact for |y| < 2^22; no libm call).
+    const MAGIC: f32 = 12_582_912.0;
+    let n = (y + MAGIC) - MAGIC;
     let f = (y - n) * std::f32::consts::LN_2;
     // e^f, |f| <= ln2/2.
     let p = 1.0
@@ -51,6 +55,22 @@ impl Isa {
             }
         }
         Isa::Portable
+    }
+
+    /// This instruction set if the CPU runs it, else the best one it does (so a forced setting
+    /// can never run instructions the CPU lacks).
+    pub fn capped(self) -> Isa {
+        let rank = |i: Isa| match i {
+            Isa::Portable => 0,
+            Isa::Avx2 => 1,
+            Isa::Avx512 => 2,
+        };
+        let best = Isa::detect();
+        if rank(self) <= rank(best) {
+            self
+        } else {
+            best
+        }
     }
 
     /// Natural lane count for the SIMD renderer on this instruction set.

@@ -23,6 +23,7 @@
 
 pub mod camera;
 pub mod image;
+mod kernel;
 pub mod lanes;
 mod raw;
 mod trace;
@@ -410,7 +411,7 @@ fn render_typed<T: Voxel>(
     let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
     let tables = TfTables::new(tf, range[0], range[1], settings.preintegration);
     let space = Space::new(h.dims, h.spacing, settings.step);
-    let isa = settings.isa.unwrap_or_else(Isa::detect);
+    let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
     let touched = NodeSet::new(vol.nodes().len());
     let frame = Frame {
@@ -425,6 +426,7 @@ fn render_typed<T: Voxel>(
             Lod::Quality(q) => 1.0 / q,
             _ => 0.0,
         },
+        ix_fits: kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
     };
     let cam_frame = camera.frame();
     let (w, hgt) = (settings.width, settings.height);
@@ -442,13 +444,14 @@ fn render_typed<T: Voxel>(
     let prefetched = NodeSet::new(if settings.prefetch { vol.nodes().len() } else { 0 });
     let ((), threads) = with_pool(settings.threads, || {
         if settings.prefetch && !empty {
-            let _ = run_tiles(w, hgt, 8, 1, levels, |pixels, _colors, _cn| {
-                let mut pk = Packet::<8>::new();
+            // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
+            let _ = run_tiles(w, hgt, 8, 8, levels, |pixels, _colors, _cn| {
+                let mut pk = Packet::<64>::new();
                 setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
                 let mut left = pk.live_mask();
                 while left != 0 {
                     let sign = pk.sign(left.trailing_zeros() as usize);
-                    let group = (0..8)
+                    let group = (0..64)
                         .filter(|&i| left >> i & 1 != 0 && pk.sign(i) == sign)
                         .fold(0u64, |m, i| m | 1 << i);
                     trace::collect(&frame, &pk, frame.top, [0; 3], group, sign, &prefetched);

@@ -1,14 +1,18 @@
-//! The raw integrator (the thesis's baseline): one ray at a time straight through a row-major
-//! raw file at full resolution, with the same sample grid, optics and termination as the tree
-//! integrator so a lossless tree render and a raw render of the same data agree.
+//! The raw integrator (the thesis's baseline): rays straight through a row-major raw file at
+//! full resolution, with the same sample grid, optics and termination as the tree integrator so
+//! a lossless tree render and a raw render of the same data agree. The scalar renderer shades
+//! one ray at a time; the SIMD and packlet renderers a horizontal vector of 16 (AVX-512) or 8
+//! (AVX2) rays with gathers (volumes under 2 GiB; larger ones, and the portable instruction set,
+//! fall back to one ray at a time).
 
+use crate::kernel;
 use crate::trace::{composite, grid, Counters, Packet};
 use crate::{
     finish_stats, run_tiles, value_range, Camera, Image, LevelStats, RenderError, RenderSettings, RenderStats,
 };
-use crate::{Isa, Space, TfTables, TransferFunction};
+use crate::{Isa, RendererKind, Space, TfTables, TransferFunction};
 use std::time::Instant;
-use voxcast_format::Voxel;
+use voxcast_format::{DType, Voxel};
 use voxcast_volume::RawVolume;
 
 /// Finite min and max of the voxels (`(+inf, -inf)` when there is none).
@@ -83,7 +87,50 @@ pub(crate) fn render<T: Voxel>(
         }
         colors[0] = std::array::from_fn(|a| c[a] + trans * bg[a]);
     };
-    let ((img, cn), threads) = crate::with_pool(settings.threads, || run_tiles(w, h, 1, 1, 1, shade))?;
+    // The SIMD and packlet renderers shade horizontal packets of 16 (AVX-512) or 8 (AVX2) rays
+    // in lockstep; everything else, one ray at a time.
+    let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
+    let vector = settings.renderer != RendererKind::Scalar
+        && kernel::raw_fits::<T>(dims)
+        && match isa {
+            Isa::Avx512 => true,
+            Isa::Avx2 => T::DTYPE != DType::U32,
+            Isa::Portable => false,
+        };
+    let voxels = vol.voxels::<T>();
+    macro_rules! shade_lanes {
+        ($n:literal, $kernel:ident) => {
+            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+                let mut pk = Packet::<$n>::new();
+                for (k, &(x, y)) in pixels.iter().enumerate() {
+                    if x < w && y < h && space.max_extent > 0.0 {
+                        let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, x, y, w, h));
+                        pk.set(k, o, d, space.hi);
+                    }
+                }
+                // SAFETY: `isa` is capped to what this CPU runs, and picks the kernel's ISA.
+                let samples = unsafe {
+                    if preint {
+                        kernel::$kernel::<T, true>(voxels, dims, &tables, dt, thr, &mut pk)
+                    } else {
+                        kernel::$kernel::<T, false>(voxels, dims, &tables, dt, thr, &mut pk)
+                    }
+                };
+                cn.samples += samples;
+                cn.level_samples[0] += samples;
+                for k in 0..$n {
+                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                }
+            }
+        };
+    }
+    let ((img, cn), threads) = crate::with_pool(settings.threads, || match (vector, isa) {
+        #[cfg(target_arch = "x86_64")]
+        (true, Isa::Avx512) => run_tiles(w, h, 16, 1, 1, shade_lanes!(16, raw_lanes_avx512)),
+        #[cfg(target_arch = "x86_64")]
+        (true, _) => run_tiles(w, h, 8, 1, 1, shade_lanes!(8, raw_lanes_avx2)),
+        _ => run_tiles(w, h, 1, 1, 1, shade),
+    })?;
     let level = LevelStats {
         level: 0,
         bricks: 0,
@@ -97,7 +144,12 @@ pub(crate) fn render<T: Voxel>(
         &cn,
         vec![level],
         (0, 0),
-        (settings.renderer, Isa::Portable, threads, range),
+        (
+            settings.renderer,
+            if vector { isa } else { Isa::Portable },
+            threads,
+            range,
+        ),
     );
     Ok((img, stats))
 }

@@ -11,12 +11,13 @@
 //! skipping a node whose TF is zero on its value range is exact (the pre-integration segment
 //! restarts at the next node's entry).
 
-use crate::lanes::{exp_neg, sample_lanes, Isa};
+use crate::kernel::{self, BrickArgs};
+use crate::lanes::{exp_neg, Isa};
 use crate::transfer::TfTables;
 use crate::{Lod, RenderSettings};
 use std::sync::atomic::{AtomicU64, Ordering};
-use voxcast_format::{BrickIndexer, Voxel};
-use voxcast_volume::simd::{sample_brick_lanes_with, SimdLevel};
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
+use voxcast_format::{DType, Voxel};
 use voxcast_volume::{Brick, TreeVolume};
 
 /// Per-thread counters, merged into [`crate::RenderStats`].
@@ -84,6 +85,8 @@ pub(crate) struct Frame<'a> {
     pub touched: &'a NodeSet,
     pub top: usize,
     pub lod_scale: f32,
+    /// [`kernel::indexer_fits`] for the volume's brick indexer (checked once per frame).
+    pub ix_fits: bool,
 }
 
 /// A packet of `N` rays in index space; `t` is world length along the ray.
@@ -331,177 +334,57 @@ fn integrate<T: Voxel, const N: usize, const W: usize>(
         h,
         thr: f.settings.termination,
         tables: f.tables,
-        simd: match f.isa {
-            Isa::Avx512 => SimdLevel::Avx512,
-            Isa::Avx2 => SimdLevel::Avx2,
-            Isa::Portable => SimdLevel::Scalar,
-        },
     };
-    for chunk in 0..N.div_ceil(W) {
-        let m = (mask >> (chunk * W)) & (u64::MAX >> (64 - W));
-        if m == 0 {
-            continue;
-        }
-        let base = chunk * W;
-        let mut s = Chunk::<W>::load(pk, base, ta, tb);
-        let n = match f.isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the frame picked this instruction set only after detecting it at run time.
-            Isa::Avx512 => unsafe { chunk_avx512::<T, W>(&args, &mut s, m) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            Isa::Avx2 => unsafe { chunk_avx2::<T, W>(&args, &mut s, m) },
-            _ => chunk_body::<T, W>(&args, &mut s, m),
-        };
-        s.store(pk, base);
-        cn.samples += n;
-        cn.level_samples[l] += n;
-    }
+    let n = if f.tables.preintegrated() {
+        brick_lanes::<T, N, W, true>(f, &args, pk, ta, tb, mask)
+    } else {
+        brick_lanes::<T, N, W, false>(f, &args, pk, ta, tb, mask)
+    };
+    cn.samples += n;
+    cn.level_samples[l] += n;
 }
 
-struct BrickArgs<'a, T> {
-    brick: Brick<'a, T>,
-    ix: &'a BrickIndexer,
-    edge: usize,
-    origin: [f32; 3],
-    inv_scale: f32,
-    h: f32,
-    thr: f32,
-    tables: &'a TfTables,
-    simd: SimdLevel,
-}
-
-/// `W` lanes of a packet, copied out for the inner loop.
-struct Chunk<const W: usize> {
-    o: [[f32; W]; 3],
-    d: [[f32; W]; 3],
-    t0: [f32; W],
-    ta: [f32; W],
-    tb: [f32; W],
-    c: [[f32; W]; 3],
-    trans: [f32; W],
-}
-
-impl<const W: usize> Chunk<W> {
-    fn load<const N: usize>(pk: &Packet<N>, base: usize, ta: &[f32; N], tb: &[f32; N]) -> Self {
-        let lane = |v: &[f32; N], i: usize| if base + i < N { v[base + i] } else { 0.0 };
-        Chunk {
-            o: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.o[a], i))),
-            d: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.d[a], i))),
-            t0: std::array::from_fn(|i| lane(&pk.t0, i)),
-            ta: std::array::from_fn(|i| lane(ta, i)),
-            tb: std::array::from_fn(|i| lane(tb, i)),
-            c: std::array::from_fn(|a| std::array::from_fn(|i| lane(&pk.c[a], i))),
-            trans: std::array::from_fn(|i| if base + i < N { pk.trans[base + i] } else { 0.0 }),
-        }
-    }
-    fn store<const N: usize>(&self, pk: &mut Packet<N>, base: usize) {
-        for i in 0..W.min(N - base) {
-            for a in 0..3 {
-                pk.c[a][base + i] = self.c[a][i];
-            }
-            pk.trans[base + i] = self.trans[i];
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,bmi1,bmi2")]
-unsafe fn chunk_avx512<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
-    chunk_body::<T, W>(a, s, mask)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma,bmi1,bmi2")]
-unsafe fn chunk_avx2<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
-    chunk_body::<T, W>(a, s, mask)
-}
-
-/// The hot loop: all lanes of `mask` step through the brick in lockstep. Each iteration samples
-/// every live lane once (vectorised), then composites. Returns the samples taken.
+/// Dispatch one brick's lanes to the widest kernel the frame's instruction set and `W` allow.
 #[inline(always)]
-fn chunk_body<T: Voxel, const W: usize>(a: &BrickArgs<'_, T>, s: &mut Chunk<W>, mask: u64) -> u64 {
-    let preint = a.tables.preintegrated();
-    let mut live = [false; W];
-    let mut next = [0f32; W];
-    let mut prev = [0f32; W];
-    let mut sf = [0f32; W];
-    let mut pos = [0f32; W];
-    let mut val = [0f32; W];
-    let mut samples = 0u64;
-    for i in 0..W {
-        live[i] = mask >> i & 1 != 0;
-        let (first, _) = grid(s.t0[i], a.h, s.ta[i], s.tb[i]);
-        next[i] = first;
-        prev[i] = s.ta[i];
-        pos[i] = s.ta[i];
-    }
-    let sample = |pos: &[f32; W], val: &mut [f32; W]| {
-        let mut x = [0f32; W];
-        let mut y = [0f32; W];
-        let mut z = [0f32; W];
-        for i in 0..W {
-            x[i] = (s.o[0][i] + pos[i] * s.d[0][i] - a.origin[0]) * a.inv_scale;
-            y[i] = (s.o[1][i] + pos[i] * s.d[1][i] - a.origin[1]) * a.inv_scale;
-            z[i] = (s.o[2][i] + pos[i] * s.d[2][i] - a.origin[2]) * a.inv_scale;
-        }
-        match a.brick {
-            // Whole vectors go to the volume crate's gather kernels; single lanes stay scalar.
-            Brick::Stored(data) if W.is_multiple_of(8) && a.simd != SimdLevel::Scalar => {
-                sample_brick_lanes_with::<T, W>(a.simd, data, a.ix, a.edge, &x, &y, &z, val)
-            }
-            Brick::Stored(data) => sample_lanes::<T, W>(data, a.ix, a.edge, &x, &y, &z, val),
-            Brick::Constant(v) => *val = [v; W],
-        }
-    };
-    if preint {
-        // The segment of every lane starts at its node entry.
-        sample(&pos, &mut sf);
-        samples += live.iter().filter(|l| **l).count() as u64;
-    }
-    loop {
-        let mut exit = [false; W];
-        let mut any = false;
-        for i in 0..W {
-            if preint {
-                exit[i] = next[i] >= s.tb[i];
-                pos[i] = if exit[i] { s.tb[i] } else { next[i] };
-            } else {
-                if next[i] >= s.tb[i] {
-                    live[i] = false;
+fn brick_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
+    f: &Frame,
+    args: &BrickArgs<'_, T>,
+    pk: &mut Packet<N>,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mask: u64,
+) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let vector = |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| {
+            let mut n = 0;
+            for base in (0..N).step_by(W) {
+                let m = (mask >> base) & (u64::MAX >> (64 - W));
+                if m != 0 {
+                    n += run(pk, base, m);
                 }
-                pos[i] = next[i];
             }
-            any |= live[i];
-        }
-        if !any {
-            break;
-        }
-        sample(&pos, &mut val);
-        for i in 0..W {
-            if !live[i] {
-                continue;
+            n
+        };
+        match f.isa {
+            // SAFETY (all arms): the frame picked this instruction set only after detecting it
+            // at run time (a forced setting is capped by `Isa::capped`).
+            Isa::Avx512 if W == 16 && N.is_multiple_of(16) => {
+                return vector(pk, &|pk, base, m| unsafe {
+                    kernel::lanes_avx512::<T, N, PRE>(args, pk, base, ta, tb, m)
+                })
             }
-            samples += 1;
-            let (e, len) = if preint {
-                (a.tables.preint(sf[i], val[i]), pos[i] - prev[i])
-            } else {
-                (a.tables.point(val[i]), a.h)
-            };
-            let mut c = [s.c[0][i], s.c[1][i], s.c[2][i]];
-            composite(&mut c, &mut s.trans[i], e, len);
-            for ax in 0..3 {
-                s.c[ax][i] = c[ax];
+            Isa::Avx512 | Isa::Avx2 if W == 8 && N.is_multiple_of(8) && T::DTYPE != DType::U32 => {
+                return vector(pk, &|pk, base, m| unsafe {
+                    kernel::lanes_avx2::<T, N, PRE>(args, pk, base, ta, tb, m)
+                })
             }
-            sf[i] = val[i];
-            prev[i] = pos[i];
-            next[i] += a.h;
-            if (preint && exit[i]) || s.trans[i] < a.thr {
-                live[i] = false;
-            }
+            Isa::Avx512 => return unsafe { kernel::rays_avx512::<T, N, PRE>(args, f.ix_fits, pk, ta, tb, mask) },
+            Isa::Avx2 => return unsafe { kernel::rays_avx2::<T, N, PRE>(args, f.ix_fits, pk, ta, tb, mask) },
+            Isa::Portable => {}
         }
     }
-    samples
+    kernel::rays::<T, N, PRE>(args, f.ix_fits, pk, ta, tb, mask)
 }
 
 /// Trace one packet from the top of the octree; the lanes are split by direction octant so each

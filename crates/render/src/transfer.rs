@@ -334,6 +334,10 @@ impl MaxQuery {
 ///   and c over the grid, each integrated exactly (Simpson's rule on every piece between keys,
 ///   where sigma*c is quadratic), so building costs O(n^2) and no numerical quadrature error.
 ///   Lookups are bilinear in (front, back).
+/// * Both tables are stored compactly for the vector kernels' gathers: each entry is 64 bits,
+///   extinction as `f32` and colour with 10 bits per channel (error at most 1/2046, an eighth
+///   of an 8-bit output step), so one 64-bit gather reads a whole entry. The pre-integration
+///   table is 512 KiB, so it stays in L2.
 /// * Empty-space skipping: the exact maximum of sigma on each grid bin, with a sparse table, so
 ///   "is the TF zero on `[min, max]`" is O(1) per node. The query covers every table entry a
 ///   lookup for a value in `[min, max]` can touch, so skipping never changes the picture.
@@ -343,8 +347,11 @@ pub struct TfTables {
     pub lo: f64,
     /// High end of the value range (key 1).
     pub hi: f64,
-    pub(crate) point: Vec<[f32; 4]>,
-    pub(crate) preint: Vec<[f32; 4]>,
+    /// Point-sampled entries ([`entry`]: extinction and packed colour), [`POINT_TABLE_SIZE`] of them.
+    pub(crate) point: Vec<u64>,
+    /// Pre-integrated entries ([`entry`]: mean extinction and extinction-weighted mean colour),
+    /// row-major (front value, back value), [`PREINT_TABLE_SIZE`]^2 of them.
+    pub(crate) preint: Vec<u64>,
     pub(crate) point_scale: f32,
     pub(crate) preint_scale: f32,
     pub(crate) offset: f32,
@@ -359,15 +366,21 @@ impl TfTables {
     pub fn new(tf: &TransferFunction, lo: f64, hi: f64, preintegrated: bool) -> TfTables {
         let hi = if hi > lo { hi } else { lo + 1.0 };
         let key_of = |i: usize, n: usize| i as f64 / (n - 1) as f64;
-        let point: Vec<[f32; 4]> = (0..POINT_TABLE_SIZE)
+        let point: Vec<u64> = (0..POINT_TABLE_SIZE)
             .map(|i| {
                 let k = key_of(i, POINT_TABLE_SIZE);
-                let c = tf.color(k);
-                [tf.sigma_at(k) as f32, c[0] as f32, c[1] as f32, c[2] as f32]
+                entry(tf.sigma_at(k), tf.color(k))
             })
             .collect();
         let n = PREINT_TABLE_SIZE;
-        let preint = if preintegrated { build_preint(tf, n) } else { Vec::new() };
+        let preint: Vec<u64> = if preintegrated {
+            build_preint(tf, n)
+                .iter()
+                .map(|e| entry(e[0], [e[1], e[2], e[3]]))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let bins = if preintegrated { n } else { POINT_TABLE_SIZE };
         let max_bins: Vec<f32> = (0..bins - 1)
             .map(|b| tf.max_sigma(key_of(b, bins), key_of(b + 1, bins)) as f32)
@@ -409,15 +422,31 @@ impl TfTables {
         if s.is_nan() {
             return [0.0; 4];
         }
-        let x = ((s - self.offset) * self.point_scale).clamp(0.0, (POINT_TABLE_SIZE - 1) as f32);
-        let i = (x as usize).min(POINT_TABLE_SIZE - 2);
-        let f = x - i as f32;
-        let (a, b) = (self.point[i], self.point[i + 1]);
-        std::array::from_fn(|c| a[c] + (b[c] - a[c]) * f)
+        let top = (POINT_TABLE_SIZE - 1) as f32;
+        let x = ((s - self.offset) * self.point_scale).clamp(0.0, top);
+        // x >= 0, so truncation is the floor.
+        let c = (x as u32 as f32).min(top - 1.0);
+        let f = x - c;
+        let i = c as usize;
+        // SAFETY: 0 <= i <= POINT_TABLE_SIZE - 2 by the clamps, and the table holds
+        // POINT_TABLE_SIZE entries (built in `new`).
+        let ((s0, u0), (s1, u1)) = unsafe {
+            (
+                split_entry(*self.point.get_unchecked(i)),
+                split_entry(*self.point.get_unchecked(i + 1)),
+            )
+        };
+        let lerp = |a: f32, b: f32| a + (b - a) * f;
+        [
+            lerp(s0, s1),
+            lerp(u0[0], u1[0]) * COLOR_SCALE,
+            lerp(u0[1], u1[1]) * COLOR_SCALE,
+            lerp(u0[2], u1[2]) * COLOR_SCALE,
+        ]
     }
 
     /// Pre-integrated `[sigma_avg, r, g, b]` for a step from value `sf` to `sb` (NaN at either
-    /// end gives zero extinction).
+    /// end gives zero extinction). Bilinear in (front, back); the vector kernels compute the same.
     #[inline(always)]
     pub fn preint(&self, sf: f32, sb: f32) -> [f32; 4] {
         if sf.is_nan() || sb.is_nan() {
@@ -427,15 +456,27 @@ impl TfTables {
         let top = (n - 1) as f32;
         let xf = ((sf - self.offset) * self.preint_scale).clamp(0.0, top);
         let xb = ((sb - self.offset) * self.preint_scale).clamp(0.0, top);
-        let (i, j) = ((xf as usize).min(n - 2), (xb as usize).min(n - 2));
-        let (fi, fj) = (xf - i as f32, xb - j as f32);
-        let e = |a: usize, b: usize| self.preint[a * n + b];
-        let (e00, e10, e01, e11) = (e(i, j), e(i + 1, j), e(i, j + 1), e(i + 1, j + 1));
-        std::array::from_fn(|c| {
-            let a = e00[c] + (e10[c] - e00[c]) * fi;
-            let b = e01[c] + (e11[c] - e01[c]) * fi;
+        // xf, xb >= 0, so truncation is the floor.
+        let (ci, cj) = ((xf as u32 as f32).min(top - 1.0), (xb as u32 as f32).min(top - 1.0));
+        let (fi, fj) = (xf - ci, xb - cj);
+        let k = ci as usize * n + cj as usize;
+        assert!(self.preint.len() == n * n);
+        // SAFETY: ci, cj <= n - 2, so k + n + 1 <= n * n - 1; the table holds n * n entries
+        // (asserted above).
+        let e = |o: usize| split_entry(unsafe { *self.preint.get_unchecked(k + o) });
+        let (e00, e10, e01, e11) = (e(0), e(n), e(1), e(n + 1));
+        let (s, q) = ([e00.0, e10.0, e01.0, e11.0], [e00.1, e10.1, e01.1, e11.1]);
+        let bilerp = |e00: f32, e10: f32, e01: f32, e11: f32| {
+            let a = e00 + (e10 - e00) * fi;
+            let b = e01 + (e11 - e01) * fi;
             a + (b - a) * fj
-        })
+        };
+        [
+            bilerp(s[0], s[1], s[2], s[3]),
+            bilerp(q[0][0], q[1][0], q[2][0], q[3][0]) * COLOR_SCALE,
+            bilerp(q[0][1], q[1][1], q[2][1], q[3][1]) * COLOR_SCALE,
+            bilerp(q[0][2], q[1][2], q[2][2], q[3][2]) * COLOR_SCALE,
+        ]
     }
 
     /// The optical properties of a step from `sf` to `sb` in the frame's mode (`sf` is ignored
@@ -455,8 +496,42 @@ impl TfTables {
     }
 }
 
+/// Largest value of one packed colour channel (10 bits).
+pub(crate) const COLOR_MAX: u32 = 1023;
+/// Packed channel value to colour in `[0, 1]`.
+pub(crate) const COLOR_SCALE: f32 = 1.0 / COLOR_MAX as f32;
+
+/// Pack a colour in `[0, 1]^3` into 10 bits per channel (red in bits 0..10, green 10..20, blue
+/// 20..30). Rounding error is at most 1/2046 per channel, an eighth of an 8-bit output step.
+pub(crate) fn pack_color(c: [f64; 3]) -> u32 {
+    let q = |v: f64| (v.clamp(0.0, 1.0) * COLOR_MAX as f64).round() as u32;
+    q(c[0]) | q(c[1]) << 10 | q(c[2]) << 20
+}
+
+/// One table entry: extinction as `f32` bits in the low half, the packed colour in the high half
+/// (so one 64-bit gather reads both).
+pub(crate) fn entry(sigma: f64, c: [f64; 3]) -> u64 {
+    (sigma as f32).to_bits() as u64 | (pack_color(c) as u64) << 32
+}
+
+/// Extinction and unscaled colour channels of an [`entry`].
+#[inline(always)]
+pub(crate) fn split_entry(e: u64) -> (f32, [f32; 3]) {
+    (f32::from_bits(e as u32), unpack_color((e >> 32) as u32))
+}
+
+/// The three channels of a packed colour, as unscaled floats (`0.0..=1023.0`).
+#[inline(always)]
+pub(crate) fn unpack_color(v: u32) -> [f32; 3] {
+    [
+        (v & COLOR_MAX) as f32,
+        (v >> 10 & COLOR_MAX) as f32,
+        (v >> 20 & COLOR_MAX) as f32,
+    ]
+}
+
 /// Build the n x n pre-integration table over keys 0..1 (row = front value, column = back).
-fn build_preint(tf: &TransferFunction, n: usize) -> Vec<[f32; 4]> {
+fn build_preint(tf: &TransferFunction, n: usize) -> Vec<[f64; 4]> {
     let key = |i: usize| i as f64 / (n - 1) as f64;
     // Breakpoints where sigma or colour change slope.
     let mut breaks: Vec<f64> = tf
@@ -488,7 +563,7 @@ fn build_preint(tf: &TransferFunction, n: usize) -> Vec<[f32; 4]> {
         }
         prefix[i] = acc;
     }
-    let mut table = vec![[0f32; 4]; n * n];
+    let mut table = vec![[0f64; 4]; n * n];
     for i in 0..n {
         for j in 0..n {
             let entry = if i == j {
@@ -505,7 +580,7 @@ fn build_preint(tf: &TransferFunction, n: usize) -> Vec<[f32; 4]> {
                     [0.0, d[4] / len, d[5] / len, d[6] / len]
                 }
             };
-            table[i * n + j] = entry.map(|v| v as f32);
+            table[i * n + j] = entry;
         }
     }
     table

@@ -148,7 +148,8 @@ fn lossless_tree_equals_raw_and_all_paths_agree() {
         let lit = reference.pixels.iter().filter(|&&p| p > 20).count();
         assert!(lit > reference.pixels.len() / 10, "only {lit} lit channels");
         for renderer in [RendererKind::Scalar, RendererKind::Simd, RendererKind::Packlet] {
-            for isa in [Isa::detect(), Isa::Portable] {
+            // Every instruction set this CPU runs (AVX-512 hosts also run the AVX2 kernels).
+            for isa in [Isa::detect(), Isa::Avx2.capped(), Isa::Portable] {
                 let s = RenderSettings {
                     renderer,
                     isa: Some(isa),
@@ -182,6 +183,116 @@ fn lossless_tree_equals_raw_and_all_paths_agree() {
         let p = db(&img, &scalar);
         assert!(p >= 50.0, "{renderer:?} with LOD: {p:.1} dB against scalar");
     }
+}
+
+#[test]
+fn raw_integrator_agrees_on_every_path() {
+    // The raw integrator shades one ray at a time (scalar) or vectors of rays (SIMD, packlet).
+    let dir = tempfile::tempdir().unwrap();
+    let dims = [72, 64, 56];
+    let (_, raw_path) = ct_dataset(dir.path(), dims, 16, Layout::Morton);
+    let raw = RawVolume::open(&raw_path, dims, DType::U16, 0).unwrap();
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::orbit(75.0, 35.0, 2.0, [0.0; 3], 35.0);
+    for preintegration in [true, false] {
+        let base = RenderSettings {
+            preintegration,
+            renderer: RendererKind::Scalar,
+            ..settings(64, 48)
+        };
+        let (reference, st) = render_raw(&raw, [1.0; 3], &cam, &tf, &base).unwrap();
+        let lit = reference.pixels.iter().filter(|&&p| p > 20).count();
+        assert!(lit > reference.pixels.len() / 10, "only {lit} lit channels");
+        for renderer in [RendererKind::Simd, RendererKind::Packlet] {
+            for isa in [Isa::detect(), Isa::Avx2.capped(), Isa::Portable] {
+                let s = RenderSettings {
+                    renderer,
+                    isa: Some(isa),
+                    ..base.clone()
+                };
+                let (img, sv) = render_raw(&raw, [1.0; 3], &cam, &tf, &s).unwrap();
+                let p = db(&img, &reference);
+                assert!(
+                    p >= 50.0,
+                    "{renderer:?} {isa:?} preint={preintegration}: {p:.1} dB against scalar"
+                );
+                let ratio = sv.samples as f64 / st.samples as f64;
+                assert!(
+                    (ratio - 1.0).abs() < 0.01,
+                    "{renderer:?} {isa:?}: {} vs {} samples",
+                    sv.samples,
+                    st.samples
+                );
+            }
+        }
+    }
+}
+
+/// Every voxel type through every tree path and the raw integrator's paths: the vector kernels
+/// convert each type with their own gathers (sign extension, unsigned 32-bit, f32 with NaN).
+fn all_paths_agree_for<T: Voxel>(dir: &Path, map: impl Fn(f64) -> f64, nan_slab: bool) {
+    let dims = [40u64, 36, 34];
+    let g = Generator::new(Kind::Ct, dims, DType::U16, 9).unwrap();
+    let voxels: Vec<T> = (0..dims[2])
+        .flat_map(|z| (0..dims[1]).flat_map(move |y| (0..dims[0]).map(move |x| (x, y, z))))
+        .map(|(x, y, z)| {
+            if nan_slab && (10..13).contains(&x) {
+                T::from_f64(f64::NAN)
+            } else {
+                T::from_f64(map(g.value(x, y, z)))
+            }
+        })
+        .collect();
+    let name = format!("{:?}", T::DTYPE);
+    let vol = dataset(dir, &name, dims, &voxels, 16, Layout::Morton);
+    let raw_path = dir.join(format!("{name}.raw"));
+    let mut bytes = vec![0u8; voxels.len() * T::DTYPE.size()];
+    for (v, o) in voxels.iter().zip(bytes.chunks_exact_mut(T::DTYPE.size())) {
+        v.write_le(o);
+    }
+    std::fs::write(&raw_path, &bytes).unwrap();
+    let raw = RawVolume::open(&raw_path, dims, T::DTYPE, 0).unwrap();
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::orbit(40.0, 25.0, 2.0, [0.0; 3], 35.0);
+    // f32 data maps its finite min..max; give the raw integrator the same range as the tree.
+    let range = T::DTYPE
+        .is_float()
+        .then(|| [vol.header().value_min, vol.header().value_max]);
+    let base = RenderSettings {
+        lod: Lod::Lossless,
+        renderer: RendererKind::Scalar,
+        range,
+        ..settings(40, 40)
+    };
+    let (reference, _) = render(&vol, &cam, &tf, &base).unwrap();
+    let lit = reference.pixels.iter().filter(|&&p| p > 20).count();
+    assert!(lit > reference.pixels.len() / 20, "{name}: only {lit} lit channels");
+    for renderer in [RendererKind::Scalar, RendererKind::Simd, RendererKind::Packlet] {
+        for isa in [Isa::detect(), Isa::Avx2.capped(), Isa::Portable] {
+            let s = RenderSettings {
+                renderer,
+                isa: Some(isa),
+                ..base.clone()
+            };
+            let (img, _) = render(&vol, &cam, &tf, &s).unwrap();
+            let p = db(&img, &reference);
+            assert!(p >= 50.0, "{name} tree {renderer:?} {isa:?}: {p:.1} dB against scalar");
+            let (img, _) = render_raw(&raw, [1.0; 3], &cam, &tf, &s).unwrap();
+            let p = db(&img, &reference);
+            assert!(p >= 50.0, "{name} raw {renderer:?} {isa:?}: {p:.1} dB against the tree");
+        }
+    }
+}
+
+#[test]
+fn every_voxel_type_agrees_on_every_path() {
+    let dir = tempfile::tempdir().unwrap();
+    all_paths_agree_for::<u8>(dir.path(), |v| v * 255.0, false);
+    all_paths_agree_for::<i8>(dir.path(), |v| v * 255.0 - 128.0, false);
+    all_paths_agree_for::<u16>(dir.path(), |v| v * 65535.0, false);
+    all_paths_agree_for::<i16>(dir.path(), |v| v * 65535.0 - 32768.0, false);
+    all_paths_agree_for::<u32>(dir.path(), |v| v * 4.0e9, false);
+    all_paths_agree_for::<f32>(dir.path(), |v| v * 3.0 - 1.0, true);
 }
 
 #[test]
