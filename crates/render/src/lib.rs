@@ -65,6 +65,9 @@ pub enum RenderError {
     /// The volume layer failed.
     #[error(transparent)]
     Volume(#[from] VolumeError),
+    /// The frame was cancelled through [`RenderSettings::cancel`].
+    #[error("render cancelled")]
+    Cancelled,
 }
 
 /// How each ray picks its level.
@@ -137,6 +140,40 @@ pub struct RenderSettings {
     pub prefetch: bool,
     /// Force an instruction set (`None`: the best detected).
     pub isa: Option<Isa>,
+    /// Set this flag from another thread to stop the frame early: `render` then returns
+    /// [`RenderError::Cancelled`] (tiles not yet started are skipped, so it stops within a tile).
+    #[serde(skip)]
+    pub cancel: Option<Cancel>,
+}
+
+/// A shared flag that cancels a render in flight (see [`RenderSettings::cancel`]).
+#[derive(Debug, Clone, Default)]
+pub struct Cancel(pub std::sync::Arc<std::sync::atomic::AtomicBool>);
+
+impl Cancel {
+    /// A fresh, unset flag.
+    pub fn new() -> Cancel {
+        Cancel::default()
+    }
+    /// Ask the render to stop.
+    pub fn cancel(&self) {
+        self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+    /// Whether the render was asked to stop.
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+impl PartialEq for Cancel {
+    /// Two flags are equal when they are the same flag.
+    fn eq(&self, other: &Cancel) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+fn cancelled(c: &Option<Cancel>) -> bool {
+    c.as_ref().is_some_and(Cancel::is_cancelled)
 }
 
 impl Default for RenderSettings {
@@ -157,6 +194,7 @@ impl Default for RenderSettings {
             level_step: true,
             prefetch: true,
             isa: None,
+            cancel: None,
         }
     }
 }
@@ -324,7 +362,8 @@ const TILE: u32 = 32;
 
 /// Run `shade` on every packet of `pw x ph` pixels of every tile, in parallel over tiles, and
 /// assemble the image. `shade` fills lane colours (row-major within the packet).
-fn run_tiles<F>(w: u32, h: u32, pw: u32, ph: u32, levels: usize, shade: F) -> (Image, Counters)
+#[allow(clippy::too_many_arguments)]
+fn run_tiles<F>(w: u32, h: u32, pw: u32, ph: u32, levels: usize, cancel: &Option<Cancel>, shade: F) -> (Image, Counters)
 where
     F: Fn(&[(u32, u32)], &mut [[f32; 3]], &mut Counters) + Sync,
 {
@@ -338,6 +377,10 @@ where
         .map(|&(tx, ty)| {
             let mut cn = Counters::new(levels);
             let mut out = vec![[0f32; 3]; (TILE * TILE) as usize];
+            // A cancelled frame skips the tiles it has not started.
+            if cancelled(cancel) {
+                return (tx, ty, out, cn);
+            }
             let mut pixels = Vec::with_capacity((pw * ph) as usize);
             let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
             for py in (0..TILE).step_by(ph as usize) {
@@ -445,7 +488,7 @@ fn render_typed<T: Voxel>(
     let ((), threads) = with_pool(settings.threads, || {
         if settings.prefetch && !empty {
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
-            let _ = run_tiles(w, hgt, 8, 8, levels, |pixels, _colors, _cn| {
+            let _ = run_tiles(w, hgt, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
                 let mut pk = Packet::<64>::new();
                 setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
                 let mut left = pk.live_mask();
@@ -475,12 +518,15 @@ fn render_typed<T: Voxel>(
         };
     }
     let ((img, cn), _) = with_pool(settings.threads, || match (settings.renderer, isa.width()) {
-        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, shade_with!(1, 1)),
-        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, shade_with!(16, 16)),
-        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, shade_with!(8, 8)),
-        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, shade_with!(64, 16)),
-        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, shade_with!(64, 8)),
+        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1)),
+        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16)),
+        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8)),
+        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16)),
+        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8)),
     })?;
+    if cancelled(&settings.cancel) {
+        return Err(RenderError::Cancelled);
+    }
     // Per-level brick and byte counts from the set of touched nodes.
     let brick_bytes = h.brick_bytes();
     let mut per_level: Vec<LevelStats> = (0..levels)

@@ -3,7 +3,8 @@
 use std::path::{Path, PathBuf};
 use voxcast_format::{DType, Layout, Voxel, BRICK_SIZES};
 use voxcast_render::{
-    psnr, render, render_raw, Camera, Image, Isa, Lod, Projection, RenderSettings, RendererKind, TransferFunction,
+    psnr, render, render_raw, Camera, Cancel, Image, Isa, Lod, Projection, RenderError, RenderSettings, RendererKind,
+    TransferFunction,
 };
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::generate::{generate, Generator, Kind};
@@ -440,4 +441,54 @@ fn golden_ct_view() {
             .unwrap();
         panic!("golden image differs: {p:.1} dB < 45 dB; wrote {}", actual.display());
     }
+}
+
+#[test]
+fn a_cancelled_frame_stops_with_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (vol, raw) = ct_dataset(tmp.path(), [48, 48, 48], 16, Layout::Morton);
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    let cancel = Cancel::new();
+    let mut s = settings(64, 64);
+    s.cancel = Some(cancel.clone());
+    // Not yet cancelled: a normal frame.
+    assert!(render(&vol, &cam, &tf, &s).is_ok());
+    cancel.cancel();
+    assert!(matches!(render(&vol, &cam, &tf, &s), Err(RenderError::Cancelled)));
+    let rv = RawVolume::open(&raw, [48, 48, 48], DType::U16, 0).unwrap();
+    assert!(matches!(
+        render_raw(&rv, [1.0; 3], &cam, &tf, &s),
+        Err(RenderError::Cancelled)
+    ));
+}
+
+#[test]
+fn cancelling_from_another_thread_ends_a_long_frame_early() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (vol, _) = ct_dataset(tmp.path(), [96, 96, 96], 32, Layout::Morton);
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    let mut s = settings(1024, 1024);
+    s.lod = Lod::Lossless;
+    s.threads = Some(1);
+    s.prefetch = false;
+    let t0 = std::time::Instant::now();
+    render(&vol, &cam, &tf, &s).unwrap();
+    let full = t0.elapsed();
+    let cancel = Cancel::new();
+    s.cancel = Some(cancel.clone());
+    let r = std::thread::scope(|sc| {
+        sc.spawn(|| {
+            std::thread::sleep(full / 10);
+            cancel.cancel();
+        });
+        render(&vol, &cam, &tf, &s)
+    });
+    // Set a tenth of the way through, the flag stops the frame (no timing is asserted).
+    assert!(
+        matches!(r, Err(RenderError::Cancelled)),
+        "{:?}",
+        r.map(|(_, st)| st.time_s)
+    );
 }

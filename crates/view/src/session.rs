@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
-use voxcast_render::{render, Lod, RenderSettings, RenderStats};
+use voxcast_render::{render, Cancel, Lod, RenderError, RenderSettings, RenderStats};
 use voxcast_volume::TreeVolume;
 
 /// Target time of one interactive frame (render and encode), for at least 10 frames a second
@@ -35,6 +35,8 @@ pub struct Mailbox {
     ready: Condvar,
     generation: AtomicU64,
     closed: AtomicBool,
+    /// The cancel flag of the render in flight, raised by a newer request or by closing.
+    in_flight: Mutex<Option<Cancel>>,
 }
 
 impl Default for Mailbox {
@@ -44,6 +46,7 @@ impl Default for Mailbox {
             ready: Condvar::new(),
             generation: AtomicU64::new(0),
             closed: AtomicBool::new(false),
+            in_flight: Mutex::new(None),
         }
     }
 }
@@ -54,12 +57,28 @@ impl Mailbox {
         let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
         *slot = Some(job);
         self.generation.fetch_add(1, Ordering::SeqCst);
+        self.cancel_in_flight();
         self.ready.notify_one();
+    }
+
+    /// Cancel the render in flight, if any: a newer request makes it worthless.
+    fn cancel_in_flight(&self) {
+        if let Some(c) = self.in_flight.lock().unwrap_or_else(|e| e.into_inner()).as_ref() {
+            c.cancel();
+        }
+    }
+
+    /// A fresh cancel flag for the next render, registered as the one in flight.
+    pub fn start_render(&self) -> Cancel {
+        let c = Cancel::new();
+        *self.in_flight.lock().unwrap_or_else(|e| e.into_inner()) = Some(c.clone());
+        c
     }
 
     /// Stop the worker: it finishes the pass it is in and exits.
     pub fn close(&self) {
         self.closed.store(true, Ordering::SeqCst);
+        self.cancel_in_flight();
         let _slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
         self.ready.notify_all();
     }
@@ -247,24 +266,39 @@ pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Se
             if mailbox.generation() != generation || mailbox.is_closed() {
                 break;
             }
-            let out = render_pass(&vol, &job, pass, &mut pacer);
+            let cancel = mailbox.start_render();
+            if mailbox.generation() != generation {
+                break;
+            }
+            // A newer request cancels the render in flight: nothing is sent for it.
+            let Some(out) = render_pass(&vol, &job, pass, &mut pacer, Some(cancel)) else {
+                break;
+            };
             frames.send_replace(Some(Arc::new(out)));
         }
     }
 }
 
-/// Render and encode one pass.
-pub fn render_pass(vol: &TreeVolume, job: &Job, pass: Pass, pacer: &mut Pacer) -> Outgoing {
-    let settings = pass_settings(&job.settings, pass);
+/// Render and encode one pass; `None` when `cancel` stopped it.
+pub fn render_pass(
+    vol: &TreeVolume,
+    job: &Job,
+    pass: Pass,
+    pacer: &mut Pacer,
+    cancel: Option<Cancel>,
+) -> Option<Outgoing> {
+    let mut settings = pass_settings(&job.settings, pass);
+    settings.cancel = cancel;
     let t0 = Instant::now();
     let (img, stats) = match render(vol, &job.camera, &job.tf, &settings) {
         Ok(r) => r,
-        Err(e) => return Outgoing::Error(e.to_string()),
+        Err(RenderError::Cancelled) => return None,
+        Err(e) => return Some(Outgoing::Error(e.to_string())),
     };
     let t1 = Instant::now();
     let bytes = match encode(&img.pixels, img.width, img.height, pass.is_final) {
         Ok(b) => b,
-        Err(e) => return Outgoing::Error(format!("encoding the frame failed: {e}")),
+        Err(e) => return Some(Outgoing::Error(format!("encoding the frame failed: {e}"))),
     };
     let encode_s = t1.elapsed().as_secs_f64();
     pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s);
@@ -281,10 +315,10 @@ pub fn render_pass(vol: &TreeVolume, job: &Job, pass: Pass, pacer: &mut Pacer) -
         bytes: bytes.len(),
         stats,
     };
-    Outgoing::Frame {
+    Some(Outgoing::Frame {
         meta: serde_json::to_string(&meta).unwrap_or_default(),
         bytes,
-    }
+    })
 }
 
 #[cfg(test)]
@@ -304,6 +338,20 @@ mod tests {
                 ..Default::default()
             },
         }
+    }
+
+    #[test]
+    fn a_newer_request_cancels_the_render_in_flight() {
+        let m = Mailbox::default();
+        m.post(job(false, 10, 10));
+        let _ = m.take().unwrap();
+        let flag = m.start_render();
+        assert!(!flag.is_cancelled());
+        m.post(job(false, 10, 10));
+        assert!(flag.is_cancelled());
+        let flag = m.start_render();
+        m.close();
+        assert!(flag.is_cancelled());
     }
 
     #[test]
