@@ -464,6 +464,7 @@ impl Dataset {
             level_step,
             prefetch,
             isa: isa.map(isa_arg).transpose()?,
+            cancel: None,
         };
         let vol = &*self.vol;
         let (img, stats) = py

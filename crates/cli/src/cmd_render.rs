@@ -199,6 +199,7 @@ impl ViewArgs {
             level_step: !self.fixed_step,
             prefetch: !self.no_prefetch,
             isa: None,
+            cancel: None,
         })
     }
 
