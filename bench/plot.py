@@ -86,7 +86,7 @@ def main(d=None):
                          f"{1e9 / w['cold']['samples_per_s']:.2f}", f"{1e9 / t['cold']['samples_per_s']:.2f}",
                          f"{(t['cold']['samples_per_s'] / w['cold']['samples_per_s']):.1f}x",
                          f"{t['working_set_bytes'] / 2**20:.0f} MiB @ {t['cold_mb_per_s']:.0f} MB/s"])
-        print(table(["volume", "raw warm ns/s", "bricks warm ns/s", "raw cold ns/s", "bricks cold ns/s",
+        print(table(["volume", "raw warm ns/sample", "bricks warm ns/sample", "raw cold ns/sample", "bricks cold ns/sample",
                      "bricks vs raw (cold)", "bricks working set"], rows))
 
     lod = load(d, "lod")
