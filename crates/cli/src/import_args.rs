@@ -12,29 +12,6 @@ pub enum RescaleArg {
     Keep,
 }
 
-/// Parse a byte count with an optional K, M, G or T suffix (powers of 1024).
-fn parse_bytes(s: &str) -> Result<u64, String> {
-    let t = s.trim();
-    let (num, mul) = match t.char_indices().last() {
-        Some((i, c)) if c.is_ascii_alphabetic() => {
-            let m = match c.to_ascii_uppercase() {
-                'K' => 1u64 << 10,
-                'M' => 1 << 20,
-                'G' => 1 << 30,
-                'T' => 1 << 40,
-                _ => return Err(format!("unknown size suffix in '{s}' (K, M, G, T)")),
-            };
-            (&t[..i], m)
-        }
-        _ => (t, 1),
-    };
-    num.trim()
-        .parse::<u64>()
-        .ok()
-        .and_then(|n| n.checked_mul(mul))
-        .ok_or_else(|| format!("'{s}' is not a byte count"))
-}
-
 /// Options that select what to read from a structured input (owned by the importers).
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct ImportArgs {
@@ -60,7 +37,7 @@ pub struct ImportArgs {
     #[arg(long, value_name = "DIR")]
     pub temp_dir: Option<PathBuf>,
     /// Largest temporary copy allowed, in bytes (K/M/G/T suffixes).
-    #[arg(long, value_name = "BYTES", value_parser = parse_bytes)]
+    #[arg(long, value_name = "BYTES", value_parser = crate::progress::parse_size)]
     pub max_temp: Option<u64>,
 }
 
@@ -80,19 +57,5 @@ impl ImportArgs {
             temp_dir: self.temp_dir.clone(),
             max_temp_bytes: self.max_temp.unwrap_or(u64::MAX),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn byte_counts_take_suffixes() {
-        assert_eq!(parse_bytes("123"), Ok(123));
-        assert_eq!(parse_bytes("4K"), Ok(4096));
-        assert_eq!(parse_bytes("2g"), Ok(2 << 30));
-        assert!(parse_bytes("3X").is_err());
-        assert!(parse_bytes("99999999999T").is_err());
     }
 }

@@ -138,6 +138,8 @@ mod tests {
         assert_eq!(parse_size("512MiB"), Ok(512 << 20));
         assert_eq!(parse_size("100"), Ok(100));
         assert!(parse_size("1Q").is_err());
+        assert_eq!(parse_size("2g"), Ok(2 << 30));
+        assert!(parse_size("99999999999T").is_err());
         assert!(parse_spacing("1,1,nan").is_err());
         assert_eq!(parse_spacing("1,2,0.5"), Ok([1.0, 2.0, 0.5]));
         assert_eq!(human_bytes(1_234_567), "1.23 MB");
