@@ -350,11 +350,17 @@ async fn bad_messages_get_an_error_and_the_session_goes_on() {
     s.send(Message::text(r#"{"type":"open","path":"/etc/passwd"}"#))
         .await
         .unwrap();
-    let m = tokio::time::timeout(Duration::from_secs(20), s.next())
-        .await
-        .unwrap()
-        .unwrap()
-        .unwrap();
+    // The server's first ping may arrive before the reply: skip pings.
+    let m = loop {
+        let m = tokio::time::timeout(Duration::from_secs(20), s.next())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        if !matches!(m, Message::Ping(_) | Message::Pong(_)) {
+            break m;
+        }
+    };
     let v: serde_json::Value = serde_json::from_str(m.to_text().unwrap()).unwrap();
     assert_eq!(v["type"], "error");
     s.send(Message::text(request(5, false, 32, 32))).await.unwrap();
