@@ -146,14 +146,17 @@ impl Geometry {
 
     /// The existing children of brick `b` at level `l` (bricks at level `l - 1`).
     pub fn children(&self, l: usize, b: [u64; 3]) -> impl Iterator<Item = [u64; 3]> + '_ {
-        let fine = if l == 0 { [0; 3] } else { self.levels[l - 1].bricks };
-        (0..8u64).filter_map(move |c| {
-            if l == 0 {
-                return None;
-            }
-            let child = [2 * b[0] + (c & 1), 2 * b[1] + ((c >> 1) & 1), 2 * b[2] + (c >> 2)];
-            (child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2]).then_some(child)
-        })
+        (0..8u8).filter_map(move |c| self.child(l, b, c))
+    }
+
+    /// Child `c` (octant bits: x in bit 0, y in bit 1, z in bit 2) of brick `b` at level `l`, if
+    /// it exists (`None` at level 0 and past the far edges).
+    #[inline]
+    pub fn child(&self, l: usize, b: [u64; 3], c: u8) -> Option<[u64; 3]> {
+        let fine = self.levels[l.checked_sub(1)?].bricks;
+        let c = c as u64;
+        let child = [2 * b[0] + (c & 1), 2 * b[1] + ((c >> 1) & 1), 2 * b[2] + ((c >> 2) & 1)];
+        (child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2]).then_some(child)
     }
 
     /// Level-0 index-space box covered by brick `b` of level `l`: `[lo, hi]` per axis, clamped

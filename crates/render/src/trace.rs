@@ -271,15 +271,9 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
         }
     }
     if finer != 0 {
+        // Front to back: the octant nearest the ray origin first.
         for c in 0..8u8 {
-            let c = c ^ sign;
-            let child = [
-                2 * b[0] + (c & 1) as u64,
-                2 * b[1] + (c >> 1 & 1) as u64,
-                2 * b[2] + (c >> 2) as u64,
-            ];
-            let fine = g.level(l - 1).bricks;
-            if child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2] {
+            if let Some(child) = g.child(l, b, c ^ sign) {
                 visit::<T, N, W>(f, pk, l - 1, child, finer, sign, cn);
             }
         }
@@ -435,14 +429,7 @@ pub(crate) fn collect<const N: usize>(
         return;
     }
     for c in 0..8u8 {
-        let c = c ^ sign;
-        let child = [
-            2 * b[0] + (c & 1) as u64,
-            2 * b[1] + (c >> 1 & 1) as u64,
-            2 * b[2] + (c >> 2) as u64,
-        ];
-        let fine = g.level(l - 1).bricks;
-        if child[0] < fine[0] && child[1] < fine[1] && child[2] < fine[2] {
+        if let Some(child) = g.child(l, b, c ^ sign) {
             collect(f, pk, l - 1, child, active, sign, set);
         }
     }
