@@ -238,8 +238,208 @@ def fig_lod(ctx):
     (ctx.out / "lod.json").write_text(json.dumps(rows, indent=1))
 
 
+def fig_large(ctx):
+    """The larger-than-RAM run (6.2, 6.4, 6.5, 6.6 at 2048x2048x3200 u16 CT-like, 25 GiB raw).
+
+    Disk allows the raw file or the dataset, not both (about 27 GB + 17 GB), so the raw file's
+    frames come first, the raw file is deleted, and the dataset is converted from the generator
+    (the same voxels, streamed with no input file).
+    """
+    dims, kind, tf = LARGE, "ct", "bone"
+    d = ",".join(map(str, dims))
+    base = ["--size", ctx.size, "--tf", tf]
+    out = ctx.out / "large.json"
+    res = json.loads(out.read_text()) if out.exists() else {"dims": dims, "kind": kind}
+    raw = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-u16.raw"
+    ds = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-b64.vxc"
+    if "raw" not in res:
+        if not raw.exists():
+            log(f"generating {raw.name}")
+            run(["generate", kind, "-o", raw, "--dims", d, "--dtype", "u16", "--seed", 1])
+        evict(raw)
+        res["raw_resident_after_evict"] = resident(raw)
+        cold = render(raw, *base, "--lossless", "-o", ctx.data / "large-raw.png", raw=(dims, "u16"))
+        ws = resident(raw)
+        second = render(raw, *base, "--lossless", "-o", ctx.data / "large-raw.png", raw=(dims, "u16"))
+        res["raw"] = {"cold": cold, "second": second, "working_set_bytes": ws,
+                      "cold_mb_per_s": ws / cold["time_s"] / 1e6}
+        log(f"raw cold {cold['time_s']:.1f} s ({1e9 / cold['samples_per_s']:.1f} ns/sample), working set "
+            f"{ws / 2**30:.2f} GiB at {ws / cold['time_s'] / 1e6:.0f} MB/s; second {second['time_s']:.1f} s")
+        out.write_text(json.dumps(res, indent=1))
+    if raw.exists() and not ctx.keep:
+        raw.unlink()
+    if "convert" not in res:
+        shutil.rmtree(ds, ignore_errors=True)
+        log(f"converting generated {kind} {d}")
+        text, dt, rss = run_rss(["convert", "--generate", kind, "--seed", 1, "--dims", d, "--dtype", "u16",
+                                 "-o", ds])
+        size = du(ds)
+        raw_bytes = dims[0] * dims[1] * dims[2] * 2
+        res["convert"] = {"seconds": dt, "output_bytes": size, "percent_of_raw": 100 * size / raw_bytes,
+                          "mb_per_s": raw_bytes / dt / 1e6, "peak_rss_bytes": rss, "report": text}
+        log(f"convert: {dt:.0f} s, {raw_bytes / dt / 1e6:.0f} MB/s, {100 * size / raw_bytes:.1f} % of raw, "
+            f"peak RSS {rss / 2**20:.0f} MiB")
+        out.write_text(json.dumps(res, indent=1))
+    data_file = [Path(ds) / "data.vxd"]
+    ref = ctx.data / "large-ref.png"
+    if "lossless" not in res:
+        res["lossless"] = frame_pair(ds, base + ["--lossless", "--budget", "none", "-o", ref], data_file)
+        log(f"tree lossless cold {res['lossless']['cold']['time_s']:.1f} s, warm "
+            f"{res['lossless']['warm']['time_s']:.2f} s, working set "
+            f"{res['lossless']['working_set_bytes'] / 2**30:.2f} GiB")
+        out.write_text(json.dumps(res, indent=1))
+    for q in [1, 0.5, 0.25, 0.125]:
+        key = f"quality-{q}"
+        if key in res:
+            continue
+        img = ctx.data / f"large-q{q}.png"
+        fr = frame_pair(ds, base + ["--quality", q, "--budget", "none", "-o", img], data_file)
+        fr["psnr"] = psnr(ref, img)
+        res[key] = fr
+        log(f"quality {q}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
+        out.write_text(json.dumps(res, indent=1))
+    for lvl in [1, 2, 3]:
+        key = f"level-{lvl}"
+        if key in res:
+            continue
+        img = ctx.data / f"large-l{lvl}.png"
+        fr = frame_pair(ds, base + ["--level", lvl, "--budget", "none", "-o", img], data_file)
+        fr["psnr"] = psnr(ref, img)
+        res[key] = fr
+        log(f"level {lvl}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
+        out.write_text(json.dumps(res, indent=1))
+    if not ctx.keep:
+        shutil.rmtree(ds, ignore_errors=True)
+
+
+def fig_fidelity(ctx):
+    """Calibrate and check the per-frame error estimate (fidelity report) against true PSNR.
+
+    Every dataset renders a lossless reference, then LOD qualities, uniform levels and budgets
+    (fractions of the lossless frame's bytes); each frame's error proxy is paired with its true
+    PSNR. The affine fit PSNR = A + B * proxy over all points goes into crates/render/src/
+    fidelity.rs by hand; the residuals are reported overall and leaving each dataset out of the fit.
+    """
+    sets = []
+    for kind, tf in [("ct", "bone"), ("em", "em"), ("ml", "gray")]:
+        for n in (256, 512):
+            if kind == "ml" and n == 512:
+                continue
+            raw = ensure_raw(ctx.data, kind, [n] * 3, "u16")
+            sets.append((f"{kind}-{n}", ensure_dataset(ctx.data, raw, [n] * 3, "u16", 64), tf))
+    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
+    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
+        if (scans / name).exists():
+            ds = ctx.data / f"{name.split('.')[0]}.vxc"
+            if not ds.exists():
+                run(["convert", scans / name, "-o", ds])
+            sets.append((name.split(".")[0], ds, tf))
+    points = []
+    for name, ds, tf in sets:
+        base = ["--size", ctx.size, "--tf", tf]
+        ref = ctx.data / f"fid-{name}-ref.png"
+        full = render(ds, *base, "--lossless", "--budget", "none", "-o", ref)
+        need = full["bytes_touched"]
+        cases = [("quality", q, ["--quality", q, "--budget", "none"]) for q in [4, 2, 1, 0.5, 0.25, 0.125]]
+        cases += [("level", lv, ["--level", lv, "--budget", "none"]) for lv in [1, 2, 3]]
+        cases += [("budget", f, ["--lossless", "--budget", max(1, int(need * f))]) for f in [0.5, 0.2, 0.05]]
+        cases += [("budget-q1", f, ["--quality", 1, "--budget", max(1, int(need * f))]) for f in [0.5, 0.2, 0.05]]
+        for what, v, extra in cases:
+            img = ctx.data / f"fid-{name}.png"
+            try:
+                st = render(ds, *base, *extra, "-o", img)
+            except RuntimeError as e:  # a level the pyramid does not have
+                log(f"{name} {what} {v}: {e}")
+                continue
+            true = psnr(ref, img)
+            points.append({"dataset": name, "what": what, "value": v, "psnr": true,
+                           "proxy_db": st["error_proxy_db"], "estimated_psnr_db": st["estimated_psnr_db"],
+                           "alt_proxies_db": st.get("alt_proxies_db"),
+                           "bytes_touched": st["bytes_touched"], "lossless_bytes": need})
+            log(f"{name} {what} {v}: true {true:.1f} dB, proxy {st['error_proxy_db']}")
+    usable = [p for p in points if p["proxy_db"] is not None and p["psnr"] != float("inf")]
+
+    def fit(pts):
+        n = len(pts)
+        mx = sum(p["proxy_db"] for p in pts) / n
+        my = sum(p["psnr"] for p in pts) / n
+        sxx = sum((p["proxy_db"] - mx) ** 2 for p in pts)
+        sxy = sum((p["proxy_db"] - mx) * (p["psnr"] - my) for p in pts)
+        b = sxy / sxx if sxx > 0 else 0.0
+        return my - b * mx, b
+
+    a, b = fit(usable)
+    res = [p["psnr"] - (a + b * p["proxy_db"]) for p in usable]
+    loo = []
+    for name in sorted({p["dataset"] for p in usable}):
+        train = [p for p in usable if p["dataset"] != name]
+        test = [p for p in usable if p["dataset"] == name]
+        if len(train) < 3 or not test:
+            continue
+        la, lb = fit(train)
+        errs = [p["psnr"] - (la + lb * p["proxy_db"]) for p in test]
+        loo.append({"dataset": name, "max_abs_db": max(abs(e) for e in errs),
+                    "rms_db": (sum(e * e for e in errs) / len(errs)) ** 0.5})
+    summary = {"A": a, "B": b, "points": len(usable), "max_abs_residual_db": max(abs(r) for r in res),
+               "rms_residual_db": (sum(r * r for r in res) / len(res)) ** 0.5,
+               "within_3_db": sum(abs(r) <= 3 for r in res) / len(res), "leave_one_dataset_out": loo}
+    log(json.dumps(summary, indent=1))
+    (ctx.out / "fidelity.json").write_text(json.dumps({"summary": summary, "points": points}, indent=1))
+
+
+def fig_memory(ctx):
+    """#10: a dataset four times larger than the memory it is given, rendered along an orbit with
+    and without a budget. The memory is a cgroup-v1 memory limit (page cache included) of a
+    quarter of the dataset; each frame is one `voxcast render` process inside it. Per frame:
+    time, peak RSS, the cgroup's peak usage and page cache, bytes touched, estimated PSNR."""
+    ds = ctx.data / f"ct-{'x'.join(map(str, LARGE))}-b64.vxc"
+    if not ds.exists():
+        raise RuntimeError(f"{ds} is missing: run the large figure with --keep first")
+    parent = Path(ctx.cgroup) if ctx.cgroup else None
+    if parent is None or not (parent / "memory.limit_in_bytes").exists():
+        raise RuntimeError("memory: give --cgroup DIR, a cgroup-v1 memory directory we may create children in")
+    size = du(ds)
+    limit = size // 4
+    cg = parent / "voxcast-bench"
+    cg.mkdir(exist_ok=True)
+    (cg / "memory.limit_in_bytes").write_text(str(limit))
+    rows = {"dataset_bytes": size, "limit_bytes": limit, "runs": {}}
+    for name, budget in [("budget-256M", "256M"), ("budget-1G", "1G"), ("none", "none")]:
+        evict(Path(ds) / "data.vxd")
+        frames = []
+        for i, az in enumerate(range(0, 360, 45)):
+            (cg / "memory.max_usage_in_bytes").write_text("0")
+            cmd = [str(VOXCAST), "render", str(ds), "-o", str(ctx.data / "mem.png"), "--size", ctx.size,
+                   "--tf", "bone", "--azimuth", str(az), "--budget", budget, "--stats-json"]
+            t0 = time.perf_counter()
+            p = subprocess.Popen(["sh", "-c", f'echo $$ > {cg}/cgroup.procs && exec "$@"', "sh", *cmd],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            out, err = p.communicate()
+            dt = time.perf_counter() - t0
+            stat = dict(l.split() for l in (cg / "memory.stat").read_text().splitlines())
+            fr = {"azimuth": az, "returncode": p.returncode, "wall_s": dt,
+                  "cgroup_peak_bytes": int((cg / "memory.max_usage_in_bytes").read_text()),
+                  "cgroup_cache_bytes": int(stat.get("cache", 0)), "cgroup_rss_bytes": int(stat.get("rss", 0)),
+                  "resident_bytes": resident(Path(ds) / "data.vxd")}
+            if p.returncode == 0:
+                st = json.loads(out[out.index(b"{"):])
+                fr["stats"] = {k: st[k] for k in ["time_s", "bytes_touched", "bricks_touched", "budget_bytes",
+                                                   "budget_limited", "estimated_psnr_db", "mean_level"]}
+            else:
+                fr["stderr"] = err.decode()[-500:]
+            frames.append(fr)
+            log(f"memory {name} az {az}: rc {p.returncode}, {dt:.2f} s, cgroup peak "
+                f"{fr['cgroup_peak_bytes'] / 2**20:.0f} MiB, touched "
+                f"{fr.get('stats', {}).get('bytes_touched', 0) / 2**20:.0f} MiB")
+        rows["runs"][name] = frames
+    (ctx.out / "memory.json").write_text(json.dumps(rows, indent=1))
+    cg.rmdir()
+
+
+LARGE = [2048, 2048, 3200]
+
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
-           "lod": fig_lod}
+           "lod": fig_lod, "fidelity": fig_fidelity, "large": fig_large, "memory": fig_memory}
 
 
 def main():
@@ -252,6 +452,9 @@ def main():
     ap.add_argument("--mid", default="512,512,512", help="the in-core volume for brick/convert figures")
     ap.add_argument("--large", action="store_true", help="add a volume larger than RAM (2048x2048x3200 u16)")
     ap.add_argument("--clean", action="store_true", help="delete --data afterwards")
+    ap.add_argument("--keep", action="store_true", help="large: keep the 25 GiB raw file and dataset")
+    ap.add_argument("--cgroup", help="memory: a cgroup-v1 memory directory to create the limited group in")
+    ap.add_argument("--voxcast", type=Path, help="the voxcast binary (default: target/release/voxcast)")
     a = ap.parse_args()
     if a.figures[0] == "plot":
         sys.path.insert(0, str(Path(__file__).parent))
@@ -259,13 +462,16 @@ def main():
 
         plot.main(Path(a.figures[1]) if len(a.figures) > 1 else None)
         return
+    global VOXCAST
+    if a.voxcast:
+        VOXCAST = a.voxcast
     if not VOXCAST.exists():
         subprocess.run(["cargo", "build", "--release", "-p", "voxcast"], cwd=ROOT, check=True)
     a.data.mkdir(parents=True, exist_ok=True)
     stamp = datetime.date.today().isoformat()
     out = a.out or ROOT / "bench" / "results" / f"{stamp}-{socket.gethostname()}"
     out.mkdir(parents=True, exist_ok=True)
-    ctx = argparse.Namespace(data=a.data, out=out, runs=a.runs, size=a.size,
+    ctx = argparse.Namespace(data=a.data, out=out, runs=a.runs, size=a.size, keep=a.keep, cgroup=a.cgroup,
                              mid=[int(v) for v in a.mid.split(",")],
                              large_sizes=[[2048, 2048, 3200]] if a.large else [])
     meta = {"date": stamp, "host": socket.gethostname(), "platform": platform.platform(),
@@ -273,7 +479,7 @@ def main():
             "cores": os.cpu_count(), "mem_gib": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30,
             "args": vars(a) | {"data": str(a.data), "out": str(out)}}
     (out / "machine.json").write_text(json.dumps(meta, indent=1, default=str))
-    names = list(FIGURES) if "all" in a.figures else a.figures
+    names = [n for n in FIGURES if n not in ("large", "memory")] if "all" in a.figures else a.figures
     for n in names:
         log(f"== {n}")
         FIGURES[n](ctx)

@@ -380,11 +380,13 @@ impl Dataset {
     /// `tf="bone"`, `size=(512, 512)`), so equal arguments give the CLI's image bit for bit.
     ///
     /// Level of detail: `quality=Q` (per-ray LOD, larger is finer, default 1), `lossless=True`
-    /// (level 0 everywhere) or `level=L` (one uniform level); give at most one. The GIL is
-    /// released while rendering.
+    /// (level 0 everywhere) or `level=L` (one uniform level); give at most one. `budget` caps
+    /// the bytes of bricks the frame reads (bytes, `"512M"`, `"none"`; default `"auto"`, half
+    /// the available memory); `.stats` then reports how it was spent and the estimated PSNR.
+    /// The GIL is released while rendering.
     #[pyo3(signature = (camera=None, tf=None, size=(512, 512), *, quality=None, lossless=false, level=None,
         step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
-        range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None))]
+        range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None, budget=None))]
     #[allow(clippy::too_many_arguments)]
     fn render<'py>(
         &self,
@@ -407,7 +409,25 @@ impl Dataset {
         level_step: bool,
         prefetch: bool,
         isa: Option<&str>,
+        budget: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
+        let budget = match budget {
+            None => voxcast_render::Budget::Auto,
+            Some(b) => {
+                if let Ok(n) = b.extract::<i64>() {
+                    if n < 0 {
+                        return Err(PyValueError::new_err(format!("budget {n} must not be negative")));
+                    }
+                    voxcast_render::Budget::Bytes(n as u64)
+                } else if let Ok(t) = b.extract::<String>() {
+                    t.parse().map_err(PyValueError::new_err)?
+                } else {
+                    return Err(PyTypeError::new_err(
+                        "budget must be a byte count, a size like '512M', 'auto' or 'none'",
+                    ));
+                }
+            }
+        };
         let cam = match camera {
             None => RCamera::default(),
             Some(c) => {
@@ -464,6 +484,7 @@ impl Dataset {
             level_step,
             prefetch,
             isa: isa.map(isa_arg).transpose()?,
+            budget,
             cancel: None,
         };
         let vol = &*self.vol;

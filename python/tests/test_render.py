@@ -204,3 +204,22 @@ def test_the_gil_is_released(tmp_path, blob, work):
     longest = max(inside, default=0.0)
     assert t1 - t0 > 0.05, "the call is too short to tell"
     assert longest < 0.5 * (t1 - t0), f"paused {longest:.3f} s of a {t1 - t0:.3f} s {work}"
+
+
+def test_budget_caps_the_bytes_read_and_the_stats_report_it(blob):
+    full = blob.render(tf="gray", size=(48, 48), lossless=True, budget="none")
+    assert full.stats["budget_bytes"] is None and full.stats["estimated_psnr_db"] is None
+    need = full.stats["bytes_touched"]
+    brick = 16**3  # uint8 bricks of 16^3
+    tight = blob.render(tf="gray", size=(48, 48), lossless=True, budget=need // 3, prefetch=False)
+    s = tight.stats
+    assert s["budget_bytes"] == need // 3 and s["budget_limited"]
+    assert s["bytes_touched"] <= max(need // 3, brick) and s["refinements_refused"] > 0
+    assert s["estimated_psnr_db"] is not None and len(s["opacity_by_level"]) >= 2
+    assert not np.array_equal(np.asarray(tight), np.asarray(full))
+    same = blob.render(tf="gray", size=(48, 48), lossless=True, budget=f"{need}")
+    assert np.array_equal(np.asarray(same), np.asarray(full)) and not same.stats["budget_limited"]
+    with pytest.raises(ValueError, match="budget"):
+        blob.render(budget="12X")
+    with pytest.raises(ValueError, match="negative"):
+        blob.render(budget=-5)

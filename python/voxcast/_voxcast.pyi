@@ -105,10 +105,13 @@ class Dataset:
         level_step: bool = True,
         prefetch: bool = True,
         isa: Optional[str] = None,
+        budget: Union[int, str, None] = None,  # bytes, "512M", "none"; None: "auto"
     ) -> Image:
         """Render to an (h, w, 3) uint8 :class:`Image` (``size=(w, h)``) with ``.stats``.
         Give at most one of ``quality`` (per-ray LOD, larger is finer, default 1),
-        ``lossless=True`` and ``level``. The GIL is released while rendering."""
+        ``lossless=True`` and ``level``. ``budget`` caps the bytes of bricks the frame reads
+        (default "auto": half the available memory); ``.stats`` reports how it was spent and the
+        estimated PSNR against the lossless image. The GIL is released while rendering."""
 
 class Camera:
     """A look-at camera in world space (volume centred at the origin, longest edge 1)."""

@@ -3,9 +3,10 @@
 use crate::import_args::ImportArgs;
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_size, parse_spacing, Bar};
 use anyhow::{bail, Context};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use voxcast_volume::convert::{cancel_on_interrupt, convert, ConvertOptions};
 use voxcast_volume::format::{DType, Layout};
+use voxcast_volume::generate::{Generator, Kind};
 use voxcast_volume::{Endian, RawSource, VolumeSource};
 
 /// Byte order of a raw input.
@@ -29,7 +30,16 @@ pub enum LayoutArg {
 #[derive(clap::Args)]
 pub struct Args {
     /// The input: a raw file (give --dims and --dtype) or a volume the importers recognise.
-    pub input: PathBuf,
+    #[arg(required_unless_present = "generate")]
+    pub input: Option<PathBuf>,
+    /// Convert a synthetic volume made on the fly (ct, em, ml; give --dims and --dtype) instead
+    /// of an input file: no raw file on disk, so volumes larger than the free disk space twice over work.
+    #[arg(long, value_name = "KIND", conflicts_with = "input",
+          value_parser = |s: &str| s.parse::<Kind>().map_err(|e| e.to_string()))]
+    pub generate: Option<Kind>,
+    /// Seed of --generate (ct, em).
+    #[arg(long, default_value_t = 0, requires = "generate")]
+    pub seed: u64,
     /// Output dataset directory.
     #[arg(short = 'o', long = "output", value_name = "OUT")]
     pub output: PathBuf,
@@ -68,23 +78,30 @@ pub struct Args {
 }
 
 fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
+    if let Some(kind) = a.generate {
+        let (Some(dims), Some(dtype)) = (a.dims, a.dtype) else {
+            bail!("--generate needs --dims W,H,D and --dtype");
+        };
+        return Ok(Box::new(Generator::new(kind, dims, dtype, a.seed)?));
+    }
+    let input = a.input.as_deref().unwrap_or(Path::new(""));
     if let (Some(dims), Some(dtype)) = (a.dims, a.dtype) {
         let endian = match a.endian {
             EndianArg::Little => Endian::Little,
             EndianArg::Big => Endian::Big,
         };
-        let src = RawSource::open(&a.input, dims, dtype, endian, a.header_bytes)?;
+        let src = RawSource::open(input, dims, dtype, endian, a.header_bytes)?;
         return Ok(Box::new(src.with_spacing(a.spacing.unwrap_or([1.0; 3]))));
     }
-    if !a.input.exists() {
-        bail!("{}: no such file or directory", a.input.display());
+    if !input.exists() {
+        bail!("{}: no such file or directory", input.display());
     }
-    match voxcast_io::open(&a.input, &a.import.options())? {
+    match voxcast_io::open(input, &a.import.options())? {
         Some(src) => {
             if a.spacing.is_some() || a.header_bytes != 0 || a.dims.is_some() || a.dtype.is_some() {
                 bail!(
                     "{} is a structured volume; --dims, --dtype, --spacing and --header-bytes apply only to raw files",
-                    a.input.display()
+                    input.display()
                 );
             }
             Ok(src)
@@ -97,7 +114,7 @@ fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
             };
             bail!(
                 "{} is not a recognised volume format; to read it as a raw file give {missing}",
-                a.input.display()
+                input.display()
             )
         }
     }
@@ -105,6 +122,11 @@ fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let source = open_source(&a)?;
+    let name = match (&a.input, a.generate) {
+        (Some(p), _) => p.display().to_string(),
+        (None, Some(k)) => format!("generated {k}"),
+        (None, None) => String::new(),
+    };
     let opts = ConvertOptions {
         brick: a.brick,
         layout: match a.layout {
@@ -122,11 +144,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let bar = Bar::new("converting");
     let result = convert(source.as_ref(), &a.output, &opts, &bar);
     bar.finish();
-    let r = result.with_context(|| format!("converting {}", a.input.display()))?;
+    let r = result.with_context(|| format!("converting {name}"))?;
     let d = source.dims();
     println!(
         "{} -> {}: {}x{}x{} {} in {} levels, {} bricks of {}^3",
-        a.input.display(),
+        name,
         r.out_dir.display(),
         d[0],
         d[1],

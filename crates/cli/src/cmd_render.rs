@@ -4,7 +4,7 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Camera, Lod, Projection, RenderSettings, RenderStats, RendererKind, TransferFunction,
+    render, render_raw, Budget, Camera, Lod, Projection, RenderSettings, RenderStats, RendererKind, TransferFunction,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, DatasetPaths, RawVolume, TreeVolume};
@@ -134,6 +134,11 @@ pub struct ViewArgs {
     /// Do not prefetch the frame's bricks before rendering.
     #[arg(long)]
     pub no_prefetch: bool,
+    /// Cap on the bytes of bricks the frame may read: auto (half the available memory), none,
+    /// or a size like 256M (K/M/G/T, powers of 1024). Once spent, rays use coarser bricks.
+    #[arg(long, value_name = "BYTES", default_value = "auto",
+          value_parser = |s: &str| s.parse::<Budget>())]
+    pub budget: Budget,
     /// Read bricks with plain reads (checksummed on first read) instead of a memory map: for
     /// network filesystems and untrusted files.
     #[arg(long)]
@@ -199,6 +204,7 @@ impl ViewArgs {
             level_step: !self.fixed_step,
             prefetch: !self.no_prefetch,
             isa: None,
+            budget: self.budget,
             cancel: None,
         })
     }
@@ -240,6 +246,34 @@ pub fn print_stats(s: &RenderStats) {
             human_bytes(l.bytes),
             l.samples
         );
+    }
+    println!(
+        "touched         {} bricks, {}",
+        s.bricks_touched,
+        human_bytes(s.bytes_touched)
+    );
+    match s.budget_bytes {
+        None => println!("budget          none"),
+        Some(b) if s.budget_limited => println!(
+            "budget          {} bound: {} reserved, {} refinements refused (plan {:.3} s)",
+            human_bytes(b),
+            human_bytes(s.budget_spent_bytes),
+            s.refinements_refused,
+            s.plan_s
+        ),
+        Some(b) => println!("budget          {} (not reached)", human_bytes(b)),
+    }
+    let opacity: Vec<String> = s
+        .opacity_by_level
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| **o > 0.0)
+        .map(|(l, o)| format!("L{l} {o:.3}"))
+        .collect();
+    println!("opacity/level   {}", opacity.join(", "));
+    match s.estimated_psnr_db {
+        Some(p) => println!("estimated PSNR  {p:.1} dB against lossless"),
+        None => println!("estimated PSNR  exact (level 0 and homogeneous data only)"),
     }
     println!("nodes skipped   {} (empty for the TF)", s.nodes_skipped);
     println!("homogeneous     {} (one analytic step)", s.nodes_homogeneous);

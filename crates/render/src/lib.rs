@@ -21,7 +21,9 @@
 // vectoriser turns into SIMD code.
 #![allow(clippy::needless_range_loop)]
 
+pub mod budget;
 pub mod camera;
+pub mod fidelity;
 pub mod image;
 mod kernel;
 pub mod lanes;
@@ -29,11 +31,13 @@ mod raw;
 mod trace;
 pub mod transfer;
 
+pub use budget::Budget;
 pub use camera::{Camera, Projection, Ray};
 pub use image::{psnr, ssim, Image};
 pub use lanes::Isa;
 pub use transfer::{TfTables, TransferFunction, PRESETS};
 
+use budget::BudgetState;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -140,6 +144,9 @@ pub struct RenderSettings {
     pub prefetch: bool,
     /// Force an instruction set (`None`: the best detected).
     pub isa: Option<Isa>,
+    /// Cap on the bytes of bricks the frame may read (default [`Budget::Auto`]); once spent,
+    /// rays integrate coarser bricks already within it (see [`budget`]).
+    pub budget: Budget,
     /// Set this flag from another thread to stop the frame early: `render` then returns
     /// [`RenderError::Cancelled`] (tiles not yet started are skipped, so it stops within a tile).
     #[serde(skip)]
@@ -194,6 +201,7 @@ impl Default for RenderSettings {
             level_step: true,
             prefetch: true,
             isa: None,
+            budget: Budget::Auto,
             cancel: None,
         }
     }
@@ -237,6 +245,27 @@ pub struct RenderStats {
     pub nodes_skipped: u64,
     /// Nodes integrated in one analytic step (homogeneous or constant bricks).
     pub nodes_homogeneous: u64,
+    /// Distinct stored bricks the frame read, all levels.
+    pub bricks_touched: u64,
+    /// Their bytes.
+    pub bytes_touched: u64,
+    /// The frame's brick budget in bytes (`None`: unlimited).
+    pub budget_bytes: Option<u64>,
+    /// Whether the budget bound: the frame needed more than it and was planned under it.
+    pub budget_limited: bool,
+    /// Bytes reserved from the budget (an upper bound of `bytes_touched`; 0 when it did not bind).
+    pub budget_spent_bytes: u64,
+    /// Times rays wanted finer data than the budget allowed.
+    pub refinements_refused: u64,
+    /// Time of the budget plan (probe rays), part of `prefetch_s`.
+    pub plan_s: f64,
+    /// Per level, the mean opacity a ray spent in sampled bricks there (index = level).
+    pub opacity_by_level: Vec<f64>,
+    /// Estimated PSNR in dB against the lossless image (`None`: only exact data was used);
+    /// see [`fidelity`].
+    pub estimated_psnr_db: Option<f64>,
+    /// The uncalibrated error proxy behind the estimate, in dB (see [`fidelity`]).
+    pub error_proxy_db: Option<f64>,
     /// Bricks the prefetch pass asked the kernel for.
     pub prefetched_bricks: u64,
     /// Their bytes.
@@ -360,6 +389,9 @@ fn with_pool<R: Send>(threads: Option<usize>, f: impl FnOnce() -> R + Send) -> R
 /// Tile edge in pixels (a multiple of every packet's width and height).
 const TILE: u32 = 32;
 
+/// The budget plan traces one probe ray per `PROBE_STRIDE^2` pixels.
+const PROBE_STRIDE: u32 = 4;
+
 /// Run `shade` on every packet of `pw x ph` pixels of every tile, in parallel over tiles, and
 /// assemble the image. `shade` fills lane colours (row-major within the packet).
 #[allow(clippy::too_many_arguments)]
@@ -457,7 +489,7 @@ fn render_typed<T: Voxel>(
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
     let touched = NodeSet::new(vol.nodes().len());
-    let frame = Frame {
+    let unbudgeted = Frame {
         vol,
         tables: &tables,
         settings,
@@ -470,65 +502,150 @@ fn render_typed<T: Voxel>(
             _ => 0.0,
         },
         ix_fits: kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
+        budget: None,
+        inv_range: (1.0 / (range[1] - range[0])) as f32,
     };
     let cam_frame = camera.frame();
     let (w, hgt) = (settings.width, settings.height);
     let empty = space.max_extent <= 0.0;
-    let setup = |pk_set: &mut dyn FnMut(usize, [f32; 3], [f32; 3]), pixels: &[(u32, u32)]| {
+    // `stride` > 1 traces one probe ray per stride x stride pixels (the budget plan).
+    let setup = |pk_set: &mut dyn FnMut(usize, [f32; 3], [f32; 3]), pixels: &[(u32, u32)], stride: u32| {
+        let (pw, ph) = (w.div_ceil(stride), hgt.div_ceil(stride));
         for (k, &(x, y)) in pixels.iter().enumerate() {
-            if x < w && y < hgt && !empty {
-                let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, x, y, w, hgt));
+            if x < pw && y < ph && !empty {
+                let (px, py) = (
+                    (x * stride + stride / 2).min(w - 1),
+                    (y * stride + stride / 2).min(hgt - 1),
+                );
+                let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, px, py, w, hgt));
                 pk_set(k, o, d);
             }
         }
     };
-    // Prefetch pass: collect and request every brick the frame may read.
+    let limit = settings.budget.resolve();
+    let brick_bytes = h.brick_bytes();
+    // The budget can bind only when the dataset holds more than it.
+    let binds_possible = limit.is_some_and(|lim| h.data_bytes > lim);
+    // An LOD frame prefetches by planning (see `budget`): the collect pass below would assume
+    // level 0 everywhere and fetch far more than the rays read.
+    let lod_plan = settings.prefetch && matches!(settings.lod, Lod::Quality(_)) && !empty;
+    // Collect pass: every brick the frame could read (rays assumed transparent, so at level 0
+    // with LOD). It bounds the frame's need: when that fits the budget, the budget cannot bind.
+    let run_collect = !empty && ((settings.prefetch && !lod_plan) || binds_possible);
     let prefetch_start = Instant::now();
-    let prefetched = NodeSet::new(if settings.prefetch { vol.nodes().len() } else { 0 });
+    let candidates = NodeSet::new(if run_collect { vol.nodes().len() } else { 0 });
     let ((), threads) = with_pool(settings.threads, || {
-        if settings.prefetch && !empty {
+        if run_collect {
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
             let _ = run_tiles(w, hgt, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
                 let mut pk = Packet::<64>::new();
-                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
+                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels, 1);
                 let mut left = pk.live_mask();
                 while left != 0 {
                     let sign = pk.sign(left.trailing_zeros() as usize);
                     let group = (0..64)
                         .filter(|&i| left >> i & 1 != 0 && pk.sign(i) == sign)
                         .fold(0u64, |m, i| m | 1 << i);
-                    trace::collect(&frame, &pk, frame.top, [0; 3], group, sign, &prefetched);
+                    trace::collect(&unbudgeted, &pk, unbudgeted.top, [0; 3], group, sign, &candidates);
                     left &= !group;
                 }
             });
         }
     })?;
-    let prefetch_s = prefetch_start.elapsed().as_secs_f64();
+    let need = candidates.iter().count() as u64 * brick_bytes;
+    let binds = binds_possible && limit.is_some_and(|lim| need > lim);
+    let budget_state = if binds {
+        Some(BudgetState::new(vol, limit.unwrap_or(u64::MAX)))
+    } else if lod_plan {
+        Some(BudgetState::new(vol, u64::MAX))
+    } else {
+        None
+    };
+    let frame = Frame {
+        budget: budget_state.as_ref(),
+        ..unbudgeted
+    };
     let bg = settings.background;
     macro_rules! shade_with {
-        ($n:literal, $w:literal) => {
+        ($n:literal, $w:literal, $stride:expr) => {
             |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
                 let mut pk = Packet::<$n>::new();
-                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
+                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels, $stride);
                 trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
                 for k in 0..$n {
                     colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                    cn.err2 += (pk.err[k] as f64).powi(2);
                 }
             }
         };
     }
+    // The budget plan: probe rays refine the most visible nodes first, round after round.
+    let plan_start = Instant::now();
+    if let Some(bs) = &budget_state {
+        let (pw, ph) = (w.div_ceil(PROBE_STRIDE), hgt.div_ceil(PROBE_STRIDE));
+        with_pool(settings.threads, || {
+            for _ in 0..levels {
+                if cancelled(&settings.cancel) {
+                    break;
+                }
+                let _ = if isa.width() == 16 {
+                    run_tiles(
+                        pw,
+                        ph,
+                        16,
+                        1,
+                        levels,
+                        &settings.cancel,
+                        shade_with!(16, 16, PROBE_STRIDE),
+                    )
+                } else {
+                    run_tiles(pw, ph, 8, 1, levels, &settings.cancel, shade_with!(8, 8, PROBE_STRIDE))
+                };
+                let new = bs.refine_by_demand(vol, &tables);
+                // A plan made only to prefetch stops where the data is already in memory.
+                if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(&vol.nodes()[i]))) {
+                    break;
+                }
+                if settings.prefetch {
+                    use rayon::prelude::*;
+                    new.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+                }
+            }
+        })?;
+        bs.set_on_demand(true);
+    }
+    let plan_s = if budget_state.is_some() {
+        plan_start.elapsed().as_secs_f64()
+    } else {
+        0.0
+    };
+    // Prefetch what the frame will read: the plan's allowed bricks (asked for round by round
+    // above), or every candidate.
+    let prefetched: Vec<usize> = match (&budget_state, settings.prefetch) {
+        (_, false) => Vec::new(),
+        (Some(bs), true) => bs.allowed().iter().collect(),
+        (None, true) if run_collect => {
+            let all: Vec<usize> = candidates.iter().collect();
+            with_pool(settings.threads, || {
+                use rayon::prelude::*;
+                all.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+            })?;
+            all
+        }
+        (None, true) => Vec::new(),
+    };
+    let prefetch_s = prefetch_start.elapsed().as_secs_f64();
     let ((img, cn), _) = with_pool(settings.threads, || match (settings.renderer, isa.width()) {
-        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1)),
-        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16)),
-        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8)),
-        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16)),
-        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8)),
+        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1, 1)),
+        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16, 1)),
+        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8, 1)),
+        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16, 1)),
+        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8, 1)),
     })?;
     if cancelled(&settings.cancel) {
         return Err(RenderError::Cancelled);
     }
     // Per-level brick and byte counts from the set of touched nodes.
-    let brick_bytes = h.brick_bytes();
     let mut per_level: Vec<LevelStats> = (0..levels)
         .map(|level| LevelStats {
             level,
@@ -543,8 +660,8 @@ fn render_typed<T: Voxel>(
             per_level[l].bytes += brick_bytes;
         }
     }
-    let prefetched_bricks = prefetched.iter().count() as u64;
-    let stats = finish_stats(
+    let prefetched_bricks = prefetched.len() as u64;
+    let mut stats = finish_stats(
         start,
         prefetch_s,
         (w, hgt),
@@ -553,6 +670,13 @@ fn render_typed<T: Voxel>(
         (prefetched_bricks, prefetched_bricks * brick_bytes),
         (settings.renderer, isa, threads, range),
     );
+    stats.budget_bytes = limit;
+    stats.plan_s = plan_s;
+    if let (Some(bs), true) = (&budget_state, binds) {
+        stats.budget_limited = true;
+        stats.budget_spent_bytes = bs.spent();
+        stats.refinements_refused = bs.refused.load(std::sync::atomic::Ordering::Relaxed);
+    }
     Ok((img, stats))
 }
 
@@ -567,6 +691,7 @@ fn finish_stats(
 ) -> RenderStats {
     let time_s = start.elapsed().as_secs_f64();
     let rays = w as u64 * h as u64;
+    let (bricks_touched, bytes_touched) = per_level.iter().fold((0, 0), |a, l| (a.0 + l.bricks, a.1 + l.bytes));
     let weighted: f64 = per_level.iter().map(|l| l.level as f64 * l.samples as f64).sum();
     let max_level = per_level
         .iter()
@@ -593,6 +718,16 @@ fn finish_stats(
         },
         nodes_skipped: cn.skipped,
         nodes_homogeneous: cn.homogeneous,
+        bricks_touched,
+        bytes_touched,
+        budget_bytes: None,
+        budget_limited: false,
+        budget_spent_bytes: 0,
+        refinements_refused: 0,
+        plan_s: 0.0,
+        opacity_by_level: cn.level_opacity.iter().map(|o| o / rays.max(1) as f64).collect(),
+        estimated_psnr_db: fidelity::estimate_psnr(cn.err2, rays),
+        error_proxy_db: fidelity::error_proxy_db(cn.err2, rays),
         prefetched_bricks: prefetched.0,
         prefetched_bytes: prefetched.1,
         renderer,

@@ -11,6 +11,7 @@
 //! skipping a node whose TF is zero on its value range is exact (the pre-integration segment
 //! restarts at the next node's entry).
 
+use crate::budget::BudgetState;
 use crate::kernel::{self, BrickArgs};
 use crate::lanes::{exp_neg, Isa};
 use crate::transfer::TfTables;
@@ -27,12 +28,17 @@ pub(crate) struct Counters {
     pub level_samples: Vec<u64>,
     pub skipped: u64,
     pub homogeneous: u64,
+    /// Per level: opacity spent there, summed over rays.
+    pub level_opacity: Vec<f64>,
+    /// Sum over rays of the squared error estimate (see [`crate::fidelity`]).
+    pub err2: f64,
 }
 
 impl Counters {
     pub fn new(levels: usize) -> Counters {
         Counters {
             level_samples: vec![0; levels],
+            level_opacity: vec![0.0; levels],
             ..Default::default()
         }
     }
@@ -43,6 +49,10 @@ impl Counters {
         }
         self.skipped += o.skipped;
         self.homogeneous += o.homogeneous;
+        for (a, b) in self.level_opacity.iter_mut().zip(&o.level_opacity) {
+            *a += b;
+        }
+        self.err2 += o.err2;
     }
 }
 
@@ -66,6 +76,10 @@ impl NodeSet {
         }
         self.bits[w].fetch_or(b, Ordering::Relaxed) & b == 0
     }
+    #[inline]
+    pub fn contains(&self, i: usize) -> bool {
+        self.bits[i / 64].load(Ordering::Relaxed) & (1u64 << (i % 64)) != 0
+    }
     pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
         self.bits.iter().enumerate().flat_map(|(w, a)| {
             let v = a.load(Ordering::Relaxed);
@@ -87,6 +101,10 @@ pub(crate) struct Frame<'a> {
     pub lod_scale: f32,
     /// [`kernel::indexer_fits`] for the volume's brick indexer (checked once per frame).
     pub ix_fits: bool,
+    /// The brick budget, when it binds (`None`: descend wherever a ray wants).
+    pub budget: Option<&'a BudgetState>,
+    /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
+    pub inv_range: f32,
 }
 
 /// A packet of `N` rays in index space; `t` is world length along the ray.
@@ -99,6 +117,9 @@ pub(crate) struct Packet<const N: usize> {
     pub t1: [f32; N],
     pub c: [[f32; N]; 3],
     pub trans: [f32; N],
+    /// The ray's error estimate: opacity spent at coarse levels times the value spread of the
+    /// finer data there (see [`crate::fidelity`]).
+    pub err: [f32; N],
 }
 
 impl<const N: usize> Packet<N> {
@@ -111,6 +132,7 @@ impl<const N: usize> Packet<N> {
             t1: [-1.0; N],
             c: [[0.0; N]; 3],
             trans: [1.0; N],
+            err: [0.0; N],
         }
     }
 
@@ -258,8 +280,19 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             here |= 1 << i;
         }
     }
-    let finer = active & !here;
+    let mut finer = active & !here;
+    // Under a budget, lanes go below this node only when it is refined; else they use this brick.
+    if finer != 0 {
+        if let Some(bs) = f.budget {
+            let weight = (0..N).filter(|&i| finer >> i & 1 != 0).map(|i| pk.trans[i]).sum();
+            if !bs.may_descend(f.vol, f.tables, l, b, node_index, weight) {
+                here |= finer;
+                finer = 0;
+            }
+        }
+    }
     if here != 0 {
+        let before = pk.trans;
         if f.settings.homogeneous && node.is_constant() {
             cn.homogeneous += 1;
             homogeneous(f, pk, node.brick_min as f32, &ta, &tb, here);
@@ -269,6 +302,27 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             let brick = f.vol.brick::<T>(node);
             integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);
         }
+        // Fidelity: the opacity spent here, and at a coarse level the finer data's value spread.
+        let spread = if l > 0 {
+            // How far the finer data under this node can be from anything: its value range.
+            let x = (node.range_max - node.range_min) as f32 * f.inv_range;
+            if x.is_nan() {
+                0.0
+            } else {
+                x.clamp(0.0, 1.0)
+            }
+        } else {
+            0.0
+        };
+        let mut spent = 0f32;
+        for i in 0..N {
+            if here >> i & 1 != 0 {
+                let d = before[i] - pk.trans[i];
+                spent += d;
+                pk.err[i] += d * spread;
+            }
+        }
+        cn.level_opacity[l] += spent as f64;
     }
     if finer != 0 {
         // Front to back: the octant nearest the ray origin first.
@@ -397,9 +451,9 @@ pub(crate) fn trace<T: Voxel, const N: usize, const W: usize>(f: &Frame, pk: &mu
     }
 }
 
-/// The prefetch pass: the same traversal without sampling, assuming every ray stays fully
+/// The collect pass: the same traversal without sampling, assuming every ray stays fully
 /// transparent (so it never terminates early and, with `--quality`, wants level 0). Collects the
-/// stored bricks the rays could touch into `set`.
+/// stored bricks the rays could touch into `set`: an upper bound of what the frame reads.
 pub(crate) fn collect<const N: usize>(
     f: &Frame,
     pk: &Packet<N>,
@@ -423,8 +477,8 @@ pub(crate) fn collect<const N: usize>(
         return;
     }
     if l == 0 || wanted_level(f, 1.0) >= l {
-        if !node.is_constant() && set.insert(node_index) {
-            f.vol.prefetch(node);
+        if !node.is_constant() {
+            set.insert(node_index);
         }
         return;
     }

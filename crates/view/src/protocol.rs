@@ -119,6 +119,9 @@ pub struct Controls {
     pub background: [f32; 3],
     /// Value range mapped to TF keys (`None`: the dataset's default).
     pub range: Option<[f64; 2]>,
+    /// Brick budget of a frame in MiB (`None`: auto, half the available memory). Still views
+    /// then refine with four times the budget per frame up to the auto budget.
+    pub budget_mib: Option<f64>,
 }
 
 impl Default for Controls {
@@ -133,6 +136,7 @@ impl Default for Controls {
             level_step: true,
             background: [0.0; 3],
             range: None,
+            budget_mib: None,
         }
     }
 }
@@ -326,6 +330,11 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
             return Err(ViewError::Protocol("range must be finite with lo < hi".into()));
         }
     }
+    let budget = match c.budget_mib {
+        None => voxcast_render::Budget::Auto,
+        Some(m) if m.is_finite() && (0.0..=1e9).contains(&m) => voxcast_render::Budget::Bytes((m * 1048576.0) as u64),
+        Some(_) => return Err(ViewError::Protocol("budget_mib must be in 0..1e9".into())),
+    };
     let tf = r.tf.to_tf()?;
     let settings = voxcast_render::RenderSettings {
         width: r.width,
@@ -339,6 +348,7 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         threads: (c.threads > 0).then_some(c.threads),
         range: c.range,
         level_step: c.level_step,
+        budget,
         ..Default::default()
     };
     Ok(Job {

@@ -385,7 +385,7 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
                 }
                 let out = rx.borrow_and_update().clone();
                 let ok = match out.as_deref() {
-                    Some(Outgoing::Frame { meta, bytes }) => {
+                    Some(Outgoing::Frame { meta, bytes, .. }) => {
                         send(&mut socket, Message::Text(meta.clone().into())).await
                             && send(&mut socket, Message::Binary(bytes.clone().into())).await
                     }

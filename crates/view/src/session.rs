@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
-use voxcast_render::{render, Cancel, Lod, RenderError, RenderSettings, RenderStats};
+use voxcast_render::{render, Budget, Cancel, Lod, RenderError, RenderSettings, RenderStats};
 use voxcast_volume::TreeVolume;
 
 /// Target time of one interactive frame (render and encode), for at least 10 frames a second
@@ -117,9 +117,21 @@ pub enum Outgoing {
         meta: String,
         /// JPEG or PNG bytes.
         bytes: Vec<u8>,
+        /// For a still frame limited by its budget: the budget of the refinement frame to follow.
+        next_budget: Option<u64>,
     },
     /// A request failed; the message for the page.
     Error(String),
+}
+
+impl Outgoing {
+    /// See [`Outgoing::Frame::next_budget`].
+    pub fn next_budget(&self) -> Option<u64> {
+        match self {
+            Outgoing::Frame { next_budget, .. } => *next_budget,
+            Outgoing::Error(_) => None,
+        }
+    }
 }
 
 /// The description of one frame sent before its bytes.
@@ -274,7 +286,53 @@ pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Se
             let Some(out) = render_pass(&vol, &job, pass, &mut pacer, Some(cancel)) else {
                 break;
             };
+            let refine = out.next_budget();
             frames.send_replace(Some(Arc::new(out)));
+            // A still view whose final frame hit its budget refines with more, frame by frame.
+            if let Some(next) = refine {
+                refine_budget(&vol, job.clone(), next, generation, &mailbox, &frames, &mut pacer);
+            }
+        }
+    }
+}
+
+/// The budget of the next refinement frame when the last one was limited by its budget and the
+/// auto budget (the memory-derived cap) leaves room for more: four times as much, at most that cap.
+fn next_budget(stats: &RenderStats) -> Option<u64> {
+    let cap = Budget::Auto.resolve()?;
+    let used = stats.budget_bytes?;
+    (stats.budget_limited && used < cap).then(|| used.saturating_mul(4).min(cap))
+}
+
+/// Render full frames with growing budgets until one is not limited, the cap is reached or a
+/// newer request arrives. Each frame is final only when no further refinement follows.
+fn refine_budget(
+    vol: &TreeVolume,
+    mut job: Job,
+    mut budget: u64,
+    generation: u64,
+    mailbox: &Mailbox,
+    frames: &watch::Sender<Option<Arc<Outgoing>>>,
+    pacer: &mut Pacer,
+) {
+    loop {
+        if mailbox.generation() != generation || mailbox.is_closed() {
+            return;
+        }
+        job.settings.budget = Budget::Bytes(budget);
+        let cancel = mailbox.start_render();
+        let pass = Pass {
+            scale: 1.0,
+            is_final: true,
+        };
+        let Some(out) = render_pass(vol, &job, pass, pacer, Some(cancel)) else {
+            return;
+        };
+        let next = out.next_budget();
+        frames.send_replace(Some(Arc::new(out)));
+        match next {
+            Some(b) => budget = b,
+            None => return,
         }
     }
 }
@@ -302,10 +360,11 @@ pub fn render_pass(
     };
     let encode_s = t1.elapsed().as_secs_f64();
     pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s);
+    let next_budget = if pass.is_final { next_budget(&stats) } else { None };
     let meta = FrameMeta {
         kind: "frame",
         seq: job.seq,
-        is_final: pass.is_final,
+        is_final: pass.is_final && next_budget.is_none(),
         format: if pass.is_final { "png" } else { "jpeg" },
         width: img.width,
         height: img.height,
@@ -318,6 +377,7 @@ pub fn render_pass(
     Some(Outgoing::Frame {
         meta: serde_json::to_string(&meta).unwrap_or_default(),
         bytes,
+        next_budget,
     })
 }
 
@@ -352,6 +412,63 @@ mod tests {
         let flag = m.start_render();
         m.close();
         assert!(flag.is_cancelled());
+    }
+
+    #[test]
+    fn a_still_frame_over_its_budget_refines_with_growing_budgets_to_the_unbudgeted_image() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("ct");
+        let source = voxcast_volume::generate::Generator::new(
+            voxcast_volume::generate::Kind::Ct,
+            [80, 80, 80],
+            voxcast_volume::format::DType::U16,
+            3,
+        )
+        .unwrap();
+        let opts = voxcast_volume::ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        voxcast_volume::convert(&source, &out, &opts, &voxcast_volume::NoProgress).unwrap();
+        let vol = TreeVolume::open(&out).unwrap();
+        let mut j = job(false, 48, 48);
+        j.tf = TransferFunction::preset("bone").unwrap();
+        j.settings.lod = Lod::Lossless;
+        j.settings.budget = Budget::Unlimited;
+        let (free, _) = render(&vol, &j.camera, &j.tf, &j.settings).unwrap();
+        j.settings.budget = Budget::Bytes(8192 * 4);
+        let pass = Pass {
+            scale: 1.0,
+            is_final: true,
+        };
+        let mut pacer = Pacer::default();
+        let mut budgets = vec![];
+        let last = loop {
+            let out = render_pass(&vol, &j, pass, &mut pacer, None).unwrap();
+            let Outgoing::Frame {
+                meta,
+                bytes,
+                next_budget,
+            } = out
+            else {
+                panic!("an error frame")
+            };
+            let meta: serde_json::Value = serde_json::from_str(&meta).unwrap();
+            assert_eq!(meta["final"], next_budget.is_none(), "only the last frame is final");
+            budgets.push(meta["stats"]["budget_bytes"].as_u64().unwrap());
+            match next_budget {
+                Some(b) => j.settings.budget = Budget::Bytes(b),
+                None => break bytes,
+            }
+        };
+        assert!(budgets.len() >= 3, "{budgets:?}");
+        assert!(budgets.windows(2).all(|w| w[1] == w[0] * 4), "{budgets:?}");
+        let img = image::load_from_memory(&last).unwrap().to_rgb8();
+        assert_eq!(
+            img.as_raw(),
+            &free.pixels,
+            "the refinement ends at the unbudgeted image"
+        );
     }
 
     #[test]

@@ -97,6 +97,7 @@ function controls() {
     lod,
     renderer: $("renderer").value,
     threads: parseInt($("threads").value, 10) || 0,
+    budget_mib: $("budget").value === "" ? null : Math.max(0, parseFloat($("budget").value)),
     preintegration: $("preint").checked,
     level_step: $("levelstep").checked,
     background: [0, 0, 0],
@@ -181,6 +182,8 @@ function showStats(m) {
     ` | render ${m.render_ms.toFixed(0)} ms + encode ${m.encode_ms.toFixed(0)} ms` +
     ` | levels ${levels} (mean ${s.mean_level.toFixed(2)})` +
     ` | ${bricks} bricks, ${mib(bytes)} touched` +
+    (s.budget_limited ? ` of ${mib(s.budget_bytes)} budget (${s.refinements_refused} refused)` : "") +
+    ` | est. ${s.estimated_psnr_db == null ? "exact" : s.estimated_psnr_db.toFixed(1) + " dB"}` +
     ` | ${(s.samples / 1e6).toFixed(1)} M samples | ${s.renderer.toLowerCase()} ${s.isa} x${s.threads}` +
     ` | ${(m.bytes / 1024).toFixed(0)} KiB${fps}`;
 }
@@ -312,7 +315,7 @@ function setupControls() {
     });
     input.addEventListener("change", settled);
   }
-  for (const id of ["renderer", "threads", "level", "preint", "levelstep"]) $(id).addEventListener("change", settled);
+  for (const id of ["renderer", "threads", "level", "preint", "levelstep", "budget"]) $(id).addEventListener("change", settled);
   $("lod").addEventListener("change", () => {
     $("quality-row").classList.toggle("hidden", $("lod").value !== "quality");
     $("level-row").classList.toggle("hidden", $("lod").value !== "level");

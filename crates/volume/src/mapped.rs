@@ -192,6 +192,14 @@ impl ReadStore {
         self.error.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
 
+    /// Whether the brick at byte `offset` has been read already.
+    pub fn is_loaded(&self, offset: u64) -> bool {
+        let slot = offset as usize / self.brick_bytes;
+        self.state
+            .get(slot)
+            .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
+    }
+
     /// Bytes of bricks loaded so far.
     pub fn loaded_bytes(&self) -> u64 {
         let ready = self

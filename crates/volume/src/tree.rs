@@ -137,6 +137,20 @@ impl TreeVolume {
             Store::Read(r) => r.loaded_bytes(),
         }
     }
+    /// Whether a node's brick is in memory now: every page of it resident in the page cache
+    /// (mincore), or already read in [`Access::Read`] mode. Bricks that are not stored are
+    /// always "resident" (reading them costs nothing).
+    pub fn is_resident(&self, node: &Node) -> bool {
+        if node.is_constant() {
+            return true;
+        }
+        let len = self.header.brick_bytes();
+        match &self.data {
+            Store::Mapped(m) => m.resident_bytes(node.offset, len) >= len,
+            Store::Read(r) => r.is_loaded(node.offset),
+        }
+    }
+
     pub fn indexer(&self) -> &BrickIndexer {
         &self.indexer
     }

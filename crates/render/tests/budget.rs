@@ -1,0 +1,179 @@
+//! The per-frame brick budget: never exceeded, exact when large enough, monotone in quality, and
+//! reported truthfully (the report's counts against an independent count of the bricks read).
+
+use std::path::Path;
+use voxcast_format::{DType, Layout};
+use voxcast_render::{
+    psnr, render, Budget, Camera, Image, Lod, RenderSettings, RenderStats, RendererKind, TransferFunction,
+};
+use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
+use voxcast_volume::generate::{Generator, Kind};
+use voxcast_volume::{Access, TreeVolume};
+
+/// A CT-like volume in 16^3 bricks: a few hundred bricks over four levels.
+fn ct(dir: &Path) -> std::path::PathBuf {
+    let out = dir.join("ct");
+    let g = Generator::new(Kind::Ct, [96, 96, 96], DType::U16, 5).unwrap();
+    let opts = ConvertOptions {
+        brick: 16,
+        layout: Layout::Morton,
+        threads: Some(2),
+        ..Default::default()
+    };
+    convert(&g, &out, &opts, &NoProgress).unwrap();
+    out
+}
+
+fn settings(lod: Lod, budget: Budget, renderer: RendererKind, threads: usize) -> RenderSettings {
+    RenderSettings {
+        width: 64,
+        height: 64,
+        lod,
+        budget,
+        renderer,
+        threads: Some(threads),
+        // Plain reads count the bricks read independently of the renderer; prefetch is off so
+        // nothing is read that the rays did not ask for.
+        prefetch: false,
+        ..Default::default()
+    }
+}
+
+fn frame(path: &Path, s: &RenderSettings) -> (Image, RenderStats, u64) {
+    // A fresh plain-read volume per frame: its loaded bytes are exactly the bricks read.
+    let vol = TreeVolume::open_with(path, Access::Read).unwrap();
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::orbit(30.0, 20.0, 2.2, [0.0; 3], 35.0);
+    let (img, stats) = render(&vol, &cam, &tf, s).unwrap();
+    (img, stats, vol.resident_bytes())
+}
+
+fn brick_bytes(path: &Path) -> u64 {
+    TreeVolume::open(path).unwrap().header().brick_bytes()
+}
+
+#[test]
+fn a_budget_is_never_exceeded_and_the_report_counts_what_was_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    let brick = brick_bytes(&path);
+    let (_, full, _) = frame(
+        &path,
+        &settings(Lod::Lossless, Budget::Unlimited, RendererKind::Simd, 2),
+    );
+    assert!(
+        full.bricks_touched > 40,
+        "the scene must need many bricks: {}",
+        full.bricks_touched
+    );
+    for lod in [Lod::Lossless, Lod::Quality(1.0)] {
+        for renderer in [RendererKind::Scalar, RendererKind::Simd, RendererKind::Packlet] {
+            for frac in [0.0, 0.05, 0.2, 0.5, 0.9] {
+                let budget = (full.bytes_touched as f64 * frac) as u64;
+                let (_, s, read) = frame(&path, &settings(lod, Budget::Bytes(budget), renderer, 2));
+                assert!(
+                    s.budget_limited || s.bytes_touched <= budget,
+                    "{lod:?} {renderer:?} {frac}"
+                );
+                assert!(
+                    read <= budget.max(brick),
+                    "{lod:?} {renderer:?} budget {budget}: read {read} bytes (brick {brick})"
+                );
+                assert_eq!(read, s.bytes_touched, "the report must count exactly the bricks read");
+                assert_eq!(s.bricks_touched * brick, s.bytes_touched);
+                assert!(s.budget_spent_bytes <= budget.max(brick));
+            }
+        }
+    }
+}
+
+#[test]
+fn a_large_enough_budget_gives_the_unbudgeted_image() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    for lod in [Lod::Lossless, Lod::Quality(1.0), Lod::Quality(0.25)] {
+        let (free, fs, _) = frame(&path, &settings(lod, Budget::Unlimited, RendererKind::Simd, 2));
+        assert_eq!(fs.budget_bytes, None);
+        // The frame can never need more than every stored brick.
+        let all = std::fs::metadata(path.join("data.vxd")).unwrap().len();
+        for budget in [Budget::Bytes(all), Budget::Auto] {
+            let (img, s, _) = frame(&path, &settings(lod, budget, RendererKind::Simd, 2));
+            assert!(!s.budget_limited, "{lod:?} {budget:?}");
+            assert_eq!(img.pixels, free.pixels, "{lod:?} {budget:?}");
+        }
+    }
+}
+
+#[test]
+fn a_smaller_budget_never_raises_psnr() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    for lod in [Lod::Lossless, Lod::Quality(2.0)] {
+        let (reference, full, _) = frame(&path, &settings(lod, Budget::Unlimited, RendererKind::Simd, 1));
+        let mut last = f64::INFINITY;
+        // From generous to starved; one thread so on-demand refinement is deterministic.
+        for frac in [1.0, 0.7, 0.5, 0.3, 0.15, 0.05, 0.0] {
+            let budget = (full.bytes_touched as f64 * frac) as u64;
+            let (img, s, _) = frame(&path, &settings(lod, Budget::Bytes(budget), RendererKind::Simd, 1));
+            let p = psnr(&reference, &img).unwrap_or(f64::INFINITY);
+            assert!(
+                p <= last,
+                "{lod:?}: budget {frac} of the need gave {p:.2} dB, more than {last:.2} dB"
+            );
+            last = p;
+            // Coarser data than lossless always comes with an error estimate.
+            if p.is_finite() {
+                assert!(
+                    s.estimated_psnr_db.is_some(),
+                    "{lod:?} {frac}: no estimate at {p:.1} dB"
+                );
+            }
+            if frac < 1.0 {
+                assert!(s.budget_limited && s.refinements_refused > 0, "{lod:?} {frac}");
+            }
+        }
+        // Starved, the frame still shows the volume from the top brick, not the background.
+        assert!(last > 10.0, "{lod:?}: {last:.1} dB with no budget at all");
+    }
+}
+
+#[test]
+fn the_fidelity_report_is_exact_for_lossless_and_estimates_lod() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    let (_, s, _) = frame(
+        &path,
+        &settings(Lod::Lossless, Budget::Unlimited, RendererKind::Simd, 2),
+    );
+    assert_eq!(s.estimated_psnr_db, None);
+    assert!(s.opacity_by_level[0] > 0.0 && s.opacity_by_level[1..].iter().all(|o| *o == 0.0));
+    let (_, s, _) = frame(
+        &path,
+        &settings(Lod::Level(1), Budget::Unlimited, RendererKind::Simd, 2),
+    );
+    assert!(s.estimated_psnr_db.is_some());
+    assert!(s.opacity_by_level[1] > 0.0 && s.opacity_by_level[0] == 0.0);
+    let total: f64 = s.opacity_by_level.iter().sum();
+    assert!(total <= 1.0 + 1e-6, "mean opacity per ray cannot exceed 1: {total}");
+}
+
+#[test]
+fn planning_the_prefetch_by_level_does_not_change_the_picture() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    for lod in [Lod::Quality(1.0), Lod::Quality(0.25)] {
+        let off = settings(lod, Budget::Unlimited, RendererKind::Simd, 2);
+        let on = RenderSettings {
+            prefetch: true,
+            ..off.clone()
+        };
+        // Plain reads start with nothing resident, so the frame plans its prefetch.
+        let (a, _, _) = frame(&path, &off);
+        let (b, s, _) = frame(&path, &on);
+        assert!(
+            s.prefetched_bricks > 0 && !s.budget_limited && s.plan_s > 0.0,
+            "{lod:?}"
+        );
+        assert_eq!(a.pixels, b.pixels, "{lod:?}");
+    }
+}
