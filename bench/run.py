@@ -288,25 +288,15 @@ def fig_large(ctx):
             f"{res['lossless']['warm']['time_s']:.2f} s, working set "
             f"{res['lossless']['working_set_bytes'] / 2**30:.2f} GiB")
         out.write_text(json.dumps(res, indent=1))
-    for q in [1, 0.5, 0.25, 0.125]:
-        key = f"quality-{q}"
+    for flag, v in [("quality", q) for q in [1, 0.5, 0.25, 0.125]] + [("level", lv) for lv in [1, 2, 3]]:
+        key = f"{flag}-{v}"
         if key in res:
             continue
-        img = ctx.data / f"large-q{q}.png"
-        fr = frame_pair(ds, base + ["--quality", q, "--budget", "none", "-o", img], data_file)
+        img = ctx.data / f"large-{key}.png"
+        fr = frame_pair(ds, base + [f"--{flag}", v, "--budget", "none", "-o", img], data_file)
         fr["psnr"] = psnr(ref, img)
         res[key] = fr
-        log(f"quality {q}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
-        out.write_text(json.dumps(res, indent=1))
-    for lvl in [1, 2, 3]:
-        key = f"level-{lvl}"
-        if key in res:
-            continue
-        img = ctx.data / f"large-l{lvl}.png"
-        fr = frame_pair(ds, base + ["--level", lvl, "--budget", "none", "-o", img], data_file)
-        fr["psnr"] = psnr(ref, img)
-        res[key] = fr
-        log(f"level {lvl}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
+        log(f"{flag} {v}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
         out.write_text(json.dumps(res, indent=1))
     if not ctx.keep:
         shutil.rmtree(ds, ignore_errors=True)

@@ -133,36 +133,13 @@ fn bad_budgets_and_generate_options_get_one_clear_line() {
     one_line_error(&["render", "e.vxc", "-o", "a.png", "--budget", "12X"], d, "budget");
     one_line_error(&["render", "e.vxc", "-o", "a.png", "--budget", "lots"], d, "budget");
     one_line_error(&["convert", "--generate", "ct", "-o", "x.vxc"], d, "--dims");
-    one_line_error(
-        &[
-            "convert",
-            "--generate",
-            "xyz",
-            "--dims",
-            "8,8,8",
-            "--dtype",
-            "u8",
-            "-o",
-            "x.vxc",
-        ],
-        d,
-        "xyz",
-    );
-    one_line_error(
-        &[
-            "convert",
-            "in.raw",
-            "--generate",
-            "ct",
-            "--dims",
-            "8,8,8",
-            "--dtype",
-            "u8",
-            "-o",
-            "x.vxc",
-        ],
-        d,
-        "cannot be used",
-    );
+    let generate = |extra: &[&'static str]| {
+        let mut a = vec!["convert"];
+        a.extend_from_slice(extra);
+        a.extend_from_slice(&["--dims", "8,8,8", "--dtype", "u8", "-o", "x.vxc"]);
+        a
+    };
+    one_line_error(&generate(&["--generate", "xyz"]), d, "xyz");
+    one_line_error(&generate(&["in.raw", "--generate", "ct"]), d, "cannot be used");
     assert!(!d.join("x.vxc").exists());
 }
