@@ -67,6 +67,7 @@ CASES = [
         ["--no-skip", "--no-homogeneous", "--fixed-step", "--no-prefetch", "--renderer", "scalar", "--threads", "1"],
         dict(skip_empty=False, homogeneous=False, level_step=False, prefetch=False, renderer="scalar", threads=1),
     ),
+    (["--lossless", "--budget", "40K", "--threads", "1"], dict(lossless=True, budget="40K", threads=1)),
 ]
 
 
@@ -97,6 +98,8 @@ def test_python_render_equals_cli_render(tmp_path, cli, dataset, args, kwargs):
     # The PNG Python writes is the CLI's, byte for byte.
     assert img._repr_png_() == out.read_bytes()
 
-    timing = {"time_s", "prefetch_s", "samples_per_s", "us_per_ray"}
+    timing = {"time_s", "prefetch_s", "plan_s", "samples_per_s", "us_per_ray"}
+    if "budget" not in kwargs:
+        timing.add("budget_bytes")  # auto: half of the memory available at that moment
     py_stats = {k: v for k, v in img.stats.items() if k not in timing}
     assert py_stats == {k: v for k, v in cli_stats.items() if k not in timing}

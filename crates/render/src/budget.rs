@@ -103,6 +103,8 @@ pub(crate) struct BudgetState {
     refined: NodeSet,
     /// Nodes whose on-demand refinement was tried (won or lost) this frame.
     claimed: NodeSet,
+    /// Claimed nodes whose refinement did not fit.
+    denied: NodeSet,
     allowed: NodeSet,
     /// Planning: transmittance of the lanes that wanted to go below each node, in 2^-20 units.
     demand: Vec<AtomicU64>,
@@ -122,6 +124,7 @@ impl BudgetState {
             spent: AtomicU64::new(0),
             refined: NodeSet::new(n),
             claimed: NodeSet::new(n),
+            denied: NodeSet::new(n),
             allowed: NodeSet::new(n),
             demand: (0..n).map(|_| AtomicU64::new(0)).collect(),
             on_demand: false.into(),
@@ -164,12 +167,24 @@ impl BudgetState {
         if self.refined.contains(index) {
             return true;
         }
-        if self.on_demand.load(Ordering::Relaxed) && self.claimed.insert(index) {
-            if self.try_refine(vol, tables, l, b, index) {
+        if !self.on_demand.load(Ordering::Relaxed) {
+            self.demand[index].fetch_add((weight * DEMAND_SCALE) as u64, Ordering::Relaxed);
+        } else if self.claimed.insert(index) {
+            // This thread decides; others asking meanwhile wait for its answer below.
+            let ok = self.try_refine(vol, tables, l, b, index);
+            if !ok {
+                self.denied.insert(index);
+            }
+            if ok {
                 return true;
             }
-        } else if !self.on_demand.load(Ordering::Relaxed) {
-            self.demand[index].fetch_add((weight * DEMAND_SCALE) as u64, Ordering::Relaxed);
+        } else {
+            while !self.refined.contains(index) && !self.denied.contains(index) {
+                std::hint::spin_loop();
+            }
+            if self.refined.contains(index) {
+                return true;
+            }
         }
         self.refused.fetch_add(1, Ordering::Relaxed);
         false
