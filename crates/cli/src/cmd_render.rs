@@ -4,7 +4,8 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Camera, Lod, Projection, RenderSettings, RenderStats, RendererKind, TransferFunction,
+    render, render_raw, Camera, Clip, Lod, Mode, Projection, RenderSettings, RenderStats, RendererKind, Shading,
+    TransferFunction, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, DatasetPaths, RawVolume, TreeVolume};
@@ -27,6 +28,40 @@ pub enum RendererArg {
     Simd,
     /// 8x8 tiles of rays traversing together.
     Packlet,
+}
+
+/// What each ray computes.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModeArg {
+    /// Direct volume rendering (emission-absorption).
+    Dvr,
+    /// Maximum intensity projection.
+    Mip,
+    /// Minimum intensity projection.
+    Minip,
+    /// Isosurface of --iso VALUE, shaded.
+    Iso,
+}
+
+/// `n` comma-separated finite numbers.
+fn parse_numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("'{s}' is not {what}"))?;
+    match <[f64; N]>::try_from(v) {
+        Ok(a) if a.iter().all(|x| x.is_finite()) => Ok(a),
+        _ => Err(format!("'{s}' is not {what} ({N} finite comma-separated numbers)")),
+    }
+}
+
+fn parse_crop(s: &str) -> Result<[f64; 6], String> {
+    parse_numbers::<6>(s, "x0,y0,z0,x1,y1,z1")
+}
+
+fn parse_plane(s: &str) -> Result<[f64; 4], String> {
+    parse_numbers::<4>(s, "nx,ny,nz,d")
 }
 
 fn parse_pair(s: &str) -> Result<[f64; 2], String> {
@@ -113,6 +148,28 @@ pub struct ViewArgs {
     /// Ray grouping.
     #[arg(long, value_enum, default_value_t = RendererArg::Simd)]
     pub renderer: RendererArg,
+    /// What each ray computes: dvr (emission-absorption), mip / minip (maximum / minimum
+    /// intensity projection), iso (the isosurface of --iso, shaded). MIP, MinIP and iso sample
+    /// level 0 unless --level is given.
+    #[arg(long, value_enum, default_value_t = ModeArg::Dvr)]
+    pub mode: ModeArg,
+    /// The isosurface value, in the data's own units (with --mode iso).
+    #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
+    pub iso: Option<f32>,
+    /// Gradient (Blinn-Phong headlight) shading of DVR samples.
+    #[arg(long)]
+    pub shading: bool,
+    /// With --shading: scale each sample's extinction by its gradient magnitude.
+    #[arg(long)]
+    pub gradient_opacity: bool,
+    /// Keep only this box, in level-0 voxel coordinates (voxel x,y,z at the integer point).
+    #[arg(long, value_name = "X0,Y0,Z0,X1,Y1,Z1", value_parser = parse_crop, allow_hyphen_values = true)]
+    pub crop: Option<[f64; 6]>,
+    /// Keep the half-space nx*x + ny*y + nz*z + d >= 0, in world coordinates (the volume
+    /// centred at the origin, longest edge 1, so d = 0 cuts through the centre). Repeat for up
+    /// to 6 planes.
+    #[arg(long = "clip-plane", value_name = "NX,NY,NZ,D", value_parser = parse_plane, allow_hyphen_values = true)]
+    pub clip_planes: Vec<[f64; 4]>,
     /// Background colour r,g,b, each between 0 and 1.
     #[arg(long, value_name = "R,G,B", value_parser = parse_triple, default_value = "0,0,0")]
     pub background: [f64; 3],
@@ -173,6 +230,29 @@ impl ViewArgs {
         if self.background.iter().any(|v| !(0.0..=1.0).contains(v)) {
             bail!("--background components must lie in [0,1]");
         }
+        let mode = match (self.mode, self.iso) {
+            (ModeArg::Iso, Some(v)) if v.is_finite() => Mode::Iso(v),
+            (ModeArg::Iso, Some(v)) => bail!("--iso {v} must be a finite number"),
+            (ModeArg::Iso, None) => bail!("--mode iso needs --iso VALUE"),
+            (_, Some(_)) => bail!("--iso is only used with --mode iso"),
+            (ModeArg::Dvr, None) => Mode::Dvr,
+            (ModeArg::Mip, None) => Mode::Mip,
+            (ModeArg::Minip, None) => Mode::MinIp,
+        };
+        if self.gradient_opacity && !self.shading {
+            bail!("--gradient-opacity needs --shading");
+        }
+        if self.clip_planes.len() > MAX_CLIP_PLANES {
+            bail!(
+                "{} --clip-plane options given, at most {MAX_CLIP_PLANES} are allowed",
+                self.clip_planes.len()
+            );
+        }
+        let clip = Clip {
+            crop: self.crop.map(|c| [[c[0], c[1], c[2]], [c[3], c[4], c[5]]]),
+            planes: self.clip_planes.clone(),
+        };
+        clip.check()?;
         let lod = match (self.quality, self.lossless, self.level) {
             (_, true, _) => Lod::Lossless,
             (_, _, Some(l)) => Lod::Level(l),
@@ -199,6 +279,12 @@ impl ViewArgs {
             level_step: !self.fixed_step,
             prefetch: !self.no_prefetch,
             isa: None,
+            mode,
+            shading: self.shading.then(|| Shading {
+                gradient_opacity: self.gradient_opacity,
+                ..Shading::default()
+            }),
+            clip,
             cancel: None,
         })
     }

@@ -22,16 +22,22 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod camera;
+pub mod clip;
 pub mod image;
 mod kernel;
 pub mod lanes;
+pub mod modes;
 mod raw;
+pub mod shade;
 mod trace;
 pub mod transfer;
 
 pub use camera::{Camera, Projection, Ray};
+pub use clip::{Clip, MAX_CLIP_PLANES};
 pub use image::{psnr, ssim, Image};
 pub use lanes::Isa;
+pub use modes::Mode;
+pub use shade::Shading;
 pub use transfer::{TfTables, TransferFunction, PRESETS};
 
 use serde::Serialize;
@@ -140,6 +146,13 @@ pub struct RenderSettings {
     pub prefetch: bool,
     /// Force an instruction set (`None`: the best detected).
     pub isa: Option<Isa>,
+    /// What each ray computes (default DVR).
+    pub mode: Mode,
+    /// Gradient shading (`None`: unshaded DVR; an isosurface is always shaded, with
+    /// [`Shading::default`] when this is `None`).
+    pub shading: Option<Shading>,
+    /// Crop box and clip planes.
+    pub clip: Clip,
     /// Set this flag from another thread to stop the frame early: `render` then returns
     /// [`RenderError::Cancelled`] (tiles not yet started are skipped, so it stops within a tile).
     #[serde(skip)]
@@ -194,6 +207,9 @@ impl Default for RenderSettings {
             level_step: true,
             prefetch: true,
             isa: None,
+            mode: Mode::Dvr,
+            shading: None,
+            clip: Clip::default(),
             cancel: None,
         }
     }
@@ -304,7 +320,11 @@ fn check(settings: &RenderSettings) -> Result<(), RenderError> {
     if settings.threads == Some(0) {
         return bad("threads must be at least 1".into());
     }
-    Ok(())
+    settings.mode.check()?;
+    if let Some(s) = &settings.shading {
+        s.check()?;
+    }
+    settings.clip.check()
 }
 
 /// World <-> index space of a volume (DESIGN.md section 2).
@@ -425,6 +445,22 @@ where
     (img, total)
 }
 
+/// Set lane `k` of a packet from an index-space ray, then clip it.
+#[inline]
+fn set_lane<const N: usize>(
+    pk: &mut Packet<N>,
+    clip: &clip::IndexClip,
+    k: usize,
+    o: [f32; 3],
+    d: [f32; 3],
+    hi: [f32; 3],
+) {
+    pk.set(k, o, d, hi);
+    if !clip.is_none() {
+        clip.apply(pk, k);
+    }
+}
+
 /// Render a tree volume. The voxel type is dispatched once here to monomorphic code.
 pub fn render(
     vol: &TreeVolume,
@@ -450,10 +486,23 @@ fn render_typed<T: Voxel>(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     let start = Instant::now();
+    // Gradient-magnitude opacity makes flat (homogeneous) regions transparent, so they must be
+    // sampled (their gradient is zero) rather than integrated in one step at full extinction.
+    let adjusted;
+    let settings = if settings.shading.is_some_and(|s| s.gradient_opacity) && settings.homogeneous {
+        adjusted = RenderSettings {
+            homogeneous: false,
+            ..settings.clone()
+        };
+        &adjusted
+    } else {
+        settings
+    };
     let h = vol.header();
     let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
     let tables = TfTables::new(tf, range[0], range[1], settings.preintegration);
     let space = Space::new(h.dims, h.spacing, settings.step);
+    let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
     let touched = NodeSet::new(vol.nodes().len());
@@ -490,7 +539,7 @@ fn render_typed<T: Voxel>(
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
             let _ = run_tiles(w, hgt, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
                 let mut pk = Packet::<64>::new();
-                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
+                setup(&mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi), pixels);
                 let mut left = pk.live_mask();
                 while left != 0 {
                     let sign = pk.sign(left.trailing_zeros() as usize);
@@ -509,8 +558,12 @@ fn render_typed<T: Voxel>(
         ($n:literal, $w:literal) => {
             |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
                 let mut pk = Packet::<$n>::new();
-                setup(&mut |k, o, d| pk.set(k, o, d, space.hi), pixels);
-                trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
+                setup(&mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi), pixels);
+                if settings.mode == Mode::Dvr {
+                    trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
+                } else {
+                    modes::trace::<T, $n>(&frame, &mut pk, cn);
+                }
                 for k in 0..$n {
                     colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
                 }
@@ -612,6 +665,12 @@ pub fn render_raw(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     check(settings)?;
+    if settings.mode != Mode::Dvr || settings.shading.is_some() || !settings.clip.is_none() {
+        return Err(RenderError::Invalid(
+            "the raw renderer draws unshaded, unclipped DVR only: convert the volume for modes, shading or clipping"
+                .into(),
+        ));
+    }
     if spacing.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
         return Err(RenderError::Invalid(format!(
             "spacing {spacing:?} must be finite and positive"

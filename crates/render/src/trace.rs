@@ -97,6 +97,9 @@ pub(crate) struct Packet<const N: usize> {
     /// Entry into and exit from the volume box (the grid anchor is `t0`).
     pub t0: [f32; N],
     pub t1: [f32; N],
+    /// The visible part `[v0, v1]` of `[t0, t1]`: clipping narrows it, traversal reads it.
+    pub v0: [f32; N],
+    pub v1: [f32; N],
     pub c: [[f32; N]; 3],
     pub trans: [f32; N],
 }
@@ -109,6 +112,8 @@ impl<const N: usize> Packet<N> {
             inv: [[0.0; N]; 3],
             t0: [0.0; N],
             t1: [-1.0; N],
+            v0: [0.0; N],
+            v1: [-1.0; N],
             c: [[0.0; N]; 3],
             trans: [1.0; N],
         }
@@ -135,11 +140,13 @@ impl<const N: usize> Packet<N> {
         }
         self.t0[i] = t0;
         self.t1[i] = t1;
+        self.v0[i] = t0;
+        self.v1[i] = t1;
     }
 
-    /// Lanes that intersect the volume.
+    /// Lanes whose visible part is not empty.
     pub fn live_mask(&self) -> u64 {
-        (0..N).filter(|&i| self.t0[i] < self.t1[i]).fold(0, |m, i| m | 1 << i)
+        (0..N).filter(|&i| self.v0[i] < self.v1[i]).fold(0, |m, i| m | 1 << i)
     }
 
     /// The direction-sign octant of lane `i` (bit a set when component a is negative).
@@ -148,7 +155,7 @@ impl<const N: usize> Packet<N> {
     }
 }
 
-/// Interval of each lane of `mask` inside box `[lo, hi]`, clipped to the volume.
+/// Interval of each lane of `mask` inside box `[lo, hi]`, clipped to the lane's visible part.
 #[inline(always)]
 fn intervals<const N: usize>(
     pk: &Packet<N>,
@@ -160,8 +167,8 @@ fn intervals<const N: usize>(
 ) -> u64 {
     let mut active = 0u64;
     for i in 0..N {
-        let mut a = pk.t0[i];
-        let mut b = pk.t1[i];
+        let mut a = pk.v0[i];
+        let mut b = pk.v1[i];
         for ax in 0..3 {
             let p = (lo[ax] - pk.o[ax][i]) * pk.inv[ax][i];
             let q = (hi[ax] - pk.o[ax][i]) * pk.inv[ax][i];
@@ -329,7 +336,9 @@ fn integrate<T: Voxel, const N: usize, const W: usize>(
         thr: f.settings.termination,
         tables: f.tables,
     };
-    let n = if f.tables.preintegrated() {
+    let n = if f.settings.shading.is_some() {
+        crate::shade::rays::<T, N>(f, &args, l, pk, ta, tb, mask)
+    } else if f.tables.preintegrated() {
         brick_lanes::<T, N, W, true>(f, &args, pk, ta, tb, mask)
     } else {
         brick_lanes::<T, N, W, false>(f, &args, pk, ta, tb, mask)

@@ -1,0 +1,229 @@
+//! Gradient shading: central-difference gradients at the level being sampled, Blinn-Phong with a
+//! headlight, and the shaded DVR brick loop (one ray at a time: every renderer runs it when
+//! shading is on, so they all draw the same picture; the unshaded vector kernels are untouched).
+//!
+//! Gradients never need a wider brick border: a sample whose six neighbours (one level-`l` voxel
+//! away) lie inside its brick reads them from that brick, and one near a brick face reads them
+//! through the volume's level sampler ([`TreeVolume::sample`]), which finds the neighbouring brick
+//! in O(1). Both read the same stored voxels, so the gradient is continuous across bricks.
+
+use crate::kernel::{BrickArgs, Sampler};
+use crate::trace::{composite, grid, Frame, Packet};
+use serde::Serialize;
+use voxcast_format::Voxel;
+use voxcast_volume::TreeVolume;
+
+/// Blinn-Phong with a headlight (the light sits at the eye, so the half vector is the view
+/// direction): a sample of TF colour `c` and unit normal `n` seen along `v` has colour
+/// `c * (ambient + diffuse * |n.v|) + specular * |n.v|^shininess` (two-sided: the normal is
+/// turned towards the viewer).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Shading {
+    /// Ambient weight.
+    pub ambient: f32,
+    /// Diffuse weight.
+    pub diffuse: f32,
+    /// Specular weight (white light).
+    pub specular: f32,
+    /// Specular exponent.
+    pub shininess: f32,
+    /// Scale each DVR sample's extinction by `min(1, |grad| / g_ref)` with `g_ref` =
+    /// [`GRADIENT_OPACITY_REF`] of the TF value range per level-0 voxel: flat regions fade out,
+    /// boundaries stay.
+    pub gradient_opacity: bool,
+}
+
+/// The gradient magnitude (as a fraction of the TF value range per level-0 voxel) at which
+/// gradient-magnitude opacity modulation keeps a sample's full extinction.
+pub const GRADIENT_OPACITY_REF: f32 = 1.0 / 32.0;
+
+impl Default for Shading {
+    fn default() -> Shading {
+        Shading {
+            ambient: 0.3,
+            diffuse: 0.7,
+            specular: 0.3,
+            shininess: 32.0,
+            gradient_opacity: false,
+        }
+    }
+}
+
+impl Shading {
+    /// Check the weights: finite and non-negative, shininess at least 1.
+    pub fn check(&self) -> Result<(), crate::RenderError> {
+        let w = [self.ambient, self.diffuse, self.specular];
+        if w.iter().any(|v| !(v.is_finite() && *v >= 0.0)) || !(self.shininess.is_finite() && self.shininess >= 1.0) {
+            return Err(crate::RenderError::Invalid(format!(
+                "shading weights {w:?} must be finite and >= 0, shininess {} finite and >= 1",
+                self.shininess
+            )));
+        }
+        Ok(())
+    }
+
+    /// Shade colour `c` for a world-space gradient `g` seen along the unit world direction `v`.
+    /// A zero gradient (flat data) has no normal: the colour is left as it is.
+    #[inline]
+    pub(crate) fn apply(&self, c: [f32; 3], g: [f32; 3], v: [f32; 3]) -> [f32; 3] {
+        let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        if !(len > 1e-20) {
+            return c;
+        }
+        let ndv = ((g[0] * v[0] + g[1] * v[1] + g[2] * v[2]) / len).abs().min(1.0);
+        let k = self.ambient + self.diffuse * ndv;
+        let s = self.specular * ndv.powf(self.shininess);
+        c.map(|x| x * k + s)
+    }
+}
+
+/// What shading needs to know about the volume's world mapping.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct WorldAxes {
+    /// Voxel spacing (index -> world is `index * spacing / max_extent`, plus an offset).
+    pub spacing: [f32; 3],
+}
+
+impl WorldAxes {
+    pub fn of(vol: &TreeVolume) -> WorldAxes {
+        WorldAxes {
+            spacing: vol.header().spacing.map(|s| s as f32),
+        }
+    }
+    /// World-space gradient direction (up to a common scale) from an index-space gradient.
+    #[inline]
+    pub fn gradient(&self, g: [f32; 3]) -> [f32; 3] {
+        std::array::from_fn(|a| g[a] / self.spacing[a])
+    }
+    /// Unit world direction from an index-space direction.
+    #[inline]
+    pub fn direction(&self, d: [f32; 3]) -> [f32; 3] {
+        let w: [f32; 3] = std::array::from_fn(|a| d[a] * self.spacing[a]);
+        let len = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(1e-30);
+        w.map(|v| v / len)
+    }
+}
+
+/// Index-space gradient (value per level-0 voxel) at level-0 point `p`, from level `l`, by
+/// central differences one level-`l` voxel each side, through the level sampler (crosses bricks;
+/// clamped at the volume's faces).
+pub(crate) fn gradient_at<T: Voxel>(vol: &TreeVolume, l: usize, p: [f32; 3]) -> [f32; 3] {
+    let s = (1u64 << l) as f32;
+    std::array::from_fn(|a| {
+        let (mut lo, mut hi) = (p, p);
+        lo[a] -= s;
+        hi[a] += s;
+        (vol.sample::<T>(l, hi) - vol.sample::<T>(l, lo)) / (2.0 * s)
+    })
+}
+
+/// [`gradient_at`], reading from the brick `s` when all six neighbours of brick-local point `q`
+/// lie inside it (the common case), else through the level sampler.
+#[inline]
+fn gradient_in<T: Voxel>(
+    vol: &TreeVolume,
+    s: &Sampler<'_, T>,
+    edge: f32,
+    l: usize,
+    q: [f32; 3],
+    p: [f32; 3],
+) -> [f32; 3] {
+    if q.iter().all(|&v| v >= 1.0 && v <= edge - 2.0) {
+        let inv = 1.0 / (2 * (1u64 << l)) as f32;
+        std::array::from_fn(|a| {
+            let (mut lo, mut hi) = (q, q);
+            lo[a] -= 1.0;
+            hi[a] += 1.0;
+            (s.sample(hi) - s.sample(lo)) * inv
+        })
+    } else {
+        gradient_at::<T>(vol, l, p)
+    }
+}
+
+/// The shaded DVR brick loop for the lanes of `mask`: the scalar kernel's grid and compositing,
+/// with each sample's colour shaded by its gradient and (optionally) its extinction scaled by
+/// the gradient magnitude. Returns the samples taken (gradient reads not counted).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rays<T: Voxel, const N: usize>(
+    f: &Frame,
+    a: &BrickArgs<'_, T>,
+    l: usize,
+    pk: &mut Packet<N>,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mut mask: u64,
+) -> u64 {
+    let Some(shading) = f.settings.shading else {
+        return 0;
+    };
+    let s = Sampler::new(a.brick, a.ix, a.edge, f.ix_fits);
+    let axes = WorldAxes::of(f.vol);
+    let tables = a.tables;
+    let pre = tables.preintegrated();
+    let g_ref = (GRADIENT_OPACITY_REF as f64 * (tables.hi - tables.lo)) as f32;
+    let edge = a.edge as f32;
+    let mut samples = 0u64;
+    while mask != 0 {
+        let i = mask.trailing_zeros() as usize;
+        mask &= mask - 1;
+        let o: [f32; 3] = std::array::from_fn(|ax| pk.o[ax][i]);
+        let d: [f32; 3] = std::array::from_fn(|ax| pk.d[ax][i]);
+        let view = axes.direction(d);
+        // Brick-local position = bo + t * bd.
+        let bo: [f32; 3] = std::array::from_fn(|ax| (o[ax] - a.origin[ax]) * a.inv_scale);
+        let bd = d.map(|v| v * a.inv_scale);
+        let local = |t: f32| [bo[0] + t * bd[0], bo[1] + t * bd[1], bo[2] + t * bd[2]];
+        // One shaded step ending at `t` with TF entry `e` over length `len`.
+        let mut c = [pk.c[0][i], pk.c[1][i], pk.c[2][i]];
+        let mut trans = pk.trans[i];
+        let step = |t: f32, q: [f32; 3], e: [f32; 4], len: f32, c: &mut [f32; 3], trans: &mut f32| {
+            let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
+            let g = gradient_in::<T>(f.vol, &s, edge, l, q, p);
+            let mut sigma = e[0];
+            if shading.gradient_opacity {
+                let m = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+                sigma *= (m / g_ref).min(1.0);
+            }
+            let col = shading.apply([e[1], e[2], e[3]], axes.gradient(g), view);
+            composite(c, trans, [sigma, col[0], col[1], col[2]], len);
+        };
+        let (mut next, _) = grid(pk.t0[i], a.h, ta[i], tb[i]);
+        if pre {
+            // The segment starts at the brick entry; the last one ends at the exit.
+            let mut prev = ta[i];
+            let mut sf = s.sample(local(prev));
+            samples += 1;
+            loop {
+                let exit = next >= tb[i];
+                let pos = if exit { tb[i] } else { next };
+                let q = local(pos);
+                let v = s.sample(q);
+                samples += 1;
+                step(pos, q, tables.preint(sf, v), pos - prev, &mut c, &mut trans);
+                if exit || trans < a.thr {
+                    break;
+                }
+                sf = v;
+                prev = pos;
+                next += a.h;
+            }
+        } else {
+            while next < tb[i] {
+                let q = local(next);
+                let v = s.sample(q);
+                samples += 1;
+                step(next, q, tables.point(v), a.h, &mut c, &mut trans);
+                if trans < a.thr {
+                    break;
+                }
+                next += a.h;
+            }
+        }
+        for ax in 0..3 {
+            pk.c[ax][i] = c[ax];
+        }
+        pk.trans[i] = trans;
+    }
+    samples
+}
