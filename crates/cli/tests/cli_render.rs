@@ -206,3 +206,91 @@ fn no_mmap_renders_the_same_and_refuses_a_corrupt_brick() {
     assert!(err.contains("checksum"), "{err}");
     assert!(!d.join("bad.png").exists());
 }
+
+/// Issue #9: `--mode`, `--iso`, `--shading`, `--gradient-opacity`, `--crop`, `--clip-plane`.
+#[test]
+fn modes_shading_and_clipping_from_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &[
+            "generate", "ct", "-o", "ct.raw", "--dims", "40,36,32", "--dtype", "u16", "--seed", "4",
+        ],
+        d,
+    );
+    ok(
+        &[
+            "convert", "ct.raw", "-o", "ct", "--dims", "40,36,32", "--dtype", "u16", "--brick", "16",
+        ],
+        d,
+    );
+    let render = |name: &str, extra: &[&str]| {
+        let out = format!("{name}.png");
+        let mut args = vec![
+            "render",
+            "ct",
+            "-o",
+            out.as_str(),
+            "--size",
+            "32x32",
+            "--range",
+            "0,40000",
+        ];
+        args.extend_from_slice(extra);
+        ok(&args, d);
+        voxcast_render::Image::read_png(&d.join(out)).unwrap()
+    };
+    let dvr = render("dvr", &[]);
+    let lit = |img: &voxcast_render::Image| img.pixels.iter().filter(|&&p| p > 10).count();
+    for (name, extra) in [
+        ("mip", vec!["--mode", "mip"]),
+        // Air surrounds the phantom, so MinIP shows something only inside it.
+        ("minip", vec!["--mode", "minip", "--crop", "12,12,10,28,24,22"]),
+        ("iso", vec!["--mode", "iso", "--iso", "15000"]),
+        ("shaded", vec!["--shading"]),
+        ("gradient", vec!["--shading", "--gradient-opacity"]),
+        ("crop", vec!["--crop", "5,5,5,30,30,25"]),
+        (
+            "planes",
+            vec!["--clip-plane", "1,0,0,0", "--clip-plane", "0,-1,0.5,-0.05"],
+        ),
+    ] {
+        let img = render(name, &extra);
+        assert_ne!(img.pixels, dvr.pixels, "{name} drew the DVR picture");
+        assert!(lit(&img) > 30, "{name}: only {} lit channels", lit(&img));
+    }
+    for (extra, expect) in [
+        (vec!["--iso", "100"], "--mode iso"),
+        (vec!["--mode", "iso"], "--iso"),
+        (vec!["--gradient-opacity"], "--shading"),
+        (vec!["--crop", "10,10,10,5,20,20"], "empty"),
+        (vec!["--crop", "1,2,3"], "x0,y0,z0,x1,y1,z1"),
+        (vec!["--clip-plane", "0,0,0,1"], "non-zero normal"),
+        (vec!["--clip-plane", "1,0,0"], "nx,ny,nz,d"),
+        (
+            [0; 7].iter().flat_map(|_| ["--clip-plane", "1,0,0,0"]).collect(),
+            "at most 6",
+        ),
+    ] {
+        let mut args = vec!["render", "ct", "-o", "bad.png", "--size", "8x8"];
+        args.extend_from_slice(&extra);
+        let out = voxcast(&args, d);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(expect), "{args:?}: '{err}' does not mention {expect}");
+        // One line (clap adds its usual pointer to --help after a parse error).
+        let lines = err
+            .lines()
+            .filter(|l| !l.trim().is_empty() && !l.starts_with("For more information"));
+        assert_eq!(lines.count(), 1, "{args:?}: '{err}' is not one line");
+    }
+    // The raw integrator draws plain DVR only, and says so.
+    let out = voxcast(
+        &[
+            "render", "ct.raw", "-o", "raw.png", "--dims", "40,36,32", "--dtype", "u16", "--mode", "mip",
+        ],
+        d,
+    );
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("convert the volume"));
+}

@@ -134,7 +134,7 @@ impl Cx<'_, '_> {
         let (lo, hi) = g.brick_box(l, b);
         let (lo, hi) = (lo.map(|v| v as f32), hi.map(|v| v as f32));
         let (ta, tb) = self.interval(pk, lo, hi);
-        if !(ta < tb) || matches!(lane, Lane::Iso(Some(_))) {
+        if ta >= tb || ta.is_nan() || tb.is_nan() || matches!(lane, Lane::Iso(Some(_))) {
             return;
         }
         if f.settings.skip_empty && self.can_skip(lane, node.range_min, node.range_max) {

@@ -67,7 +67,7 @@ impl Shading {
     #[inline]
     pub(crate) fn apply(&self, c: [f32; 3], g: [f32; 3], v: [f32; 3]) -> [f32; 3] {
         let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-        if !(len > 1e-20) {
+        if len.is_nan() || len <= 1e-20 {
             return c;
         }
         let ndv = ((g[0] * v[0] + g[1] * v[1] + g[2] * v[2]) / len).abs().min(1.0);
