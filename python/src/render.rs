@@ -9,7 +9,9 @@ use pyo3::types::{PyBytes, PyString};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
-use voxcast_render::{Camera as RCamera, Image, Isa, Lod, Projection, RenderSettings, TransferFunction as RTf};
+use voxcast_render::{
+    Camera as RCamera, Clip, Image, Isa, Lod, Mode, Projection, RenderSettings, Shading, TransferFunction as RTf,
+};
 
 fn projection_arg(s: &str) -> PyResult<Projection> {
     match s {
@@ -384,7 +386,8 @@ impl Dataset {
     /// released while rendering.
     #[pyo3(signature = (camera=None, tf=None, size=(512, 512), *, quality=None, lossless=false, level=None,
         step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
-        range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None))]
+        range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None,
+        mode="dvr", iso=None, shading=false, gradient_opacity=false, crop=None, clip_planes=None))]
     #[allow(clippy::too_many_arguments)]
     fn render<'py>(
         &self,
@@ -407,7 +410,37 @@ impl Dataset {
         level_step: bool,
         prefetch: bool,
         isa: Option<&str>,
+        mode: &str,
+        iso: Option<f32>,
+        shading: bool,
+        gradient_opacity: bool,
+        crop: Option<((f64, f64, f64), (f64, f64, f64))>,
+        clip_planes: Option<Vec<(f64, f64, f64, f64)>>,
     ) -> PyResult<Bound<'py, PyAny>> {
+        let mode = match (mode, iso) {
+            ("iso", Some(v)) => Mode::Iso(v),
+            ("iso", None) => return Err(PyValueError::new_err("mode=\"iso\" needs iso=VALUE")),
+            (_, Some(_)) => return Err(PyValueError::new_err("iso= is only used with mode=\"iso\"")),
+            ("dvr", None) => Mode::Dvr,
+            ("mip", None) => Mode::Mip,
+            ("minip", None) => Mode::MinIp,
+            (m, None) => {
+                return Err(PyValueError::new_err(format!(
+                    "unknown mode '{m}' (dvr, mip, minip or iso)"
+                )))
+            }
+        };
+        if gradient_opacity && !shading {
+            return Err(PyValueError::new_err("gradient_opacity=True needs shading=True"));
+        }
+        let clip = Clip {
+            crop: crop.map(|(lo, hi)| [[lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]]),
+            planes: clip_planes
+                .unwrap_or_default()
+                .into_iter()
+                .map(|p| [p.0, p.1, p.2, p.3])
+                .collect(),
+        };
         let cam = match camera {
             None => RCamera::default(),
             Some(c) => {
@@ -464,6 +497,12 @@ impl Dataset {
             level_step,
             prefetch,
             isa: isa.map(isa_arg).transpose()?,
+            mode,
+            shading: shading.then(|| Shading {
+                gradient_opacity,
+                ..Shading::default()
+            }),
+            clip,
             cancel: None,
         };
         let vol = &*self.vol;

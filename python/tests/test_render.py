@@ -204,3 +204,28 @@ def test_the_gil_is_released(tmp_path, blob, work):
     longest = max(inside, default=0.0)
     assert t1 - t0 > 0.05, "the call is too short to tell"
     assert longest < 0.5 * (t1 - t0), f"paused {longest:.3f} s of a {t1 - t0:.3f} s {work}"
+
+
+def test_modes_shading_and_clipping(blob):
+    """Issue #9: the keywords reach the renderer and bad values are ValueErrors."""
+    base = blob.render(size=(24, 24), tf="gray", lossless=True)
+    mip = blob.render(size=(24, 24), tf="gray", mode="mip")
+    iso = blob.render(size=(24, 24), tf="gray", mode="iso", iso=100.0)
+    shaded = blob.render(size=(24, 24), tf="gray", lossless=True, shading=True)
+    for img in (mip, iso, shaded):
+        assert img.max() > 20 and not np.array_equal(np.asarray(img), np.asarray(base))
+    # Keeping only the far side of a plane the whole volume lies in front of leaves the background.
+    gone = blob.render(size=(24, 24), tf="gray", clip_planes=[(1.0, 0.0, 0.0, -0.6)])
+    assert gone.max() == 0
+    cropped = blob.render(size=(24, 24), tf="gray", lossless=True, crop=((0, 0, 0), (47, 47, 23)))
+    assert 0 < np.asarray(cropped).sum() < np.asarray(base).sum()
+    for kw in (
+        dict(mode="iso"),
+        dict(iso=3.0),
+        dict(mode="nope"),
+        dict(gradient_opacity=True),
+        dict(crop=((5, 5, 5), (5, 9, 9))),
+        dict(clip_planes=[(1.0, 0.0, 0.0, 0.0)] * 7),
+    ):
+        with pytest.raises(ValueError):
+            blob.render(size=(8, 8), **kw)

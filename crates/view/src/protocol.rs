@@ -10,7 +10,7 @@
 //! come as `{"type":"error","message":...}`.
 
 use serde::{Deserialize, Serialize};
-use voxcast_render::{Camera, Lod, RendererKind, TransferFunction};
+use voxcast_render::{Camera, Clip, Lod, Mode, RendererKind, Shading, TransferFunction};
 
 use crate::ViewError;
 
@@ -119,6 +119,18 @@ pub struct Controls {
     pub background: [f32; 3],
     /// Value range mapped to TF keys (`None`: the dataset's default).
     pub range: Option<[f64; 2]>,
+    /// `dvr`, `mip`, `minip` or `iso`.
+    pub mode: String,
+    /// The isosurface value (data units), used by `iso`.
+    pub iso: Option<f32>,
+    /// Gradient (Blinn-Phong headlight) shading of DVR.
+    pub shading: bool,
+    /// With `shading`: scale extinction by the gradient magnitude.
+    pub gradient_opacity: bool,
+    /// Crop box `[[x0, y0, z0], [x1, y1, z1]]` in level-0 index space.
+    pub crop: Option<[[f64; 3]; 2]>,
+    /// Kept half-spaces `[nx, ny, nz, d]` in world space (at most 6).
+    pub clip_planes: Vec<[f64; 4]>,
 }
 
 impl Default for Controls {
@@ -133,6 +145,12 @@ impl Default for Controls {
             level_step: true,
             background: [0.0; 3],
             range: None,
+            mode: "dvr".into(),
+            iso: None,
+            shading: false,
+            gradient_opacity: false,
+            crop: None,
+            clip_planes: Vec::new(),
         }
     }
 }
@@ -326,6 +344,25 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
             return Err(ViewError::Protocol("range must be finite with lo < hi".into()));
         }
     }
+    let mode = match (c.mode.as_str(), c.iso) {
+        ("dvr", _) => Mode::Dvr,
+        ("mip", _) => Mode::Mip,
+        ("minip", _) => Mode::MinIp,
+        ("iso", Some(v)) if v.is_finite() => Mode::Iso(v),
+        ("iso", _) => return Err(ViewError::Protocol("mode iso needs a finite iso value".into())),
+        (m, _) => return Err(ViewError::Protocol(format!("unknown mode '{m}'"))),
+    };
+    if c.clip_planes.len() > voxcast_render::MAX_CLIP_PLANES {
+        return Err(ViewError::Protocol(format!(
+            "at most {} clip planes",
+            voxcast_render::MAX_CLIP_PLANES
+        )));
+    }
+    let clip = Clip {
+        crop: c.crop,
+        planes: c.clip_planes.clone(),
+    };
+    clip.check().map_err(|e| ViewError::Protocol(e.to_string()))?;
     let tf = r.tf.to_tf()?;
     let settings = voxcast_render::RenderSettings {
         width: r.width,
@@ -339,6 +376,12 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         threads: (c.threads > 0).then_some(c.threads),
         range: c.range,
         level_step: c.level_step,
+        mode,
+        shading: c.shading.then(|| Shading {
+            gradient_opacity: c.gradient_opacity,
+            ..Shading::default()
+        }),
+        clip,
         ..Default::default()
     };
     Ok(Job {
@@ -385,6 +428,32 @@ mod tests {
         assert_eq!(job.settings.threads, Some(2));
         assert_eq!(job.camera, Camera::default());
         assert_eq!(job.tf, TransferFunction::preset("bone").unwrap());
+        assert_eq!(job.settings.mode, Mode::Dvr);
+        assert_eq!(job.settings.shading, None);
+        assert!(job.settings.clip.is_none());
+    }
+
+    #[test]
+    fn modes_shading_and_clipping_reach_the_renderer() {
+        let mut r = request();
+        r.settings.mode = "iso".into();
+        r.settings.iso = Some(1200.0);
+        r.settings.shading = true;
+        r.settings.gradient_opacity = true;
+        r.settings.crop = Some([[1.0, 2.0, 3.0], [20.0, 21.0, 22.0]]);
+        r.settings.clip_planes = vec![[0.0, 0.0, 1.0, -0.1]];
+        let job = parse_message(&text(&r), 4).unwrap();
+        assert_eq!(job.settings.mode, Mode::Iso(1200.0));
+        assert!(job.settings.shading.is_some_and(|s| s.gradient_opacity));
+        assert_eq!(job.settings.clip.crop, r.settings.crop);
+        assert_eq!(job.settings.clip.planes, r.settings.clip_planes);
+        // A request from an older page (no such fields) still parses, as plain DVR.
+        let mut old = serde_json::to_value(ClientMessage::Render(request())).unwrap();
+        let settings = old.pointer_mut("/settings").and_then(|v| v.as_object_mut()).unwrap();
+        for key in ["mode", "iso", "shading", "gradient_opacity", "crop", "clip_planes"] {
+            assert!(settings.remove(key).is_some(), "{key}");
+        }
+        assert_eq!(parse_message(&old.to_string(), 4).unwrap().settings.mode, Mode::Dvr);
     }
 
     #[test]
@@ -409,6 +478,11 @@ mod tests {
             Box::new(|r| r.tf.sigma[0][1] = -1.0),
             Box::new(|r| r.tf.colors[0][1] = 3.0),
             Box::new(|r| r.tf.sigma = vec![[0.5, 1.0]; MAX_TF_POINTS + 1]),
+            Box::new(|r| r.settings.mode = "xray".into()),
+            Box::new(|r| r.settings.mode = "iso".into()),
+            Box::new(|r| r.settings.crop = Some([[4.0, 0.0, 0.0], [2.0, 9.0, 9.0]])),
+            Box::new(|r| r.settings.clip_planes = vec![[0.0, 0.0, 0.0, 1.0]]),
+            Box::new(|r| r.settings.clip_planes = vec![[1.0, 0.0, 0.0, 0.0]; 7]),
         ];
         for (i, edit) in cases.iter().enumerate() {
             let mut r = request();

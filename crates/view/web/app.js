@@ -101,6 +101,37 @@ function controls() {
     level_step: $("levelstep").checked,
     background: [0, 0, 0],
     range: state.range,
+    ...modeControls(),
+  };
+}
+
+// Numbers separated by commas; null when the text is empty, undefined when it is malformed.
+function numbers(text, n) {
+  const t = text.trim();
+  if (t === "") return null;
+  const v = t.split(",").map((x) => Number(x.trim()));
+  return v.length === n && v.every(Number.isFinite) ? v : undefined;
+}
+
+// Mode, shading and clipping; a malformed crop box or plane is left out and flagged on the page.
+function modeControls() {
+  const mode = $("mode").value;
+  const crop = numbers($("crop").value, 6);
+  const planes = $("planes")
+    .value.split(";")
+    .filter((p) => p.trim() !== "")
+    .map((p) => numbers(p, 4));
+  const badPlanes = planes.some((p) => p === undefined) || planes.length > 6;
+  $("clip-error").textContent =
+    (crop === undefined ? "crop box needs six numbers. " : "") +
+    (badPlanes ? "each plane needs four numbers (at most 6 planes)." : "");
+  return {
+    mode,
+    iso: mode === "iso" ? parseFloat($("iso").value) || 0 : null,
+    shading: $("shading").checked,
+    gradient_opacity: $("shading").checked && $("gradopacity").checked,
+    crop: crop ? [crop.slice(0, 3), crop.slice(3)] : null,
+    clip_planes: badPlanes ? [] : planes,
   };
 }
 
@@ -312,7 +343,12 @@ function setupControls() {
     });
     input.addEventListener("change", settled);
   }
-  for (const id of ["renderer", "threads", "level", "preint", "levelstep"]) $(id).addEventListener("change", settled);
+  for (const id of ["renderer", "threads", "level", "preint", "levelstep", "iso", "shading", "gradopacity", "crop", "planes"])
+    $(id).addEventListener("change", settled);
+  $("mode").addEventListener("change", () => {
+    $("iso-row").classList.toggle("hidden", $("mode").value !== "iso");
+    settled();
+  });
   $("lod").addEventListener("change", () => {
     $("quality-row").classList.toggle("hidden", $("lod").value !== "quality");
     $("level-row").classList.toggle("hidden", $("lod").value !== "level");
