@@ -13,6 +13,9 @@ use voxcast_render::{
     Camera as RCamera, Clip, Image, Isa, Lod, Mode, Projection, RenderSettings, Shading, TransferFunction as RTf,
 };
 
+/// An `(x, y, z)` tuple from Python.
+type Point3 = (f64, f64, f64);
+
 fn projection_arg(s: &str) -> PyResult<Projection> {
     match s {
         "perspective" => Ok(Projection::Perspective),
@@ -414,7 +417,7 @@ impl Dataset {
         iso: Option<f32>,
         shading: bool,
         gradient_opacity: bool,
-        crop: Option<((f64, f64, f64), (f64, f64, f64))>,
+        crop: Option<(Point3, Point3)>,
         clip_planes: Option<Vec<(f64, f64, f64, f64)>>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let mode = match (mode, iso) {
