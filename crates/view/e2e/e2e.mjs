@@ -134,6 +134,21 @@ try {
   const zoomed = await page.evaluate(() => window.voxcast.view.distance);
   check("the wheel zooms in", zoomed < 2.2, `distance ${zoomed.toFixed(2)}`);
 
+  // Issue #9: switch to MIP with a clip plane; the image changes, the server accepts the request.
+  const beforeMode = await digest();
+  await page.selectOption("#mode", "mip");
+  await page.fill("#planes", "0,0,1,0");
+  await page.locator("#planes").dispatchEvent("change");
+  await page.waitForTimeout(200);
+  await waitFinal();
+  const afterMode = await digest();
+  check("MIP with a clip plane changed the image", afterMode.h !== beforeMode.h);
+  await page.selectOption("#mode", "dvr");
+  await page.fill("#planes", "");
+  await page.locator("#planes").dispatchEvent("change");
+  await page.waitForTimeout(200);
+  await waitFinal();
+
   const stats = await page.locator("#stats").textContent();
   check("a stats line reports time, levels, bricks and bytes", /render \d+ ms/.test(stats) && /levels/.test(stats) && /bricks/.test(stats) && /MiB/.test(stats), stats);
   check("no errors in the page", errors.length === 0, errors.join("; "));
