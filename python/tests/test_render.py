@@ -223,3 +223,28 @@ def test_budget_caps_the_bytes_read_and_the_stats_report_it(blob):
         blob.render(budget="12X")
     with pytest.raises(ValueError, match="negative"):
         blob.render(budget=-5)
+
+
+def test_modes_shading_and_clipping(blob):
+    """Issue #9: the keywords reach the renderer and bad values are ValueErrors."""
+    base = blob.render(size=(24, 24), tf="gray", lossless=True)
+    mip = blob.render(size=(24, 24), tf="gray", mode="mip")
+    iso = blob.render(size=(24, 24), tf="gray", mode="iso", iso=100.0)
+    shaded = blob.render(size=(24, 24), tf="gray", lossless=True, shading=True)
+    for img in (mip, iso, shaded):
+        assert img.max() > 20 and not np.array_equal(np.asarray(img), np.asarray(base))
+    # Keeping only the far side of a plane the whole volume lies in front of leaves the background.
+    gone = blob.render(size=(24, 24), tf="gray", clip_planes=[(1.0, 0.0, 0.0, -0.6)])
+    assert gone.max() == 0
+    cropped = blob.render(size=(24, 24), tf="gray", lossless=True, crop=((0, 0, 0), (47, 47, 23)))
+    assert 0 < np.asarray(cropped).sum() < np.asarray(base).sum()
+    for kw in (
+        dict(mode="iso"),
+        dict(iso=3.0),
+        dict(mode="nope"),
+        dict(gradient_opacity=True),
+        dict(crop=((5, 5, 5), (5, 9, 9))),
+        dict(clip_planes=[(1.0, 0.0, 0.0, 0.0)] * 7),
+    ):
+        with pytest.raises(ValueError):
+            blob.render(size=(8, 8), **kw)
