@@ -1,25 +1,9 @@
 //! `render --budget` and `convert --generate`, run as a user would.
 
+mod common;
+
+use common::{ok, voxcast};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn voxcast(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxcast"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("cannot run voxcast")
-}
-
-fn ok(args: &[&str], cwd: &Path) -> String {
-    let out = voxcast(args, cwd);
-    assert!(
-        out.status.success(),
-        "voxcast {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
 
 fn one_line_error(args: &[&str], cwd: &Path, expect: &str) {
     let out = voxcast(args, cwd);

@@ -2,16 +2,11 @@
 //! bad input. Every failing case must exit nonzero, print one line naming the problem, and leave
 //! nothing at the output path.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn voxcast(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxcast"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("run voxcast")
-}
+use common::voxcast;
+use std::path::Path;
+use std::process::Output;
 
 fn ok(out: &Output) -> String {
     assert!(

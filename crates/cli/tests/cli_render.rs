@@ -1,25 +1,8 @@
 //! The `render`, `compare` and `demo` commands, run as a user would.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn voxcast(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_voxcast"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("cannot run voxcast")
-}
-
-fn ok(args: &[&str], cwd: &Path) -> String {
-    let out = voxcast(args, cwd);
-    assert!(
-        out.status.success(),
-        "voxcast {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
-}
+use common::{ok, voxcast};
 
 fn psnr_of(compare_output: &str) -> f64 {
     let line = compare_output
