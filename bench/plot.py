@@ -106,6 +106,54 @@ def main(d=None):
         print(table(["data", "volume", "setting", "PSNR dB", "warm ms", "speed-up warm", "cold ms", "speed-up cold"],
                     rows))
 
+    large = load(d, "large")
+    if large and "lossless" in large:
+        print("\n### Larger than RAM (large.json)\n")
+        ll = large["lossless"]
+        settings = [k for k in large if k.startswith("quality-") or k.startswith("level-")]
+        print(table(["setting", "PSNR dB", "cold s", "warm s", "speed-up cold", "speed-up warm"],
+                    [["lossless", "inf", f"{ll['cold']['time_s']:.2f}", f"{ll['warm']['time_s']:.2f}", "1.0x", "1.0x"]]
+                    + [[k.replace("-", " "), f"{large[k]['psnr']:.1f}", f"{large[k]['cold']['time_s']:.2f}",
+                        f"{large[k]['warm']['time_s']:.2f}", f"{ll['cold']['time_s'] / large[k]['cold']['time_s']:.1f}x",
+                        f"{ll['warm']['time_s'] / large[k]['warm']['time_s']:.1f}x"] for k in settings]))
+        if plt:
+            fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+            raw = large["raw"]
+            names = ["raw cold", "raw 2nd", "bricks cold", "bricks warm"]
+            frames = [raw["cold"], raw["second"], ll["cold"], ll["warm"]]
+            ax[0].bar(names, [1e9 / f["samples_per_s"] for f in frames], color=["C3", "C3", "C0", "C0"])
+            ax[0].set_yscale("log")
+            ax[0].set_title("fig 6.2 at 26.8 GB: ns per sample (lossless)")
+            for mode, marker in [("quality-", "o-"), ("level-", "s--")]:
+                ks = [k for k in settings if k.startswith(mode)]
+                ax[1].plot([large[k]["warm"]["time_s"] for k in ks], [large[k]["psnr"] for k in ks], marker,
+                           label="LOD --quality" if mode == "quality-" else "uniform --level")
+            ax[1].axvline(ll["warm"]["time_s"], color="gray", lw=1, label="lossless time")
+            ax[1].axhline(45, color="gray", lw=1, ls=":")
+            ax[1].set_xlabel("warm frame, s")
+            ax[1].set_ylabel("PSNR vs lossless, dB")
+            ax[1].set_title("fig 6.4 / 6.5 at 26.8 GB")
+            ax[1].legend(fontsize=8)
+            fig.tight_layout()
+            fig.savefig(IMG / "large.png", dpi=90)
+
+    mem = load(d, "memory")
+    if mem and plt:
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+        for name, frames in mem["runs"].items():
+            az = [f["azimuth"] for f in frames]
+            ax[0].plot(az, [f["wall_s"] for f in frames], "o-", label=f"--budget {name.replace('budget-', '')}")
+            ax[1].plot(az, [f["cgroup_peak_bytes"] / 2**20 for f in frames], "o-", label=name)
+        ax[0].set_yscale("log")
+        ax[0].set_title("frame time, s (cgroup = 1/4 of the dataset)")
+        ax[1].axhline(mem["limit_bytes"] / 2**20, color="gray", lw=1, label="cgroup limit")
+        ax[1].set_title("cgroup peak memory, MiB")
+        for a in ax:
+            a.set_xlabel("azimuth, degrees")
+            a.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(IMG / "memory.png", dpi=90)
+
 
 if __name__ == "__main__":
     main(Path(sys.argv[1]) if len(sys.argv) > 1 else None)

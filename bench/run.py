@@ -426,10 +426,37 @@ def fig_memory(ctx):
     cg.rmdir()
 
 
+def fig_xl(ctx):
+    """2048^3 ct (17.2 GB raw, in RAM but larger than any earlier point): conversion from the raw
+    file (MB/s against the disk's cold read, peak RSS) and raw vs 64^3 bricks, cold and warm (6.2).
+    CT-like, not em: em's dataset at 2048^3 (about 30 GB) and its raw file do not fit the disk."""
+    dims = [2048] * 3
+    raw = ensure_raw(ctx.data, "ct", dims, "u16")
+    ds = ctx.data / "xl-ct-2048-b64.vxc"
+    shutil.rmtree(ds, ignore_errors=True)
+    evict(raw)
+    text, dt, rss = run_rss(["convert", raw, "--dims", "2048,2048,2048", "--dtype", "u16", "-o", ds])
+    size, inp = du(ds), raw.stat().st_size
+    res = {"dims": dims, "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6, "percent_of_raw": 100 * size / inp,
+                                     "peak_rss_bytes": rss, "report": text}}
+    log(f"xl convert: {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, peak {rss >> 20} MiB")
+    extra = ["--lossless", "--size", ctx.size, "--tf", "bone", "--budget", "none"]
+    res["tree"] = frame_pair(ds, extra, [Path(ds) / "data.vxd"])
+    res["raw"] = frame_pair(raw, extra, [raw], raw=(dims, "u16"))
+    for name in ["tree", "raw"]:
+        fr = res[name]
+        log(f"xl {name}: cold {fr['cold']['time_s']:.1f} s ({1e9 / fr['cold']['samples_per_s']:.1f} ns/sample), warm "
+            f"{fr['warm']['time_s']:.2f} s, working set {fr['working_set_bytes'] / 2**30:.2f} GiB")
+    (ctx.out / "xl.json").write_text(json.dumps(res, indent=1))
+    if not ctx.keep:
+        raw.unlink()
+        shutil.rmtree(ds, ignore_errors=True)
+
+
 LARGE = [2048, 2048, 3200]
 
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
-           "lod": fig_lod, "fidelity": fig_fidelity, "large": fig_large, "memory": fig_memory}
+           "lod": fig_lod, "fidelity": fig_fidelity, "large": fig_large, "memory": fig_memory, "xl": fig_xl}
 
 
 def main():
@@ -469,7 +496,7 @@ def main():
             "cores": os.cpu_count(), "mem_gib": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30,
             "args": vars(a) | {"data": str(a.data), "out": str(out)}}
     (out / "machine.json").write_text(json.dumps(meta, indent=1, default=str))
-    names = [n for n in FIGURES if n not in ("large", "memory")] if "all" in a.figures else a.figures
+    names = [n for n in FIGURES if n not in ("large", "memory", "xl")] if "all" in a.figures else a.figures
     for n in names:
         log(f"== {n}")
         FIGURES[n](ctx)
