@@ -478,6 +478,12 @@ where
     (img, total)
 }
 
+/// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel.
+fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
+    use rayon::prelude::*;
+    nodes.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+}
+
 /// Set lane `k` of a packet from an index-space ray, then clip it.
 #[inline]
 fn set_lane<const N: usize>(
@@ -584,9 +590,11 @@ fn render_typed<T: Voxel>(
     // Collect pass: every brick the frame could read (rays assumed transparent, so at level 0
     // with LOD). It bounds the frame's need: when that fits the budget, the budget cannot bind.
     let run_collect = !empty && ((settings.prefetch && !lod_plan) || binds_possible);
-    let prefetch_start = Instant::now();
-    let candidates = NodeSet::new(if run_collect { vol.nodes().len() } else { 0 });
-    let ((), threads) = with_pool(settings.threads, || {
+    let bg = settings.background;
+    // One pool for the whole frame: collect, plan, prefetch and the rays.
+    let (frame_result, threads) = with_pool(settings.threads, || {
+        let prefetch_start = Instant::now();
+        let candidates = NodeSet::new(if run_collect { vol.nodes().len() } else { 0 });
         if run_collect {
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
             let _ = run_tiles(w, hgt, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
@@ -603,47 +611,44 @@ fn render_typed<T: Voxel>(
                 }
             });
         }
-    })?;
-    let need = candidates.iter().count() as u64 * brick_bytes;
-    let binds = binds_possible && limit.is_some_and(|lim| need > lim);
-    let budget_state = if binds {
-        Some(BudgetState::new(vol, limit.unwrap_or(u64::MAX)))
-    } else if lod_plan {
-        Some(BudgetState::new(vol, u64::MAX))
-    } else {
-        None
-    };
-    let frame = Frame {
-        budget: budget_state.as_ref(),
-        ..unbudgeted
-    };
-    let bg = settings.background;
-    macro_rules! shade_with {
-        ($n:literal, $w:literal, $stride:expr) => {
-            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
-                let mut pk = Packet::<$n>::new();
-                setup(
-                    &mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi),
-                    pixels,
-                    $stride,
-                );
-                if settings.mode == Mode::Dvr {
-                    trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
-                } else {
-                    modes::trace::<T, $n>(&frame, &mut pk, cn);
-                }
-                for k in 0..$n {
-                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
-                    cn.err2 += (pk.err[k] as f64).powi(2);
-                }
-            }
+        let need = candidates.iter().count() as u64 * brick_bytes;
+        let binds = binds_possible && limit.is_some_and(|lim| need > lim);
+        let budget_state = if binds {
+            Some(BudgetState::new(vol, limit.unwrap_or(u64::MAX)))
+        } else if lod_plan {
+            Some(BudgetState::new(vol, u64::MAX))
+        } else {
+            None
         };
-    }
-    // The budget plan: probe rays refine the most visible nodes first, round after round.
-    let plan_start = Instant::now();
-    if let Some(bs) = &budget_state {
-        let (pw, ph) = (w.div_ceil(PROBE_STRIDE), hgt.div_ceil(PROBE_STRIDE));
-        with_pool(settings.threads, || {
+        let frame = Frame {
+            budget: budget_state.as_ref(),
+            ..unbudgeted
+        };
+        macro_rules! shade_with {
+            ($n:literal, $w:literal, $stride:expr) => {
+                |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+                    let mut pk = Packet::<$n>::new();
+                    setup(
+                        &mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi),
+                        pixels,
+                        $stride,
+                    );
+                    if settings.mode == Mode::Dvr {
+                        trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
+                    } else {
+                        modes::trace::<T, $n>(&frame, &mut pk, cn);
+                    }
+                    for k in 0..$n {
+                        colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                        cn.err2 += (pk.err[k] as f64).powi(2);
+                    }
+                }
+            };
+        }
+        // The budget plan: probe rays refine the most visible nodes first, round after round.
+        let plan_start = Instant::now();
+        if let Some(bs) = &budget_state {
+            let (pw, ph) = (w.div_ceil(PROBE_STRIDE), hgt.div_ceil(PROBE_STRIDE));
             for _ in 0..levels {
                 if cancelled(&settings.cancel) {
                     break;
@@ -667,41 +672,42 @@ fn render_typed<T: Voxel>(
                     break;
                 }
                 if settings.prefetch {
-                    use rayon::prelude::*;
-                    new.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+                    prefetch_nodes(vol, &new);
                 }
             }
-        })?;
-        bs.set_on_demand(true);
-    }
-    let plan_s = if budget_state.is_some() {
-        plan_start.elapsed().as_secs_f64()
-    } else {
-        0.0
-    };
-    // Prefetch what the frame will read: the plan's allowed bricks (asked for round by round
-    // above), or every candidate.
-    let prefetched: Vec<usize> = match (&budget_state, settings.prefetch) {
-        (_, false) => Vec::new(),
-        (Some(bs), true) => bs.allowed().iter().collect(),
-        (None, true) if run_collect => {
-            let all: Vec<usize> = candidates.iter().collect();
-            with_pool(settings.threads, || {
-                use rayon::prelude::*;
-                all.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
-            })?;
-            all
+            bs.set_on_demand(true);
         }
-        (None, true) => Vec::new(),
-    };
-    let prefetch_s = prefetch_start.elapsed().as_secs_f64();
-    let ((img, cn), _) = with_pool(settings.threads, || match (settings.renderer, isa.width()) {
-        (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1, 1)),
-        (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16, 1)),
-        (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8, 1)),
-        (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16, 1)),
-        (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8, 1)),
+        let plan_s = if budget_state.is_some() {
+            plan_start.elapsed().as_secs_f64()
+        } else {
+            0.0
+        };
+        // Prefetch what the frame will read: the plan's allowed bricks (asked for round by round
+        // above), or every candidate.
+        let prefetched: Vec<usize> = match (&budget_state, settings.prefetch) {
+            (_, false) => Vec::new(),
+            (Some(bs), true) => bs.allowed().iter().collect(),
+            (None, true) => {
+                let all: Vec<usize> = candidates.iter().collect();
+                prefetch_nodes(vol, &all);
+                all
+            }
+        };
+        let prefetch_s = prefetch_start.elapsed().as_secs_f64();
+        let (img, cn) = match (settings.renderer, isa.width()) {
+            (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1, 1)),
+            (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16, 1)),
+            (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8, 1)),
+            (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16, 1)),
+            (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8, 1)),
+        };
+        let spent = budget_state
+            .as_ref()
+            .filter(|_| binds)
+            .map(|bs| (bs.spent(), bs.refused.load(std::sync::atomic::Ordering::Relaxed)));
+        (img, cn, prefetched, plan_s, prefetch_s, spent)
     })?;
+    let (img, cn, prefetched, plan_s, prefetch_s, spent) = frame_result;
     if cancelled(&settings.cancel) {
         return Err(RenderError::Cancelled);
     }
@@ -732,10 +738,10 @@ fn render_typed<T: Voxel>(
     );
     stats.budget_bytes = limit;
     stats.plan_s = plan_s;
-    if let (Some(bs), true) = (&budget_state, binds) {
+    if let Some((bytes, refused)) = spent {
         stats.budget_limited = true;
-        stats.budget_spent_bytes = bs.spent();
-        stats.refinements_refused = bs.refused.load(std::sync::atomic::Ordering::Relaxed);
+        stats.budget_spent_bytes = bytes;
+        stats.refinements_refused = refused;
     }
     Ok((img, stats))
 }

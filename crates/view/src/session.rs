@@ -273,8 +273,9 @@ pub fn encode(pixels: &[u8], w: u32, h: u32, png: bool) -> Result<Vec<u8>, Strin
 /// Run one session's worker until its mailbox closes.
 pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Sender<Option<Arc<Outgoing>>>) {
     let mut pacer = Pacer::default();
-    while let Some((job, generation)) = mailbox.take() {
-        for pass in pacer.plan(&job) {
+    while let Some((mut job, generation)) = mailbox.take() {
+        let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job).into();
+        while let Some(pass) = passes.pop_front() {
             if mailbox.generation() != generation || mailbox.is_closed() {
                 break;
             }
@@ -286,12 +287,12 @@ pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Se
             let Some(out) = render_pass(&vol, &job, pass, &mut pacer, Some(cancel)) else {
                 break;
             };
-            let refine = out.next_budget();
-            frames.send_replace(Some(Arc::new(out)));
             // A still view whose final frame hit its budget refines with more, frame by frame.
-            if let Some(next) = refine {
-                refine_budget(&vol, job.clone(), next, generation, &mailbox, &frames, &mut pacer);
+            if let Some(budget) = out.next_budget() {
+                job.settings.budget = Budget::Bytes(budget);
+                passes.push_back(pass);
             }
+            frames.send_replace(Some(Arc::new(out)));
         }
     }
 }
@@ -302,39 +303,6 @@ fn next_budget(stats: &RenderStats) -> Option<u64> {
     let cap = Budget::Auto.resolve()?;
     let used = stats.budget_bytes?;
     (stats.budget_limited && used < cap).then(|| used.saturating_mul(4).min(cap))
-}
-
-/// Render full frames with growing budgets until one is not limited, the cap is reached or a
-/// newer request arrives. Each frame is final only when no further refinement follows.
-fn refine_budget(
-    vol: &TreeVolume,
-    mut job: Job,
-    mut budget: u64,
-    generation: u64,
-    mailbox: &Mailbox,
-    frames: &watch::Sender<Option<Arc<Outgoing>>>,
-    pacer: &mut Pacer,
-) {
-    loop {
-        if mailbox.generation() != generation || mailbox.is_closed() {
-            return;
-        }
-        job.settings.budget = Budget::Bytes(budget);
-        let cancel = mailbox.start_render();
-        let pass = Pass {
-            scale: 1.0,
-            is_final: true,
-        };
-        let Some(out) = render_pass(vol, &job, pass, pacer, Some(cancel)) else {
-            return;
-        };
-        let next = out.next_budget();
-        frames.send_replace(Some(Arc::new(out)));
-        match next {
-            Some(b) => budget = b,
-            None => return,
-        }
-    }
 }
 
 /// Render and encode one pass; `None` when `cancel` stopped it.
