@@ -125,24 +125,38 @@ pub(crate) struct Ray<'a> {
 /// One ray through one brick. Returns the samples taken.
 #[inline(always)]
 pub(crate) fn ray<T: Voxel, const PRE: bool>(a: &BrickArgs<'_, T>, s: &Sampler<'_, T>, r: Ray<'_>) -> u64 {
+    ray_with::<T, PRE>(a, s, r, |_, _, e, len, c, trans| composite(c, trans, e, len))
+}
+
+/// [`ray`] with the compositing of each step given: `step(t, q, e, len, c, trans)` gets the
+/// step's end `t` on the ray, its brick-local position `q`, the TF entry `e` (pre-integrated or
+/// point-sampled) and the step's length (the shaded kernel shades `e` first).
+#[inline(always)]
+pub(crate) fn ray_with<T: Voxel, const PRE: bool>(
+    a: &BrickArgs<'_, T>,
+    s: &Sampler<'_, T>,
+    r: Ray<'_>,
+    mut step: impl FnMut(f32, [f32; 3], [f32; 4], f32, &mut [f32; 3], &mut f32),
+) -> u64 {
     // Brick-local position = bo + t * bd.
     let bo: [f32; 3] = std::array::from_fn(|i| (r.o[i] - a.origin[i]) * a.inv_scale);
     let bd = r.d.map(|v| v * a.inv_scale);
-    let at = |t: f32| s.sample([bo[0] + t * bd[0], bo[1] + t * bd[1], bo[2] + t * bd[2]]);
+    let local = |t: f32| [bo[0] + t * bd[0], bo[1] + t * bd[1], bo[2] + t * bd[2]];
     let (mut next, _) = grid(r.t0, a.h, r.ta, r.tb);
     let (c, trans, tables) = (r.c, r.trans, a.tables);
     let mut samples = 0u64;
     if PRE {
         // The segment starts at the brick entry; the last one ends at the exit.
         let mut prev = r.ta;
-        let mut sf = at(r.ta);
+        let mut sf = s.sample(local(r.ta));
         samples += 1;
         loop {
             let exit = next >= r.tb;
             let pos = if exit { r.tb } else { next };
-            let v = at(pos);
+            let q = local(pos);
+            let v = s.sample(q);
             samples += 1;
-            composite(c, trans, tables.preint(sf, v), pos - prev);
+            step(pos, q, tables.preint(sf, v), pos - prev, c, trans);
             if exit || *trans < a.thr {
                 break;
             }
@@ -152,9 +166,10 @@ pub(crate) fn ray<T: Voxel, const PRE: bool>(a: &BrickArgs<'_, T>, s: &Sampler<'
         }
     } else {
         while next < r.tb {
-            let v = at(next);
+            let q = local(next);
+            let v = s.sample(q);
             samples += 1;
-            composite(c, trans, tables.point(v), a.h);
+            step(next, q, tables.point(v), a.h, c, trans);
             if *trans < a.thr {
                 break;
             }

@@ -7,8 +7,8 @@
 //! through the volume's level sampler ([`TreeVolume::sample`]), which finds the neighbouring brick
 //! in O(1). Both read the same stored voxels, so the gradient is continuous across bricks.
 
-use crate::kernel::{BrickArgs, Sampler};
-use crate::trace::{composite, grid, Frame, Packet};
+use crate::kernel::{ray_with, BrickArgs, Ray, Sampler};
+use crate::trace::{composite, Frame, Packet};
 use serde::Serialize;
 use voxcast_format::Voxel;
 use voxcast_volume::TreeVolume;
@@ -170,13 +170,7 @@ pub(crate) fn rays<T: Voxel, const N: usize>(
         let o: [f32; 3] = std::array::from_fn(|ax| pk.o[ax][i]);
         let d: [f32; 3] = std::array::from_fn(|ax| pk.d[ax][i]);
         let view = axes.direction(d);
-        // Brick-local position = bo + t * bd.
-        let bo: [f32; 3] = std::array::from_fn(|ax| (o[ax] - a.origin[ax]) * a.inv_scale);
-        let bd = d.map(|v| v * a.inv_scale);
-        let local = |t: f32| [bo[0] + t * bd[0], bo[1] + t * bd[1], bo[2] + t * bd[2]];
-        // One shaded step ending at `t` with TF entry `e` over length `len`.
-        let mut c = [pk.c[0][i], pk.c[1][i], pk.c[2][i]];
-        let mut trans = pk.trans[i];
+        // One shaded step ending at `t` (brick-local `q`) with TF entry `e` over length `len`.
         let step = |t: f32, q: [f32; 3], e: [f32; 4], len: f32, c: &mut [f32; 3], trans: &mut f32| {
             let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
             let g = gradient_in::<T>(f.vol, &s, edge, l, q, p);
@@ -188,42 +182,24 @@ pub(crate) fn rays<T: Voxel, const N: usize>(
             let col = shading.apply([e[1], e[2], e[3]], axes.gradient(g), view);
             composite(c, trans, [sigma, col[0], col[1], col[2]], len);
         };
-        let (mut next, _) = grid(pk.t0[i], a.h, ta[i], tb[i]);
-        if pre {
-            // The segment starts at the brick entry; the last one ends at the exit.
-            let mut prev = ta[i];
-            let mut sf = s.sample(local(prev));
-            samples += 1;
-            loop {
-                let exit = next >= tb[i];
-                let pos = if exit { tb[i] } else { next };
-                let q = local(pos);
-                let v = s.sample(q);
-                samples += 1;
-                step(pos, q, tables.preint(sf, v), pos - prev, &mut c, &mut trans);
-                if exit || trans < a.thr {
-                    break;
-                }
-                sf = v;
-                prev = pos;
-                next += a.h;
-            }
+        let mut c = [pk.c[0][i], pk.c[1][i], pk.c[2][i]];
+        let r = Ray {
+            o,
+            d,
+            t0: pk.t0[i],
+            ta: ta[i],
+            tb: tb[i],
+            c: &mut c,
+            trans: &mut pk.trans[i],
+        };
+        samples += if pre {
+            ray_with::<T, true>(a, &s, r, step)
         } else {
-            while next < tb[i] {
-                let q = local(next);
-                let v = s.sample(q);
-                samples += 1;
-                step(next, q, tables.point(v), a.h, &mut c, &mut trans);
-                if trans < a.thr {
-                    break;
-                }
-                next += a.h;
-            }
-        }
+            ray_with::<T, false>(a, &s, r, step)
+        };
         for ax in 0..3 {
             pk.c[ax][i] = c[ax];
         }
-        pk.trans[i] = trans;
     }
     samples
 }
