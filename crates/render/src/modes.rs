@@ -90,19 +90,6 @@ struct Cx<'a, 'b> {
 }
 
 impl Cx<'_, '_> {
-    /// Lane interval inside box `[lo, hi]`, within the lane's visible part.
-    fn interval<const N: usize>(&self, pk: &Packet<N>, lo: [f32; 3], hi: [f32; 3]) -> (f32, f32) {
-        let i = self.lane;
-        let (mut a, mut b) = (pk.v0[i], pk.v1[i]);
-        for ax in 0..3 {
-            let p = (lo[ax] - pk.o[ax][i]) * pk.inv[ax][i];
-            let q = (hi[ax] - pk.o[ax][i]) * pk.inv[ax][i];
-            a = a.max(p.min(q));
-            b = b.min(p.max(q));
-        }
-        (a, b)
-    }
-
     /// True when the node with subtree range `[lo, hi]` cannot change the lane's result.
     fn can_skip(&self, lane: &Lane, lo: f64, hi: f64) -> bool {
         let t = self.f.tables;
@@ -133,7 +120,7 @@ impl Cx<'_, '_> {
         let node = &f.vol.nodes()[node_index];
         let (lo, hi) = g.brick_box(l, b);
         let (lo, hi) = (lo.map(|v| v as f32), hi.map(|v| v as f32));
-        let (ta, tb) = self.interval(pk, lo, hi);
+        let (ta, tb) = pk.interval(self.lane, lo, hi);
         if ta >= tb || ta.is_nan() || tb.is_nan() || matches!(lane, Lane::Iso(Some(_))) {
             return;
         }

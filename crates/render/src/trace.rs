@@ -166,6 +166,19 @@ impl<const N: usize> Packet<N> {
         self.v1[i] = t1;
     }
 
+    /// Lane `i`'s interval inside box `[lo, hi]`, within its visible part (slab test).
+    #[inline(always)]
+    pub fn interval(&self, i: usize, lo: [f32; 3], hi: [f32; 3]) -> (f32, f32) {
+        let (mut a, mut b) = (self.v0[i], self.v1[i]);
+        for ax in 0..3 {
+            let p = (lo[ax] - self.o[ax][i]) * self.inv[ax][i];
+            let q = (hi[ax] - self.o[ax][i]) * self.inv[ax][i];
+            a = a.max(p.min(q));
+            b = b.min(p.max(q));
+        }
+        (a, b)
+    }
+
     /// Lanes whose visible part is not empty.
     pub fn live_mask(&self) -> u64 {
         (0..N).filter(|&i| self.v0[i] < self.v1[i]).fold(0, |m, i| m | 1 << i)
@@ -189,14 +202,7 @@ fn intervals<const N: usize>(
 ) -> u64 {
     let mut active = 0u64;
     for i in 0..N {
-        let mut a = pk.v0[i];
-        let mut b = pk.v1[i];
-        for ax in 0..3 {
-            let p = (lo[ax] - pk.o[ax][i]) * pk.inv[ax][i];
-            let q = (hi[ax] - pk.o[ax][i]) * pk.inv[ax][i];
-            a = a.max(p.min(q));
-            b = b.min(p.max(q));
-        }
+        let (a, b) = pk.interval(i, lo, hi);
         ta[i] = a;
         tb[i] = b;
         if mask >> i & 1 != 0 && a < b {
