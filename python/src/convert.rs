@@ -131,10 +131,11 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
 /// stays within `memory` bytes plus one slab. Arrays are `(D, H, W)` with x fastest.
 /// For files, `format`, `array`, `level` (OME-Zarr), `channel`, `time`, `rescale` ("apply" or
 /// "keep"), `temp_dir` and `max_temp` are the importer options of `voxcast convert`.
+/// `space_check=False` starts even when the worst case (every brick stored) exceeds the free disk.
 /// Returns the conversion report as a dict. The GIL is released while converting.
 #[pyfunction]
 #[pyo3(signature = (source, out, brick=64, *, layout="morton", memory=None, threads=None, force=false,
-    spacing=None, dtype=None, shape=None, header_bytes=0, endian="little", progress=None,
+    space_check=true, spacing=None, dtype=None, shape=None, header_bytes=0, endian="little", progress=None,
     format=None, array=None, level=None, channel=None, time=None, rescale="apply", temp_dir=None, max_temp=None))]
 #[allow(clippy::too_many_arguments)]
 pub fn convert<'py>(
@@ -146,6 +147,7 @@ pub fn convert<'py>(
     memory: Option<&Bound<'py, PyAny>>,
     threads: Option<usize>,
     force: bool,
+    space_check: bool,
     spacing: Option<(f64, f64, f64)>,
     dtype: Option<&Bound<'py, PyAny>>,
     shape: Option<Vec<usize>>,
@@ -197,6 +199,7 @@ pub fn convert<'py>(
             .map_err(|e| PyValueError::new_err(e.to_string()))?,
         threads,
         force,
+        space_check,
         ..ConvertOptions::default()
     };
     if threads == Some(0) {

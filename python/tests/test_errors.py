@@ -73,6 +73,13 @@ def test_existing_output_needs_force(tmp_path, ramp):
     assert float(voxcast.open(out).sample([0, 0, 0])) == ramp[-1, 0, 0]
 
 
+def test_space_check_can_be_turned_off(tmp_path, ramp):
+    # The check itself is exercised on a 4 MiB tmpfs by the CLI tests; here the keyword reaches it.
+    out = tmp_path / "o"
+    voxcast.convert(ramp, out, brick=16, space_check=False)
+    assert float(voxcast.open(out).sample([1, 2, 3])) == ramp[3, 2, 1]
+
+
 class Failing:
     shape = (40, 30, 30)
     dtype = np.dtype(np.uint8)

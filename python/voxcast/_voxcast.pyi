@@ -28,6 +28,7 @@ def convert(
     memory: Optional[ByteCount] = None,
     threads: Optional[int] = None,
     force: bool = False,
+    space_check: bool = True,
     spacing: Optional[Vec3] = None,
     dtype: Optional[npt.DTypeLike] = None,
     shape: Optional[Tuple[int, int, int]] = None,

@@ -73,6 +73,10 @@ pub struct Args {
     /// Replace an existing dataset at OUT.
     #[arg(long)]
     pub force: bool,
+    /// Start even when the worst case (every brick stored) exceeds the free disk space: sparse
+    /// volumes store far less. A full disk then stops the conversion and removes its output.
+    #[arg(long)]
+    pub no_space_check: bool,
     #[command(flatten)]
     pub import: ImportArgs,
 }
@@ -136,6 +140,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         threads: a.threads,
         memory_budget: a.memory,
         force: a.force,
+        space_check: !a.no_space_check,
     };
     if a.threads == Some(0) {
         bail!("--threads must be at least 1");

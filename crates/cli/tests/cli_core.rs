@@ -245,6 +245,90 @@ fn bad_input_gives_one_line_and_writes_nothing() {
     assert_eq!(entries(d), ["in.raw"]);
 }
 
+/// `--no-space-check` lets a conversion start on a disk that may be too small; when a write then
+/// fails (here the file-size limit of `ulimit -f` stands in for a full disk) the conversion must
+/// stop with one line and remove its partial output.
+#[test]
+fn a_write_failure_mid_conversion_leaves_nothing() {
+    let dir = TempDir::new("wfail");
+    let d = dir.path();
+    let out = std::process::Command::new("sh")
+        .args([
+            "-c",
+            "trap '' XFSZ; ulimit -f 256; exec \"$0\" \"$@\"",
+            env!("CARGO_BIN_EXE_voxcast"),
+            "convert",
+            "--generate",
+            "em",
+            "--dims",
+            "160,160,160",
+            "--dtype",
+            "u16",
+            "--no-space-check",
+            "-o",
+            "ds.vx",
+        ])
+        .current_dir(d)
+        .output()
+        .unwrap();
+    fails_with(&out, "too large");
+    assert_eq!(
+        entries(d),
+        Vec::<String>::new(),
+        "a failed conversion left something behind"
+    );
+}
+
+/// A 4 MiB tmpfs: too small for the worst case of a 128^3 u16 volume in 16^3 bricks (about 7 MiB),
+/// large enough for the sparse CT-like one, too small for the dense EM-like one. Needs root (mount);
+/// skipped with a note elsewhere.
+#[test]
+fn space_check_refuses_early_and_a_full_disk_leaves_nothing() {
+    let dir = TempDir::new("tmpfs");
+    let m = dir.path().join("m");
+    std::fs::create_dir(&m).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=4m", "tmpfs"])
+        .arg(&m)
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a tmpfs (needs root)");
+        return;
+    }
+    struct Unmount<'a>(&'a Path);
+    impl Drop for Unmount<'_> {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg(self.0).status();
+        }
+    }
+    let _guard = Unmount(&m);
+    let conv = |kind: &str, extra: &[&str]| {
+        let mut args = vec![
+            "convert",
+            "--generate",
+            kind,
+            "--dims",
+            "128,128,128",
+            "--dtype",
+            "u16",
+            "--brick",
+            "16",
+            "-o",
+            "ds.vx",
+        ];
+        args.extend_from_slice(extra);
+        voxcast(&args, &m)
+    };
+    fails_with(&conv("ct", &[]), "not enough disk space");
+    assert!(entries(&m).is_empty(), "the refused conversion wrote something");
+    ok(&conv("ct", &["--no-space-check"]));
+    ok(&voxcast(&["verify", "ds.vx"], &m));
+    std::fs::remove_dir_all(m.join("ds.vx")).unwrap();
+    fails_with(&conv("em", &["--no-space-check"]), "disk full");
+    assert!(entries(&m).is_empty(), "a full disk left a partial dataset behind");
+}
+
 #[test]
 fn big_endian_and_header_bytes() {
     let dir = TempDir::new("endian");

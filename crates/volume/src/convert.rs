@@ -75,6 +75,10 @@ pub struct ConvertOptions {
     pub memory_budget: u64,
     /// Replace an existing dataset at the output path.
     pub force: bool,
+    /// Refuse to start when the worst case (every brick stored) exceeds the free disk space
+    /// (default true). Sparse volumes store far less; without the check a full disk stops the
+    /// conversion with an error and its partial output is removed.
+    pub space_check: bool,
 }
 
 impl Default for ConvertOptions {
@@ -85,6 +89,7 @@ impl Default for ConvertOptions {
             threads: None,
             memory_budget: 1 << 30,
             force: false,
+            space_check: true,
         }
     }
 }
@@ -901,10 +906,10 @@ fn convert_typed<T: Voxel>(
         .checked_mul(brick_bytes)
         .and_then(|d| d.checked_add(meta_bytes))
         .ok_or(voxcast_format::FormatError::Overflow("output size"))?;
-    if let Some(free) = free_space(&parent) {
+    if let Some(free) = free_space(&parent).filter(|_| opts.space_check) {
         if worst > free {
             return Err(VolumeError::Invalid(format!(
-                "not enough disk space in {}: the dataset may need up to {worst} bytes (every brick stored) but only {free} are free",
+                "not enough disk space in {}: the dataset may need up to {worst} bytes (every brick stored) but only {free} are free (without the space check a sparse volume may still fit)",
                 parent.display()
             )));
         }

@@ -149,7 +149,7 @@ fn check_volume<T: Voxel>(dims: [u64; 3], voxels: &[T], brick: u64, layout: Layo
         layout,
         threads: Some(threads),
         memory_budget: budget,
-        force: false,
+        ..Default::default()
     };
     let report = convert(&src, &out, &opts, &NoProgress).unwrap();
     let tv = TreeVolume::open(&out).unwrap();
