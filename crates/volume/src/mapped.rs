@@ -5,6 +5,10 @@ use memmap2::{Advice, Mmap, MmapOptions};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
+/// The largest range given to one `MADV_WILLNEED`: the smallest readahead window Linux uses by
+/// default (128 KiB), so no advised byte is dropped on any device.
+const WILL_NEED_CHUNK: u64 = 128 << 10;
+
 /// A read-only memory map of a whole file, or an empty slice for an empty file.
 pub struct MappedFile {
     map: Option<Mmap>,
@@ -62,11 +66,19 @@ impl MappedFile {
     }
 
     /// Tell the kernel to start reading `[offset, offset+len)` now (asynchronous).
+    ///
+    /// One advice reads at most the device's readahead window (Linux caps `MADV_WILLNEED` at
+    /// max(read_ahead_kb, max_sectors_kb) per call: 8 MiB here, 128 KiB by default), so a larger
+    /// range is advised in 128 KiB pieces: a 32 MiB brick advised whole was a quarter read, and
+    /// the rest came in by 4 KiB faults.
     pub fn will_need(&self, offset: u64, len: u64) {
         if let Some(m) = &self.map {
             let end = (offset + len).min(m.len() as u64);
-            if offset < end {
-                let _ = m.advise_range(Advice::WillNeed, offset as usize, (end - offset) as usize);
+            let mut at = offset;
+            while at < end {
+                let n = (end - at).min(WILL_NEED_CHUNK);
+                let _ = m.advise_range(Advice::WillNeed, at as usize, n as usize);
+                at += n;
             }
         }
     }
@@ -208,5 +220,36 @@ impl ReadStore {
             .filter(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
             .count();
         (ready * self.brick_bytes) as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+    use std::os::unix::io::AsRawFd;
+
+    /// A 32 MiB range advised once must come in whole, not just the kernel's per-call window.
+    #[test]
+    fn will_need_reads_a_range_larger_than_the_readahead_window() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f");
+        let len = 32u64 << 20;
+        let mut f = File::create(&path).unwrap();
+        f.write_all(&vec![7u8; len as usize]).unwrap();
+        f.sync_all().unwrap();
+        // SAFETY: plain syscall on a file we own.
+        unsafe { libc::posix_fadvise(f.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
+        let m = MappedFile::open(&path).unwrap();
+        if m.resident_bytes(0, len) != 0 {
+            eprintln!("skipped: this filesystem keeps the file in memory (tmpfs?)");
+            return;
+        }
+        m.will_need(0, len);
+        let start = std::time::Instant::now();
+        while m.resident_bytes(0, len) < len && start.elapsed().as_secs() < 10 {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        assert_eq!(m.resident_bytes(0, len), len, "advised bytes were not read");
     }
 }
