@@ -59,12 +59,24 @@ pub fn memory_bandwidth(threads: usize, runs: usize) -> f64 {
 pub fn evict(path: &Path) -> std::io::Result<u64> {
     let f = File::open(path)?;
     let _ = f.sync_all();
-    // SAFETY: plain syscall on an open descriptor.
-    let rc = unsafe { libc::posix_fadvise(f.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
-    if rc != 0 {
-        return Err(std::io::Error::from_raw_os_error(rc));
+    // A page that is locked at that moment (in flight, or being reclaimed) is skipped by
+    // DONTNEED: a few more tries, a fifth of a second apart, before reporting what stayed.
+    let mut left = 0;
+    for attempt in 0..5 {
+        if attempt > 0 {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        }
+        // SAFETY: plain syscall on an open descriptor.
+        let rc = unsafe { libc::posix_fadvise(f.as_raw_fd(), 0, 0, libc::POSIX_FADV_DONTNEED) };
+        if rc != 0 {
+            return Err(std::io::Error::from_raw_os_error(rc));
+        }
+        left = resident(path)?;
+        if left == 0 {
+            break;
+        }
     }
-    resident(path)
+    Ok(left)
 }
 
 /// Bytes of a file resident in the page cache (mincore over a fresh mapping).
