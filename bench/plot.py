@@ -106,6 +106,22 @@ def main(d=None):
         print(table(["data", "volume", "setting", "PSNR dB", "warm ms", "speed-up warm", "cold ms", "speed-up cold"],
                     rows))
 
+    scans = load(d, "scans")
+    if scans:
+        print("\n### Real scans (scans.json)\n")
+        print(table(["scan", "brick", "convert s", "% of raw", "peak RSS MiB"],
+                    [[e["scan"], c["brick"], f"{c['seconds']:.2f}", f"{c['percent_of_raw']:.1f}",
+                      f"{c['peak_rss_bytes'] / 2**20:.0f}"] for e in scans for c in e["convert"]]))
+        print()
+        print(table(["scan", "renderer", "warm ns/sample", "warm us/ray"],
+                    [[e["scan"], r, f"{v['ns_per_sample']:.1f}", f"{v['us_per_ray']:.1f}"]
+                     for e in scans for r, v in e["renderers"].items()]))
+        print()
+        print(table(["scan", "setting", "PSNR dB", "warm ms", "speed-up vs lossless"],
+                    [[e["scan"], "lossless", "inf", f"{e['lossless_s'] * 1e3:.1f}", "1.0x"] for e in scans]
+                    + [[e["scan"], x["setting"], f"{x['psnr']:.1f}", f"{x['time_s'] * 1e3:.1f}", f"{x['speedup']:.1f}x"]
+                       for e in scans for x in e["lod"]]))
+
     large = load(d, "large")
     if large and "lossless" in large:
         print("\n### Larger than RAM (large.json)\n")
@@ -136,6 +152,85 @@ def main(d=None):
             ax[1].legend(fontsize=8)
             fig.tight_layout()
             fig.savefig(IMG / "large.png", dpi=90)
+
+    lb = load(d, "large-bricks")
+    if lb:
+        lim = load(d, "limits-4g") or {}
+        disk = lim.get("cold_read", {}).get("gb_per_s", 0) * 1e9 or None
+        print("\n### Brick size x layout x renderer larger than RAM (large-bricks.json)\n")
+        rows, crow = [], []
+        for key, r in lb["runs"].items():
+            if "skipped" in r:
+                crow.append([r["brick"], r["layout"], "-", "-", "-", "-", "-", r["skipped"]])
+                continue
+            c = r["convert"]
+            crow.append([r["brick"], r["layout"], f"{c['seconds']:.0f}", f"{c['mb_per_s']:.0f}",
+                         f"{100 * c['mb_per_s'] * 1e6 / disk:.1f} %" if disk else "?", f"{c['percent_of_raw']:.1f}",
+                         f"{c['peak_rss_bytes'] / 2**20:.0f}", ""])
+            for rend, fr in r["renderers"].items():
+                rows.append([r["brick"], r["layout"], rend, f"{1e9 / fr['cold']['samples_per_s']:.0f}",
+                             f"{1e9 / fr['warm']['samples_per_s']:.0f}", f"{fr['cold']['us_per_ray']:.0f}",
+                             f"{fr['warm']['us_per_ray']:.0f}", f"{fr['working_set_bytes'] / 2**30:.2f}",
+                             f"{fr['cold_mb_per_s']:.0f}"])
+        print(table(["brick", "layout", "convert s", "MB/s", "of disk read", "% of raw", "peak RSS MiB", "note"], crow))
+        print()
+        print(table(["brick", "layout", "renderer", "cold ns/sample", "warm ns/sample", "cold us/ray", "warm us/ray",
+                     "working set GiB", "cold MB/s"], rows))
+        if plt:
+            fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+            for which, a in zip(["cold", "warm"], ax):
+                for layout, ls in [("morton", "-"), ("linear", "--")]:
+                    for i, rend in enumerate(["scalar", "simd", "packlet"]):
+                        pts = [(r["brick"], 1e9 / r["renderers"][rend][which]["samples_per_s"])
+                               for r in lb["runs"].values() if r["layout"] == layout and "renderers" in r]
+                        if pts:
+                            a.plot(*zip(*pts), "o" + ls, color=f"C{i}", label=f"{rend} {layout}")
+                a.set_xscale("log", base=2)
+                a.set_yscale("log")
+                a.set_xlabel("brick edge")
+                a.set_title(f"26.8 GB ct, {which}: ns per sample")
+            pf = load(d, "prefetch")
+            if pf:  # the 256^3 cold frames again after the prefetch fix (SIMD, Morton)
+                after = sorted(1e9 / r["stats"]["samples_per_s"] for r in pf["runs"]
+                               if r["brick"] == 256 and r["binary"] == "current")
+                if after:
+                    ax[0].plot([256], [after[len(after) // 2]], "*", color="C1", ms=12, label="simd morton, prefetch fix")
+            ax[0].legend(fontsize=7)
+            fig.tight_layout()
+            fig.savefig(IMG / "large-bricks.png", dpi=90)
+
+    em = load(d, "large-em")
+    if em and "lossless" in em:
+        print("\n### Dense EM-like larger than RAM (large-em.json)\n")
+        ll = em["lossless"]
+        settings = [k for k in em if k == "auto" or k.startswith("quality-") or k.startswith("level-")]
+        print(table(["setting", "PSNR dB", "cold s", "again s", "working set GiB", "cold MB/s", "speed-up cold",
+                     "speed-up again"],
+                    [["lossless", "inf", f"{ll['cold']['time_s']:.1f}", f"{ll['warm']['time_s']:.1f}",
+                      f"{ll['working_set_bytes'] / 2**30:.2f}", f"{ll['cold_mb_per_s']:.0f}", "1.0x", "1.0x"]]
+                    + [["lossless, budget auto" if k == "auto" else k.replace("-", " "), f"{em[k]['psnr']:.1f}",
+                        f"{em[k]['cold']['time_s']:.2f}", f"{em[k]['warm']['time_s']:.2f}",
+                        f"{em[k]['working_set_bytes'] / 2**30:.2f}", f"{em[k]['cold_mb_per_s']:.0f}",
+                        f"{ll['cold']['time_s'] / em[k]['cold']['time_s']:.1f}x",
+                        f"{ll['warm']['time_s'] / em[k]['warm']['time_s']:.1f}x"] for k in settings]))
+        if plt:
+            fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+            for which, a in zip(["cold", "warm"], ax):
+                for mode, marker in [("quality-", "o-"), ("level-", "s--")]:
+                    ks = [k for k in settings if k.startswith(mode)]
+                    a.plot([em[k][which]["time_s"] for k in ks], [em[k]["psnr"] for k in ks], marker,
+                           label="LOD --quality" if mode == "quality-" else "uniform --level")
+                if "auto" in em:
+                    a.plot([em["auto"][which]["time_s"]], [em["auto"]["psnr"]], "*", ms=11, label="budget auto")
+                a.axvline(ll[which]["time_s"], color="gray", lw=1, label="lossless time")
+                a.axhline(45, color="gray", lw=1, ls=":")
+                a.set_xscale("log")
+                a.set_xlabel(f"{'cold' if which == 'cold' else 'repeated'} frame, s")
+                a.set_ylabel("PSNR vs lossless, dB")
+                a.set_title(f"dense em, 33.7 GB stored: {'cold' if which == 'cold' else 'repeated'}")
+            ax[0].legend(fontsize=7)
+            fig.tight_layout()
+            fig.savefig(IMG / "large-em.png", dpi=90)
 
     mem = load(d, "memory")
     if mem and plt:

@@ -9,6 +9,8 @@ on a speed.
     python3 bench/run.py all                 # every figure at a size that fits this machine
     python3 bench/run.py limits convert ...  # chosen figures
     python3 bench/run.py --large volumes lod # add the larger-than-RAM volume (check df first)
+    python3 bench/run.py large large-bricks large-raw large-em   # the runs larger than RAM (25-34 GB each)
+    python3 bench/run.py scans               # the real scans (scripts/fetch-real-scans.sh)
     python3 bench/run.py plot RESULTS_DIR    # plots + tables from a results folder
 
 Data lives in --data (default /tmp/voxcast-bench) and is deleted with --clean.
@@ -154,16 +156,16 @@ def fig_convert(ctx):
     (ctx.out / "convert.json").write_text(json.dumps(rows, indent=1))
 
 
-def frame_pair(ds, extra, cold_paths, raw=None):
-    """A cold frame (pages evicted first) and the median of warm frames."""
+def frame_pair(ds, extra, cold_paths, raw=None, warm_runs=3):
+    """A cold frame (pages evicted first) and the median of `warm_runs` warm frames."""
     for p in cold_paths:
         evict(p)
     cold = render(ds, *extra, raw=raw)
     working_set = sum(resident(p) for p in cold_paths)
-    warm = [render(ds, *extra, raw=raw) for _ in range(3)]
+    warm = [render(ds, *extra, raw=raw) for _ in range(warm_runs)]
     warm.sort(key=lambda s: s["time_s"])
-    return {"cold": cold, "warm": warm[1], "working_set_bytes": working_set,
-            "cold_mb_per_s": working_set / cold["time_s"] / 1e6}
+    return {"cold": cold, "warm": warm[len(warm) // 2], "working_set_bytes": working_set,
+            "cold_mb_per_s": working_set / cold["time_s"] / 1e6, "warm_runs": warm_runs}
 
 
 def fig_bricks(ctx):
@@ -241,9 +243,10 @@ def fig_lod(ctx):
 def fig_large(ctx):
     """The larger-than-RAM run (6.2, 6.4, 6.5, 6.6 at 2048x2048x3200 u16 CT-like, 25 GiB raw).
 
-    Disk allows the raw file or the dataset, not both (about 27 GB + 17 GB), so the raw file's
-    frames come first, the raw file is deleted, and the dataset is converted from the generator
-    (the same voxels, streamed with no input file).
+    The raw file's frames come first, the raw file is deleted, and the dataset is converted from
+    the generator (the same voxels, streamed with no input file): beside the raw file the
+    converter's worst-case space check (every brick stored, 34 GB) did not fit this disk.
+    `large-bricks` converts from the raw file with --no-space-check.
     """
     dims, kind, tf = LARGE, "ct", "bone"
     d = ",".join(map(str, dims))
@@ -288,18 +291,278 @@ def fig_large(ctx):
             f"{res['lossless']['warm']['time_s']:.2f} s, working set "
             f"{res['lossless']['working_set_bytes'] / 2**30:.2f} GiB")
         out.write_text(json.dumps(res, indent=1))
+    lod_sweep(ctx, res, out, ds, base, ref)
+    if not ctx.keep:
+        shutil.rmtree(ds, ignore_errors=True)
+
+
+def lod_sweep(ctx, res, out, ds, base, ref, warm_runs=3):
+    """LOD qualities and uniform levels against the lossless reference `ref`, cold and warm,
+    unbudgeted; each result is saved into `res` (and `out`) as it comes, so a rerun resumes."""
+    data_file = [Path(ds) / "data.vxd"]
     for flag, v in [("quality", q) for q in [1, 0.5, 0.25, 0.125]] + [("level", lv) for lv in [1, 2, 3]]:
         key = f"{flag}-{v}"
         if key in res:
             continue
         img = ctx.data / f"large-{key}.png"
-        fr = frame_pair(ds, base + [f"--{flag}", v, "--budget", "none", "-o", img], data_file)
+        fr = frame_pair(ds, base + [f"--{flag}", v, "--budget", "none", "-o", img], data_file, warm_runs=warm_runs)
         fr["psnr"] = psnr(ref, img)
         res[key] = fr
         log(f"{flag} {v}: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s, warm {fr['warm']['time_s']:.3f} s")
         out.write_text(json.dumps(res, indent=1))
+
+
+def fig_large_em(ctx):
+    """The dense EM-like volume larger than RAM: 2048x2048x3200 u16 (26.8 GB raw), whose dataset
+    (about 33 GB: dense data stores nearly every brick) exceeds this machine's 24 GiB, so no frame
+    is ever fully warm. Converted from the generator (the disk cannot hold its raw file too);
+    lossless vs LOD vs uniform levels (6.4 / 6.5), cold and then repeated, and one frame with the
+    default auto budget. Repeats are single when a cold frame is slow."""
+    dims, kind, tf = LARGE, "em", "em"
+    d = ",".join(map(str, dims))
+    base = ["--size", ctx.size, "--tf", tf]
+    out = ctx.out / "large-em.json"
+    res = json.loads(out.read_text()) if out.exists() else {"dims": dims, "kind": kind}
+    ds = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-b64.vxc"
+    raw_bytes = dims[0] * dims[1] * dims[2] * 2
+    if "convert" not in res:
+        shutil.rmtree(ds, ignore_errors=True)
+        log(f"converting generated {kind} {d}")
+        text, dt, rss = run_rss(["convert", "--generate", kind, "--seed", 1, "--dims", d, "--dtype", "u16",
+                                 "-o", ds])
+        size = du(ds)
+        res["convert"] = {"seconds": dt, "output_bytes": size, "percent_of_raw": 100 * size / raw_bytes,
+                          "mb_per_s": raw_bytes / dt / 1e6, "peak_rss_bytes": rss, "report": text}
+        log(f"convert: {dt:.0f} s, {raw_bytes / dt / 1e6:.0f} MB/s, {100 * size / raw_bytes:.1f} % of raw, "
+            f"peak RSS {rss / 2**20:.0f} MiB")
+        out.write_text(json.dumps(res, indent=1))
+    data_file = [Path(ds) / "data.vxd"]
+    ref = ctx.data / "large-em-ref.png"
+    warm_runs = 3
+    if "lossless" not in res:
+        res["lossless"] = frame_pair(ds, base + ["--lossless", "--budget", "none", "-o", ref], data_file, warm_runs=1)
+        log(f"em lossless cold {res['lossless']['cold']['time_s']:.1f} s, again "
+            f"{res['lossless']['warm']['time_s']:.2f} s, working set "
+            f"{res['lossless']['working_set_bytes'] / 2**30:.2f} GiB")
+        out.write_text(json.dumps(res, indent=1))
+    if res["lossless"]["cold"]["time_s"] > 60:
+        warm_runs = 1
+    if "auto" not in res:
+        img = ctx.data / "large-em-auto.png"
+        fr = frame_pair(ds, base + ["--lossless", "-o", img], data_file, warm_runs=warm_runs)
+        fr["psnr"] = psnr(ref, img)
+        res["auto"] = fr
+        log(f"em lossless, auto budget: {fr['psnr']:.1f} dB, cold {fr['cold']['time_s']:.2f} s")
+        out.write_text(json.dumps(res, indent=1))
+    lod_sweep(ctx, res, out, ds, base, ref, warm_runs)
     if not ctx.keep:
         shutil.rmtree(ds, ignore_errors=True)
+
+
+def convert_guarded(args, out, min_free=2 << 30):
+    """Run `voxcast convert` measuring peak RSS; kill it and delete `out` if the disk's free space
+    falls under `min_free` (a dataset that does not fit beside its input). Returns (report, s, rss)
+    or None when it did not fit."""
+    cmd = [str(VOXCAST), "convert"] + [str(a) for a in args] + ["-o", str(out)]
+    t0 = time.perf_counter()
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    killed = False
+    while True:
+        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        if not killed and df_free(out.parent) < min_free:
+            p.kill()
+            killed = True
+        time.sleep(0.5)
+    p.returncode = status  # reaped here, not by Popen
+    out_text = p.stdout.read().decode()
+    dt = time.perf_counter() - t0
+    if killed:
+        shutil.rmtree(out, ignore_errors=True)
+        return None
+    if status != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed ({status})")
+    return out_text, dt, ru.ru_maxrss * 1024
+
+
+def fig_large_bricks(ctx):
+    """6.1 / 6.8 / 6.9 and 6.6 / 6.7 on the larger-than-RAM volume (ct 2048x2048x3200 u16, 26.8 GB
+    raw): every brick size x layout is converted from the raw file (evicted first: a cold read),
+    then each renderer draws a cold and three warm lossless frames; the dataset is deleted before
+    the next. A dataset that does not fit on the disk beside the raw file is recorded as such."""
+    dims, kind, tf = LARGE, "ct", "bone"
+    d = ",".join(map(str, dims))
+    out = ctx.out / "large-bricks.json"
+    res = json.loads(out.read_text()) if out.exists() else {"dims": dims, "kind": kind, "runs": {}}
+    raw = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-u16.raw"
+    if not raw.exists():
+        log(f"generating {raw.name}")
+        run(["generate", kind, "-o", raw, "--dims", d, "--dtype", "u16", "--seed", 1])
+    inp = raw.stat().st_size
+    for b in BRICKS:
+        for layout in ["morton", "linear"]:
+            key = f"b{b}-{layout}"
+            if key in res["runs"]:
+                continue
+            ds = ctx.data / f"lb-{key}.vxc"
+            shutil.rmtree(ds, ignore_errors=True)
+            evict(raw)
+            got = convert_guarded([raw, "--dims", d, "--dtype", "u16", "--brick", b, "--layout", layout,
+                                    "--no-space-check"], ds)
+            if got is None:
+                res["runs"][key] = {"brick": b, "layout": layout, "skipped": "dataset did not fit on the disk "
+                                    f"beside the {inp / 1e9:.1f} GB raw file (conversion stopped at 2 GiB free)"}
+                log(f"{key}: did not fit")
+                out.write_text(json.dumps(res, indent=1))
+                continue
+            text, dt, rss = got
+            size = du(ds)
+            row = {"brick": b, "layout": layout,
+                   "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6, "output_bytes": size,
+                               "percent_of_raw": 100 * size / inp, "peak_rss_bytes": rss, "report": text},
+                   "renderers": {}}
+            log(f"{key}: convert {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, "
+                f"peak {rss >> 20} MiB")
+            for r in RENDERERS:
+                extra = ["--lossless", "--renderer", r, "--size", ctx.size, "--tf", tf, "--budget", "none"]
+                fr = frame_pair(ds, extra, [Path(ds) / "data.vxd"])
+                row["renderers"][r] = fr
+                log(f"{key} {r}: cold {fr['cold']['time_s']:.2f} s ({1e9 / fr['cold']['samples_per_s']:.0f} "
+                    f"ns/sample), warm {fr['warm']['time_s']:.2f} s, working set "
+                    f"{fr['working_set_bytes'] / 2**30:.2f} GiB at {fr['cold_mb_per_s']:.0f} MB/s")
+            res["runs"][key] = row
+            out.write_text(json.dumps(res, indent=1))
+            shutil.rmtree(ds, ignore_errors=True)
+    if not ctx.keep:
+        raw.unlink()
+
+
+def fig_large_raw(ctx):
+    """fig 6.2 at 2048x2048x3200 ct (26.8 GB raw), raw row-major vs 64^3 bricks side by side in
+    one run: the dataset is converted from the raw file (--no-space-check), then cold frames of
+    each (pages evicted first), three warm frames of the dataset and one second frame of the raw
+    file (a raw frame takes minutes)."""
+    dims, kind, tf = LARGE, "ct", "bone"
+    d = ",".join(map(str, dims))
+    raw = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-u16.raw"
+    if not raw.exists():
+        log(f"generating {raw.name}")
+        run(["generate", kind, "-o", raw, "--dims", d, "--dtype", "u16", "--seed", 1])
+    ds = ctx.data / "lr-b64.vxc"
+    shutil.rmtree(ds, ignore_errors=True)
+    evict(raw)
+    text, dt, rss = run_rss(["convert", raw, "--dims", d, "--dtype", "u16", "--no-space-check", "-o", ds])
+    extra = ["--lossless", "--size", ctx.size, "--tf", tf, "--budget", "none"]
+    res = {"dims": dims, "kind": kind, "convert": {"seconds": dt, "mb_per_s": raw.stat().st_size / dt / 1e6,
+                                                   "peak_rss_bytes": rss, "report": text}}
+    evict(raw)
+    cold = render(raw, *extra, "-o", ctx.data / "lr-raw.png", raw=(dims, "u16"))
+    ws = resident(raw)
+    second = render(raw, *extra, "-o", ctx.data / "lr-raw.png", raw=(dims, "u16"))
+    res["raw"] = {"cold": cold, "second": second, "working_set_bytes": ws, "cold_mb_per_s": ws / cold["time_s"] / 1e6}
+    evict(raw)
+    res["tree"] = frame_pair(ds, extra + ["-o", ctx.data / "lr-tree.png"], [Path(ds) / "data.vxd"])
+    res["psnr_tree_vs_raw"] = psnr(ctx.data / "lr-raw.png", ctx.data / "lr-tree.png")
+    for name, cold_fr in [("raw", cold), ("tree", res["tree"]["cold"])]:
+        log(f"large-raw {name}: cold {cold_fr['time_s']:.1f} s, {1e9 / cold_fr['samples_per_s']:.0f} ns/sample")
+    (ctx.out / "large-raw.json").write_text(json.dumps(res, indent=1))
+    if not ctx.keep:
+        shutil.rmtree(ds, ignore_errors=True)
+        raw.unlink()
+
+
+def fig_prefetch(ctx):
+    """Cold lossless frames of the 26.8 GB ct at 64^3 and 256^3 bricks with two binaries, run
+    alternately: --baseline (one MADV_WILLNEED per brick) and the current one (advice in 128 KiB
+    pieces). Linux reads at most its readahead window per advice, so a 32 MiB brick advised
+    whole was mostly read by 4 KiB faults. Needs the raw file (large-raw --keep)."""
+    if not ctx.baseline:
+        raise RuntimeError("prefetch: give --baseline BINARY (the voxcast to compare against)")
+    global VOXCAST
+    current = VOXCAST
+    dims, kind, tf = LARGE, "ct", "bone"
+    d = ",".join(map(str, dims))
+    raw = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-u16.raw"
+    res = {"dims": dims, "kind": kind, "baseline": str(ctx.baseline), "current": str(current), "runs": []}
+    extra = ["--lossless", "--size", ctx.size, "--tf", tf, "--budget", "none"]
+    for b in (64, 256):
+        ds = ctx.data / ("lr-b64.vxc" if b == 64 else f"pf-b{b}.vxc")
+        if not ds.exists():
+            if not raw.exists():
+                raise RuntimeError(f"{raw} is missing: run large-raw --keep first")
+            run(["convert", raw, "--dims", d, "--dtype", "u16", "--brick", b, "--no-space-check", "-o", ds])
+        for rnd in range(2 if b == 256 else 3):
+            for name, binary in [("baseline", ctx.baseline), ("current", current)]:
+                VOXCAST = binary
+                evict(Path(ds) / "data.vxd")
+                st = render(ds, *extra, "--renderer", "simd")
+                ws = resident(Path(ds) / "data.vxd")
+                res["runs"].append({"brick": b, "round": rnd, "binary": name, "stats": st, "working_set_bytes": ws,
+                                    "cold_mb_per_s": ws / st["time_s"] / 1e6})
+                log(f"prefetch b{b} {name}: cold {st['time_s']:.2f} s, prefetch {st['prefetch_s']:.2f} s, "
+                    f"{ws / st['time_s'] / 1e6:.0f} MB/s")
+                (ctx.out / "prefetch.json").write_text(json.dumps(res, indent=1))
+        VOXCAST = current
+        if b == 256 or not ctx.keep:
+            shutil.rmtree(ds, ignore_errors=True)
+
+
+SCANS = [("ch2better.nii.gz", "mri", "gray"), ("lung2_image.nrrd", "lung", "bone")]
+
+
+def fig_scans(ctx):
+    """The real scans of scripts/fetch-real-scans.sh through the chapter-6 figures, in core: 6.6/6.7
+    (conversion per brick size: seconds, % of the raw voxel bytes, peak RSS), 6.8/6.9 (warm ns per
+    sample and us per ray per renderer at 64^3) and 6.4/6.5 (LOD qualities and uniform levels
+    against the lossless frame: PSNR and warm time). Warm medians of --runs frames."""
+    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
+    rows = []
+    for fname, name, tf in SCANS:
+        src = scans / fname
+        if not src.exists():
+            log(f"scans: {src} is missing, skipped (run scripts/fetch-real-scans.sh {scans})")
+            continue
+        entry = {"scan": name, "file": fname, "convert": [], "renderers": {}, "lod": []}
+        for b in BRICKS:
+            ds = ctx.data / f"scan-{name}-b{b}.vxc"
+            shutil.rmtree(ds, ignore_errors=True)
+            _, dt, rss = run_rss(["convert", src, "--brick", b, "-o", ds])
+            info = json.loads(run(["info", ds, "--json"])[0])
+            voxel_bytes = info["dims"][0] * info["dims"][1] * info["dims"][2] * {"u8": 1, "i8": 1}.get(info["dtype"], 2)
+            size = du(ds)
+            entry["dims"], entry["dtype"] = info["dims"], info["dtype"]
+            entry["convert"].append({"brick": b, "seconds": dt, "output_bytes": size, "voxel_bytes": voxel_bytes,
+                                     "percent_of_raw": 100 * size / voxel_bytes, "peak_rss_bytes": rss})
+            log(f"{name} b{b}: convert {dt:.2f} s, {100 * size / voxel_bytes:.1f} % of raw, peak {rss >> 20} MiB")
+            if b != 64:
+                shutil.rmtree(ds, ignore_errors=True)
+        ds = ctx.data / f"scan-{name}-b64.vxc"
+
+        def warm(*extra):
+            render(ds, *extra)
+            frames = sorted((render(ds, *extra) for _ in range(ctx.runs)), key=lambda st: st["time_s"])
+            return frames[ctx.runs // 2]
+
+        base = ["--size", ctx.size, "--tf", tf, "--budget", "none"]
+        for r in RENDERERS:
+            st = warm(*base, "--lossless", "--renderer", r)
+            entry["renderers"][r] = {"ns_per_sample": 1e9 / st["samples_per_s"], "us_per_ray": st["us_per_ray"],
+                                     "time_s": st["time_s"]}
+            log(f"{name} {r}: {1e9 / st['samples_per_s']:.1f} ns/sample, {st['us_per_ray']:.1f} us/ray")
+        ref = ctx.data / f"scan-{name}-ref.png"
+        lossless = warm(*base, "--lossless", "-o", ref)
+        entry["lossless_s"] = lossless["time_s"]
+        for flag, v in [("quality", q) for q in [2, 1, 0.5, 0.25, 0.125]] + [("level", lv) for lv in [1, 2]]:
+            img = ctx.data / f"scan-{name}-{flag}{v}.png"
+            st = warm(*base, f"--{flag}", v, "-o", img)
+            entry["lod"].append({"setting": f"{flag} {v}", "psnr": psnr(ref, img), "time_s": st["time_s"],
+                                 "speedup": lossless["time_s"] / st["time_s"], "bytes_touched": st["bytes_touched"]})
+            log(f"{name} {flag} {v}: {entry['lod'][-1]['psnr']:.1f} dB, {st['time_s'] * 1e3:.1f} ms "
+                f"(lossless {lossless['time_s'] * 1e3:.1f} ms)")
+        shutil.rmtree(ds, ignore_errors=True)
+        rows.append(entry)
+    (ctx.out / "scans.json").write_text(json.dumps(rows, indent=1))
 
 
 def fig_fidelity(ctx):
@@ -456,7 +719,7 @@ def fig_xl(ctx):
 LARGE = [2048, 2048, 3200]
 
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
-           "lod": fig_lod, "fidelity": fig_fidelity, "large": fig_large, "memory": fig_memory, "xl": fig_xl}
+           "lod": fig_lod, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl}
 
 
 def main():
@@ -472,6 +735,7 @@ def main():
     ap.add_argument("--keep", action="store_true", help="large: keep the 25 GiB raw file and dataset")
     ap.add_argument("--cgroup", help="memory: a cgroup-v1 memory directory to create the limited group in")
     ap.add_argument("--voxcast", type=Path, help="the voxcast binary (default: target/release/voxcast)")
+    ap.add_argument("--baseline", type=Path, help="prefetch: an older voxcast binary to compare against")
     a = ap.parse_args()
     if a.figures[0] == "plot":
         sys.path.insert(0, str(Path(__file__).parent))
@@ -489,14 +753,17 @@ def main():
     out = a.out or ROOT / "bench" / "results" / f"{stamp}-{socket.gethostname()}"
     out.mkdir(parents=True, exist_ok=True)
     ctx = argparse.Namespace(data=a.data, out=out, runs=a.runs, size=a.size, keep=a.keep, cgroup=a.cgroup,
+                             baseline=a.baseline,
                              mid=[int(v) for v in a.mid.split(",")],
                              large_sizes=[[2048, 2048, 3200]] if a.large else [])
     meta = {"date": stamp, "host": socket.gethostname(), "platform": platform.platform(),
             "cpu": next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?"),
             "cores": os.cpu_count(), "mem_gib": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30,
             "args": vars(a) | {"data": str(a.data), "out": str(out)}}
-    (out / "machine.json").write_text(json.dumps(meta, indent=1, default=str))
-    names = [n for n in FIGURES if n not in ("large", "memory", "xl")] if "all" in a.figures else a.figures
+    names = [n for n in FIGURES if n not in ("large", "large-bricks", "large-raw", "prefetch", "large-em", "memory", "xl")] if "all" in a.figures else a.figures
+    # One machine file per run's figures, so a later run does not overwrite an earlier one's record.
+    meta_name = "machine.json" if "all" in a.figures else f"machine-{'-'.join(names)}.json"
+    (out / meta_name).write_text(json.dumps(meta, indent=1, default=str))
     for n in names:
         log(f"== {n}")
         FIGURES[n](ctx)
