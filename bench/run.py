@@ -689,28 +689,31 @@ def fig_memory(ctx):
     cg.rmdir()
 
 
-def fig_xl(ctx):
-    """2048^3 ct (17.2 GB raw, in RAM but larger than any earlier point): conversion from the raw
+def fig_xl(ctx, kind="ct", tf="bone"):
+    """2048^3 (17.2 GB raw, in RAM but larger than any earlier point): conversion from the raw
     file (MB/s against the disk's cold read, peak RSS) and raw vs 64^3 bricks, cold and warm (6.2).
-    CT-like, not em: em's dataset at 2048^3 (about 30 GB) and its raw file do not fit the disk."""
+    `xl` is the CT-like kind, `xl-em` the dense one (its dataset, about 21.6 GB, and raw file just
+    fit a 43 GB disk together)."""
     dims = [2048] * 3
-    raw = ensure_raw(ctx.data, "ct", dims, "u16")
-    ds = ctx.data / "xl-ct-2048-b64.vxc"
+    name = "xl" if kind == "ct" else f"xl-{kind}"
+    raw = ensure_raw(ctx.data, kind, dims, "u16")
+    ds = ctx.data / f"xl-{kind}-2048-b64.vxc"
     shutil.rmtree(ds, ignore_errors=True)
     evict(raw)
     text, dt, rss = run_rss(["convert", raw, "--dims", "2048,2048,2048", "--dtype", "u16", "-o", ds])
     size, inp = du(ds), raw.stat().st_size
-    res = {"dims": dims, "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6, "percent_of_raw": 100 * size / inp,
-                                     "peak_rss_bytes": rss, "report": text}}
-    log(f"xl convert: {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, peak {rss >> 20} MiB")
-    extra = ["--lossless", "--size", ctx.size, "--tf", "bone", "--budget", "none"]
+    res = {"dims": dims, "kind": kind, "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6,
+                                                   "percent_of_raw": 100 * size / inp, "peak_rss_bytes": rss,
+                                                   "report": text}}
+    log(f"{name} convert: {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, peak {rss >> 20} MiB")
+    extra = ["--lossless", "--size", ctx.size, "--tf", tf, "--budget", "none"]
     res["tree"] = frame_pair(ds, extra, [Path(ds) / "data.vxd"])
     res["raw"] = frame_pair(raw, extra, [raw], raw=(dims, "u16"))
-    for name in ["tree", "raw"]:
-        fr = res[name]
-        log(f"xl {name}: cold {fr['cold']['time_s']:.1f} s ({1e9 / fr['cold']['samples_per_s']:.1f} ns/sample), warm "
-            f"{fr['warm']['time_s']:.2f} s, working set {fr['working_set_bytes'] / 2**30:.2f} GiB")
-    (ctx.out / "xl.json").write_text(json.dumps(res, indent=1))
+    for part in ["tree", "raw"]:
+        fr = res[part]
+        log(f"{name} {part}: cold {fr['cold']['time_s']:.1f} s ({1e9 / fr['cold']['samples_per_s']:.1f} ns/sample), "
+            f"warm {fr['warm']['time_s']:.2f} s, working set {fr['working_set_bytes'] / 2**30:.2f} GiB")
+    (ctx.out / f"{name}.json").write_text(json.dumps(res, indent=1))
     if not ctx.keep:
         raw.unlink()
         shutil.rmtree(ds, ignore_errors=True)
@@ -719,7 +722,8 @@ def fig_xl(ctx):
 LARGE = [2048, 2048, 3200]
 
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
-           "lod": fig_lod, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl}
+           "lod": fig_lod, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl,
+           "xl-em": lambda ctx: fig_xl(ctx, "em", "em")}
 
 
 def main():
@@ -760,7 +764,7 @@ def main():
             "cpu": next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?"),
             "cores": os.cpu_count(), "mem_gib": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30,
             "args": vars(a) | {"data": str(a.data), "out": str(out)}}
-    names = [n for n in FIGURES if n not in ("large", "large-bricks", "large-raw", "prefetch", "large-em", "memory", "xl")] if "all" in a.figures else a.figures
+    names = [n for n in FIGURES if n not in ("large", "large-bricks", "large-raw", "prefetch", "large-em", "memory", "xl", "xl-em")] if "all" in a.figures else a.figures
     # One machine file per run's figures, so a later run does not overwrite an earlier one's record.
     meta_name = "machine.json" if "all" in a.figures else f"machine-{'-'.join(names)}.json"
     (out / meta_name).write_text(json.dumps(meta, indent=1, default=str))
