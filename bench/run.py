@@ -25,6 +25,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -49,18 +50,69 @@ def run(args):
     return p.stdout, dt, None
 
 
-def run_rss(args):
-    """Like run() but measures the child's peak RSS with wait4."""
+def run_rss(args, guard=None):
+    """Like run() but measures the child's peak RSS with wait4; returns (stdout, seconds, bytes).
+    With `guard` = (dir, bytes) the child is killed, and None returned, when the free space of
+    `dir` falls under `bytes` (a dataset that does not fit beside its input)."""
     cmd = [str(VOXCAST)] + [str(a) for a in args]
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out = p.stdout.read().decode()
-    err = p.stderr.read().decode()
-    _, status, ru = os.wait4(p.pid, 0)
-    dt = time.perf_counter() - t0
-    if status != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed: {err.strip()}")
-    return out, dt, ru.ru_maxrss * 1024
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, stdout=out, stderr=err)
+        killed = False
+        if guard is None:
+            _, status, ru = os.wait4(p.pid, 0)
+        else:
+            while True:
+                pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+                if pid:
+                    break
+                if not killed and df_free(guard[0]) < guard[1]:
+                    p.kill()
+                    killed = True
+                time.sleep(0.5)
+        dt = time.perf_counter() - t0
+        p.returncode = status  # reaped here, not by Popen
+        if killed:
+            return None
+        out.seek(0)
+        err.seek(0)
+        if status != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed: {err.read().decode().strip()}")
+        return out.read().decode(), dt, ru.ru_maxrss * 1024
+
+
+VOXEL_BYTES = {"u8": 1, "i8": 1, "u16": 2, "i16": 2, "u32": 4, "f32": 4}
+
+
+def measure_convert(ds, args, raw_bytes=None, guard=None, label="convert"):
+    """`voxcast convert ARGS -o DS` from scratch: seconds, MB/s and % of `raw_bytes` (the voxels'
+    bytes; read from the dataset when None), peak RSS and the report. None when `guard` stopped
+    it (see run_rss); the partial output is deleted."""
+    shutil.rmtree(ds, ignore_errors=True)
+    got = run_rss(["convert", *args, "-o", ds], guard)
+    if got is None:
+        shutil.rmtree(ds, ignore_errors=True)
+        return None
+    text, dt, rss = got
+    if raw_bytes is None:
+        info = json.loads(run(["info", ds, "--json"])[0])
+        raw_bytes = info["dims"][0] * info["dims"][1] * info["dims"][2] * VOXEL_BYTES[info["dtype"]]
+    size = du(ds)
+    c = {"seconds": dt, "raw_bytes": raw_bytes, "output_bytes": size, "percent_of_raw": 100 * size / raw_bytes,
+         "mb_per_s": raw_bytes / dt / 1e6, "peak_rss_bytes": rss, "report": text}
+    log(f"{label}: {dt:.2f} s, {c['mb_per_s']:.0f} MB/s, {c['percent_of_raw']:.1f} % of raw, "
+        f"peak RSS {rss / 2**20:.0f} MiB")
+    return c
+
+
+def convert_generated(res, out, kind, dims, ds):
+    """Convert the generated `kind` at `dims` (u16, seed 1) into `ds` once: res["convert"]."""
+    if "convert" in res:
+        return
+    log(f"converting generated {kind} {dims}")
+    res["convert"] = measure_convert(ds, ["--generate", kind, "--seed", 1, "--dims", ",".join(map(str, dims)),
+                                          "--dtype", "u16"], dims[0] * dims[1] * dims[2] * 2)
+    out.write_text(json.dumps(res, indent=1))
 
 
 def render(ds, *extra, raw=None):
@@ -142,16 +194,10 @@ def fig_convert(ctx):
         raw = ensure_raw(ctx.data, kind, ctx.mid, "u16")
         for b in BRICKS:
             ds = ctx.data / f"conv-{kind}-b{b}.vxc"
-            shutil.rmtree(ds, ignore_errors=True)
             evict(raw)
-            out, dt, rss = run_rss(["convert", raw, "--dims", ",".join(map(str, ctx.mid)), "--dtype", "u16",
-                                    "--brick", b, "-o", ds])
-            size = du(ds)
-            rows.append({"kind": kind, "dims": ctx.mid, "brick": b, "seconds": dt, "input_bytes": raw.stat().st_size,
-                         "output_bytes": size, "percent_of_raw": 100 * size / raw.stat().st_size,
-                         "mb_per_s": raw.stat().st_size / dt / 1e6, "peak_rss_bytes": rss})
-            log(f"convert {kind} b{b}: {dt:.2f} s, {rows[-1]['mb_per_s']:.0f} MB/s, "
-                f"{rows[-1]['percent_of_raw']:.1f} % of raw, peak RSS {rss / 2**20:.0f} MiB")
+            c = measure_convert(ds, [raw, "--dims", ",".join(map(str, ctx.mid)), "--dtype", "u16", "--brick", b],
+                                raw.stat().st_size, label=f"convert {kind} b{b}")
+            rows.append({"kind": kind, "dims": ctx.mid, "brick": b, **c})
             shutil.rmtree(ds, ignore_errors=True)
     (ctx.out / "convert.json").write_text(json.dumps(rows, indent=1))
 
@@ -271,18 +317,7 @@ def fig_large(ctx):
         out.write_text(json.dumps(res, indent=1))
     if raw.exists() and not ctx.keep:
         raw.unlink()
-    if "convert" not in res:
-        shutil.rmtree(ds, ignore_errors=True)
-        log(f"converting generated {kind} {d}")
-        text, dt, rss = run_rss(["convert", "--generate", kind, "--seed", 1, "--dims", d, "--dtype", "u16",
-                                 "-o", ds])
-        size = du(ds)
-        raw_bytes = dims[0] * dims[1] * dims[2] * 2
-        res["convert"] = {"seconds": dt, "output_bytes": size, "percent_of_raw": 100 * size / raw_bytes,
-                          "mb_per_s": raw_bytes / dt / 1e6, "peak_rss_bytes": rss, "report": text}
-        log(f"convert: {dt:.0f} s, {raw_bytes / dt / 1e6:.0f} MB/s, {100 * size / raw_bytes:.1f} % of raw, "
-            f"peak RSS {rss / 2**20:.0f} MiB")
-        out.write_text(json.dumps(res, indent=1))
+    convert_generated(res, out, kind, dims, ds)
     data_file = [Path(ds) / "data.vxd"]
     ref = ctx.data / "large-ref.png"
     if "lossless" not in res:
@@ -319,23 +354,11 @@ def fig_large_em(ctx):
     lossless vs LOD vs uniform levels (6.4 / 6.5), cold and then repeated, and one frame with the
     default auto budget. Repeats are single when a cold frame is slow."""
     dims, kind, tf = LARGE, "em", "em"
-    d = ",".join(map(str, dims))
     base = ["--size", ctx.size, "--tf", tf]
     out = ctx.out / "large-em.json"
     res = json.loads(out.read_text()) if out.exists() else {"dims": dims, "kind": kind}
     ds = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-b64.vxc"
-    raw_bytes = dims[0] * dims[1] * dims[2] * 2
-    if "convert" not in res:
-        shutil.rmtree(ds, ignore_errors=True)
-        log(f"converting generated {kind} {d}")
-        text, dt, rss = run_rss(["convert", "--generate", kind, "--seed", 1, "--dims", d, "--dtype", "u16",
-                                 "-o", ds])
-        size = du(ds)
-        res["convert"] = {"seconds": dt, "output_bytes": size, "percent_of_raw": 100 * size / raw_bytes,
-                          "mb_per_s": raw_bytes / dt / 1e6, "peak_rss_bytes": rss, "report": text}
-        log(f"convert: {dt:.0f} s, {raw_bytes / dt / 1e6:.0f} MB/s, {100 * size / raw_bytes:.1f} % of raw, "
-            f"peak RSS {rss / 2**20:.0f} MiB")
-        out.write_text(json.dumps(res, indent=1))
+    convert_generated(res, out, kind, dims, ds)
     data_file = [Path(ds) / "data.vxd"]
     ref = ctx.data / "large-em-ref.png"
     warm_runs = 3
@@ -359,33 +382,6 @@ def fig_large_em(ctx):
         shutil.rmtree(ds, ignore_errors=True)
 
 
-def convert_guarded(args, out, min_free=2 << 30):
-    """Run `voxcast convert` measuring peak RSS; kill it and delete `out` if the disk's free space
-    falls under `min_free` (a dataset that does not fit beside its input). Returns (report, s, rss)
-    or None when it did not fit."""
-    cmd = [str(VOXCAST), "convert"] + [str(a) for a in args] + ["-o", str(out)]
-    t0 = time.perf_counter()
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    killed = False
-    while True:
-        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-        if pid:
-            break
-        if not killed and df_free(out.parent) < min_free:
-            p.kill()
-            killed = True
-        time.sleep(0.5)
-    p.returncode = status  # reaped here, not by Popen
-    out_text = p.stdout.read().decode()
-    dt = time.perf_counter() - t0
-    if killed:
-        shutil.rmtree(out, ignore_errors=True)
-        return None
-    if status != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed ({status})")
-    return out_text, dt, ru.ru_maxrss * 1024
-
-
 def fig_large_bricks(ctx):
     """6.1 / 6.8 / 6.9 and 6.6 / 6.7 on the larger-than-RAM volume (ct 2048x2048x3200 u16, 26.8 GB
     raw): every brick size x layout is converted from the raw file (evicted first: a cold read),
@@ -406,24 +402,16 @@ def fig_large_bricks(ctx):
             if key in res["runs"]:
                 continue
             ds = ctx.data / f"lb-{key}.vxc"
-            shutil.rmtree(ds, ignore_errors=True)
             evict(raw)
-            got = convert_guarded([raw, "--dims", d, "--dtype", "u16", "--brick", b, "--layout", layout,
-                                    "--no-space-check"], ds)
-            if got is None:
+            c = measure_convert(ds, [raw, "--dims", d, "--dtype", "u16", "--brick", b, "--layout", layout,
+                                     "--no-space-check"], inp, guard=(ds.parent, 2 << 30), label=key)
+            if c is None:
                 res["runs"][key] = {"brick": b, "layout": layout, "skipped": "dataset did not fit on the disk "
                                     f"beside the {inp / 1e9:.1f} GB raw file (conversion stopped at 2 GiB free)"}
                 log(f"{key}: did not fit")
                 out.write_text(json.dumps(res, indent=1))
                 continue
-            text, dt, rss = got
-            size = du(ds)
-            row = {"brick": b, "layout": layout,
-                   "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6, "output_bytes": size,
-                               "percent_of_raw": 100 * size / inp, "peak_rss_bytes": rss, "report": text},
-                   "renderers": {}}
-            log(f"{key}: convert {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, "
-                f"peak {rss >> 20} MiB")
+            row = {"brick": b, "layout": layout, "convert": c, "renderers": {}}
             for r in RENDERERS:
                 extra = ["--lossless", "--renderer", r, "--size", ctx.size, "--tf", tf, "--budget", "none"]
                 fr = frame_pair(ds, extra, [Path(ds) / "data.vxd"])
@@ -450,12 +438,10 @@ def fig_large_raw(ctx):
         log(f"generating {raw.name}")
         run(["generate", kind, "-o", raw, "--dims", d, "--dtype", "u16", "--seed", 1])
     ds = ctx.data / "lr-b64.vxc"
-    shutil.rmtree(ds, ignore_errors=True)
     evict(raw)
-    text, dt, rss = run_rss(["convert", raw, "--dims", d, "--dtype", "u16", "--no-space-check", "-o", ds])
+    res = {"dims": dims, "kind": kind,
+           "convert": measure_convert(ds, [raw, "--dims", d, "--dtype", "u16", "--no-space-check"], raw.stat().st_size)}
     extra = ["--lossless", "--size", ctx.size, "--tf", tf, "--budget", "none"]
-    res = {"dims": dims, "kind": kind, "convert": {"seconds": dt, "mb_per_s": raw.stat().st_size / dt / 1e6,
-                                                   "peak_rss_bytes": rss, "report": text}}
     evict(raw)
     cold = render(raw, *extra, "-o", ctx.data / "lr-raw.png", raw=(dims, "u16"))
     ws = resident(raw)
@@ -526,18 +512,12 @@ def fig_scans(ctx):
         entry = {"scan": name, "file": fname, "convert": [], "renderers": {}, "lod": []}
         for b in BRICKS:
             ds = ctx.data / f"scan-{name}-b{b}.vxc"
-            shutil.rmtree(ds, ignore_errors=True)
-            _, dt, rss = run_rss(["convert", src, "--brick", b, "-o", ds])
-            info = json.loads(run(["info", ds, "--json"])[0])
-            voxel_bytes = info["dims"][0] * info["dims"][1] * info["dims"][2] * {"u8": 1, "i8": 1}.get(info["dtype"], 2)
-            size = du(ds)
-            entry["dims"], entry["dtype"] = info["dims"], info["dtype"]
-            entry["convert"].append({"brick": b, "seconds": dt, "output_bytes": size, "voxel_bytes": voxel_bytes,
-                                     "percent_of_raw": 100 * size / voxel_bytes, "peak_rss_bytes": rss})
-            log(f"{name} b{b}: convert {dt:.2f} s, {100 * size / voxel_bytes:.1f} % of raw, peak {rss >> 20} MiB")
+            entry["convert"].append({"brick": b, **measure_convert(ds, [src, "--brick", b], label=f"{name} b{b}")})
             if b != 64:
                 shutil.rmtree(ds, ignore_errors=True)
         ds = ctx.data / f"scan-{name}-b64.vxc"
+        info = json.loads(run(["info", ds, "--json"])[0])
+        entry["dims"], entry["dtype"] = info["dims"], info["dtype"]
 
         def warm(*extra):
             render(ds, *extra)
@@ -698,14 +678,9 @@ def fig_xl(ctx, kind="ct", tf="bone"):
     name = "xl" if kind == "ct" else f"xl-{kind}"
     raw = ensure_raw(ctx.data, kind, dims, "u16")
     ds = ctx.data / f"xl-{kind}-2048-b64.vxc"
-    shutil.rmtree(ds, ignore_errors=True)
     evict(raw)
-    text, dt, rss = run_rss(["convert", raw, "--dims", "2048,2048,2048", "--dtype", "u16", "-o", ds])
-    size, inp = du(ds), raw.stat().st_size
-    res = {"dims": dims, "kind": kind, "convert": {"seconds": dt, "mb_per_s": inp / dt / 1e6,
-                                                   "percent_of_raw": 100 * size / inp, "peak_rss_bytes": rss,
-                                                   "report": text}}
-    log(f"{name} convert: {dt:.0f} s, {inp / dt / 1e6:.0f} MB/s, {100 * size / inp:.1f} % of raw, peak {rss >> 20} MiB")
+    res = {"dims": dims, "kind": kind, "convert": measure_convert(ds, [raw, "--dims", "2048,2048,2048", "--dtype",
+                                                                        "u16"], raw.stat().st_size, label=name)}
     extra = ["--lossless", "--size", ctx.size, "--tf", tf, "--budget", "none"]
     res["tree"] = frame_pair(ds, extra, [Path(ds) / "data.vxd"])
     res["raw"] = frame_pair(raw, extra, [raw], raw=(dims, "u16"))
