@@ -63,8 +63,17 @@ fn main() {
         Command::Bench(b) => cmd_bench::run(b),
     };
     if let Err(e) = result {
-        // One line: the whole cause chain, outermost first.
-        let msg = e.chain().map(|c| c.to_string()).collect::<Vec<_>>().join(": ");
+        // One line: the whole cause chain, outermost first. Errors that print their source in
+        // their own message ("{path}: {source}") would show it twice: a cause the line already
+        // ends with is left out.
+        let mut msg = String::new();
+        for cause in e.chain().map(|c| c.to_string()) {
+            if msg.is_empty() {
+                msg = cause;
+            } else if !msg.ends_with(&cause) {
+                msg = format!("{msg}: {cause}");
+            }
+        }
         eprintln!("voxcast: error: {msg}");
         std::process::exit(1);
     }

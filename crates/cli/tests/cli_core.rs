@@ -200,21 +200,25 @@ fn bad_input_gives_one_line_and_writes_nothing() {
         &conv(&["--dims", "10,10,10", "--dtype", "u8", "--memory", "1K"]),
         "memory budget",
     );
-    fails_with(
-        &voxcast(
-            &[
-                "convert",
-                "missing.raw",
-                "--dims",
-                "10,10,10",
-                "--dtype",
-                "u8",
-                "-o",
-                "out.vx",
-            ],
-            d,
-        ),
-        "missing.raw",
+    let missing = voxcast(
+        &[
+            "convert",
+            "missing.raw",
+            "--dims",
+            "10,10,10",
+            "--dtype",
+            "u8",
+            "-o",
+            "out.vx",
+        ],
+        d,
+    );
+    fails_with(&missing, "missing.raw");
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert_eq!(
+        err.matches("os error 2").count(),
+        1,
+        "the cause is printed twice: {err}"
     );
     fails_with(
         &voxcast(
