@@ -4,6 +4,22 @@ mod common;
 
 use common::{ok, voxcast};
 
+/// `ct.raw` (the CT-like generator at `dims`, `seed`) and its dataset `ct` in 16^3 bricks, in `d`.
+fn ct_dataset(d: &std::path::Path, dims: &str, seed: &str) {
+    ok(
+        &[
+            "generate", "ct", "-o", "ct.raw", "--dims", dims, "--dtype", "u16", "--seed", seed,
+        ],
+        d,
+    );
+    ok(
+        &[
+            "convert", "ct.raw", "-o", "ct", "--dims", dims, "--dtype", "u16", "--brick", "16",
+        ],
+        d,
+    );
+}
+
 fn psnr_of(compare_output: &str) -> f64 {
     let line = compare_output
         .lines()
@@ -21,18 +37,7 @@ fn psnr_of(compare_output: &str) -> f64 {
 fn raw_and_tree_renders_agree_and_compare_reports_psnr() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    ok(
-        &[
-            "generate", "ct", "-o", "ct.raw", "--dims", "48,40,32", "--dtype", "u16", "--seed", "2",
-        ],
-        d,
-    );
-    ok(
-        &[
-            "convert", "ct.raw", "-o", "ct", "--dims", "48,40,32", "--dtype", "u16", "--brick", "16",
-        ],
-        d,
-    );
+    ct_dataset(d, "48,40,32", "2");
     let common = [
         "--size",
         "40x32",
@@ -195,18 +200,7 @@ fn no_mmap_renders_the_same_and_refuses_a_corrupt_brick() {
 fn modes_shading_and_clipping_from_the_command_line() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    ok(
-        &[
-            "generate", "ct", "-o", "ct.raw", "--dims", "40,36,32", "--dtype", "u16", "--seed", "4",
-        ],
-        d,
-    );
-    ok(
-        &[
-            "convert", "ct.raw", "-o", "ct", "--dims", "40,36,32", "--dtype", "u16", "--brick", "16",
-        ],
-        d,
-    );
+    ct_dataset(d, "40,36,32", "4");
     let render = |name: &str, extra: &[&str]| {
         let out = format!("{name}.png");
         let mut args = vec![
