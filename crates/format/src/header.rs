@@ -5,7 +5,7 @@ use std::str::FromStr;
 /// First 8 bytes of every metadata file.
 pub const MAGIC: [u8; 8] = *b"VOXCASTM";
 /// The format version this build writes and reads.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 /// Size of the fixed header at the start of the metadata file.
 pub const HEADER_BYTES: usize = 256;
 
@@ -156,6 +156,9 @@ impl Header {
             return Err(FormatError::BadMagic);
         }
         let version = le_u32(b, 8);
+        if version == 1 {
+            return Err(FormatError::OldVersion(version));
+        }
         if version != VERSION {
             return Err(FormatError::UnsupportedVersion(version, VERSION));
         }
@@ -327,6 +330,9 @@ impl Header {
             let range_ok = |lo: f64, hi: f64| {
                 (lo == f64::INFINITY && hi == f64::NEG_INFINITY) || (lo.is_finite() && hi.is_finite() && lo <= hi)
             };
+            if !(n.err_max.is_finite() && n.err_max >= 0.0 && n.err_rms.is_finite() && n.err_rms >= 0.0) {
+                return Err(fail(format!("bad stored error (max {}, rms {})", n.err_max, n.err_rms)));
+            }
             if !range_ok(n.range_min, n.range_max) {
                 return Err(fail(format!("bad subtree range [{}, {}]", n.range_min, n.range_max)));
             }
@@ -369,6 +375,8 @@ mod tests {
                 offset: if keep { stored * 65536 } else { NOT_STORED },
                 crc: if keep { 7 } else { 0 },
                 flags: 0,
+                err_max: if i > 30 { 2.5 } else { 0.0 },
+                err_rms: if i > 30 { 0.75 } else { 0.0 },
             });
             stored += keep as u64;
         }
@@ -415,6 +423,18 @@ mod tests {
             o[i / 8] ^= 1 << (i % 8);
             assert!(h.decode_octree(&g, &o).is_err(), "octree bit {i} flip not detected");
         }
+    }
+
+    #[test]
+    fn version_1_datasets_are_refused_with_a_reconvert_message() {
+        let (h, g, _) = sample();
+        let mut b = h.encode(&g);
+        b[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let crc = checksum(&b[..252]);
+        b[252..256].copy_from_slice(&crc.to_le_bytes());
+        let e = Header::decode(&b).unwrap_err();
+        assert!(matches!(e, FormatError::OldVersion(1)), "{e}");
+        assert!(e.to_string().contains("convert the source again"), "{e}");
     }
 
     #[test]

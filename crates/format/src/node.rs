@@ -1,5 +1,5 @@
 /// Size of one octree node record in the metadata file.
-pub const NODE_BYTES: usize = 48;
+pub const NODE_BYTES: usize = 56;
 
 /// `Node::offset` of a brick that is not stored because all its voxels are identical.
 pub const NOT_STORED: u64 = u64::MAX;
@@ -23,6 +23,11 @@ pub struct Node {
     pub crc: u32,
     /// Bit 0: [`Node::SUBTREE_HOMOGENEOUS`].
     pub flags: u32,
+    /// Stored error of this brick against level 0 (0 at level 0): an upper bound of the largest
+    /// |coarse trilinear reconstruction - level-0 voxel| over the brick's region, in value units.
+    pub err_max: f32,
+    /// The root-mean-square of the same difference over the brick's region (an estimate).
+    pub err_rms: f32,
 }
 
 impl Node {
@@ -50,6 +55,8 @@ impl Node {
         out[32..40].copy_from_slice(&self.offset.to_le_bytes());
         out[40..44].copy_from_slice(&self.crc.to_le_bytes());
         out[44..48].copy_from_slice(&self.flags.to_le_bytes());
+        out[48..52].copy_from_slice(&self.err_max.to_le_bytes());
+        out[52..56].copy_from_slice(&self.err_rms.to_le_bytes());
     }
 
     pub fn decode(b: &[u8]) -> Node {
@@ -62,6 +69,8 @@ impl Node {
             offset: u64::from_le_bytes(b[32..40].try_into().unwrap()),
             crc: u32::from_le_bytes(b[40..44].try_into().unwrap()),
             flags: u32::from_le_bytes(b[44..48].try_into().unwrap()),
+            err_max: f32::from_le_bytes(b[48..52].try_into().unwrap()),
+            err_rms: f32::from_le_bytes(b[52..56].try_into().unwrap()),
         }
     }
 }

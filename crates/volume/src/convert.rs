@@ -442,9 +442,14 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
 }
 
 /// Level l+1 from level l: the separable (1/4, 1/2, 1/4) filter, clamped at the edges, in f64.
+/// It also measures each coarse brick's direct error (see [`brick_errors`]).
 struct CoarseReader<'a, T> {
     fine: LevelReader<'a, T>,
     fine_dims: [u64; 3],
+    /// The coarse level's geometry.
+    coarse: voxcast_format::LevelGeometry,
+    /// Per coarse brick read so far: (node index, max and RMS of the direct error).
+    errors: std::sync::Mutex<Vec<(usize, f32, f32)>>,
 }
 
 /// Local fine taps (2j-1, 2j, 2j+1 clamped) for coarse indices `o .. o+n`, relative to `fine_lo`.
@@ -512,8 +517,99 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
                 }
             },
         );
+        let errs = brick_errors(
+            (&fine, flo, fsize),
+            (out, origin, size),
+            self.fine_dims,
+            &self.coarse,
+            self.fine.ctx.brick - 1,
+            self.fine.ctx.geometry,
+            self.fine.level + 1,
+        );
+        self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
         Ok(())
     }
+}
+
+/// The direct error of every coarse brick that starts inside a coarse box: over the brick's
+/// region, the difference between the coarse level's trilinear reconstruction and the finer
+/// level's voxels, at the finer voxels (where the difference of the two trilinear functions has
+/// its extremes, so the maximum is exact over the continuous region). Returns (node index, max,
+/// RMS) per brick; NaN voxels are left out.
+fn brick_errors<T: Voxel>(
+    (fine, flo, fsize): (&[T], [u64; 3], [u64; 3]),
+    (coarse, co, csize): (&[T], [u64; 3], [u64; 3]),
+    fine_dims: [u64; 3],
+    lg: &voxcast_format::LevelGeometry,
+    c: u64,
+    g: &Geometry,
+    level: usize,
+) -> Vec<(usize, f32, f32)> {
+    let chi = [0, 1, 2].map(|a| co[a] + csize[a] - 1);
+    // Bricks whose first voxel is in the box; one starting on the box's last plane belongs to
+    // the next box (unless the level is one voxel thick there).
+    let bricks = |a: usize| {
+        (co[a].div_ceil(c)..lg.bricks[a]).take_while(move |&i| i * c < chi[a] || (lg.dims[a] == 1 && i == 0))
+    };
+    let mut list = Vec::new();
+    for bz in bricks(2) {
+        for by in bricks(1) {
+            for bx in bricks(0) {
+                list.push([bx, by, bz]);
+            }
+        }
+    }
+    let (cx, cy) = (csize[0] as usize, csize[1] as usize);
+    let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
+    list.par_iter()
+        .map(|&bi| {
+            // The brick's coarse voxels and the finer voxels under them, per axis.
+            let clo = [0, 1, 2].map(|a| bi[a] * c);
+            let chi_b = [0, 1, 2].map(|a| (clo[a] + c).min(lg.dims[a] - 1));
+            let fhi = [0, 1, 2].map(|a| (2 * chi_b[a]).min(fine_dims[a] - 1));
+            // Coarse taps (box-relative) and weight of the second tap for a finer voxel f.
+            let tap = |a: usize, f: u64| -> (usize, usize, f64) {
+                let j = (f / 2 - co[a]) as usize;
+                if f % 2 == 0 {
+                    (j, j, 0.0)
+                } else {
+                    (j, j + 1, 0.5)
+                }
+            };
+            let (mut emax, mut sum2, mut n) = (0f64, 0f64, 0u64);
+            let mut row = vec![0f64; (chi_b[0] - clo[0] + 1) as usize];
+            for z in 2 * clo[2]..=fhi[2] {
+                let (z0, z1, wz) = tap(2, z);
+                for y in 2 * clo[1]..=fhi[1] {
+                    let (y0, y1, wy) = tap(1, y);
+                    // The coarse row at this (y, z): bilinear in y and z.
+                    let at = |zz: usize, yy: usize, i: usize| coarse[(zz * cy + yy) * cx + i].to_f64();
+                    for (k, r) in row.iter_mut().enumerate() {
+                        let i = (clo[0] - co[0]) as usize + k;
+                        let a = at(z0, y0, i) * (1.0 - wy) + at(z0, y1, i) * wy;
+                        let b = at(z1, y0, i) * (1.0 - wy) + at(z1, y1, i) * wy;
+                        *r = a * (1.0 - wz) + b * wz;
+                    }
+                    let frow = ((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx;
+                    for x in 2 * clo[0]..=fhi[0] {
+                        let k = (x / 2 - clo[0]) as usize;
+                        let recon = if x % 2 == 0 { row[k] } else { 0.5 * (row[k] + row[k + 1]) };
+                        let e = (fine[frow + (x - flo[0]) as usize].to_f64() - recon).abs();
+                        if e.is_nan() {
+                            continue;
+                        }
+                        emax = emax.max(e);
+                        sum2 += e * e;
+                        n += 1;
+                    }
+                }
+            }
+            let rms = if n > 0 { (sum2 / n as f64).sqrt() } else { 0.0 };
+            // Saturate: f32 data spanning +-f32::MAX has an error f32 cannot hold.
+            let sat = |v: f64| v.min(f32::MAX as f64) as f32;
+            (g.node_index(level, bi) as usize, sat(emax), sat(rms))
+        })
+        .collect()
 }
 
 /// A tile: a box of bricks at one level.
@@ -617,6 +713,8 @@ fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result
                 offset: NOT_STORED,
                 crc: 0,
                 flags: 0,
+                err_max: 0.0,
+                err_rms: 0.0,
             },
             value: first,
         });
@@ -655,6 +753,8 @@ fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result
             offset,
             crc,
             flags: 0,
+            err_max: 0.0,
+            err_rms: 0.0,
         },
         value: T::default(),
     })
@@ -805,6 +905,29 @@ fn build_level<T: Voxel>(
         result
     })?;
     Ok(all)
+}
+
+/// Each level-`level` brick's stored error against level 0, from its direct error against the
+/// finer level and its children's stored errors: the maxima add (the triangle inequality, so
+/// `err_max` bounds the true maximum), the mean squares add (RMS as if the two were
+/// uncorrelated, an estimate).
+fn set_errors(g: &Geometry, level: usize, nodes: &mut [Node], direct: &[(usize, f32, f32)]) {
+    for &(ni, dmax, drms) in direct {
+        let Some((_, pos)) = g.node_position(ni as u64) else {
+            continue;
+        };
+        let (mut cmax, mut c2, mut k) = (0f64, 0f64, 0u32);
+        for ch in g.children(level, pos) {
+            let cn = &nodes[g.node_index(level - 1, ch) as usize];
+            cmax = cmax.max(cn.err_max as f64);
+            c2 += (cn.err_rms as f64).powi(2);
+            k += 1;
+        }
+        let n = &mut nodes[ni];
+        // Saturated at f32::MAX (only f32 data near +-f32::MAX gets there).
+        n.err_max = (dmax as f64 + cmax).min(f32::MAX as f64) as f32;
+        n.err_rms = ((drms as f64).powi(2) + c2 / k.max(1) as f64).sqrt().min(f32::MAX as f64) as f32;
+    }
 }
 
 /// Fill ranges and SUBTREE_HOMOGENEOUS bottom-up.
@@ -964,6 +1087,8 @@ fn convert_typed<T: Voxel>(
                 offset: NOT_STORED,
                 crc: 0,
                 flags: 0,
+                err_max: 0.0,
+                err_rms: 0.0,
             };
             node_count
         ],
@@ -1021,7 +1146,7 @@ fn convert_typed<T: Voxel>(
             &pool
         };
         let results = if level == 0 {
-            build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?
+            (build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?, Vec::new())
         } else {
             let reader = CoarseReader {
                 fine: LevelReader {
@@ -1030,13 +1155,18 @@ fn convert_typed<T: Voxel>(
                     tree: &tree,
                 },
                 fine_dims: geometry.level(level - 1).dims,
+                coarse: *geometry.level(level),
+                errors: Default::default(),
             };
-            build_level::<T>(&ctx, pool_ref, level, &reader, tb, false)?
+            let results = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false)?;
+            (results, reader.errors.into_inner().unwrap_or_else(|e| e.into_inner()))
         };
+        let (results, errors) = results;
         for r in results {
             tree.nodes[r.node] = r.node_rec;
             tree.consts[r.node] = r.value;
         }
+        set_errors(&geometry, level, &mut tree.nodes, &errors);
     }
     finish_octree(&geometry, &mut tree);
 

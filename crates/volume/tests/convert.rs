@@ -275,6 +275,7 @@ fn check_volume<T: Voxel>(dims: [u64; 3], voxels: &[T], brick: u64, layout: Layo
             "sample at {p:?}: {got} vs {want}"
         );
     }
+    check_stored_errors(&tv, &g, &pyramid);
     // Header value range: finite min/max of level 0.
     let finite: Vec<f64> = voxels.iter().map(|v| v.to_f64()).filter(|v| !v.is_nan()).collect();
     if !finite.is_empty() {
@@ -286,6 +287,81 @@ fn check_volume<T: Voxel>(dims: [u64; 3], voxels: &[T], brick: u64, layout: Layo
         report.output_bytes(),
         std::fs::metadata(out.join("meta.vxm")).unwrap().len() + tv.header().data_bytes
     );
+}
+
+/// Stored brick errors (issue 15) against brute force from the documented rule: a level-l brick's
+/// direct error is |trilinear(level l at x/2) - level (l-1) voxel x| over the level-(l-1) voxels
+/// of its region; `err_max` adds the children's `err_max`, `err_rms` adds mean squares. And the
+/// bound it promises: no level-0 voxel of the region is further than `err_max` from the level-l
+/// reconstruction.
+fn check_stored_errors<T: Voxel>(tv: &TreeVolume, g: &Geometry, pyramid: &[Vec<T>]) {
+    let c = g.brick() - 1;
+    let n = g.node_count() as usize;
+    let (mut emax, mut erms) = (vec![0f64; n], vec![0f64; n]);
+    for l in 0..g.level_count() {
+        let lg = *g.level(l);
+        for i in 0..lg.brick_count() {
+            let ni = (lg.first_node + i) as usize;
+            let node = tv.nodes()[ni];
+            if l == 0 {
+                assert_eq!((node.err_max, node.err_rms), (0.0, 0.0), "level 0 node {ni} error");
+                continue;
+            }
+            let (_, pos) = g.node_position(ni as u64).unwrap();
+            let fd = g.level(l - 1).dims;
+            let hi = |a: usize| ((pos[a] * c + c).min(lg.dims[a] - 1) * 2).min(fd[a] - 1);
+            let fine = &pyramid[l - 1];
+            let (mut m, mut s2, mut k) = (0f64, 0f64, 0u64);
+            for z in 2 * pos[2] * c..=hi(2) {
+                for y in 2 * pos[1] * c..=hi(1) {
+                    for x in 2 * pos[0] * c..=hi(0) {
+                        let p = [x as f32 / 2.0, y as f32 / 2.0, z as f32 / 2.0];
+                        let e = (trilinear(&pyramid[l], lg.dims, p) - fine[(x + fd[0] * (y + fd[1] * z)) as usize].to_f64()).abs();
+                        if e.is_nan() {
+                            continue;
+                        }
+                        m = m.max(e);
+                        s2 += e * e;
+                        k += 1;
+                    }
+                }
+            }
+            let direct_rms = if k > 0 { (s2 / k as f64).sqrt() } else { 0.0 };
+            let kids: Vec<usize> = g.children(l, pos).map(|ch| g.node_index(l - 1, ch) as usize).collect();
+            emax[ni] = m + kids.iter().map(|&ci| emax[ci]).fold(0.0, f64::max);
+            erms[ni] = (direct_rms.powi(2) + kids.iter().map(|&ci| erms[ci].powi(2)).sum::<f64>() / kids.len() as f64).sqrt();
+            let tol = |v: f64| 1e-4 * v + 1e-3 * (1.0 + v.abs().sqrt());
+            assert!(
+                (node.err_max as f64 - emax[ni]).abs() <= tol(emax[ni]),
+                "level {l} brick {pos:?}: err_max {} vs brute force {}",
+                node.err_max,
+                emax[ni]
+            );
+            assert!(
+                (node.err_rms as f64 - erms[ni]).abs() <= tol(erms[ni]),
+                "level {l} brick {pos:?}: err_rms {} vs brute force {}",
+                node.err_rms,
+                erms[ni]
+            );
+            // The bound against level 0 itself.
+            let d0 = g.level(0).dims;
+            let s = (1u64 << l) as f32;
+            let hi0 = |a: usize| ((pos[a] * c + c).min(lg.dims[a] - 1) << l).min(d0[a] - 1);
+            for z in (pos[2] * c) << l..=hi0(2) {
+                for y in (pos[1] * c) << l..=hi0(1) {
+                    for x in (pos[0] * c) << l..=hi0(0) {
+                        let p = [x as f32 / s, y as f32 / s, z as f32 / s];
+                        let e = (trilinear(&pyramid[l], lg.dims, p) - pyramid[0][(x + d0[0] * (y + d0[1] * z)) as usize].to_f64()).abs();
+                        assert!(
+                            e.is_nan() || e <= node.err_max as f64 * (1.0 + 1e-5) + 1e-3,
+                            "level {l} brick {pos:?}: level-0 voxel {x},{y},{z} is {e} away, above err_max {}",
+                            node.err_max
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
 
 fn check_dtype(dt: DType, dims: [u64; 3], seed: u64, brick: u64, layout: Layout, threads: usize, budget: u64) {
