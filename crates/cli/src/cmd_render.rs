@@ -4,8 +4,8 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Budget, Camera, Clip, Lod, Mode, Projection, RenderSettings, RenderStats, RendererKind,
-    Shading, TransferFunction, MAX_CLIP_PLANES,
+    render, render_raw, Budget, Camera, Clip, Lod, LodRule, Mode, Projection, RenderSettings, RenderStats,
+    RendererKind, Shading, TransferFunction, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, DatasetPaths, RawVolume, TreeVolume};
@@ -17,6 +17,17 @@ pub enum IntegratorArg {
     Tree,
     /// Straight through a row-major raw file at full resolution (the baseline).
     Raw,
+}
+
+/// How LOD frames pick levels.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LodRuleArg {
+    /// Pixel footprint and opacity together, with each brick's stored error deciding.
+    Both,
+    /// The thesis's equation 4.3 alone.
+    Opacity,
+    /// The pixel footprint alone.
+    Footprint,
 }
 
 /// Ray grouping.
@@ -139,6 +150,17 @@ pub struct ViewArgs {
     /// Level of detail quality Q (equation 4.3 with q = 1/Q): larger is finer and slower.
     #[arg(long, conflicts_with_all = ["lossless", "level"])]
     pub quality: Option<f32>,
+    /// How LOD frames pick levels: both (pixel footprint and opacity, with each brick's stored
+    /// error deciding), opacity (the thesis's equation 4.3 alone) or footprint (alone).
+    #[arg(long, value_enum, default_value_t = LodRuleArg::Both)]
+    pub lod_rule: LodRuleArg,
+    /// Shift the footprint level by B levels (negative is sharper).
+    #[arg(long, value_name = "B", default_value_t = 0.0, allow_negative_numbers = true)]
+    pub lod_bias: f32,
+    /// K x K rays per pixel, box-filtered (1, 2, 4 or 8): with --lossless, the reference of
+    /// what a pixel should show.
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub supersample: u32,
     /// Level 0 everywhere.
     #[arg(long, conflicts_with = "level")]
     pub lossless: bool,
@@ -270,6 +292,13 @@ impl ViewArgs {
             step: self.step,
             termination: self.termination,
             lod,
+            lod_rule: match self.lod_rule {
+                LodRuleArg::Both => LodRule::Both,
+                LodRuleArg::Opacity => LodRule::Opacity,
+                LodRuleArg::Footprint => LodRule::Footprint,
+            },
+            lod_bias: self.lod_bias,
+            supersample: self.supersample,
             renderer: match self.renderer {
                 RendererArg::Scalar => RendererKind::Scalar,
                 RendererArg::Simd => RendererKind::Simd,

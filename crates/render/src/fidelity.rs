@@ -10,7 +10,7 @@
 //! (`python3 bench/run.py fidelity`; data, fit and accuracy in docs/benchmarks.md).
 
 /// `A` and `B` of the calibration (see the module documentation).
-pub const CALIBRATION: (f64, f64) = (26.9, 0.91);
+pub const CALIBRATION: (f64, f64) = (0.0, 1.0);
 
 /// The error proxy `P` in dB from the sum of the rays' squared errors, `None` when it is zero
 /// (the frame used only exact data).

@@ -92,6 +92,43 @@ pub enum Lod {
     Level(usize),
 }
 
+/// Which rule picks the level of an LOD frame ([`Lod::Quality`]); see docs/rendering.md.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub enum LodRule {
+    /// Footprint and opacity together (the default): a ray integrates a coarse brick when the
+    /// opacity rule allows it, or when the brick's stored error seen through the TF is below an
+    /// allowance that grows by 4x per level the pixel's footprint is coarser than the brick.
+    #[default]
+    Both,
+    /// The thesis's equation 4.3 alone.
+    Opacity,
+    /// The pixel footprint alone: the coarsest level whose voxel fits in the pixel's cone.
+    Footprint,
+}
+
+impl std::str::FromStr for LodRule {
+    type Err = RenderError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "both" => Ok(LodRule::Both),
+            "opacity" => Ok(LodRule::Opacity),
+            "footprint" => Ok(LodRule::Footprint),
+            _ => Err(RenderError::Invalid(format!(
+                "unknown LOD rule '{s}' (both, opacity or footprint)"
+            ))),
+        }
+    }
+}
+
+/// The error allowance of [`LodRule::Both`] at quality 1: a ray may integrate a brick whose
+/// estimated pixel error (see [`fidelity`]) is at most this much at the brick's own footprint
+/// level (4x more per level the footprint is coarser, 4x less per level it is finer), divided by
+/// the quality.
+pub const LOD_ERROR_ALLOWANCE: f32 = 0.002;
+
+/// Supersampling factors [`RenderSettings::supersample`] accepts (they divide the 32-pixel tile).
+pub const SUPERSAMPLE_FACTORS: [u32; 4] = [1, 2, 4, 8];
+
 /// Which renderer groups rays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub enum RendererKind {
@@ -130,6 +167,13 @@ pub struct RenderSettings {
     pub termination: f32,
     /// Level of detail.
     pub lod: Lod,
+    /// How an LOD frame picks levels (default: footprint and opacity together).
+    pub lod_rule: LodRule,
+    /// Shifts the footprint level by this many levels (negative is sharper; default 0).
+    pub lod_bias: f32,
+    /// K x K rays per pixel, box-filtered in linear colour before the 8-bit rounding (1, 2, 4
+    /// or 8; default 1): the reference of what a pixel should show.
+    pub supersample: u32,
     /// Ray grouping.
     pub renderer: RendererKind,
     /// Use the pre-integration table (default) or point-sample the TF.
@@ -205,6 +249,9 @@ impl Default for RenderSettings {
             step: 0.5,
             termination: 0.01,
             lod: Lod::Quality(1.0),
+            lod_rule: LodRule::Both,
+            lod_bias: 0.0,
+            supersample: 1,
             renderer: RendererKind::Simd,
             preintegration: true,
             background: [0.0; 3],
@@ -276,6 +323,11 @@ pub struct RenderStats {
     pub refinements_refused: u64,
     /// Time of the budget plan (probe rays), part of `prefetch_s`.
     pub plan_s: f64,
+    /// Bricks the plan's probe rays read that the frame's own rays did not (not in
+    /// `bricks_touched`; like prefetch, they depend on what was resident before the frame).
+    pub plan_bricks: u64,
+    /// Their bytes.
+    pub plan_bytes: u64,
     /// Per level, the mean opacity a ray spent in sampled bricks there (index = level).
     pub opacity_by_level: Vec<f64>,
     /// Estimated PSNR in dB against the lossless image (`None`: only exact data was used);
@@ -347,6 +399,20 @@ fn check(settings: &RenderSettings) -> Result<(), RenderError> {
             return bad(format!("range {},{} must be finite with lo < hi", r[0], r[1]));
         }
     }
+    if !(settings.lod_bias.is_finite() && settings.lod_bias.abs() <= 16.0) {
+        return bad(format!("LOD bias {} must be a number in [-16, 16]", settings.lod_bias));
+    }
+    if !SUPERSAMPLE_FACTORS.contains(&settings.supersample) {
+        return bad(format!("supersample {} must be 1, 2, 4 or 8", settings.supersample));
+    }
+    if settings.width as u64 * settings.supersample as u64 > 1 << 15
+        || settings.height as u64 * settings.supersample as u64 > 1 << 15
+    {
+        return bad(format!(
+            "image size {}x{} supersampled {}x needs more than 32768 rays per side",
+            settings.width, settings.height, settings.supersample
+        ));
+    }
     if settings.threads == Some(0) {
         return bad("threads must be at least 1".into());
     }
@@ -413,26 +479,41 @@ const TILE: u32 = 32;
 /// The budget plan traces one probe ray per `PROBE_STRIDE^2` pixels.
 const PROBE_STRIDE: u32 = 4;
 
-/// Run `shade` on every packet of `pw x ph` pixels of every tile, in parallel over tiles, and
-/// assemble the image. `shade` fills lane colours (row-major within the packet).
+/// Run `shade` on every packet of `pw x ph` rays of every tile, in parallel over tiles, and
+/// assemble the `w x h` image. Rays are traced at `ss` times the image's resolution per axis
+/// (`ss` divides [`TILE`]); each pixel is the mean of its `ss x ss` rays in linear colour, rounded
+/// to 8 bits once. A tile keeps only its 8-bit pixels until assembly. `shade` fills lane colours
+/// (row-major within the packet) for ray-image coordinates.
 #[allow(clippy::too_many_arguments)]
-fn run_tiles<F>(w: u32, h: u32, pw: u32, ph: u32, levels: usize, cancel: &Option<Cancel>, shade: F) -> (Image, Counters)
+fn run_tiles<F>(
+    w: u32,
+    h: u32,
+    ss: u32,
+    pw: u32,
+    ph: u32,
+    levels: usize,
+    cancel: &Option<Cancel>,
+    shade: F,
+) -> (Image, Counters)
 where
     F: Fn(&[(u32, u32)], &mut [[f32; 3]], &mut Counters) + Sync,
 {
     use rayon::prelude::*;
-    let tiles_x = w.div_ceil(TILE);
-    let tiles: Vec<(u32, u32)> = (0..h.div_ceil(TILE))
+    let (rw, rh) = (w * ss, h * ss);
+    let tiles_x = rw.div_ceil(TILE);
+    let tiles: Vec<(u32, u32)> = (0..rh.div_ceil(TILE))
         .flat_map(|ty| (0..tiles_x).map(move |tx| (tx, ty)))
         .collect();
-    let results: Vec<(u32, u32, Vec<[f32; 3]>, Counters)> = tiles
+    // Output pixels per tile edge.
+    let ob = TILE / ss;
+    let results: Vec<(u32, u32, Vec<u8>, Counters)> = tiles
         .par_iter()
         .map(|&(tx, ty)| {
             let mut cn = Counters::new(levels);
             let mut out = vec![[0f32; 3]; (TILE * TILE) as usize];
             // A cancelled frame skips the tiles it has not started.
             if cancelled(cancel) {
-                return (tx, ty, out, cn);
+                return (tx, ty, Vec::new(), cn);
             }
             let mut pixels = Vec::with_capacity((pw * ph) as usize);
             let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
@@ -444,33 +525,54 @@ where
                             pixels.push((tx * TILE + px + i, ty * TILE + py + j));
                         }
                     }
-                    if pixels[0].0 >= w || pixels[0].1 >= h {
+                    if pixels[0].0 >= rw || pixels[0].1 >= rh {
                         continue;
                     }
                     shade(&pixels, &mut colors, &mut cn);
                     for (k, &(x, y)) in pixels.iter().enumerate() {
-                        if x < w && y < h {
+                        if x < rw && y < rh {
                             out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = colors[k];
                         }
                     }
                 }
             }
-            (tx, ty, out, cn)
+            // Box-filter each pixel's rays, then round once.
+            let inv = 1.0 / (ss * ss) as f32;
+            let mut px8 = vec![0u8; (ob * ob * 3) as usize];
+            for j in 0..ob {
+                for i in 0..ob {
+                    let mut c = [0f32; 3];
+                    for sj in 0..ss {
+                        for si in 0..ss {
+                            let o = out[((j * ss + sj) * TILE + i * ss + si) as usize];
+                            for a in 0..3 {
+                                c[a] += o[a];
+                            }
+                        }
+                    }
+                    for a in 0..3 {
+                        let v = if ss == 1 { c[a] } else { c[a] * inv };
+                        px8[((j * ob + i) * 3) as usize + a] = image::to_u8(v);
+                    }
+                }
+            }
+            (tx, ty, px8, cn)
         })
         .collect();
     let mut img = Image::new(w, h);
     let mut total = Counters::new(levels);
-    for (tx, ty, out, cn) in results {
+    for (tx, ty, px8, cn) in results {
         total.merge(&cn);
-        for j in 0..TILE {
-            for i in 0..TILE {
-                let (x, y) = (tx * TILE + i, ty * TILE + j);
+        if px8.is_empty() {
+            continue;
+        }
+        for j in 0..ob {
+            for i in 0..ob {
+                let (x, y) = (tx * ob + i, ty * ob + j);
                 if x < w && y < h {
-                    let c = out[(j * TILE + i) as usize];
                     let p = ((y * w + x) * 3) as usize;
-                    for a in 0..3 {
-                        img.pixels[p + a] = image::to_u8(c[a]);
-                    }
+                    let q = ((j * ob + i) * 3) as usize;
+                    img.pixels[p..p + 3].copy_from_slice(&px8[q..q + 3]);
                 }
             }
         }
@@ -498,6 +600,11 @@ fn set_lane<const N: usize>(
     if !clip.is_none() {
         clip.apply(pk, k);
     }
+}
+
+/// Whether a frame is an LOD DVR frame (planned, see [`budget`]).
+fn dvr_lod(settings: &RenderSettings) -> bool {
+    settings.mode == Mode::Dvr && matches!(settings.lod, Lod::Quality(_))
 }
 
 /// Render a tree volume. The voxel type is dispatched once here to monomorphic code.
@@ -545,6 +652,15 @@ fn render_typed<T: Voxel>(
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
     let touched = NodeSet::new(vol.nodes().len());
+    let probed = NodeSet::new(if settings.mode == Mode::Dvr {
+        vol.nodes().len()
+    } else {
+        0
+    });
+    let (w, hgt) = (settings.width, settings.height);
+    // Rays are traced at the supersampled resolution.
+    let ss = settings.supersample;
+    let (rw, rh) = (w * ss, hgt * ss);
     let unbudgeted = Frame {
         vol,
         tables: &tables,
@@ -557,23 +673,27 @@ fn render_typed<T: Voxel>(
             Lod::Quality(q) => 1.0 / q,
             _ => 0.0,
         },
+        footprint: trace::Footprint::new(camera, &space, rh, settings.lod_bias),
+        lod_tau: match settings.lod {
+            Lod::Quality(q) => LOD_ERROR_ALLOWANCE / q,
+            _ => 0.0,
+        },
         ix_fits: kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
         budget: None,
         inv_range: (1.0 / (range[1] - range[0])) as f32,
     };
     let cam_frame = camera.frame();
-    let (w, hgt) = (settings.width, settings.height);
     let empty = space.max_extent <= 0.0;
-    // `stride` > 1 traces one probe ray per stride x stride pixels (the budget plan).
+    // `stride` > 1 traces one probe ray per stride x stride rays (the budget plan).
     let setup = |pk_set: &mut dyn FnMut(usize, [f32; 3], [f32; 3]), pixels: &[(u32, u32)], stride: u32| {
-        let (pw, ph) = (w.div_ceil(stride), hgt.div_ceil(stride));
+        let (pw, ph) = (rw.div_ceil(stride), rh.div_ceil(stride));
         for (k, &(x, y)) in pixels.iter().enumerate() {
             if x < pw && y < ph && !empty {
                 let (px, py) = (
-                    (x * stride + stride / 2).min(w - 1),
-                    (y * stride + stride / 2).min(hgt - 1),
+                    (x * stride + stride / 2).min(rw - 1),
+                    (y * stride + stride / 2).min(rh - 1),
                 );
-                let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, px, py, w, hgt));
+                let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, px, py, rw, rh));
                 pk_set(k, o, d);
             }
         }
@@ -582,22 +702,44 @@ fn render_typed<T: Voxel>(
     let dvr = settings.mode == Mode::Dvr;
     let limit = if dvr { settings.budget.resolve() } else { None };
     let brick_bytes = h.brick_bytes();
-    // The budget can bind only when the dataset holds more than it.
-    let binds_possible = limit.is_some_and(|lim| h.data_bytes > lim);
-    // An LOD frame prefetches by planning (see `budget`): the collect pass below would assume
-    // level 0 everywhere and fetch far more than the rays read.
-    let lod_plan = dvr && settings.prefetch && matches!(settings.lod, Lod::Quality(_)) && !empty;
-    // Collect pass: every brick the frame could read (rays assumed transparent, so at level 0
-    // with LOD). It bounds the frame's need: when that fits the budget, the budget cannot bind.
-    let run_collect = !empty && ((settings.prefetch && !lod_plan) || binds_possible);
+    // An LOD frame is always planned (see `budget`): under the budget, so it never reads more
+    // than that, and so it prefetches what its rays will use at the levels they use.
+    let lod = dvr_lod(settings) && !empty;
+    // A fixed-level frame can bind only when the dataset holds more than the budget.
+    let binds_possible = !lod && limit.is_some_and(|lim| h.data_bytes > lim);
+    // Collect pass of a fixed-level frame: every brick it could read, rays assumed transparent.
+    // It bounds the frame's need, so a budget at least that large cannot bind.
+    let run_collect = !empty && !lod && (settings.prefetch || binds_possible);
     let bg = settings.background;
+    macro_rules! shade_with {
+        ($frame:expr, $n:literal, $w:literal, $stride:expr) => {
+            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+                let frame = $frame;
+                let mut pk = Packet::<$n>::new();
+                setup(
+                    &mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi),
+                    pixels,
+                    $stride,
+                );
+                if settings.mode == Mode::Dvr {
+                    trace::trace::<T, $n, $w>(frame, &mut pk, cn);
+                } else {
+                    modes::trace::<T, $n>(frame, &mut pk, cn);
+                }
+                for k in 0..$n {
+                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                    cn.err2 += (pk.err[k] as f64).powi(2);
+                }
+            }
+        };
+    }
     // One pool for the whole frame: collect, plan, prefetch and the rays.
     let (frame_result, threads) = with_pool(settings.threads, || {
         let prefetch_start = Instant::now();
         let candidates = NodeSet::new(if run_collect { vol.nodes().len() } else { 0 });
         if run_collect {
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
-            let _ = run_tiles(w, hgt, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
+            let _ = run_tiles(rw, rh, 1, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
                 let mut pk = Packet::<64>::new();
                 setup(&mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi), pixels, 1);
                 let mut left = pk.live_mask();
@@ -612,43 +754,32 @@ fn render_typed<T: Voxel>(
             });
         }
         let need = candidates.iter().count() as u64 * brick_bytes;
-        let binds = binds_possible && limit.is_some_and(|lim| need > lim);
-        let budget_state = if binds {
-            Some(BudgetState::new(vol, limit.unwrap_or(u64::MAX)))
-        } else if lod_plan {
-            Some(BudgetState::new(vol, u64::MAX))
+        // An LOD frame's need is not known before it runs (coarse bricks may come on top of fine
+        // ones), so its budget binds whenever the dataset holds more than the budget.
+        let (binds, budget_state) = if lod {
+            let binds = limit.is_some_and(|lim| h.data_bytes > lim);
+            (
+                binds,
+                Some(BudgetState::new(vol, limit.filter(|_| binds).unwrap_or(u64::MAX))),
+            )
         } else {
-            None
+            let binds = binds_possible && limit.is_some_and(|lim| need > lim);
+            (binds, binds.then(|| BudgetState::new(vol, limit.unwrap_or(u64::MAX))))
         };
         let frame = Frame {
             budget: budget_state.as_ref(),
             ..unbudgeted
         };
-        macro_rules! shade_with {
-            ($n:literal, $w:literal, $stride:expr) => {
-                |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
-                    let mut pk = Packet::<$n>::new();
-                    setup(
-                        &mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi),
-                        pixels,
-                        $stride,
-                    );
-                    if settings.mode == Mode::Dvr {
-                        trace::trace::<T, $n, $w>(&frame, &mut pk, cn);
-                    } else {
-                        modes::trace::<T, $n>(&frame, &mut pk, cn);
-                    }
-                    for k in 0..$n {
-                        colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
-                        cn.err2 += (pk.err[k] as f64).powi(2);
-                    }
-                }
-            };
-        }
+        // Probe rays count their bricks apart: the stats report what the frame's own rays read
+        // (the same cold or warm), and what only the plan read.
+        let probe_frame = Frame {
+            touched: &probed,
+            ..frame
+        };
         // The budget plan: probe rays refine the most visible nodes first, round after round.
         let plan_start = Instant::now();
         if let Some(bs) = &budget_state {
-            let (pw, ph) = (w.div_ceil(PROBE_STRIDE), hgt.div_ceil(PROBE_STRIDE));
+            let (pw, ph) = (rw.div_ceil(PROBE_STRIDE), rh.div_ceil(PROBE_STRIDE));
             for _ in 0..levels {
                 if cancelled(&settings.cancel) {
                     break;
@@ -657,14 +788,24 @@ fn render_typed<T: Voxel>(
                     run_tiles(
                         pw,
                         ph,
+                        1,
                         16,
                         1,
                         levels,
                         &settings.cancel,
-                        shade_with!(16, 16, PROBE_STRIDE),
+                        shade_with!(&probe_frame, 16, 16, PROBE_STRIDE),
                     )
                 } else {
-                    run_tiles(pw, ph, 8, 1, levels, &settings.cancel, shade_with!(8, 8, PROBE_STRIDE))
+                    run_tiles(
+                        pw,
+                        ph,
+                        1,
+                        8,
+                        1,
+                        levels,
+                        &settings.cancel,
+                        shade_with!(&probe_frame, 8, 8, PROBE_STRIDE),
+                    )
                 };
                 let new = bs.refine_by_demand(vol, &tables);
                 // A plan made only to prefetch stops where the data is already in memory.
@@ -694,17 +835,18 @@ fn render_typed<T: Voxel>(
             }
         };
         let prefetch_s = prefetch_start.elapsed().as_secs_f64();
+        let c = &settings.cancel;
         let (img, cn) = match (settings.renderer, isa.width()) {
-            (RendererKind::Scalar, _) => run_tiles(w, hgt, 1, 1, levels, &settings.cancel, shade_with!(1, 1, 1)),
-            (RendererKind::Simd, 16) => run_tiles(w, hgt, 16, 1, levels, &settings.cancel, shade_with!(16, 16, 1)),
-            (RendererKind::Simd, _) => run_tiles(w, hgt, 8, 1, levels, &settings.cancel, shade_with!(8, 8, 1)),
-            (RendererKind::Packlet, 16) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 16, 1)),
-            (RendererKind::Packlet, _) => run_tiles(w, hgt, 8, 8, levels, &settings.cancel, shade_with!(64, 8, 1)),
+            (RendererKind::Scalar, _) => run_tiles(w, hgt, ss, 1, 1, levels, c, shade_with!(&frame, 1, 1, 1)),
+            (RendererKind::Simd, 16) => run_tiles(w, hgt, ss, 16, 1, levels, c, shade_with!(&frame, 16, 16, 1)),
+            (RendererKind::Simd, _) => run_tiles(w, hgt, ss, 8, 1, levels, c, shade_with!(&frame, 8, 8, 1)),
+            (RendererKind::Packlet, 16) => run_tiles(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 16, 1)),
+            (RendererKind::Packlet, _) => run_tiles(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 8, 1)),
         };
-        let spent = budget_state
+        let refused = budget_state
             .as_ref()
-            .filter(|_| binds)
-            .map(|bs| (bs.spent(), bs.refused.load(std::sync::atomic::Ordering::Relaxed)));
+            .map_or(0, |bs| bs.refused.load(std::sync::atomic::Ordering::Relaxed));
+        let spent = budget_state.as_ref().filter(|_| binds).map(|bs| (bs.spent(), refused));
         (img, cn, prefetched, plan_s, prefetch_s, spent)
     })?;
     let (img, cn, prefetched, plan_s, prefetch_s, spent) = frame_result;
@@ -727,10 +869,11 @@ fn render_typed<T: Voxel>(
         }
     }
     let prefetched_bricks = prefetched.len() as u64;
+    let plan_only = probed.iter().filter(|&i| !touched.contains(i)).count() as u64;
     let mut stats = finish_stats(
         start,
         prefetch_s,
-        (w, hgt),
+        (rw, rh),
         &cn,
         per_level,
         (prefetched_bricks, prefetched_bricks * brick_bytes),
@@ -738,6 +881,8 @@ fn render_typed<T: Voxel>(
     );
     stats.budget_bytes = limit;
     stats.plan_s = plan_s;
+    stats.plan_bricks = plan_only;
+    stats.plan_bytes = plan_only * brick_bytes;
     if let Some((bytes, refused)) = spent {
         stats.budget_limited = true;
         stats.budget_spent_bytes = bytes;
@@ -791,6 +936,8 @@ fn finish_stats(
         budget_spent_bytes: 0,
         refinements_refused: 0,
         plan_s: 0.0,
+        plan_bricks: 0,
+        plan_bytes: 0,
         opacity_by_level: cn.level_opacity.iter().map(|o| o / rays.max(1) as f64).collect(),
         estimated_psnr_db: fidelity::estimate_psnr(cn.err2, rays),
         error_proxy_db: fidelity::error_proxy_db(cn.err2, rays),
@@ -813,9 +960,10 @@ pub fn render_raw(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     check(settings)?;
-    if settings.mode != Mode::Dvr || settings.shading.is_some() || !settings.clip.is_none() {
+    if settings.mode != Mode::Dvr || settings.shading.is_some() || !settings.clip.is_none() || settings.supersample != 1
+    {
         return Err(RenderError::Invalid(
-            "the raw renderer draws unshaded, unclipped DVR only: convert the volume for modes, shading or clipping"
+            "the raw renderer draws unshaded, unclipped, one-ray-per-pixel DVR only: convert the volume for modes, shading, clipping or supersampling"
                 .into(),
         ));
     }

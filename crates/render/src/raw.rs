@@ -126,10 +126,10 @@ pub(crate) fn render<T: Voxel>(
     }
     let ((img, cn), threads) = crate::with_pool(settings.threads, || match (vector, isa) {
         #[cfg(target_arch = "x86_64")]
-        (true, Isa::Avx512) => run_tiles(w, h, 16, 1, 1, &settings.cancel, shade_lanes!(16, raw_lanes_avx512)),
+        (true, Isa::Avx512) => run_tiles(w, h, 1, 16, 1, 1, &settings.cancel, shade_lanes!(16, raw_lanes_avx512)),
         #[cfg(target_arch = "x86_64")]
-        (true, _) => run_tiles(w, h, 8, 1, 1, &settings.cancel, shade_lanes!(8, raw_lanes_avx2)),
-        _ => run_tiles(w, h, 1, 1, 1, &settings.cancel, shade),
+        (true, _) => run_tiles(w, h, 1, 8, 1, 1, &settings.cancel, shade_lanes!(8, raw_lanes_avx2)),
+        _ => run_tiles(w, h, 1, 1, 1, 1, &settings.cancel, shade),
     })?;
     if crate::cancelled(&settings.cancel) {
         return Err(crate::RenderError::Cancelled);

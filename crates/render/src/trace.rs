@@ -15,7 +15,7 @@ use crate::budget::BudgetState;
 use crate::kernel::{self, BrickArgs};
 use crate::lanes::{exp_neg, Isa};
 use crate::transfer::TfTables;
-use crate::{Lod, RenderSettings};
+use crate::{Lod, LodRule, RenderSettings};
 use std::sync::atomic::{AtomicU64, Ordering};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use voxcast_format::{DType, Voxel};
@@ -99,12 +99,67 @@ pub(crate) struct Frame<'a> {
     pub touched: &'a NodeSet,
     pub top: usize,
     pub lod_scale: f32,
+    /// The pixel footprint's level along a ray.
+    pub footprint: Footprint,
+    /// The error allowance of [`LodRule::Both`] (see [`crate::LOD_ERROR_ALLOWANCE`]).
+    pub lod_tau: f32,
     /// [`kernel::indexer_fits`] for the volume's brick indexer (checked once per frame).
     pub ix_fits: bool,
     /// The brick budget, when it binds (`None`: descend wherever a ray wants).
     pub budget: Option<&'a BudgetState>,
     /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
     pub inv_range: f32,
+}
+
+/// The level whose voxel matches a pixel's footprint: at ray distance `t` (world units) a pixel
+/// covers `2 t tan(fov/2) / h` (perspective) or the pixel's world size (orthographic), and
+/// level `l`'s voxel is `2^l` finest voxels; the footprint level is `log2(pixel / voxel) + bias`.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Footprint {
+    /// Perspective: log2 of the pixel's size per unit of distance, in finest voxels, plus the
+    /// bias. Orthographic: the (constant) level itself.
+    base: f32,
+    perspective: bool,
+}
+
+impl Footprint {
+    pub fn new(camera: &crate::Camera, space: &crate::Space, rays_high: u32, bias: f32) -> Footprint {
+        let smin = space.spacing.iter().cloned().fold(f64::INFINITY, f64::min);
+        // The finest voxel's smallest edge in world units.
+        let voxel = if space.max_extent > 0.0 {
+            smin / space.max_extent
+        } else {
+            1.0
+        };
+        let tan = (camera.fov_deg.to_radians() * 0.5).tan();
+        let per_t = 2.0 * tan / rays_high.max(1) as f64 / voxel;
+        match camera.projection {
+            crate::Projection::Perspective => Footprint {
+                base: per_t.log2() as f32 + bias,
+                perspective: true,
+            },
+            crate::Projection::Orthographic => {
+                let d = (0..3)
+                    .map(|a| (camera.target[a] - camera.eye[a]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                Footprint {
+                    base: (per_t * d).log2() as f32 + bias,
+                    perspective: false,
+                }
+            }
+        }
+    }
+
+    /// The footprint level (fractional) at world distance `t` along a ray.
+    #[inline]
+    pub fn level(&self, t: f32) -> f32 {
+        if self.perspective {
+            t.max(1e-6).log2() + self.base
+        } else {
+            self.base
+        }
+    }
 }
 
 /// A packet of `N` rays in index space; `t` is world length along the ray.
@@ -236,6 +291,45 @@ fn wanted_level(f: &Frame, trans: f32) -> usize {
     }
 }
 
+/// Whether a lane entering a level-`l` node (`l > 0`) at distance `t` with transmittance
+/// `trans` integrates the node's brick; `err` is the lane's estimated pixel error there (see
+/// [`node_error`]).
+#[inline]
+fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
+    match (f.settings.lod, f.settings.lod_rule) {
+        (Lod::Quality(_), LodRule::Opacity) | (Lod::Lossless | Lod::Level(_), _) => wanted_level(f, trans) >= l,
+        (Lod::Quality(_), LodRule::Footprint) => f.footprint.level(t).floor() >= l as f32,
+        (Lod::Quality(_), LodRule::Both) => {
+            if wanted_level(f, trans) >= l {
+                return true;
+            }
+            // The allowance grows 4x per level the footprint is coarser than this node.
+            let k = (f.footprint.level(t) - l as f32 + 1.0).clamp(-10.0, 10.0);
+            err <= f.lod_tau * (2.0 * k).exp2()
+        }
+    }
+}
+
+/// The extinction change per world length that a node's stored RMS error can cause through the
+/// TF (0 at level 0): the TF's change rate over the node's value range times the error in key
+/// units.
+#[inline]
+fn node_error_rate(f: &Frame, node: &voxcast_format::Node) -> f32 {
+    let r = f.tables.change_rate(node.range_min, node.range_max) * node.err_rms * f.inv_range;
+    if r.is_finite() {
+        r
+    } else {
+        f32::MAX
+    }
+}
+
+/// A lane's estimated pixel error from integrating a coarse node over `len` world units with
+/// transmittance `trans`: the opacity (and emitted colour) that the error rate can change.
+#[inline]
+fn node_error(rate: f32, trans: f32, len: f32) -> f32 {
+    trans * (1.0 - exp_neg(rate * len.max(0.0)))
+}
+
 /// Number of grid points `t0 + k h` (k >= 0 integer) in `[ta, tb)`, and the first of them.
 #[inline(always)]
 pub(crate) fn grid(t0: f32, h: f32, ta: f32, tb: f32) -> (f32, f32) {
@@ -286,10 +380,30 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
         homogeneous(f, pk, node.brick_min as f32, &ta, &tb, active);
         return;
     }
-    // Which lanes integrate this brick and which need finer data.
+    // Which lanes integrate this brick and which need finer data, and each coarse lane's
+    // estimated error (stored error seen through the TF).
     let mut here = 0u64;
+    let (rate, reach) = if l > 0 {
+        // Light reaches about 1/sigma into the node: beyond that the error is hidden.
+        let sigma = f.tables.max_sigma(node.range_min, node.range_max);
+        (
+            node_error_rate(f, node),
+            if sigma > 0.0 { 1.0 / sigma } else { f32::MAX },
+        )
+    } else {
+        (0.0, 0.0)
+    };
+    let mut lane_err = [0f32; N];
     for i in 0..N {
-        if active >> i & 1 != 0 && (l == 0 || wanted_level(f, pk.trans[i]) >= l) {
+        if active >> i & 1 == 0 {
+            continue;
+        }
+        if l == 0 {
+            here |= 1 << i;
+            continue;
+        }
+        lane_err[i] = node_error(rate, pk.trans[i], (tb[i] - ta[i]).min(reach));
+        if stays(f, l, pk.trans[i], ta[i], lane_err[i]) {
             here |= 1 << i;
         }
     }
@@ -315,24 +429,12 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             let brick = f.vol.brick::<T>(node);
             integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);
         }
-        // Fidelity: the opacity spent here, and at a coarse level the finer data's value spread.
-        let spread = if l > 0 {
-            // How far the finer data under this node can be from anything: its value range.
-            let x = (node.range_max - node.range_min) as f32 * f.inv_range;
-            if x.is_nan() {
-                0.0
-            } else {
-                x.clamp(0.0, 1.0)
-            }
-        } else {
-            0.0
-        };
+        // Fidelity: the opacity spent here, and at a coarse level the lane's estimated error.
         let mut spent = 0f32;
         for i in 0..N {
             if here >> i & 1 != 0 {
-                let d = before[i] - pk.trans[i];
-                spent += d;
-                pk.err[i] += d * spread;
+                spent += before[i] - pk.trans[i];
+                pk.err[i] += lane_err[i];
             }
         }
         cn.level_opacity[l] += spent as f64;
@@ -500,6 +602,53 @@ pub(crate) fn collect<const N: usize>(
     for c in 0..8u8 {
         if let Some(child) = g.child(l, b, c ^ sign) {
             collect(f, pk, l - 1, child, active, sign, set);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Camera, Projection, Space};
+
+    fn space() -> Space {
+        Space::new([257, 129, 65], [1.0, 1.0, 2.0], 0.5)
+    }
+
+    #[test]
+    fn the_footprint_level_follows_the_pixel_cone() {
+        // 256 x 128 x 128 extent: the finest voxel is 1/256 of a world unit.
+        let cam = Camera::default();
+        let f = Footprint::new(&cam, &space(), 512, 0.0);
+        let pixel_at = |t: f64| 2.0 * t * (35f64.to_radians() / 2.0).tan() / 512.0;
+        for t in [0.5f32, 1.0, 2.2, 3.7] {
+            let want = (pixel_at(t as f64) * 256.0).log2();
+            assert!(
+                (f.level(t) as f64 - want).abs() < 1e-4,
+                "t {t}: {} vs {want}",
+                f.level(t)
+            );
+        }
+        // Twice as far, one level coarser; a bias shifts it.
+        assert!((f.level(4.0) - f.level(2.0) - 1.0).abs() < 1e-5);
+        let b = Footprint::new(&cam, &space(), 512, -1.5);
+        assert!((b.level(2.0) - f.level(2.0) + 1.5).abs() < 1e-5);
+        // Half the rays per side: one level coarser.
+        let h = Footprint::new(&cam, &space(), 256, 0.0);
+        assert!((h.level(2.0) - f.level(2.0) - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_orthographic_footprint_is_constant() {
+        let cam = Camera {
+            projection: Projection::Orthographic,
+            ..Camera::default()
+        };
+        let f = Footprint::new(&cam, &space(), 512, 0.0);
+        // The view's half height at the target is distance * tan(fov/2).
+        let pixel = 2.0 * 2.2 * (35f64.to_radians() / 2.0).tan() / 512.0;
+        for t in [0.1f32, 1.0, 5.0] {
+            assert!((f.level(t) as f64 - (pixel * 256.0).log2()).abs() < 1e-4);
         }
     }
 }

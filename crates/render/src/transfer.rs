@@ -357,6 +357,8 @@ pub struct TfTables {
     pub(crate) offset: f32,
     pub(crate) preintegrated: bool,
     max_query: MaxQuery,
+    /// Per bin, how fast the TF changes (see [`TfTables::change_rate`]).
+    slope_query: MaxQuery,
     max_scale: f64,
     max_bins: usize,
 }
@@ -385,6 +387,25 @@ impl TfTables {
         let max_bins: Vec<f32> = (0..bins - 1)
             .map(|b| tf.max_sigma(key_of(b, bins), key_of(b + 1, bins)) as f32)
             .collect();
+        // How fast the TF changes per unit of key on each bin: the extinction's slope plus the
+        // extinction times the colour's slope (the change of emitted colour per unit length),
+        // from 16 sub-steps per bin (exact for pieces longer than a sub-step).
+        let slope_bins: Vec<f32> = (0..bins - 1)
+            .map(|b| {
+                let (k0, k1) = (key_of(b, bins), key_of(b + 1, bins));
+                let sub = 16;
+                let dk = (k1 - k0) / sub as f64;
+                let mut m = 0f64;
+                for j in 0..sub {
+                    let (a, z) = (k0 + j as f64 * dk, k0 + (j + 1) as f64 * dk);
+                    let (sa, sz) = (tf.sigma_at(a), tf.sigma_at(z));
+                    let (ca, cz) = (tf.color(a), tf.color(z));
+                    let dc = (0..3).map(|i| (ca[i] - cz[i]).abs()).fold(0.0, f64::max);
+                    m = m.max(((sa - sz).abs() + sa.max(sz) * dc) / dk);
+                }
+                m as f32
+            })
+            .collect();
         let span = hi - lo;
         TfTables {
             lo,
@@ -396,6 +417,7 @@ impl TfTables {
             offset: lo as f32,
             preintegrated,
             max_query: MaxQuery::new(max_bins),
+            slope_query: MaxQuery::new(slope_bins),
             max_scale: (bins - 1) as f64 / span,
             max_bins: bins - 1,
         }
@@ -405,15 +427,36 @@ impl TfTables {
     /// `a > b`). O(1).
     #[inline]
     pub fn max_sigma(&self, a: f64, b: f64) -> f32 {
+        match self.bins(a, b) {
+            Some((ia, ib)) => self.max_query.query(ia, ib),
+            None => 0.0,
+        }
+    }
+
+    /// How much the TF can change per unit of TF key for values in `[a, b]` (0 for an empty
+    /// range): the largest `|d sigma/dk| + sigma |d c/dk|` there, in extinction per world length
+    /// per key unit. A value error `e` (in key units) changes a step's extinction and emitted
+    /// colour by at most about `e` times this. O(1).
+    #[inline]
+    pub fn change_rate(&self, a: f64, b: f64) -> f32 {
+        match self.bins(a, b) {
+            Some((ia, ib)) => self.slope_query.query(ia, ib),
+            None => 0.0,
+        }
+    }
+
+    /// The table bins a lookup of a value in `[a, b]` can touch.
+    #[inline]
+    fn bins(&self, a: f64, b: f64) -> Option<(usize, usize)> {
         if a > b || a.is_nan() || b.is_nan() {
-            return 0.0;
+            return None;
         }
         let last = self.max_bins - 1;
         let xa = ((a - self.lo) * self.max_scale).clamp(0.0, self.max_bins as f64);
         let xb = ((b - self.lo) * self.max_scale).clamp(0.0, self.max_bins as f64);
         let ia = (xa.floor() as usize).min(last);
         let ib = (xb.ceil() as usize).saturating_sub(1).clamp(ia, last);
-        self.max_query.query(ia, ib)
+        Some((ia, ib))
     }
 
     /// Point-sampled `[sigma, r, g, b]` at value `s` (NaN gives zero extinction).

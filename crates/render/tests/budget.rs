@@ -68,7 +68,9 @@ fn a_budget_is_never_exceeded_and_the_report_counts_what_was_read() {
     );
     for lod in [Lod::Lossless, Lod::Quality(1.0)] {
         for renderer in [RendererKind::Scalar, RendererKind::Simd, RendererKind::Packlet] {
-            for frac in [0.0, 0.05, 0.2, 0.5, 0.9] {
+            // Issue 15: budgets at and above the lossless frame's need bind an LOD frame that
+            // would read more (coarse bricks on top of fine ones) just as well.
+            for frac in [0.0, 0.05, 0.2, 0.5, 0.9, 1.0, 1.05, 1.15] {
                 let budget = (full.bytes_touched as f64 * frac) as u64;
                 let (_, s, read) = frame(&path, &settings(lod, Budget::Bytes(budget), renderer, 2));
                 assert!(
@@ -79,7 +81,11 @@ fn a_budget_is_never_exceeded_and_the_report_counts_what_was_read() {
                     read <= budget.max(brick),
                     "{lod:?} {renderer:?} budget {budget}: read {read} bytes (brick {brick})"
                 );
-                assert_eq!(read, s.bytes_touched, "the report must count exactly the bricks read");
+                assert_eq!(
+                    read,
+                    s.bytes_touched + s.plan_bytes,
+                    "the report must count exactly the bricks read (the rays' and the plan's)"
+                );
                 assert_eq!(s.bricks_touched * brick, s.bytes_touched);
                 assert!(s.budget_spent_bytes <= budget.max(brick));
             }
@@ -176,4 +182,26 @@ fn planning_the_prefetch_by_level_does_not_change_the_picture() {
         );
         assert_eq!(a.pixels, b.pixels, "{lod:?}");
     }
+}
+
+/// Issue 23 item 9 / issue 15: the counts are what the frame's rays read, the same whether the
+/// plan's probes found the data cold (several rounds) or resident (one round).
+#[test]
+fn identical_frames_report_identical_counts_cold_and_warm() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    let vol = TreeVolume::open_with(&path, Access::Read).unwrap();
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    let s = RenderSettings {
+        prefetch: true,
+        ..settings(Lod::Quality(1.0), Budget::Unlimited, RendererKind::Simd, 1)
+    };
+    let (a_img, a) = render(&vol, &cam, &tf, &s).unwrap();
+    let (b_img, b) = render(&vol, &cam, &tf, &s).unwrap();
+    assert_eq!(a_img.pixels, b_img.pixels);
+    assert_eq!(
+        (a.samples, a.bricks_touched, a.bytes_touched, &a.levels),
+        (b.samples, b.bricks_touched, b.bytes_touched, &b.levels)
+    );
 }

@@ -570,7 +570,7 @@ fn brick_errors<T: Voxel>(
             // Coarse taps (box-relative) and weight of the second tap for a finer voxel f.
             let tap = |a: usize, f: u64| -> (usize, usize, f64) {
                 let j = (f / 2 - co[a]) as usize;
-                if f % 2 == 0 {
+                if f.is_multiple_of(2) {
                     (j, j, 0.0)
                 } else {
                     (j, j + 1, 0.5)
@@ -593,7 +593,11 @@ fn brick_errors<T: Voxel>(
                     let frow = ((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx;
                     for x in 2 * clo[0]..=fhi[0] {
                         let k = (x / 2 - clo[0]) as usize;
-                        let recon = if x % 2 == 0 { row[k] } else { 0.5 * (row[k] + row[k + 1]) };
+                        let recon = if x.is_multiple_of(2) {
+                            row[k]
+                        } else {
+                            0.5 * (row[k] + row[k + 1])
+                        };
                         let e = (fine[frow + (x - flo[0]) as usize].to_f64() - recon).abs();
                         if e.is_nan() {
                             continue;
@@ -926,7 +930,9 @@ fn set_errors(g: &Geometry, level: usize, nodes: &mut [Node], direct: &[(usize, 
         let n = &mut nodes[ni];
         // Saturated at f32::MAX (only f32 data near +-f32::MAX gets there).
         n.err_max = (dmax as f64 + cmax).min(f32::MAX as f64) as f32;
-        n.err_rms = ((drms as f64).powi(2) + c2 / k.max(1) as f64).sqrt().min(f32::MAX as f64) as f32;
+        n.err_rms = ((drms as f64).powi(2) + c2 / k.max(1) as f64)
+            .sqrt()
+            .min(f32::MAX as f64) as f32;
     }
 }
 
@@ -1146,7 +1152,10 @@ fn convert_typed<T: Voxel>(
             &pool
         };
         let results = if level == 0 {
-            (build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?, Vec::new())
+            (
+                build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?,
+                Vec::new(),
+            )
         } else {
             let reader = CoarseReader {
                 fine: LevelReader {

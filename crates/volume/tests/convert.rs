@@ -316,7 +316,9 @@ fn check_stored_errors<T: Voxel>(tv: &TreeVolume, g: &Geometry, pyramid: &[Vec<T
                 for y in 2 * pos[1] * c..=hi(1) {
                     for x in 2 * pos[0] * c..=hi(0) {
                         let p = [x as f32 / 2.0, y as f32 / 2.0, z as f32 / 2.0];
-                        let e = (trilinear(&pyramid[l], lg.dims, p) - fine[(x + fd[0] * (y + fd[1] * z)) as usize].to_f64()).abs();
+                        let e = (trilinear(&pyramid[l], lg.dims, p)
+                            - fine[(x + fd[0] * (y + fd[1] * z)) as usize].to_f64())
+                        .abs();
                         if e.is_nan() {
                             continue;
                         }
@@ -329,7 +331,8 @@ fn check_stored_errors<T: Voxel>(tv: &TreeVolume, g: &Geometry, pyramid: &[Vec<T
             let direct_rms = if k > 0 { (s2 / k as f64).sqrt() } else { 0.0 };
             let kids: Vec<usize> = g.children(l, pos).map(|ch| g.node_index(l - 1, ch) as usize).collect();
             emax[ni] = m + kids.iter().map(|&ci| emax[ci]).fold(0.0, f64::max);
-            erms[ni] = (direct_rms.powi(2) + kids.iter().map(|&ci| erms[ci].powi(2)).sum::<f64>() / kids.len() as f64).sqrt();
+            erms[ni] =
+                (direct_rms.powi(2) + kids.iter().map(|&ci| erms[ci].powi(2)).sum::<f64>() / kids.len() as f64).sqrt();
             let tol = |v: f64| 1e-4 * v + 1e-3 * (1.0 + v.abs().sqrt());
             assert!(
                 (node.err_max as f64 - emax[ni]).abs() <= tol(emax[ni]),
@@ -351,7 +354,9 @@ fn check_stored_errors<T: Voxel>(tv: &TreeVolume, g: &Geometry, pyramid: &[Vec<T
                 for y in (pos[1] * c) << l..=hi0(1) {
                     for x in (pos[0] * c) << l..=hi0(0) {
                         let p = [x as f32 / s, y as f32 / s, z as f32 / s];
-                        let e = (trilinear(&pyramid[l], lg.dims, p) - pyramid[0][(x + d0[0] * (y + d0[1] * z)) as usize].to_f64()).abs();
+                        let e = (trilinear(&pyramid[l], lg.dims, p)
+                            - pyramid[0][(x + d0[0] * (y + d0[1] * z)) as usize].to_f64())
+                        .abs();
                         assert!(
                             e.is_nan() || e <= node.err_max as f64 * (1.0 + 1e-5) + 1e-3,
                             "level {l} brick {pos:?}: level-0 voxel {x},{y},{z} is {e} away, above err_max {}",
