@@ -574,6 +574,8 @@ def fig_fidelity(ctx):
         full = render(ds, *base, "--lossless", "--budget", "none", "-o", ref)
         need = full["bytes_touched"]
         cases = [("quality", q, ["--quality", q, "--budget", "none"]) for q in [4, 2, 1, 0.5, 0.25, 0.125]]
+        cases += [("opacity", q, ["--lod-rule", "opacity", "--quality", q, "--budget", "none"]) for q in [1, 0.25]]
+        cases += [("footprint", b, ["--lod-rule", "footprint", "--lod-bias", b, "--budget", "none"]) for b in [0, 1, 2]]
         cases += [("level", lv, ["--level", lv, "--budget", "none"]) for lv in [1, 2, 3]]
         cases += [("budget", f, ["--lossless", "--budget", max(1, int(need * f))]) for f in [0.5, 0.2, 0.05]]
         cases += [("budget-q1", f, ["--quality", 1, "--budget", max(1, int(need * f))]) for f in [0.5, 0.2, 0.05]]

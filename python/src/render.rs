@@ -388,11 +388,14 @@ impl Dataset {
     /// (level 0 everywhere) or `level=L` (one uniform level); give at most one. `budget` caps
     /// the bytes of bricks the frame reads (bytes, `"512M"`, `"none"`; default `"auto"`, half
     /// the available memory); `.stats` then reports how it was spent and the estimated PSNR.
-    /// The GIL is released while rendering.
+    /// `lod_rule` picks how LOD frames choose levels (`"both"`: pixel footprint and opacity,
+    /// `"opacity"`, `"footprint"`), `lod_bias` shifts the footprint level, `supersample=K`
+    /// traces K x K rays per pixel (1, 2, 4 or 8). The GIL is released while rendering.
     #[pyo3(signature = (camera=None, tf=None, size=(512, 512), *, quality=None, lossless=false, level=None,
         step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
         range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None,
-        budget=None, mode="dvr", iso=None, shading=false, gradient_opacity=false, crop=None, clip_planes=None))]
+        budget=None, mode="dvr", iso=None, shading=false, gradient_opacity=false, crop=None, clip_planes=None,
+        lod_rule="both", lod_bias=0.0, supersample=1))]
     #[allow(clippy::too_many_arguments)]
     fn render<'py>(
         &self,
@@ -422,6 +425,9 @@ impl Dataset {
         gradient_opacity: bool,
         crop: Option<(Point3, Point3)>,
         clip_planes: Option<Vec<(f64, f64, f64, f64)>>,
+        lod_rule: &str,
+        lod_bias: f32,
+        supersample: u32,
     ) -> PyResult<Bound<'py, PyAny>> {
         let budget = match budget {
             None => voxcast_render::Budget::Auto,
@@ -508,6 +514,11 @@ impl Dataset {
             step,
             termination,
             lod,
+            lod_rule: lod_rule
+                .parse()
+                .map_err(|e: voxcast_render::RenderError| PyValueError::new_err(e.to_string()))?,
+            lod_bias,
+            supersample,
             renderer: renderer
                 .parse()
                 .map_err(|e: voxcast_render::RenderError| PyValueError::new_err(e.to_string()))?,

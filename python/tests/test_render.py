@@ -248,3 +248,21 @@ def test_modes_shading_and_clipping(blob):
     ):
         with pytest.raises(ValueError):
             blob.render(size=(8, 8), **kw)
+
+
+def test_lod_rules_bias_and_supersampling(blob):
+    """Issue 15: the LOD rule and bias reach the renderer; supersampling keeps the image size,
+    traces K x K rays per pixel and averages them (a 2x2 supersampled frame is the mean of the
+    four sub-pixel frames within rounding)."""
+    base = blob.render(size=(32, 24), lossless=True)
+    for rule in ("both", "opacity", "footprint"):
+        img = blob.render(size=(32, 24), lod_rule=rule, lod_bias=-0.5)
+        assert img.shape == (24, 32, 3)
+    ss = blob.render(size=(32, 24), lossless=True, supersample=2)
+    assert ss.shape == base.shape and ss.stats["rays"] == 32 * 24 * 4
+    big = blob.render(size=(64, 48), lossless=True).astype(np.float64)
+    mean = big.reshape(24, 2, 32, 2, 3).mean(axis=(1, 3))
+    assert np.abs(ss.astype(np.float64) - mean).max() <= 1.0
+    for bad in (dict(lod_rule="nearest"), dict(supersample=3), dict(lod_bias=float("nan"))):
+        with pytest.raises(ValueError):
+            blob.render(size=(8, 8), **bad)

@@ -96,8 +96,8 @@ pub enum Lod {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 pub enum LodRule {
     /// Footprint and opacity together (the default): a ray integrates a coarse brick when the
-    /// opacity rule allows it, or when the brick's stored error seen through the TF is below an
-    /// allowance that grows by 4x per level the pixel's footprint is coarser than the brick.
+    /// opacity rule or the pixel footprint allows its level (the coarser of the two), or when
+    /// the brick's stored error seen through the TF is below an allowance tied to the quality.
     #[default]
     Both,
     /// The thesis's equation 4.3 alone.
@@ -121,9 +121,8 @@ impl std::str::FromStr for LodRule {
 }
 
 /// The error allowance of [`LodRule::Both`] at quality 1: a ray may integrate a brick whose
-/// estimated pixel error (see [`fidelity`]) is at most this much at the brick's own footprint
-/// level (4x more per level the footprint is coarser, 4x less per level it is finer), divided by
-/// the quality.
+/// estimated pixel error (see [`fidelity`]) is at most this much, divided by the quality, at
+/// any level.
 pub const LOD_ERROR_ALLOWANCE: f32 = 0.002;
 
 /// Supersampling factors [`RenderSettings::supersample`] accepts (they divide the 32-pixel tile).

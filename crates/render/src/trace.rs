@@ -112,8 +112,10 @@ pub(crate) struct Frame<'a> {
 }
 
 /// The level whose voxel matches a pixel's footprint: at ray distance `t` (world units) a pixel
-/// covers `2 t tan(fov/2) / h` (perspective) or the pixel's world size (orthographic), and
-/// level `l`'s voxel is `2^l` finest voxels; the footprint level is `log2(pixel / voxel) + bias`.
+/// covers `w = 2 t tan(fov/2) / h` (perspective) or the pixel's world size (orthographic), and
+/// level `l`'s voxel is `2^l` finest voxels `v`; the footprint level is
+/// `log2(w / v) - 1 + bias`, the coarsest level with at least two voxels across the pixel
+/// (Nyquist): a ray may integrate level `floor` of it.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Footprint {
     /// Perspective: log2 of the pixel's size per unit of distance, in finest voxels, plus the
@@ -135,7 +137,7 @@ impl Footprint {
         let per_t = 2.0 * tan / rays_high.max(1) as f64 / voxel;
         match camera.projection {
             crate::Projection::Perspective => Footprint {
-                base: per_t.log2() as f32 + bias,
+                base: per_t.log2() as f32 - 1.0 + bias,
                 perspective: true,
             },
             crate::Projection::Orthographic => {
@@ -144,7 +146,7 @@ impl Footprint {
                     .sum::<f64>()
                     .sqrt();
                 Footprint {
-                    base: (per_t * d).log2() as f32 + bias,
+                    base: (per_t * d).log2() as f32 - 1.0 + bias,
                     perspective: false,
                 }
             }
@@ -299,13 +301,10 @@ fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
     match (f.settings.lod, f.settings.lod_rule) {
         (Lod::Quality(_), LodRule::Opacity) | (Lod::Lossless | Lod::Level(_), _) => wanted_level(f, trans) >= l,
         (Lod::Quality(_), LodRule::Footprint) => f.footprint.level(t).floor() >= l as f32,
+        // The coarser of the opacity and footprint levels, or coarser still where the stored
+        // error seen through the TF is small.
         (Lod::Quality(_), LodRule::Both) => {
-            if wanted_level(f, trans) >= l {
-                return true;
-            }
-            // The allowance grows 4x per level the footprint is coarser than this node.
-            let k = (f.footprint.level(t) - l as f32 + 1.0).clamp(-10.0, 10.0);
-            err <= f.lod_tau * (2.0 * k).exp2()
+            wanted_level(f, trans) >= l || f.footprint.level(t).floor() >= l as f32 || err <= f.lod_tau
         }
     }
 }
@@ -622,7 +621,7 @@ mod tests {
         let f = Footprint::new(&cam, &space(), 512, 0.0);
         let pixel_at = |t: f64| 2.0 * t * (35f64.to_radians() / 2.0).tan() / 512.0;
         for t in [0.5f32, 1.0, 2.2, 3.7] {
-            let want = (pixel_at(t as f64) * 256.0).log2();
+            let want = (pixel_at(t as f64) * 256.0).log2() - 1.0;
             assert!(
                 (f.level(t) as f64 - want).abs() < 1e-4,
                 "t {t}: {} vs {want}",
@@ -648,7 +647,7 @@ mod tests {
         // The view's half height at the target is distance * tan(fov/2).
         let pixel = 2.0 * 2.2 * (35f64.to_radians() / 2.0).tan() / 512.0;
         for t in [0.1f32, 1.0, 5.0] {
-            assert!((f.level(t) as f64 - (pixel * 256.0).log2()).abs() < 1e-4);
+            assert!((f.level(t) as f64 - (pixel * 256.0).log2() + 1.0).abs() < 1e-4);
         }
     }
 }

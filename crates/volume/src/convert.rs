@@ -20,7 +20,7 @@
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
 //! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
-//! converting and 48 more while its bytes are encoded; that part grows with the volume (1/7 of
+//! converting and 56 more while its bytes are encoded; that part grows with the volume (1/7 of
 //! a brick count) and is not counted against the budget. When even a one-brick tile does not
 //! fit, the thread count is reduced, and then [`convert`] refuses with the numbers.
 //!
