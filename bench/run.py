@@ -286,6 +286,68 @@ def fig_lod(ctx):
     (ctx.out / "lod.json").write_text(json.dumps(rows, indent=1))
 
 
+LOD_RULE_CASES = [
+    ("both q1", ["--quality", 1]), ("both q0.25", ["--quality", 0.25]), ("both q4", ["--quality", 4]),
+    ("opacity q1", ["--lod-rule", "opacity", "--quality", 1]),
+    ("opacity q0.25", ["--lod-rule", "opacity", "--quality", 0.25]),
+    ("footprint b0", ["--lod-rule", "footprint"]), ("footprint b1", ["--lod-rule", "footprint", "--lod-bias", 1]),
+    ("level 1", ["--level", 1]), ("level 2", ["--level", 2]),
+]
+
+
+def fig_lod_rules(ctx):
+    """Issue 15: footprint + opacity (the default), opacity only (the thesis), footprint only and
+    uniform levels, each against the lossless frame and the 4x4 supersampled lossless reference
+    (what a pixel should show), with the work each frame does (samples, bytes read) and its time
+    cold and warm (median of 3). In core: ct and em 256^3 and ct 512^3 at 512x512, ct 1024^3 at
+    256x256 (4 finest voxels per pixel, the thesis's ratio) and 512x512, the real scans."""
+    sets = []
+    for kind, n, size in [("ct", 256, "512x512"), ("em", 256, "512x512"), ("ct", 512, "512x512"),
+                          ("ct", 1024, "256x256"), ("ct", 1024, "512x512")]:
+        raw = ensure_raw(ctx.data, kind, [n] * 3, "u16")
+        sets.append((f"{kind}-{n}@{size}", ensure_dataset(ctx.data, raw, [n] * 3, "u16", 64),
+                     "bone" if kind == "ct" else "em", size))
+    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
+    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
+        if (scans / name).exists():
+            ds = ctx.data / f"{name.split('.')[0]}.vxc"
+            if not ds.exists():
+                run(["convert", scans / name, "-o", ds])
+            sets.append((name.split(".")[0] + "@512x512", ds, tf, "512x512"))
+    out = ctx.out / "lod-rules.json"
+    res = json.loads(out.read_text()) if out.exists() else {}
+    for name, ds, tf, size in sets:
+        if name in res:
+            continue
+        base = ["--size", size, "--tf", tf, "--budget", "none"]
+        data_file = [Path(ds) / "data.vxd"]
+        ll_png, ss_png = ctx.data / f"lr-{name}-ll.png", ctx.data / f"lr-{name}-ss.png"
+        entry = {"dataset": name, "size": size,
+                 "lossless": frame_pair(ds, base + ["--lossless", "-o", ll_png], data_file),
+                 "supersampled": render(ds, *base, "--lossless", "--supersample", 4, "-o", ss_png)}
+        entry["lossless"]["psnr_vs_ss"] = psnr(ss_png, ll_png)
+        entry["cases"] = []
+        for label, extra in LOD_RULE_CASES:
+            img = ctx.data / f"lr-{name}.png"
+            try:
+                fr = frame_pair(ds, base + extra + ["-o", img], data_file)
+            except RuntimeError as e:
+                log(f"{name} {label}: {e}")
+                continue
+            fr["label"] = label
+            fr["psnr_vs_lossless"] = psnr(ll_png, img)
+            fr["psnr_vs_ss"] = psnr(ss_png, img)
+            entry["cases"].append(fr)
+            ll = entry["lossless"]["warm"]
+            log(f"{name} {label}: {fr['psnr_vs_lossless']:.1f} dB vs lossless, {fr['psnr_vs_ss']:.1f} vs ss "
+                f"(lossless {entry['lossless']['psnr_vs_ss']:.1f}), samples {fr['warm']['samples'] / ll['samples']:.2f}x, "
+                f"bytes {fr['warm']['bytes_touched'] / max(1, ll['bytes_touched']):.2f}x, "
+                f"warm {ll['time_s'] / fr['warm']['time_s']:.2f}x faster")
+        entry["load_after"] = os.getloadavg()
+        res[name] = entry
+        out.write_text(json.dumps(res, indent=1))
+
+
 def fig_large(ctx):
     """The larger-than-RAM run (6.2, 6.4, 6.5, 6.6 at 2048x2048x3200 u16 CT-like, 25 GiB raw).
 
@@ -699,7 +761,7 @@ def fig_xl(ctx, kind="ct", tf="bone"):
 LARGE = [2048, 2048, 3200]
 
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
-           "lod": fig_lod, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl,
+           "lod": fig_lod, "lod-rules": fig_lod_rules, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl,
            "xl-em": lambda ctx: fig_xl(ctx, "em", "em")}
 
 

@@ -322,11 +322,23 @@ fn node_error_rate(f: &Frame, node: &voxcast_format::Node) -> f32 {
     }
 }
 
-/// A lane's estimated pixel error from integrating a coarse node over `len` world units with
-/// transmittance `trans`: the opacity (and emitted colour) that the error rate can change.
+/// The relative error of a coarse node's optical properties: the extinction (and emitted
+/// colour) change its stored error can cause, against the largest extinction there (at most 1).
 #[inline]
-fn node_error(rate: f32, trans: f32, len: f32) -> f32 {
-    trans * (1.0 - exp_neg(rate * len.max(0.0)))
+fn relative_error(rate: f32, sigma_max: f32) -> f32 {
+    if sigma_max > 0.0 {
+        (rate / sigma_max).min(1.0)
+    } else {
+        0.0
+    }
+}
+
+/// A lane's expected pixel error from integrating a coarse node over `len` world units with
+/// transmittance `trans`: the opacity it can spend there (at the node's largest extinction)
+/// times the node's relative error.
+#[inline]
+fn node_error(rel: f32, sigma_max: f32, trans: f32, len: f32) -> f32 {
+    trans * (1.0 - exp_neg(sigma_max * len.max(0.0))) * rel
 }
 
 /// Number of grid points `t0 + k h` (k >= 0 integer) in `[ta, tb)`, and the first of them.
@@ -382,13 +394,9 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
     // Which lanes integrate this brick and which need finer data, and each coarse lane's
     // estimated error (stored error seen through the TF).
     let mut here = 0u64;
-    let (rate, reach) = if l > 0 {
-        // Light reaches about 1/sigma into the node: beyond that the error is hidden.
+    let (rel, sigma_max) = if l > 0 {
         let sigma = f.tables.max_sigma(node.range_min, node.range_max);
-        (
-            node_error_rate(f, node),
-            if sigma > 0.0 { 1.0 / sigma } else { f32::MAX },
-        )
+        (relative_error(node_error_rate(f, node), sigma), sigma)
     } else {
         (0.0, 0.0)
     };
@@ -401,7 +409,7 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             here |= 1 << i;
             continue;
         }
-        lane_err[i] = node_error(rate, pk.trans[i], (tb[i] - ta[i]).min(reach));
+        lane_err[i] = node_error(rel, sigma_max, pk.trans[i], tb[i] - ta[i]);
         if stays(f, l, pk.trans[i], ta[i], lane_err[i]) {
             here |= 1 << i;
         }
@@ -428,12 +436,14 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             let brick = f.vol.brick::<T>(node);
             integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);
         }
-        // Fidelity: the opacity spent here, and at a coarse level the lane's estimated error.
+        // Fidelity: the opacity spent here, and at a coarse level that opacity times the node's
+        // relative error.
         let mut spent = 0f32;
         for i in 0..N {
             if here >> i & 1 != 0 {
-                spent += before[i] - pk.trans[i];
-                pk.err[i] += lane_err[i];
+                let d = before[i] - pk.trans[i];
+                spent += d;
+                pk.err[i] += d * rel;
             }
         }
         cn.level_opacity[l] += spent as f64;
