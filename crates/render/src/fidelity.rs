@@ -1,16 +1,20 @@
 //! The frame's error estimate against the lossless image, without rendering that image.
 //!
-//! Every ray adds, for each brick it integrates at a level `l > 0`, the opacity it spent there
-//! times the value spread of the data under that node (the octree's `range_max - range_min` of
-//! the subtree, which includes level 0, in TF-key units, at most 1): a coarse brick over data
-//! that varies little cannot be far off, and one the ray barely sees cannot matter. Level 0 and homogeneous regions add
-//! nothing (they are exact). With `e` the ray's sum, the frame's *error proxy* is
-//! `P = -10 log10(mean over rays of e^2)` (a PSNR if `e` were the pixel error), and the estimate
-//! is the affine map `PSNR = A + B P` fitted against measured PSNR on the benchmark datasets
-//! (`python3 bench/run.py fidelity`; data, fit and accuracy in docs/benchmarks.md).
+//! Every coarse brick stores its error against level 0 (format version 2: `err_rms`, in value
+//! units). Seen through the transfer function, an RMS value error `e` changes a step's
+//! extinction and emitted colour by about `e r` (`r` the TF's largest rate of change over the
+//! node's value range, [`crate::TfTables::change_rate`]); against the node's largest extinction
+//! that is a relative error `min(1, e r / sigma_max)`. Every ray adds, for each brick it
+//! integrates at a level `l > 0`, the opacity it spent there times that relative error. Level 0
+//! and homogeneous regions add nothing (they are exact). With `e` the ray's sum, the frame's
+//! *error proxy* is `P = -10 log10(mean over rays of e^2)` (a PSNR if `e` were the pixel error),
+//! and the estimate is the affine map `PSNR = A + B P` fitted against measured PSNR on the
+//! benchmark datasets (`python3 bench/run.py fidelity`; data, fit and accuracy in
+//! docs/benchmarks.md). The level-of-detail rule uses the same relative error (see
+//! docs/rendering.md).
 
 /// `A` and `B` of the calibration (see the module documentation).
-pub const CALIBRATION: (f64, f64) = (0.0, 1.0);
+pub const CALIBRATION: (f64, f64) = (14.6, 0.83);
 
 /// The error proxy `P` in dB from the sum of the rays' squared errors, `None` when it is zero
 /// (the frame used only exact data).
