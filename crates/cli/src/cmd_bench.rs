@@ -33,7 +33,8 @@ fn files_of(path: &std::path::Path) -> Vec<PathBuf> {
 
 #[derive(clap::Args)]
 pub struct LimitsArgs {
-    /// A large file to read cold (evicted from the page cache first); skipped when absent.
+    /// A large file to read cold (evicted from the page cache first); without it the cold-read
+    /// figure is skipped (and says so).
     #[arg(long)]
     file: Option<PathBuf>,
     /// Runs per figure (the median is reported).
@@ -73,6 +74,14 @@ pub fn run(b: Bench) -> Result<()> {
 }
 
 fn limits(a: LimitsArgs) -> Result<()> {
+    if let Some(path) = &a.json {
+        crate::paths::check_output_file(path, "JSON results file")?;
+    }
+    if let Some(f) = &a.file {
+        if !f.is_file() {
+            anyhow::bail!("--file {}: not a file (give a large file to read cold)", f.display());
+        }
+    }
     let threads = rayon_threads();
     let bw1 = voxcast_bench::memory_bandwidth(1, a.runs);
     let bwn = voxcast_bench::memory_bandwidth(threads, a.runs);
@@ -86,7 +95,10 @@ fn limits(a: LimitsArgs) -> Result<()> {
             );
             Some(r)
         }
-        None => None,
+        None => {
+            println!("cold sequential read: skipped (give --file FILE, a large file, to measure it)");
+            None
+        }
     };
     let rates = voxcast_bench::sampler_throughput(a.runs);
     for r in &rates {

@@ -16,6 +16,9 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if let Some(d) = &a.diff {
+        crate::paths::check_output_png(d, "difference image")?;
+    }
     let x = Image::read_png(&a.a)?;
     let y = Image::read_png(&a.b)?;
     let p = psnr(&x, &y)?;
@@ -27,7 +30,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     println!("SSIM {s:.4}");
     if let Some(d) = &a.diff {
-        x.diff(&y)?.write_png(d)?;
+        crate::paths::write_png(&x.diff(&y)?, d)?;
         println!("wrote {}", d.display());
     }
     Ok(())

@@ -1,6 +1,7 @@
 //! `voxcast convert`: a raw file (or any importable volume) to a dataset, streaming.
 
 use crate::import_args::ImportArgs;
+use crate::paths::Input;
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_size, parse_spacing, Bar};
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
@@ -124,7 +125,26 @@ fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
     }
 }
 
+/// Before any reading: `out` can become a dataset (its folder exists; nothing there, an empty
+/// folder, or a dataset with --force). The converter checks again when it starts.
+fn check_output(out: &Path, force: bool) -> anyhow::Result<()> {
+    let p = out.display();
+    match crate::paths::classify(out) {
+        Input::Missing => crate::paths::check_parent(out, "output dataset"),
+        Input::Dataset if force => Ok(()),
+        Input::Dataset => bail!("{p} already exists (use --force to replace it)"),
+        _ if out.is_dir() && out.read_dir().is_ok_and(|mut d| d.next().is_none()) => Ok(()),
+        _ => bail!("{p} exists and is not a Voxcast dataset; not replacing it"),
+    }
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
+    check_output(&a.output, a.force)?;
+    if let Some(input) = &a.input {
+        if matches!(crate::paths::classify(input), Input::Dataset) {
+            bail!("{} is already a Voxcast dataset; nothing to convert", input.display());
+        }
+    }
     let source = open_source(&a)?;
     let name = match (&a.input, a.generate) {
         (Some(p), _) => p.display().to_string(),

@@ -11,7 +11,7 @@ use voxcast_volume::TreeVolume;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Output image.
+    /// Output image (PNG: the name must end in .png).
     #[arg(short = 'o', long = "output", default_value = "demo.png")]
     pub output: PathBuf,
     /// Voxels per axis of the generated volume.
@@ -25,6 +25,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::paths::check_output_png(&a.output, "output image")?;
     let n = a.voxels.clamp(2, 1024);
     let dims = [n, n, n];
     let dir = a

@@ -26,6 +26,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    crate::paths::check_output_file(&a.output, "output raw file")?;
     let t = Instant::now();
     let bytes = generate(a.kind, a.dims, a.dtype, a.seed, &a.output)?;
     let s = t.elapsed().as_secs_f64();

@@ -1,10 +1,9 @@
 //! `voxcast info`: describe a dataset (dimensions, type, levels, bricks, value range, size).
 
 use crate::progress::human_bytes;
-use anyhow::Context;
 use serde_json::json;
 use std::path::PathBuf;
-use voxcast_volume::TreeVolume;
+use voxcast_volume::Access;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -16,7 +15,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let tv = TreeVolume::open(&a.dataset).with_context(|| format!("{} is not a valid dataset", a.dataset.display()))?;
+    let tv = crate::paths::open_dataset(&a.dataset, Access::Mmap)?;
     let h = tv.header();
     let g = tv.geometry();
     let meta_bytes = h.meta_bytes(g);
@@ -68,7 +67,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!("spacing    {} x {} x {}", h.spacing[0], h.spacing[1], h.spacing[2]);
     println!("bricks     {}^3, {} layout", h.brick, h.layout);
     match range {
-        Some((lo, hi)) => println!("values     {lo} .. {hi}"),
+        Some((lo, hi)) => println!("values     {lo} .. {hi} (data min .. max)"),
         None => println!("values     (no finite value)"),
     }
     println!("levels     {}", levels.len());

@@ -1,5 +1,6 @@
 //! `voxcast render`: a dataset (tree integrator) or a raw file (raw integrator) to a PNG.
 
+use crate::paths::{self, Input};
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -8,7 +9,7 @@ use voxcast_render::{
     Shading, TransferFunction, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
-use voxcast_volume::{Access, DatasetPaths, RawVolume, TreeVolume};
+use voxcast_volume::{Access, RawVolume, TreeVolume};
 
 /// Which integrator walks the rays.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -53,6 +54,16 @@ fn parse_numbers<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String
     match <[f64; N]>::try_from(v) {
         Ok(a) if a.iter().all(|x| x.is_finite()) => Ok(a),
         _ => Err(format!("'{s}' is not {what} ({N} finite comma-separated numbers)")),
+    }
+}
+
+/// `--quality`: a finite number above 0.
+fn parse_quality(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(q) if q.is_finite() && q > 0.0 => Ok(q),
+        _ => Err(format!(
+            "'{s}' is not a quality: give a number above 0 (1 is the default, larger is finer)"
+        )),
     }
 }
 
@@ -112,10 +123,10 @@ pub struct ViewArgs {
     #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_ELEVATION, allow_negative_numbers = true)]
     pub elevation: f64,
     /// Eye distance from the target (world units; the volume's longest edge is 1).
-    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_DISTANCE)]
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_DISTANCE, allow_negative_numbers = true)]
     pub distance: f64,
-    /// Vertical field of view in degrees.
-    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_FOV)]
+    /// Vertical field of view in degrees (between 0 and 180).
+    #[arg(long, default_value_t = voxcast_render::camera::DEFAULT_FOV, allow_negative_numbers = true)]
     pub fov: f64,
     /// Point looked at, in world coordinates.
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_triple, allow_hyphen_values = true)]
@@ -130,20 +141,22 @@ pub struct ViewArgs {
     /// Values mapped to TF keys 0 and 1 (default: the type's range; data min..max for floats).
     #[arg(long, value_name = "LO,HI", value_parser = parse_pair, allow_hyphen_values = true)]
     pub range: Option<[f64; 2]>,
-    /// Step in units of the finest voxel's smallest edge.
-    #[arg(long, default_value_t = 0.5)]
+    /// Step in units of the finest voxel's smallest edge (above 0.0001).
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub step: f32,
-    /// Early ray termination: stop when transmittance drops below this (0 = never).
-    #[arg(long, default_value_t = 0.01)]
+    /// Early ray termination: stop when transmittance drops below this (0 = never; below 1).
+    #[arg(long, default_value_t = 0.01, allow_negative_numbers = true)]
     pub termination: f32,
-    /// Level of detail quality Q (equation 4.3 with q = 1/Q): larger is finer and slower.
-    #[arg(long, conflicts_with_all = ["lossless", "level"])]
+    /// Level of detail quality Q (equation 4.3 with q = 1/Q), a number above 0: larger is finer
+    /// and slower. [default: 1, unless --lossless or --level]
+    #[arg(long, value_name = "Q", value_parser = parse_quality, allow_negative_numbers = true,
+          conflicts_with_all = ["lossless", "level"])]
     pub quality: Option<f32>,
     /// Level 0 everywhere.
     #[arg(long, conflicts_with = "level")]
     pub lossless: bool,
     /// One uniform level everywhere (0 = finest).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub level: Option<usize>,
     /// Ray grouping.
     #[arg(long, value_enum, default_value_t = RendererArg::Simd)]
@@ -156,7 +169,9 @@ pub struct ViewArgs {
     /// The isosurface value, in the data's own units (with --mode iso).
     #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
     pub iso: Option<f32>,
-    /// Gradient (Blinn-Phong headlight) shading of DVR samples.
+    /// Gradient (Blinn-Phong headlight) shading of DVR samples. Much slower than unshaded DVR
+    /// (about 20x on a 256^3 CT, docs/rendering.md): each sample also reads its six neighbours for
+    /// a gradient, and shaded rays are traced one at a time whatever --renderer says.
     #[arg(long)]
     pub shading: bool,
     /// With --shading: scale each sample's extinction by its gradient magnitude.
@@ -174,7 +189,7 @@ pub struct ViewArgs {
     #[arg(long, value_name = "R,G,B", value_parser = parse_triple, default_value = "0,0,0")]
     pub background: [f64; 3],
     /// Worker threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub threads: Option<usize>,
     /// Point-sample the TF instead of using the pre-integration table.
     #[arg(long)]
@@ -322,7 +337,10 @@ pub fn print_stats(s: &RenderStats) {
         s.isa.name(),
         s.threads
     );
-    println!("value range     {} .. {}", s.range[0], s.range[1]);
+    println!(
+        "TF range        {} .. {} (values at TF keys 0 and 1)",
+        s.range[0], s.range[1]
+    );
     println!("levels used     max {}, mean {:.2}", s.max_level, s.mean_level);
     for l in &s.levels {
         println!(
@@ -374,7 +392,7 @@ pub fn print_stats(s: &RenderStats) {
 pub struct Args {
     /// A dataset directory, or a raw file (give --dims and --dtype).
     pub input: PathBuf,
-    /// Output PNG.
+    /// Output image (PNG: the name must end in .png). Its folder is checked before rendering.
     #[arg(short = 'o', long = "output", value_name = "OUT.png")]
     pub output: PathBuf,
     /// Which integrator: tree for datasets, raw for raw files (default: from the input).
@@ -396,7 +414,8 @@ pub struct Args {
     pub view: ViewArgs,
 }
 
-/// Render a dataset directory to `out`, returning the stats.
+/// Render a dataset directory to `out`, returning the stats. `out` has been checked
+/// ([`paths::check_output_png`]) and `dir` classified as a dataset by the caller.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
     let vol = TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
@@ -405,38 +424,48 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
     if let Some(e) = vol.read_error() {
         bail!("{e}; no image written");
     }
-    img.write_png(out)?;
+    paths::write_png(&img, out)?;
     Ok(stats)
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let is_dataset = DatasetPaths::new(&a.input).exists();
-    let integrator = a.integrator.unwrap_or(if is_dataset {
-        IntegratorArg::Tree
-    } else {
-        IntegratorArg::Raw
-    });
+    // Before any work: where the image goes, and what the input is.
+    paths::check_output_png(&a.output, "output image")?;
+    let what = paths::classify(&a.input);
+    let integrator = match (a.integrator, &what) {
+        (Some(i), _) => i,
+        (None, Input::Dataset) => IntegratorArg::Tree,
+        (None, Input::Raw) => IntegratorArg::Raw,
+        (None, other) => bail!("{}", paths::not_a_dataset(&a.input, other, true)),
+    };
     let stats = match integrator {
         IntegratorArg::Tree => {
-            if !is_dataset {
-                bail!(
-                    "{} is not a dataset directory (no meta.vxm); convert it first, or render a raw file with --dims and --dtype",
-                    a.input.display()
-                );
+            if !matches!(what, Input::Dataset) {
+                bail!("{}", paths::not_a_dataset(&a.input, &what, true));
             }
             render_dataset(&a.input, &a.view, &a.output)?
         }
         IntegratorArg::Raw => {
-            if is_dataset {
-                bail!(
+            match what {
+                Input::Dataset => bail!(
                     "the raw integrator reads raw files; {} is a dataset (use --integrator tree)",
                     a.input.display()
-                );
+                ),
+                // --integrator raw on a file the importers know: the user says it is raw.
+                Input::Raw | Input::Importable(_, false) | Input::Unreadable(_) => {}
+                other => bail!("{}", paths::not_a_dataset(&a.input, &other, true)),
             }
+            let missing = match (a.dims.is_some(), a.dtype.is_some()) {
+                (true, true) => None,
+                (false, false) => Some("--dims W,H,D and --dtype TYPE"),
+                (false, true) => Some("--dims W,H,D"),
+                (true, false) => Some("--dtype TYPE"),
+            };
             let (Some(dims), Some(dtype)) = (a.dims, a.dtype) else {
                 bail!(
-                    "rendering the raw file {} needs --dims W,H,D and --dtype",
-                    a.input.display()
+                    "{} is not a Voxcast dataset; to render it as a raw file give {} (or convert it into a dataset first with voxcast convert)",
+                    a.input.display(),
+                    missing.unwrap_or_default()
                 );
             };
             let vol = RawVolume::open(&a.input, dims, dtype, a.header_bytes)?;
@@ -448,7 +477,7 @@ pub fn run(a: Args) -> Result<()> {
                 &tf,
                 &a.view.settings()?,
             )?;
-            img.write_png(&a.output)?;
+            paths::write_png(&img, &a.output)?;
             stats
         }
     };

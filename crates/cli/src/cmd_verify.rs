@@ -1,11 +1,10 @@
 //! `voxcast verify`: check the metadata checksums (on open) and every brick's CRC32C.
 
 use crate::progress::{human_bytes, Bar};
-use anyhow::Context;
 use std::path::PathBuf;
 use std::time::Instant;
 use voxcast_volume::convert::Progress;
-use voxcast_volume::TreeVolume;
+use voxcast_volume::Access;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -15,7 +14,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let t = Instant::now();
-    let tv = TreeVolume::open(&a.dataset).with_context(|| format!("{} is not a valid dataset", a.dataset.display()))?;
+    let tv = crate::paths::open_dataset(&a.dataset, Access::Mmap)?;
     let bar = Bar::new("verifying");
     bar.set_total(tv.header().data_bytes);
     let result = tv.verify(&|n| bar.advance(n));

@@ -30,6 +30,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_sessions: args.max_sessions,
         ..Default::default()
     };
+    // One line for a path that is not a dataset, before the server starts.
+    drop(crate::paths::open_dataset(&args.dataset, voxcast_volume::Access::Mmap)?);
     let dataset = args.dataset.clone();
     Viewer::run_blocking(&args.dataset, config, |viewer| {
         let url = viewer.url();

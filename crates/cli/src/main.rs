@@ -11,6 +11,7 @@ mod cmd_render;
 mod cmd_verify;
 mod cmd_view;
 mod import_args;
+mod paths;
 mod progress;
 
 use clap::{Parser, Subcommand};
