@@ -163,6 +163,14 @@ pub fn convert<'py>(
     temp_dir: Option<PathBuf>,
     max_temp: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    // Before any reading: an existing dataset at `out` is kept unless force=True (the converter's
+    // own refusal names the command line's --force).
+    if !force && voxcast_volume::DatasetPaths::new(&out).exists() {
+        return Err(vx(format!(
+            "{} already exists (pass force=True to replace it)",
+            out.display()
+        )));
+    }
     let import = voxcast_io::ImportOptions {
         format: format
             .map(|f| f.parse::<voxcast_io::Format>())

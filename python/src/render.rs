@@ -85,7 +85,7 @@ impl Camera {
         })
     }
 
-    /// The orbit camera of DESIGN.md: `eye = target + distance * (cos el cos az, cos el sin az,
+    /// The orbit camera of docs/conventions.md: `eye = target + distance * (cos el cos az, cos el sin az,
     /// sin el)`, azimuth from +x towards +y, elevation towards +z, angles in degrees.
     /// Defaults: azimuth 30, elevation 20, distance 2.2, fov 35.
     #[staticmethod]
@@ -354,9 +354,16 @@ fn encode_png<'py>(py: Python<'py>, pixels: &Bound<'py, PyAny>) -> PyResult<Boun
     Ok(PyBytes::new(py, &bytes))
 }
 
-/// Write an (h, w, 3) uint8 array as an 8-bit RGB PNG file.
+/// Write an (h, w, 3) uint8 array as an 8-bit RGB PNG file (the name must end in `.png`).
 #[pyfunction]
 fn write_png(py: Python<'_>, pixels: &Bound<'_, PyAny>, path: PathBuf) -> PyResult<()> {
+    let png = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if !png {
+        return Err(PyValueError::new_err(format!(
+            "{}: voxcast writes PNG images only; give a name ending in .png",
+            path.display()
+        )));
+    }
     let img = image_arg(pixels)?;
     py.detach(|| img.write_png(&path)).map_err(vx)
 }
@@ -369,7 +376,7 @@ fn read_png<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny>> 
     Ok(PyArray1::from_vec(py, img.pixels).reshape([h, w, 3])?.into_any())
 }
 
-/// PSNR in dB of two (h, w, 3) uint8 images (DESIGN.md's quality metric; inf when equal).
+/// PSNR in dB of two (h, w, 3) uint8 images (docs/conventions.md's quality metric; inf when equal).
 #[pyfunction]
 fn psnr(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<f64> {
     let (a, b) = (image_arg(a)?, image_arg(b)?);

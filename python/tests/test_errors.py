@@ -67,10 +67,37 @@ def test_convert_path_errors(tmp_path, ramp):
 def test_existing_output_needs_force(tmp_path, ramp):
     out = tmp_path / "o"
     voxcast.convert(ramp, out, brick=16)
-    with pytest.raises(voxcast.VoxcastError):
+    with pytest.raises(voxcast.VoxcastError, match=r"force=True to replace it") as e:
         voxcast.convert(ramp, out, brick=16)
+    assert "--force" not in str(e.value)  # issue 23: Python's word is force=True
     voxcast.convert(ramp[::-1].copy(), out, brick=16, force=True)
     assert float(voxcast.open(out).sample([0, 0, 0])) == ramp[-1, 0, 0]
+
+
+def _nifti_gz(path, vol):
+    """A minimal gzip-compressed NIfTI-1 file holding the uint16 (D, H, W) array `vol`."""
+    import gzip
+    import struct
+
+    hdr = bytearray(352)
+    struct.pack_into("<i", hdr, 0, 348)
+    d, h, w = vol.shape
+    struct.pack_into("<8h", hdr, 40, 3, w, h, d, 1, 1, 1, 1)
+    struct.pack_into("<2h", hdr, 70, 512, 16)  # datatype uint16, bitpix
+    struct.pack_into("<8f", hdr, 76, 1, 1, 1, 1, 1, 1, 1, 1)
+    struct.pack_into("<2f", hdr, 108, 352.0, 0.0)  # vox_offset, scl_slope (0: none)
+    hdr[344:348] = b"n+1\0"
+    path.write_bytes(gzip.compress(bytes(hdr) + vol.astype("<u2").tobytes()))
+
+
+def test_messages_name_python_keywords_not_cli_options(tmp_path, ramp):
+    # Issue 23: the libraries' messages name the command line's options; Python has keywords.
+    src = tmp_path / "v.nii.gz"
+    _nifti_gz(src, ramp)
+    with pytest.raises(voxcast.VoxcastError, match="max_temp=") as e:
+        voxcast.convert(src, tmp_path / "o", max_temp=1000)
+    assert "--max-temp" not in str(e.value)
+    assert not (tmp_path / "o").exists()
 
 
 def test_space_check_can_be_turned_off(tmp_path, ramp):

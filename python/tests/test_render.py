@@ -81,6 +81,9 @@ def test_image_png_round_trip_and_jupyter_display(tmp_path, blob):
     (tmp_path / "repr.png").write_bytes(png)
     np.testing.assert_array_equal(voxcast.read_png(tmp_path / "repr.png"), img)
     img.save(tmp_path / "saved.png")
+    with pytest.raises(ValueError, match="PNG images only"):  # issue 23: not PNG bytes in a .jpg
+        img.save(tmp_path / "saved.jpg")
+    assert not (tmp_path / "saved.jpg").exists()
     assert (tmp_path / "saved.png").read_bytes() == png
     assert voxcast.psnr(img, img) == math.inf
     # Arithmetic gives plain arrays, not images.
