@@ -26,9 +26,11 @@ fi
 if [ ! -s "$DIR/lung2_image.nrrd" ]; then
     # pip cannot resolve pyradiomics==3.1.0 by name from source (its versioneer metadata reports
     # 3.0.1a1 outside git), so the PyPI file is named exactly and its hash checked. Preparing its
-    # metadata needs setuptools, wheel, versioneer and numpy in the Python used (.venv-io has them).
+    # metadata needs setuptools, wheel, versioneer and numpy in the Python used (scripts/ci/io.sh's
+    # target/venv-io has them).
     PY=${PYTHON:-python3}
     [ -x .venv-io/bin/python ] && PY=${PYTHON:-.venv-io/bin/python}
+    [ -x target/venv-io/bin/python ] && PY=${PYTHON:-target/venv-io/bin/python}
     SDIST=https://files.pythonhosted.org/packages/03/c1/20fc2c50ab1e3304da36d866042a1905a2b05a1431ece35448ab6b4578f2/pyradiomics-3.1.0.tar.gz
     "$PY" -m pip download -q --no-deps --no-build-isolation --dest "$WORK/pip" "$SDIST"
     echo "24722c962a6bbd09bc39c1c67dbffe92435f9692a421fabaae8a6b4511eb48e4  $WORK/pip/pyradiomics-3.1.0.tar.gz" | sha256sum -c --quiet

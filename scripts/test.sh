@@ -3,6 +3,10 @@
 # (importer fixtures, Python package, browser) from scripts/ci/*.sh.
 # Works on a fresh Debian machine as root (installs what it needs); elsewhere install Rust stable
 # (rustup), Python 3.9+ with venv, and Debian's chromium for the browser test.
+# Everything it writes goes under the target folder ($CARGO_TARGET_DIR, else ./target): the build
+# cache, the virtual environments, the downloaded scans, and its temporaries (target/tmp/suite-PID,
+# removed at the end). /tmp and the working tree's untracked files are listed before and after;
+# with CI=true anything new there fails the suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -12,6 +16,23 @@ if ! command -v cargo >/dev/null; then
   echo "cargo not found: install Rust stable with rustup (https://rustup.rs)" >&2
   exit 1
 fi
+
+TARGET=${CARGO_TARGET_DIR:-$PWD/target}
+mkdir -p "$TARGET/tmp"
+TARGET=$(cd "$TARGET" && pwd)
+# Every temporary file of every test (Rust's tempfile and std::env::temp_dir, mktemp, pytest)
+# lands here, and goes at the end, passed or failed.
+SUITE_TMP="$TARGET/tmp/suite-$$"
+mkdir -p "$SUITE_TMP"
+tmp_before="$TARGET/tmp/tmp-before-$$"
+list_tmp() { find /tmp -mindepth 1 -maxdepth 1 -printf '/tmp/%f\n' 2>/dev/null || true; }
+# Untracked and ignored paths in the working tree, the target folder aside.
+list_tree() { git status --porcelain --ignored 2>/dev/null | sed -n 's/^\(??\|!!\) //p' | grep -v '^target/' || true; }
+outside() { { list_tmp; list_tree; } | LC_ALL=C sort; }
+outside >"$tmp_before"
+cleanup() { rm -rf "$SUITE_TMP" "$tmp_before"; }
+trap cleanup EXIT
+export TMPDIR="$SUITE_TMP"
 
 step "cargo fmt --check"
 cargo fmt --all -- --check
@@ -30,5 +51,19 @@ for part in scripts/ci/*.sh; do
   step "$part"
   bash "$part"
 done
+
+step "what the suite left outside $TARGET"
+new=$(outside | LC_ALL=C comm -13 "$tmp_before" -)
+if [ -n "$new" ]; then
+  echo "new since the suite started (in /tmp, or untracked in the working tree):"
+  printf '%s\n' "$new" | sed 's/^/  /'
+  if [ "${CI:-}" = true ]; then
+    echo "the suite must leave nothing outside $TARGET (CI=true)" >&2
+    exit 1
+  fi
+  echo "(not failing: CI is not true, and other processes on this machine may have made them)"
+else
+  echo "nothing: /tmp and the working tree are as they were"
+fi
 
 step "all suites passed"

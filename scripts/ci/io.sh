@@ -1,15 +1,19 @@
 #!/usr/bin/env bash
 # The importers' part of the test command: Python writers in a venv, fixtures made by them, the
 # real scans from registry packages, then the voxcast-io tests (fixtures, hostile corpus, units).
-# Works on a fresh Debian machine as root. Env: VOXCAST_FIXTURES, VOXCAST_REAL_SCANS (folders;
-# temporary ones by default), VOXCAST_SKIP_REAL_SCANS=1 to leave the real scans out.
+# Works on a fresh Debian machine as root. Env: VOXCAST_FIXTURES (a folder; a temporary one by
+# default, removed at the end), VOXCAST_REAL_SCANS (a folder kept as a download cache; default
+# TARGET/real-scans), VOXCAST_SKIP_REAL_SCANS=1 to leave the real scans out. TARGET is
+# $CARGO_TARGET_DIR, else ./target; the venv is TARGET/venv-io.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+TARGET=${CARGO_TARGET_DIR:-$PWD/target}
+mkdir -p "$TARGET" && TARGET=$(cd "$TARGET" && pwd)
 
-VENV=.venv-io
+VENV=$TARGET/venv-io
 if [ ! -x "$VENV/bin/python" ]; then
     if ! python3 -c 'import ensurepip, venv' 2>/dev/null; then
-        apt-get update -qq && apt-get install -y -qq python3-venv >/dev/null
+        apt-get update -qq && apt-get install -y -qq --no-install-recommends python3-venv >/dev/null
     fi
     python3 -m venv "$VENV"
 fi
@@ -22,7 +26,7 @@ fi
 export VOXCAST_FIXTURES
 rm -rf "$VOXCAST_FIXTURES" && mkdir -p "$VOXCAST_FIXTURES"
 if [ "${VOXCAST_SKIP_REAL_SCANS:-0}" != 1 ]; then
-    export VOXCAST_REAL_SCANS=${VOXCAST_REAL_SCANS:-${TMPDIR:-/tmp}/voxcast-real-scans}
+    export VOXCAST_REAL_SCANS=${VOXCAST_REAL_SCANS:-$TARGET/real-scans}
     PYTHON="$VENV/bin/python" scripts/fetch-real-scans.sh "$VOXCAST_REAL_SCANS" >/dev/null
 fi
 "$VENV/bin/python" crates/io/fixtures/make_fixtures.py

@@ -13,21 +13,30 @@ apt_install() {
   if [ -z "$(find /var/lib/apt/lists -maxdepth 1 -name '*Packages*' -print -quit 2>/dev/null)" ]; then
     apt-get update -q
   fi
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@" || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q "$@"; }
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "$@" ||
+    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "$@"; }
 }
 
 command -v chromium >/dev/null || apt_install chromium
 command -v node >/dev/null || apt_install nodejs
 command -v npm >/dev/null || apt_install npm
 
-# playwright-core only (no browser download: it drives the system chromium).
-(cd crates/view/e2e && npm ci --no-audit --no-fund --silent)
+TARGET=${CARGO_TARGET_DIR:-$PWD/target}
+mkdir -p "$TARGET" && TARGET=$(cd "$TARGET" && pwd)
+# playwright-core only (no browser download: it drives the system chromium), installed under the
+# target folder (TARGET/view-e2e, kept as a cache) rather than into the source tree: the test
+# script and its lock file are copied there and run from there.
+e2e="$TARGET/view-e2e"
+mkdir -p "$e2e"
+cp crates/view/e2e/package.json crates/view/e2e/package-lock.json crates/view/e2e/e2e.mjs "$e2e/"
+(cd "$e2e" && npm ci --no-audit --no-fund --silent)
 
 # The test profile (optimised, see Cargo.toml) reuses what `cargo test --workspace` compiled.
 cargo build --profile test -p voxcast --quiet
-bin="${CARGO_TARGET_DIR:-$PWD/target}/debug/voxcast"
-work="${TMPDIR:-/tmp}/voxcast-view-e2e"
+bin="$TARGET/debug/voxcast"
+work="$TARGET/tmp/view-e2e-$$"
 mkdir -p "$work"
-# The demo dataset (a 192^3 u16 CT-like volume); reused when it is already there.
+trap 'rm -rf "$work"' EXIT
+# The demo dataset (a 192^3 u16 CT-like volume).
 "$bin" demo --dataset "$work/ct-192" -o "$work/demo.png" >/dev/null
-node crates/view/e2e/e2e.mjs "$bin" "$work/ct-192" "$work/viewer.png"
+node "$e2e/e2e.mjs" "$bin" "$work/ct-192" "$e2e/viewer.png"
