@@ -271,3 +271,58 @@ fn modes_shading_and_clipping_from_the_command_line() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("convert the volume"));
 }
+
+/// Issue 15: the LOD rule, bias and supersampling options, and their one-line errors.
+#[test]
+fn lod_rules_and_supersampling_from_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ct_dataset(d, "64,64,64", "3");
+    for rule in ["both", "opacity", "footprint"] {
+        ok(
+            &[
+                "render",
+                "ct",
+                "-o",
+                "r.png",
+                "--size",
+                "32x32",
+                "--lod-rule",
+                rule,
+                "--lod-bias",
+                "-0.5",
+            ],
+            d,
+        );
+    }
+    let json = ok(
+        &[
+            "render",
+            "ct",
+            "-o",
+            "ss.png",
+            "--size",
+            "32x32",
+            "--lossless",
+            "--supersample",
+            "2",
+            "--stats-json",
+        ],
+        d,
+    );
+    assert!(json.contains("\"rays\": 4096"), "2x2 rays per pixel of 32x32:\n{json}");
+    assert!(json.contains("\"plan_bytes\""), "{json}");
+    for (bad, says) in [
+        (["--lod-rule", "nearest"], "nearest"),
+        (["--supersample", "3"], "supersample 3"),
+        (["--lod-bias", "40"], "LOD bias"),
+    ] {
+        let mut args = vec!["render", "ct", "-o", "bad.png", "--size", "16x16"];
+        args.extend(bad);
+        let out = voxcast(&args, d);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{bad:?} must fail");
+        assert!(err.contains(says), "{bad:?}: {err}");
+        assert!(!d.join("bad.png").exists(), "{bad:?} left an image");
+    }
+}
