@@ -742,3 +742,34 @@ fn thread_count_does_not_change_the_dataset() {
         assert_eq!(a.brick_bytes(na), b.brick_bytes(nb));
     }
 }
+
+/// Issue 15: a version-1 dataset (48-byte nodes, no stored error) is refused at open with the
+/// one line docs/format.md promises, never reinterpreted.
+#[test]
+fn version_1_datasets_are_refused_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ds");
+    let v: Vec<u8> = (0..20 * 20 * 20).map(|i| (i % 251) as u8).collect();
+    convert(
+        &MemorySource::from_voxels([20, 20, 20], &v),
+        &out,
+        &ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        },
+        &NoProgress,
+    )
+    .unwrap();
+    let meta = out.join("meta.vxm");
+    let mut b = std::fs::read(&meta).unwrap();
+    b[8..12].copy_from_slice(&1u32.to_le_bytes());
+    let crc = voxcast_volume::format::checksum(&b[..252]);
+    b[252..256].copy_from_slice(&crc.to_le_bytes());
+    std::fs::write(&meta, &b).unwrap();
+    let e = TreeVolume::open(&out)
+        .err()
+        .expect("a version-1 dataset must not open")
+        .to_string();
+    assert!(e.contains("version 1") && e.contains("convert the source again"), "{e}");
+    assert!(!e.contains('\n'), "one line: {e}");
+}
