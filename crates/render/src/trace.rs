@@ -391,8 +391,8 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
         homogeneous(f, pk, node.brick_min as f32, &ta, &tb, active);
         return;
     }
-    // Which lanes integrate this brick and which need finer data, and each coarse lane's
-    // estimated error (stored error seen through the TF).
+    // Which lanes integrate this brick and which need finer data; at a coarse level the rule
+    // may weigh each lane's expected error (the stored error seen through the TF).
     let mut here = 0u64;
     let (rel, sigma_max) = if l > 0 {
         let sigma = f.tables.max_sigma(node.range_min, node.range_max);
@@ -400,7 +400,6 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
     } else {
         (0.0, 0.0)
     };
-    let mut lane_err = [0f32; N];
     for i in 0..N {
         if active >> i & 1 == 0 {
             continue;
@@ -409,8 +408,8 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             here |= 1 << i;
             continue;
         }
-        lane_err[i] = node_error(rel, sigma_max, pk.trans[i], tb[i] - ta[i]);
-        if stays(f, l, pk.trans[i], ta[i], lane_err[i]) {
+        let err = node_error(rel, sigma_max, pk.trans[i], tb[i] - ta[i]);
+        if stays(f, l, pk.trans[i], ta[i], err) {
             here |= 1 << i;
         }
     }
