@@ -144,6 +144,11 @@ impl Geometry {
         [0, 1, 2].map(|a| (d[a] - o[a]).min(self.brick))
     }
 
+    /// Voxels brick `b` of level `l` stores: the product of [`Geometry::brick_valid`].
+    pub fn brick_stored_voxels(&self, l: usize, b: [u64; 3]) -> u64 {
+        self.brick_valid(l, b).iter().product()
+    }
+
     /// The existing children of brick `b` at level `l` (bricks at level `l - 1`).
     pub fn children(&self, l: usize, b: [u64; 3]) -> impl Iterator<Item = [u64; 3]> + '_ {
         (0..8u8).filter_map(move |c| self.child(l, b, c))

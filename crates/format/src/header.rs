@@ -1,4 +1,4 @@
-use crate::{checksum, DType, FormatError, Geometry, Node, NODE_BYTES, NOT_STORED, PAGE};
+use crate::{checksum, page_round, DType, FormatError, Geometry, Node, NODE_BYTES, NOT_STORED, PAGE};
 use std::fmt;
 use std::str::FromStr;
 
@@ -103,6 +103,12 @@ impl Header {
     /// Bytes of one stored brick: B^3 voxels.
     pub fn brick_bytes(&self) -> u64 {
         self.brick * self.brick * self.brick * self.dtype.size() as u64
+    }
+
+    /// Bytes of brick `b` of level `l` in the data file: its valid voxels only
+    /// (`brick_valid` per axis multiplied, times the voxel size). At most [`Header::brick_bytes`].
+    pub fn stored_bytes(&self, geometry: &Geometry, l: usize, b: [u64; 3]) -> u64 {
+        geometry.brick_stored_voxels(l, b) * self.dtype.size() as u64
     }
 
     /// Bytes of the level-0 volume as a raw file (W*H*D*size).
@@ -232,15 +238,20 @@ impl Header {
                 format!("{} but the dimensions imply {}", le_u64(b, 112), header.raw_bytes()),
             ));
         }
+        // Every stored brick takes at most `brick_bytes` (a multiple of the page) in the file.
         let max_data = header
             .stored_bricks
             .checked_mul(header.brick_bytes())
             .ok_or(FormatError::Overflow("data size"))?;
-        if header.data_bytes != max_data || header.stored_bricks > geometry.node_count() {
+        if !header.data_bytes.is_multiple_of(PAGE)
+            || header.data_bytes > max_data
+            || header.stored_bricks > geometry.node_count()
+            || (header.stored_bricks > 0) != (header.data_bytes > 0)
+        {
             return Err(bad(
                 "data_bytes",
                 format!(
-                    "{} for {} stored bricks of {} bytes",
+                    "{} for {} stored bricks of at most {} bytes, page-rounded",
                     header.data_bytes,
                     header.stored_bricks,
                     header.brick_bytes()
@@ -283,28 +294,30 @@ impl Header {
                 computed,
             });
         }
-        let brick_bytes = self.brick_bytes();
         let mut nodes = Vec::with_capacity(count as usize);
         let mut stored = 0u64;
-        let mut used = vec![false; self.stored_bricks as usize];
+        // Stored bricks in node order are dense: each starts at the page-rounded end of the one
+        // before it (the first at 0), so no two overlap and the data file has no gaps.
+        let mut next = 0u64;
         for (i, chunk) in bytes.chunks_exact(NODE_BYTES).enumerate() {
             let n = Node::decode(chunk);
-            let fail = |why: String| {
-                let (level, brick) = geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
-                FormatError::BadNode {
-                    index: i as u64,
-                    level: level as u32,
-                    brick,
-                    why,
-                }
+            let (level, brick) = geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
+            let fail = |why: String| FormatError::BadNode {
+                index: i as u64,
+                level: level as u32,
+                brick,
+                why,
             };
             if n.offset != NOT_STORED {
-                if !n.offset.is_multiple_of(PAGE) || !n.offset.is_multiple_of(brick_bytes) {
-                    return Err(fail(format!("brick offset {} is not brick-aligned", n.offset)));
+                if n.offset != next {
+                    return Err(fail(format!(
+                        "brick offset {} but the bricks before it end at byte {next} (rounded to a page)",
+                        n.offset
+                    )));
                 }
                 let end = n
                     .offset
-                    .checked_add(brick_bytes)
+                    .checked_add(self.stored_bytes(geometry, level, brick))
                     .ok_or(FormatError::Overflow("brick end"))?;
                 if end > self.data_bytes {
                     return Err(fail(format!(
@@ -312,11 +325,7 @@ impl Header {
                         self.data_bytes
                     )));
                 }
-                let slot = (n.offset / brick_bytes) as usize;
-                if used[slot] {
-                    return Err(fail(format!("brick offset {} is used twice", n.offset)));
-                }
-                used[slot] = true;
+                next = page_round(end);
                 stored += 1;
             } else if n.crc != 0 {
                 return Err(fail("a brick that is not stored has a checksum".into()));
@@ -340,6 +349,12 @@ impl Header {
             }
             nodes.push(n);
         }
+        if next != self.data_bytes {
+            return Err(FormatError::BadField {
+                field: "data_bytes",
+                why: format!("header says {} but the stored bricks end at {next}", self.data_bytes),
+            });
+        }
         if stored != self.stored_bricks {
             return Err(FormatError::BadField {
                 field: "stored_bricks",
@@ -358,19 +373,23 @@ mod tests {
         let dims = [100, 70, 40];
         let g = Geometry::new(dims, 32).unwrap();
         let mut nodes = Vec::new();
-        let mut stored = 0;
+        let (mut stored, mut end) = (0, 0);
         for i in 0..g.node_count() {
             let keep = i % 3 == 0;
+            let (l, b) = g.node_position(i).unwrap();
             nodes.push(Node {
                 range_min: 0.0,
                 range_max: 10.0,
                 brick_min: if keep { 1.0 } else { 5.0 },
                 brick_max: 5.0,
-                offset: if keep { stored * 65536 } else { NOT_STORED },
+                offset: if keep { end } else { NOT_STORED },
                 crc: if keep { 7 } else { 0 },
                 flags: 0,
             });
-            stored += keep as u64;
+            if keep {
+                stored += 1;
+                end = page_round(end + 2 * g.brick_stored_voxels(l, b));
+            }
         }
         let (_, crc) = Header::encode_octree(&nodes);
         let h = Header {
@@ -383,10 +402,36 @@ mod tests {
             value_min: 0.0,
             value_max: 10.0,
             stored_bricks: stored,
-            data_bytes: stored * 65536,
+            data_bytes: end,
             octree_crc: crc,
         };
         (h, g, nodes)
+    }
+
+    /// Issue 16: bricks are dense in node order with page rounding; a gap, an overlap or a
+    /// data size that disagrees is an error.
+    #[test]
+    fn brick_offsets_must_be_dense() {
+        let (h, g, nodes) = sample();
+        let check = |h: &Header, nodes: &[Node]| {
+            let (oct, crc) = Header::encode_octree(nodes);
+            let h = Header { octree_crc: crc, ..h.clone() };
+            h.decode_octree(&g, &oct).map(|_| ())
+        };
+        check(&h, &nodes).unwrap();
+        let stored: Vec<usize> = (0..nodes.len()).filter(|&i| !nodes[i].is_constant()).collect();
+        // An edge brick takes less than a full one: [100, 70, 40] with B = 32 has edge bricks.
+        assert!(stored.windows(2).any(|w| nodes[w[1]].offset - nodes[w[0]].offset < h.brick_bytes()));
+        for (what, delta) in [("gap", PAGE as i64), ("overlap", -(PAGE as i64))] {
+            let mut bad = nodes.clone();
+            bad[stored[1]].offset = (bad[stored[1]].offset as i64 + delta) as u64;
+            assert!(check(&h, &bad).is_err(), "{what} not detected");
+        }
+        let short = Header {
+            data_bytes: h.data_bytes - PAGE,
+            ..h.clone()
+        };
+        assert!(check(&short, &nodes).is_err());
     }
 
     #[test]

@@ -32,6 +32,13 @@ pub use node::{Node, NODE_BYTES, NOT_STORED};
 /// Alignment of every brick in the data file, in bytes.
 pub const PAGE: u64 = 4096;
 
+/// `bytes` rounded up to a multiple of [`PAGE`]: where the brick after one ending at `bytes`
+/// starts in the data file.
+#[inline]
+pub const fn page_round(bytes: u64) -> u64 {
+    bytes.div_ceil(PAGE) * PAGE
+}
+
 /// CRC32C (Castagnoli) of `bytes`, the checksum used for every brick and the metadata.
 pub fn checksum(bytes: &[u8]) -> u32 {
     crc32c::crc32c(bytes)

@@ -36,36 +36,108 @@ pub fn morton_decode(m: u32) -> [u32; 3] {
 
 /// Maps a voxel's coordinates inside a brick to its position in the brick's voxel array, for
 /// either layout, with one table lookup per axis: `index = x[u] + y[v] + z[w]`.
-#[derive(Debug, Clone)]
+///
+/// A full brick (B voxels on every axis) is laid out in the dataset's layout. An edge brick,
+/// whose valid extent `e = min(n - origin, B)` is below B on some axis, stores only its
+/// `e.x * e.y * e.z` valid voxels, row-major over that extent (`u + e.x * (v + e.y * w)`) in
+/// either layout. Its tables still have B entries: entries past the extent repeat the last
+/// valid one (`x[u] = x[min(u, e.x - 1)]`), so a read past the last valid voxel returns it, as
+/// the replicated padding of format version 1 did.
+///
+/// Invariant (every constructor keeps it, the fields are private): each table has `edge`
+/// entries and every sum `x[u] + y[v] + z[w]` is below [`BrickIndexer::voxels`].
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct BrickIndexer {
-    /// The layout the tables encode.
-    pub layout: Layout,
-    /// Brick edge B.
-    pub edge: u32,
-    pub x: Vec<u32>,
-    pub y: Vec<u32>,
-    pub z: Vec<u32>,
+    layout: Layout,
+    edge: u32,
+    extent: [u32; 3],
+    x: Vec<u32>,
+    y: Vec<u32>,
+    z: Vec<u32>,
 }
 
 impl BrickIndexer {
+    /// The indexer of a full brick of edge `brick` in `layout`.
     pub fn new(brick: u32, layout: Layout) -> BrickIndexer {
         let r = 0..brick;
-        match layout {
-            Layout::Morton => BrickIndexer {
-                layout,
-                edge: brick,
-                x: r.clone().map(|i| morton_encode(i, 0, 0)).collect(),
-                y: r.clone().map(|i| morton_encode(0, i, 0)).collect(),
-                z: r.map(|i| morton_encode(0, 0, i)).collect(),
-            },
-            Layout::Linear => BrickIndexer {
-                layout,
-                edge: brick,
-                x: r.clone().collect(),
-                y: r.clone().map(|i| i * brick).collect(),
-                z: r.map(|i| i * brick * brick).collect(),
-            },
+        let (x, y, z) = match layout {
+            Layout::Morton => (
+                r.clone().map(|i| morton_encode(i, 0, 0)).collect(),
+                r.clone().map(|i| morton_encode(0, i, 0)).collect(),
+                r.map(|i| morton_encode(0, 0, i)).collect(),
+            ),
+            Layout::Linear => (
+                r.clone().collect(),
+                r.clone().map(|i| i * brick).collect(),
+                r.map(|i| i * brick * brick).collect(),
+            ),
+        };
+        BrickIndexer {
+            layout,
+            edge: brick,
+            extent: [brick; 3],
+            x,
+            y,
+            z,
         }
+    }
+
+    /// The indexer of a brick with `extent` valid voxels per axis (each in `1..=brick`): the
+    /// full brick's when the extent is B on every axis, else row-major over the extent.
+    pub fn with_extent(brick: u32, layout: Layout, extent: [u32; 3]) -> BrickIndexer {
+        assert!(
+            extent.iter().all(|&e| (1..=brick).contains(&e)),
+            "brick extent {extent:?} outside 1..={brick}"
+        );
+        if extent == [brick; 3] {
+            return BrickIndexer::new(brick, layout);
+        }
+        let [ex, ey, ez] = extent;
+        let table = |e: u32, stride: u32| (0..brick).map(|i| i.min(e - 1) * stride).collect();
+        BrickIndexer {
+            layout,
+            edge: brick,
+            extent,
+            x: table(ex, 1),
+            y: table(ey, ex),
+            z: table(ez, ex * ey),
+        }
+    }
+
+    /// The dataset's layout (the layout of its full bricks).
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+    /// Brick edge B: the length of each table.
+    pub fn edge(&self) -> u32 {
+        self.edge
+    }
+    /// Valid voxels per axis.
+    pub fn extent(&self) -> [u32; 3] {
+        self.extent
+    }
+    /// True for a full brick (B valid voxels on every axis, stored in the dataset's layout).
+    pub fn is_full(&self) -> bool {
+        self.extent == [self.edge; 3]
+    }
+    /// Voxels the brick stores: `extent.x * extent.y * extent.z`.
+    pub fn voxels(&self) -> usize {
+        self.extent.iter().map(|&e| e as usize).product()
+    }
+    /// The x table (B entries).
+    #[inline(always)]
+    pub fn x(&self) -> &[u32] {
+        &self.x
+    }
+    /// The y table (B entries).
+    #[inline(always)]
+    pub fn y(&self) -> &[u32] {
+        &self.y
+    }
+    /// The z table (B entries).
+    #[inline(always)]
+    pub fn z(&self) -> &[u32] {
+        &self.z
     }
 
     /// Position of voxel (u, v, w) in the brick's array.
@@ -111,6 +183,35 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    proptest! {
+        /// The valid voxels of an edge brick fill its array exactly once; reads past the extent
+        /// return the last valid voxel.
+        #[test]
+        fn edge_indexer_is_compact(ex in 1u32..=16, ey in 1u32..=16, ez in 1u32..=16, linear in any::<bool>()) {
+            let layout = if linear { Layout::Linear } else { Layout::Morton };
+            let ix = BrickIndexer::with_extent(16, layout, [ex, ey, ez]);
+            prop_assert_eq!(ix.voxels(), (ex * ey * ez) as usize);
+            let mut seen = vec![false; ix.voxels()];
+            for w in 0..16usize {
+                for v in 0..16usize {
+                    for u in 0..16usize {
+                        let i = ix.index(u, v, w);
+                        prop_assert!(i < ix.voxels());
+                        let inside = u < ex as usize && v < ey as usize && w < ez as usize;
+                        if inside {
+                            prop_assert!(!seen[i]);
+                            seen[i] = true;
+                        } else {
+                            let c = |a: usize, e: u32| a.min(e as usize - 1);
+                            prop_assert_eq!(i, ix.index(c(u, ex), c(v, ey), c(w, ez)));
+                        }
+                    }
+                }
+            }
+            prop_assert!(seen.iter().all(|&s| s));
         }
     }
 }
