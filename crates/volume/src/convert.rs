@@ -4,8 +4,10 @@
 //! The principal function is [`convert`]. Level 0 is read tile by tile (a box of bricks plus the
 //! shared border layer, full-width x-y slabs when they fit the memory budget) by a reader thread
 //! while a pool of workers turns the previous tile into bricks: reorder to the dataset's layout,
-//! pad by replication, min/max, constant check, CRC32C, and a positioned write at an offset taken
-//! from an atomic counter (only stored bricks take space). Each coarser level is then filtered
+//! min/max, constant check, CRC32C, and a positioned write. An edge brick holds only its valid
+//! voxels. Offsets are assigned in node order (each brick at the page-rounded end of the one
+//! before; constant bricks take no space), so the output is byte for byte the same for every
+//! thread count and memory budget. Each coarser level is then filtered
 //! from the finer level's bricks, read back from the temporary data file, the same way. The
 //! octree stays in memory and is written last.
 //!
@@ -14,9 +16,11 @@
 //! (border included), the converter holds at most
 //!
 //! * level 0: `2*X*Y*Z*s` (two tile buffers: one being read, one being bricked) + `X*Y*s` (the
-//!   shared z-plane carried between full slabs) + `t*B^3*s` (one brick per worker);
+//!   shared z-plane carried between full slabs) + `2*t*B^3*s` (two bricks per worker waiting
+//!   for their offsets);
 //! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
-//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 2*B^3*s)` (filter planes in f64 and brick scratch);
+//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 3*B^3*s)` (filter planes in f64, a read-back brick and
+//!   two waiting bricks per worker);
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
 //! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
@@ -41,7 +45,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::Instant;
 use voxcast_format::{
-    checksum, BrickIndexer, DType, Geometry, Header, Layout, Node, Voxel, BRICK_SIZES, NODE_BYTES, NOT_STORED,
+    checksum, page_round, BrickIndexer, DType, Geometry, Header, Layout, Node, Voxel, BRICK_SIZES, NODE_BYTES,
+    NOT_STORED,
 };
 
 /// Receives the converter's progress, from any thread. Every method has a no-op default.
@@ -304,10 +309,14 @@ struct BrickResult<T> {
 /// Everything the level builders share.
 struct Ctx<'a> {
     geometry: &'a Geometry,
-    indexer: BrickIndexer,
+    /// The indexer of every brick shape, and each node's shape (see `tree::brick_shapes`).
+    indexers: Vec<BrickIndexer>,
+    shapes: Vec<u16>,
     brick: u64,
     data: &'a File,
     data_path: &'a Path,
+    /// Where the next stored brick goes: bricks are written in node order, each at the
+    /// page-rounded end of the one before, so the file does not depend on threads or tiles.
     next_offset: AtomicU64,
     brick_bytes: u64,
     progress: &'a dyn Progress,
@@ -316,6 +325,11 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
+    /// The indexer of node `node`'s brick shape.
+    fn indexer(&self, node: usize) -> &BrickIndexer {
+        &self.indexers[self.shapes[node] as usize]
+    }
+
     fn check_cancel(&self) -> Result<(), VolumeError> {
         if INTERRUPTED.load(Ordering::Relaxed) || self.progress.cancelled() {
             Err(VolumeError::Cancelled)
@@ -367,7 +381,6 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
         let g = self.ctx.geometry;
         let lg = g.level(self.level);
         let c = self.ctx.brick - 1;
-        let b = self.ctx.brick as usize;
         let hi = [0, 1, 2].map(|a| origin[a] + size[a] - 1);
         // Brick i owns voxels i*c ..= i*c+c-1 (the last brick owns through the end), so the
         // owned ranges partition each axis and every output voxel is written exactly once.
@@ -412,7 +425,11 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                         }
                         continue;
                     }
-                    scratch.resize(b * b * b, T::default());
+                    // An edge brick stores only its valid voxels, so its length and layout
+                    // come from its shape.
+                    let ix = self.ctx.indexer(ni);
+                    scratch.clear();
+                    scratch.resize(ix.voxels(), T::default());
                     self.ctx
                         .data
                         .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
@@ -422,15 +439,14 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                             *v = T::from_le_slice(bytemuck::bytes_of(v));
                         }
                     }
-                    let ix = &self.ctx.indexer;
                     for z in z0..=z1 {
-                        let iz = ix.z[(z - bo[2]) as usize];
+                        let iz = ix.z()[(z - bo[2]) as usize];
                         for y in y0..=y1 {
-                            let iyz = iz + ix.y[(y - bo[1]) as usize];
+                            let iyz = iz + ix.y()[(y - bo[1]) as usize];
                             let row = (((z - z0) * size[1] + (y - origin[1])) * size[0]) as usize;
                             for x in x0..=x1 {
                                 chunk[row + (x - origin[0]) as usize] =
-                                    scratch[(iyz + ix.x[(x - bo[0]) as usize]) as usize];
+                                    scratch[(iyz + ix.x()[(x - bo[0]) as usize]) as usize];
                             }
                         }
                     }
@@ -536,12 +552,14 @@ fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, th
     let s = [0, 1, 2].map(|a| (tb[a] * c + 1).min(dims[a]));
     let vox = s[0] * s[1] * s[2];
     let brick_scratch = brick * brick * brick * vs;
+    // Bricks waiting for their offsets: two per worker (`write_bricks`).
+    let waiting = 2 * threads * brick_scratch;
     if level == 0 {
-        2 * vox * vs + s[0] * s[1] * vs + threads * brick_scratch
+        2 * vox * vs + s[0] * s[1] * vs + waiting
     } else {
         let fine = [0, 1, 2].map(|a| 2 * s[a] + 1);
         let fvox = fine[0] * fine[1] * fine[2];
-        2 * (vox + fvox) * vs + threads * (4 * s[0] * (2 * s[1] + 1) * 8 + 2 * brick_scratch)
+        2 * (vox + fvox) * vs + threads * (4 * s[0] * (2 * s[1] + 1) * 8 + brick_scratch) + waiting
     }
 }
 
@@ -574,40 +592,42 @@ fn plan_tile(ctx: &Ctx<'_>, level: usize, threads: u64, whole_slabs: bool) -> Op
     Some(tb)
 }
 
-/// Turn a row-major box of a level's voxels into one brick in the dataset layout, padding by
-/// replication (clamping to the level's last voxel).
+/// Turn a row-major box of a level's voxels into one brick: its valid voxels (`ix.extent()`
+/// per axis from `brick_lo`) in the brick's layout, `ix.voxels()` of them in `out`.
 fn make_brick<T: Voxel>(
     (data, box_lo, box_size): (&[T], [u64; 3], [u64; 3]),
-    dims: [u64; 3],
     brick_lo: [u64; 3],
     ix: &BrickIndexer,
-    b: usize,
-    out: &mut [T],
+    out: &mut Vec<T>,
 ) {
-    let clamp = |a: usize, i: usize| ((brick_lo[a] + i as u64).min(dims[a] - 1) - box_lo[a]) as usize;
-    let xs: Vec<usize> = (0..b).map(|u| clamp(0, u)).collect();
+    out.clear();
+    out.resize(ix.voxels(), T::default());
+    let [ex, ey, ez] = ix.extent().map(|e| e as usize);
+    let at = |a: usize, i: usize| (brick_lo[a] - box_lo[a]) as usize + i;
     let (sx, sy) = (box_size[0] as usize, box_size[1] as usize);
-    for w in 0..b {
-        let z = clamp(2, w);
-        for v in 0..b {
-            let y = clamp(1, v);
-            let row = &data[(z * sy + y) * sx..(z * sy + y + 1) * sx];
-            let base = ix.y[v] + ix.z[w];
-            for (u, &x) in xs.iter().enumerate() {
-                out[(base + ix.x[u]) as usize] = row[x];
+    for w in 0..ez {
+        let z = at(2, w);
+        for v in 0..ey {
+            let y = at(1, v);
+            let row = &data[(z * sy + y) * sx + at(0, 0)..][..ex];
+            let base = ix.y()[v] + ix.z()[w];
+            for (u, &x) in row.iter().enumerate() {
+                out[(base + ix.x()[u]) as usize] = x;
             }
         }
     }
 }
 
-/// Min/max/constant/CRC of a finished brick, and its write when it is not constant.
-fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result<BrickResult<T>, VolumeError> {
+/// Min/max/constant test and CRC of a finished brick (over its valid voxels, which are all it
+/// holds); for a stored brick, its bytes are left little-endian in `brick` for [`write_bricks`],
+/// which sets the offset.
+fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
     let first = brick[0];
     let fb = first.bits();
     let constant = brick.iter().all(|v| v.bits() == fb);
     if constant {
         let v = first.to_f64();
-        return Ok(BrickResult {
+        return BrickResult {
             node,
             node_rec: Node {
                 range_min: f64::INFINITY,
@@ -619,7 +639,7 @@ fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result
                 flags: 0,
             },
             value: first,
-        });
+        };
     }
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in brick.iter() {
@@ -639,25 +659,69 @@ fn finish_brick<T: Voxel>(ctx: &Ctx<'_>, node: usize, brick: &mut [T]) -> Result
             *v = bytemuck::pod_read_unaligned(&le[..T::DTYPE.size()]);
         }
     }
-    let bytes: &[u8] = bytemuck::cast_slice(brick);
-    let crc = checksum(bytes);
-    let offset = ctx.next_offset.fetch_add(ctx.brick_bytes, Ordering::Relaxed);
-    ctx.data
-        .write_all_at(bytes, offset)
-        .map_err(|e| write_error(ctx.data_path, e))?;
-    Ok(BrickResult {
+    let crc = checksum(bytemuck::cast_slice(brick));
+    BrickResult {
         node,
         node_rec: Node {
             range_min: f64::INFINITY,
             range_max: f64::NEG_INFINITY,
             brick_min: lo,
             brick_max: hi,
-            offset,
+            // Set by `write_bricks`; anything but NOT_STORED marks the brick as stored.
+            offset: 0,
             crc,
             flags: 0,
         },
         value: T::default(),
-    })
+    }
+}
+
+/// Make, check and write `bricks` (of `level`, in node order): workers build and check up to
+/// `scratch.len()` bricks at once, then their offsets are assigned in node order and they are
+/// written in parallel. So the data file is the same for any thread count and any tiling.
+fn write_bricks<T: Voxel>(
+    ctx: &Ctx<'_>,
+    pool: &rayon::ThreadPool,
+    level: usize,
+    bricks: &[[u64; 3]],
+    scratch: &mut [Vec<T>],
+    make: impl Fn([u64; 3], &BrickIndexer, &mut Vec<T>) + Sync,
+) -> Result<Vec<BrickResult<T>>, VolumeError> {
+    let g = ctx.geometry;
+    let mut all = Vec::with_capacity(bricks.len());
+    for chunk in bricks.chunks(scratch.len()) {
+        let scratch = &mut scratch[..chunk.len()];
+        let mut results: Vec<BrickResult<T>> = pool.install(|| {
+            chunk
+                .par_iter()
+                .zip(scratch.par_iter_mut())
+                .map(|(&bi, buf)| {
+                    let node = g.node_index(level, bi) as usize;
+                    make(bi, ctx.indexer(node), buf);
+                    finish_brick(node, buf)
+                })
+                .collect()
+        });
+        for r in results.iter_mut().filter(|r| r.node_rec.offset != NOT_STORED) {
+            let len = (ctx.indexer(r.node).voxels() * T::DTYPE.size()) as u64;
+            let offset = ctx.next_offset.load(Ordering::Relaxed);
+            r.node_rec.offset = offset;
+            ctx.next_offset.store(page_round(offset + len), Ordering::Relaxed);
+        }
+        pool.install(|| {
+            results
+                .par_iter()
+                .zip(scratch.par_iter())
+                .filter(|(r, _)| r.node_rec.offset != NOT_STORED)
+                .try_for_each(|(r, buf)| {
+                    ctx.data
+                        .write_all_at(bytemuck::cast_slice(buf), r.node_rec.offset)
+                        .map_err(|e| write_error(ctx.data_path, e))
+                })
+        })?;
+        all.extend(results);
+    }
+    Ok(all)
 }
 
 fn write_error(path: &Path, e: std::io::Error) -> VolumeError {
@@ -683,7 +747,6 @@ fn build_level<T: Voxel>(
     let g = ctx.geometry;
     let lg = *g.level(level);
     let c = ctx.brick - 1;
-    let b = ctx.brick as usize;
     let vs = T::DTYPE.size() as u64;
     let mut tiles = Vec::new();
     for z in (0..lg.bricks[2]).step_by(tb[2] as usize) {
@@ -754,6 +817,8 @@ fn build_level<T: Voxel>(
                 }
             }
         });
+        // Two bricks per worker between offset assignments, so no worker waits on one brick.
+        let mut scratch: Vec<Vec<T>> = (0..2 * pool.current_num_threads()).map(|_| Vec::new()).collect();
         let result = (|| {
             for _ in 0..tiles.len() {
                 let msg = full_rx.recv().map_err(|_| VolumeError::Cancelled)?;
@@ -768,18 +833,14 @@ fn build_level<T: Voxel>(
                         }
                     }
                 }
-                let results: Vec<BrickResult<T>> = pool.install(|| {
-                    bricks
-                        .par_iter()
-                        .map_init(
-                            || vec![T::default(); b * b * b],
-                            |scratch, &bi| {
-                                let node = g.node_index(level, bi) as usize;
-                                make_brick((&buf, lo, size), lg.dims, g.brick_origin(bi), &ctx.indexer, b, scratch);
-                                finish_brick(ctx, node, scratch)
-                            },
-                        )
-                        .collect::<Result<_, _>>()
+                // Tiles cover consecutive runs of the level's node order (`plan_tile` shrinks
+                // y before x and grows z only for whole slabs), so bricks in tile order are in
+                // node order.
+                debug_assert!(bricks.iter().enumerate().all(|(i, &bi)| {
+                    g.node_index(level, bi) == g.node_index(level, bricks[0]) + i as u64
+                }));
+                let results = write_bricks(ctx, pool, level, &bricks, &mut scratch, |bi, ix, out| {
+                    make_brick((&buf, lo, size), g.brick_origin(bi), ix, out)
                 })?;
                 all.extend(results);
                 // Progress in voxels this tile owns (the shared border counted once overall).
@@ -935,9 +996,11 @@ fn convert_typed<T: Voxel>(
         .num_threads(threads)
         .build()
         .map_err(|e| VolumeError::Invalid(format!("cannot start {threads} worker threads: {e}")))?;
+    let (indexers, shapes) = crate::tree::brick_shapes(opts.layout, &geometry);
     let ctx = Ctx {
         geometry: &geometry,
-        indexer: BrickIndexer::new(opts.brick as u32, opts.layout),
+        indexers,
+        shapes,
         brick: opts.brick,
         data: &data,
         data_path: &data_path,
@@ -1041,7 +1104,9 @@ fn convert_typed<T: Voxel>(
     finish_octree(&geometry, &mut tree);
 
     // Data first, durable; then metadata; then the directory.
+    // The last brick's page is completed with zeros: the file is exactly `data_bytes` long.
     let data_bytes = ctx.next_offset.load(Ordering::Relaxed);
+    data.set_len(data_bytes).map_err(|e| write_error(&data_path, e))?;
     data.sync_all().map_err(|e| write_error(&data_path, e))?;
     drop(data);
     let l0 = geometry.level(0);

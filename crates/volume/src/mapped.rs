@@ -117,14 +117,14 @@ pub struct ReadStore {
     file: File,
     path: PathBuf,
     buf: Option<memmap2::MmapMut>,
-    brick_bytes: usize,
-    /// Per brick slot: 0 not loaded, 1 loading, 2 ready.
+    /// Per page of the file (bricks start on pages): 0 not loaded, 1 loading, 2 ready.
     state: Vec<std::sync::atomic::AtomicU8>,
+    loaded: std::sync::atomic::AtomicU64,
     error: std::sync::Mutex<Option<String>>,
 }
 
 impl ReadStore {
-    pub fn open(path: &Path, len: u64, brick_bytes: u64) -> Result<ReadStore, VolumeError> {
+    pub fn open(path: &Path, len: u64) -> Result<ReadStore, VolumeError> {
         let file = File::open(path).map_err(VolumeError::io(path))?;
         let actual = file.metadata().map_err(VolumeError::io(path))?.len();
         if actual < len {
@@ -144,35 +144,35 @@ impl ReadStore {
                     .map_err(VolumeError::io(path))?,
             )
         };
-        let slots = (len / brick_bytes) as usize;
+        let pages = len.div_ceil(voxcast_format::PAGE) as usize;
         Ok(ReadStore {
             file,
             path: path.to_path_buf(),
             buf,
-            brick_bytes: brick_bytes as usize,
-            state: (0..slots).map(|_| std::sync::atomic::AtomicU8::new(0)).collect(),
+            state: (0..pages).map(|_| std::sync::atomic::AtomicU8::new(0)).collect(),
+            loaded: 0.into(),
             error: std::sync::Mutex::new(None),
         })
     }
 
-    /// The brick at byte `offset` (a multiple of the brick size inside the store), read and
-    /// checked against `crc` on first use.
-    pub fn brick(&self, offset: u64, crc: u32) -> &[u8] {
+    /// The `len` bytes of the brick at byte `offset` (page-aligned, inside the store; the
+    /// octree's validation guarantees both), read and checked against `crc` on first use.
+    pub fn brick(&self, offset: u64, len: u64, crc: u32) -> &[u8] {
         use std::os::unix::fs::FileExt;
         use std::sync::atomic::Ordering;
         let buf = self.buf.as_ref().expect("a stored brick implies a non-empty data file");
-        let slot = offset as usize / self.brick_bytes;
-        let start = slot * self.brick_bytes;
-        let state = &self.state[slot];
+        let (start, len) = (offset as usize, len as usize);
+        assert!(start.is_multiple_of(voxcast_format::PAGE as usize) && start + len <= buf.len());
+        let state = &self.state[start / voxcast_format::PAGE as usize];
         if state.load(Ordering::Acquire) != 2 {
             if state
                 .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
                 .is_ok()
             {
-                // SAFETY: state 1 makes this thread the only writer of this slot, and no reader
-                // looks at the slot before it becomes 2; the range lies inside `buf`.
-                let dst =
-                    unsafe { std::slice::from_raw_parts_mut(buf.as_ptr().add(start) as *mut u8, self.brick_bytes) };
+                // SAFETY: state 1 makes this thread the only writer of this brick's range (bricks
+                // do not overlap), and no reader looks at it before it becomes 2; the range lies
+                // inside `buf` (asserted above).
+                let dst = unsafe { std::slice::from_raw_parts_mut(buf.as_ptr().add(start) as *mut u8, len) };
                 let result = self.file.read_exact_at(dst, offset);
                 let problem = match result {
                     Err(e) => Some(format!(
@@ -189,6 +189,7 @@ impl ReadStore {
                     dst.fill(0);
                     self.error.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(p);
                 }
+                self.loaded.fetch_add(len as u64, Ordering::Relaxed);
                 state.store(2, Ordering::Release);
             } else {
                 while state.load(Ordering::Acquire) != 2 {
@@ -196,7 +197,7 @@ impl ReadStore {
                 }
             }
         }
-        &buf[start..start + self.brick_bytes]
+        &buf[start..start + len]
     }
 
     /// The first read or checksum error since opening, if any.
@@ -206,20 +207,15 @@ impl ReadStore {
 
     /// Whether the brick at byte `offset` has been read already.
     pub fn is_loaded(&self, offset: u64) -> bool {
-        let slot = offset as usize / self.brick_bytes;
+        let page = (offset / voxcast_format::PAGE) as usize;
         self.state
-            .get(slot)
+            .get(page)
             .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
     }
 
     /// Bytes of bricks loaded so far.
     pub fn loaded_bytes(&self) -> u64 {
-        let ready = self
-            .state
-            .iter()
-            .filter(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
-            .count();
-        (ready * self.brick_bytes) as u64
+        self.loaded.load(std::sync::atomic::Ordering::Relaxed)
     }
 }
 

@@ -4,16 +4,18 @@
 use crate::{Brick, RawVolume, TreeVolume};
 use voxcast_format::{BrickIndexer, Voxel};
 
-/// Trilinear sample of a stored brick at brick-local coordinates `p` in `[0, B-1]^3`.
+/// Trilinear sample of a stored brick at brick-local coordinates `p` in `[0, B-1]^3`. `ix` is
+/// the brick's own indexer (for an edge brick, reads past its extent return the last valid
+/// voxel, so the result is the same as from a brick padded by replication).
 #[inline(always)]
 pub fn sample_brick<T: Voxel>(data: &[T], ix: &BrickIndexer, brick: usize, p: [f32; 3]) -> f32 {
     let max = (brick - 2) as f32;
     let c = p.map(|v| v.floor().clamp(0.0, max));
     let f = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
     let (u, v, w) = (c[0] as usize, c[1] as usize, c[2] as usize);
-    let (x0, x1) = (ix.x[u], ix.x[u + 1]);
-    let (y0, y1) = (ix.y[v], ix.y[v + 1]);
-    let (z0, z1) = (ix.z[w], ix.z[w + 1]);
+    let (x0, x1) = (ix.x()[u], ix.x()[u + 1]);
+    let (y0, y1) = (ix.y()[v], ix.y()[v + 1]);
+    let (z0, z1) = (ix.z()[w], ix.z()[w + 1]);
     let at = |i: u32| data[i as usize].to_f32();
     let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
     let c00 = lerp(at(x0 + y0 + z0), at(x1 + y0 + z0), f[0]);
@@ -25,9 +27,9 @@ pub fn sample_brick<T: Voxel>(data: &[T], ix: &BrickIndexer, brick: usize, p: [f
 
 /// Sample a brick (stored or constant) at brick-local coordinates.
 #[inline(always)]
-pub fn sample_brick_ref<T: Voxel>(brick: Brick<'_, T>, ix: &BrickIndexer, edge: usize, p: [f32; 3]) -> f32 {
+pub fn sample_brick_ref<T: Voxel>(brick: Brick<'_, T>, edge: usize, p: [f32; 3]) -> f32 {
     match brick {
-        Brick::Stored(d) => sample_brick(d, ix, edge, p),
+        Brick::Stored(d, ix) => sample_brick(d, ix, edge, p),
         Brick::Constant(v) => v,
     }
 }
@@ -58,13 +60,7 @@ impl TreeVolume {
     #[inline]
     pub fn sample<T: Voxel>(&self, level: usize, p: [f32; 3]) -> f32 {
         let (node, local) = self.locate(level, p);
-        let n = &self.nodes()[node];
-        sample_brick_ref(
-            self.brick::<T>(n),
-            self.indexer(),
-            self.geometry().brick() as usize,
-            local,
-        )
+        sample_brick_ref(self.brick::<T>(node), self.geometry().brick() as usize, local)
     }
 
     /// Trilinear sample at normalized coordinates `n` in `[0,1]^3` (0 = first voxel, 1 = last).

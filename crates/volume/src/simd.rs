@@ -6,7 +6,12 @@
 //!
 //! Gathers read 32 bits per lane. For 1- and 2-byte voxels the read offset is clamped so that it
 //! never passes the brick's last byte (the value is then shifted out of the high bytes), so a
-//! brick that ends a mapping is never over-read.
+//! brick that ends a mapping is never over-read. A brick of under 4 bytes (an edge brick of a
+//! volume one voxel thin on two axes) takes the scalar loop.
+//!
+//! A full brick's offsets are computed from its layout (Morton bit spreading or row-major
+//! strides); an edge brick's come from its indexer's tables by gathers, which also clamp reads
+//! past its extent to the last valid voxel.
 
 use crate::sampler::sample_brick;
 use std::sync::OnceLock;
@@ -69,7 +74,7 @@ pub fn simd_level() -> SimdLevel {
 }
 
 /// Trilinear samples of one stored brick at N brick-local positions (each in `[0, B-1]^3`).
-/// `data` holds the brick's B^3 voxels; `edge` is B.
+/// `data` holds the brick's voxels (`ix.voxels()` of them); `ix` is its indexer; `edge` is B.
 #[inline]
 pub fn sample_brick_lanes<T: Voxel, const N: usize>(
     data: &[T],
@@ -96,23 +101,25 @@ pub fn sample_brick_lanes_with<T: Voxel, const N: usize>(
     z: &[f32; N],
     out: &mut [f32; N],
 ) {
-    assert!(data.len() >= edge * edge * edge && (16..=256).contains(&edge) && ix.edge as usize == edge);
+    assert!(data.len() >= ix.voxels() && (16..=256).contains(&edge) && ix.edge() as usize == edge);
     #[cfg(target_arch = "x86_64")]
     {
         let level = level.min(SimdLevel::detect());
         let bytes: &[u8] = bytemuck::cast_slice(data);
-        if level == SimdLevel::Avx512 && N.is_multiple_of(16) {
+        if level == SimdLevel::Avx512 && N.is_multiple_of(16) && bytes.len() >= 4 {
             for c in (0..N).step_by(16) {
                 // SAFETY: AVX-512F is present (checked above); indices stay inside `bytes` because
-                // coordinates are clamped to [0, B-2] + 1 and reads are clamped to the slice end.
-                unsafe { x86::sample16::<T>(bytes, ix.layout, edge, &x[c..], &y[c..], &z[c..], &mut out[c..]) };
+                // coordinates are clamped to [0, B-2] + 1, every index the indexer forms is below
+                // `ix.voxels()` <= data.len() (its invariant), the tables have B entries, and
+                // reads are clamped to the slice end (which is at least 4 bytes long).
+                unsafe { x86::sample16::<T>(bytes, ix, &x[c..], &y[c..], &z[c..], &mut out[c..]) };
             }
             return;
         }
-        if level >= SimdLevel::Avx2 && N.is_multiple_of(8) && T::DTYPE != DType::U32 {
+        if level >= SimdLevel::Avx2 && N.is_multiple_of(8) && T::DTYPE != DType::U32 && bytes.len() >= 4 {
             for c in (0..N).step_by(8) {
                 // SAFETY: AVX2 and FMA are present (checked above); same bounds argument.
-                unsafe { x86::sample8::<T>(bytes, ix.layout, edge, &x[c..], &y[c..], &z[c..], &mut out[c..]) };
+                unsafe { x86::sample8::<T>(bytes, ix, &x[c..], &y[c..], &z[c..], &mut out[c..]) };
             }
             return;
         }
@@ -232,13 +239,13 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn sample16<T: Voxel>(
         bytes: &[u8],
-        layout: Layout,
-        edge: usize,
+        ix: &BrickIndexer,
         x: &[f32],
         y: &[f32],
         z: &[f32],
         out: &mut [f32],
     ) {
+        let edge = ix.edge() as usize;
         let maxc = _mm512_set1_ps((edge - 2) as f32);
         let zero = _mm512_setzero_ps();
         // Cell corner (clamped to [0, B-2]) and fraction per axis.
@@ -252,8 +259,18 @@ mod x86 {
         let (uz, fz) = split(z.as_ptr());
         let one = _mm512_set1_epi32(1);
         // Array offsets of the two corner planes per axis, for the brick's layout.
+        let table = |t: &[u32], u: __m512i| _mm512_i32gather_epi32::<4>(u, t.as_ptr() as *const i32);
+        let layout = if ix.is_full() { Some(ix.layout()) } else { None };
         let (x0, x1, y0, y1, z0, z1) = match layout {
-            Layout::Morton => (
+            None => (
+                table(ix.x(), ux),
+                table(ix.x(), _mm512_add_epi32(ux, one)),
+                table(ix.y(), uy),
+                table(ix.y(), _mm512_add_epi32(uy, one)),
+                table(ix.z(), uz),
+                table(ix.z(), _mm512_add_epi32(uz, one)),
+            ),
+            Some(Layout::Morton) => (
                 spread16(ux),
                 spread16(_mm512_add_epi32(ux, one)),
                 _mm512_slli_epi32::<1>(spread16(uy)),
@@ -261,7 +278,7 @@ mod x86 {
                 _mm512_slli_epi32::<2>(spread16(uz)),
                 _mm512_slli_epi32::<2>(spread16(_mm512_add_epi32(uz, one))),
             ),
-            Layout::Linear => {
+            Some(Layout::Linear) => {
                 let b = _mm512_set1_epi32(edge as i32);
                 let bb = _mm512_set1_epi32((edge * edge) as i32);
                 let y0 = _mm512_mullo_epi32(uy, b);
@@ -288,13 +305,13 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn sample8<T: Voxel>(
         bytes: &[u8],
-        layout: Layout,
-        edge: usize,
+        ix: &BrickIndexer,
         x: &[f32],
         y: &[f32],
         z: &[f32],
         out: &mut [f32],
     ) {
+        let edge = ix.edge() as usize;
         let maxc = _mm256_set1_ps((edge - 2) as f32);
         let zero = _mm256_setzero_ps();
         let split = |p: *const f32| {
@@ -306,8 +323,18 @@ mod x86 {
         let (uy, fy) = split(y.as_ptr());
         let (uz, fz) = split(z.as_ptr());
         let one = _mm256_set1_epi32(1);
+        let table = |t: &[u32], u: __m256i| _mm256_i32gather_epi32::<4>(t.as_ptr() as *const i32, u);
+        let layout = if ix.is_full() { Some(ix.layout()) } else { None };
         let (x0, x1, y0, y1, z0, z1) = match layout {
-            Layout::Morton => (
+            None => (
+                table(ix.x(), ux),
+                table(ix.x(), _mm256_add_epi32(ux, one)),
+                table(ix.y(), uy),
+                table(ix.y(), _mm256_add_epi32(uy, one)),
+                table(ix.z(), uz),
+                table(ix.z(), _mm256_add_epi32(uz, one)),
+            ),
+            Some(Layout::Morton) => (
                 spread8(ux),
                 spread8(_mm256_add_epi32(ux, one)),
                 _mm256_slli_epi32::<1>(spread8(uy)),
@@ -315,7 +342,7 @@ mod x86 {
                 _mm256_slli_epi32::<2>(spread8(uz)),
                 _mm256_slli_epi32::<2>(spread8(_mm256_add_epi32(uz, one))),
             ),
-            Layout::Linear => {
+            Some(Layout::Linear) => {
                 let b = _mm256_set1_epi32(edge as i32);
                 let bb = _mm256_set1_epi32((edge * edge) as i32);
                 let y0 = _mm256_mullo_epi32(uy, b);
@@ -396,7 +423,14 @@ mod tests {
     }
 
     fn check<T: Voxel>(edge: usize, layout: Layout, seed: u64, make: impl Fn(u64) -> T) {
-        let n = edge * edge * edge;
+        check_extent(edge, [edge as u32; 3], layout, seed, make)
+    }
+
+    /// Every kernel against the scalar sampler on a brick of `extent` valid voxels, at positions
+    /// over the whole `[0, B-1]^3` (past the extent too, where reads clamp to the last voxel).
+    fn check_extent<T: Voxel>(edge: usize, extent: [u32; 3], layout: Layout, seed: u64, make: impl Fn(u64) -> T) {
+        let ix = BrickIndexer::with_extent(edge as u32, layout, extent);
+        let n = ix.voxels();
         let mut g = Guarded::new(n * T::DTYPE.size());
         let mut s = seed;
         for chunk in g.bytes().chunks_exact_mut(T::DTYPE.size()) {
@@ -406,7 +440,6 @@ mod tests {
         let bytes = g.bytes().to_vec();
         let data: &[T] = bytemuck::cast_slice(&bytes);
         let guarded: &[T] = bytemuck::cast_slice(g.bytes());
-        let ix = BrickIndexer::new(edge as u32, layout);
         // FMA and plain lerps round differently; bound the difference by the data's magnitude.
         let scale = data.iter().map(|v| v.to_f32().abs()).fold(1.0f32, f32::max);
         let m = (edge - 1) as f32;
@@ -435,7 +468,7 @@ mod tests {
                     let tol = 4e-7 * scale;
                     assert!(
                         (got[i] - want[i]).abs() <= tol,
-                        "{level:?} {:?} edge {edge} {layout:?} lane {i} at ({},{},{}): {} vs {}",
+                        "{level:?} {:?} edge {edge} {extent:?} {layout:?} lane {i} at ({},{},{}): {} vs {}",
                         T::DTYPE,
                         x[i],
                         y[i],
@@ -468,6 +501,20 @@ mod tests {
                 check::<i16>(edge, layout, 4, |v| v as i16);
                 check::<u32>(edge, layout, 5, |v| v as u32);
                 check::<f32>(edge, layout, 6, |v| (v as f32 / 1000.0) - 3000.0);
+            }
+        }
+    }
+
+    /// Issue 16: edge bricks (only their valid voxels stored) through every kernel, including
+    /// bricks of under 4 bytes and reads past the extent.
+    #[test]
+    fn every_kernel_matches_scalar_on_edge_bricks() {
+        for layout in [Layout::Morton, Layout::Linear] {
+            for extent in [[32, 32, 3], [1, 7, 32], [2, 2, 2], [1, 1, 2], [31, 2, 17]] {
+                check_extent::<u8>(32, extent, layout, 1, |v| v as u8);
+                check_extent::<i16>(32, extent, layout, 4, |v| v as i16);
+                check_extent::<u32>(32, extent, layout, 5, |v| v as u32);
+                check_extent::<f32>(32, extent, layout, 6, |v| (v as f32 / 1000.0) - 3000.0);
             }
         }
     }

@@ -4,13 +4,14 @@ use crate::mapped::ReadStore;
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
 use std::path::Path;
-use voxcast_format::{checksum, BrickIndexer, Geometry, Header, Node, Voxel, HEADER_BYTES};
+use voxcast_format::{checksum, BrickIndexer, Geometry, Header, Layout, Node, Voxel, HEADER_BYTES};
 
 /// One brick's voxels, as the samplers see them.
 #[derive(Debug, Clone, Copy)]
 pub enum Brick<'a, T> {
-    /// B^3 voxels in the dataset's layout.
-    Stored(&'a [T]),
+    /// The brick's stored voxels (B^3 in the dataset's layout for a full brick, only the valid
+    /// ones for an edge brick) and the indexer of its shape, which addresses them.
+    Stored(&'a [T], &'a BrickIndexer),
     /// Not stored: every voxel has this value.
     Constant(f32),
 }
@@ -38,8 +39,43 @@ pub struct TreeVolume {
     geometry: Geometry,
     nodes: Vec<Node>,
     data: Store,
-    indexer: BrickIndexer,
+    /// The indexers of every brick shape (index 0 the full brick), at most 8 per level.
+    indexers: Vec<BrickIndexer>,
+    /// Per node, its shape: an index into `indexers`.
+    shapes: Vec<u16>,
     paths: DatasetPaths,
+}
+
+/// The indexers of every brick shape of a dataset and each node's shape. A level has at most 8
+/// shapes: full or the level's last extent, per axis.
+pub(crate) fn brick_shapes(layout: Layout, geometry: &Geometry) -> (Vec<BrickIndexer>, Vec<u16>) {
+    let edge = geometry.brick() as u32;
+    let mut indexers = vec![BrickIndexer::new(edge, layout)];
+    let mut shapes = Vec::with_capacity(geometry.node_count() as usize);
+    for (l, lg) in geometry.levels().iter().enumerate() {
+        let mut of_mask = [0u16; 8];
+        for (mask, slot) in of_mask.iter_mut().enumerate() {
+            let b = [0, 1, 2].map(|a| if mask >> a & 1 != 0 { lg.bricks[a] - 1 } else { 0 });
+            let extent = geometry.brick_valid(l, b).map(|e| e as u32);
+            let extent = [0, 1, 2].map(|a| if mask >> a & 1 != 0 { extent[a] } else { edge });
+            *slot = match indexers.iter().position(|ix| ix.extent() == extent) {
+                Some(i) => i as u16,
+                None => {
+                    indexers.push(BrickIndexer::with_extent(edge, layout, extent));
+                    (indexers.len() - 1) as u16
+                }
+            };
+        }
+        for bz in 0..lg.bricks[2] {
+            for by in 0..lg.bricks[1] {
+                for bx in 0..lg.bricks[0] {
+                    let last = |a: usize, i: u64| ((i + 1 == lg.bricks[a]) as usize) << a;
+                    shapes.push(of_mask[last(0, bx) | last(1, by) | last(2, bz)]);
+                }
+            }
+        }
+    }
+    (indexers, shapes)
 }
 
 impl TreeVolume {
@@ -80,15 +116,16 @@ impl TreeVolume {
                 data.advise_random();
                 Store::Mapped(data)
             }
-            Access::Read => Store::Read(ReadStore::open(&data_path, header.data_bytes, header.brick_bytes())?),
+            Access::Read => Store::Read(ReadStore::open(&data_path, header.data_bytes)?),
         };
-        let indexer = BrickIndexer::new(header.brick as u32, header.layout);
+        let (indexers, shapes) = brick_shapes(header.layout, &geometry);
         Ok(TreeVolume {
             header,
             geometry,
             nodes,
             data,
-            indexer,
+            indexers,
+            shapes,
             paths,
         })
     }
@@ -137,23 +174,47 @@ impl TreeVolume {
             Store::Read(r) => r.loaded_bytes(),
         }
     }
-    /// Whether a node's brick is in memory now: every page of it resident in the page cache
-    /// (mincore), or already read in [`Access::Read`] mode. Bricks that are not stored are
+    /// Whether node `node`'s brick is in memory now: every page of it resident in the page
+    /// cache (mincore), or already read in [`Access::Read`] mode. Bricks that are not stored are
     /// always "resident" (reading them costs nothing).
-    pub fn is_resident(&self, node: &Node) -> bool {
-        if node.is_constant() {
+    pub fn is_resident(&self, node: usize) -> bool {
+        let n = &self.nodes[node];
+        if n.is_constant() {
             return true;
         }
-        let len = self.header.brick_bytes();
+        let len = self.stored_bytes(node);
         match &self.data {
-            Store::Mapped(m) => m.resident_bytes(node.offset, len) >= len,
-            Store::Read(r) => r.is_loaded(node.offset),
+            Store::Mapped(m) => m.resident_bytes(n.offset, len) >= len,
+            Store::Read(r) => r.is_loaded(n.offset),
         }
     }
 
+    /// The indexer of a full brick (B^3 voxels in the dataset's layout).
     pub fn indexer(&self) -> &BrickIndexer {
-        &self.indexer
+        &self.indexers[0]
     }
+
+    /// The indexer of node `node`'s brick shape (the full one, or its edge brick's extent).
+    #[inline]
+    pub fn brick_indexer(&self, node: usize) -> &BrickIndexer {
+        &self.indexers[self.shapes[node] as usize]
+    }
+
+    /// The indexers of every brick shape in the dataset (the full brick's first).
+    pub fn indexers(&self) -> &[BrickIndexer] {
+        &self.indexers
+    }
+
+    /// Bytes node `node`'s brick takes in the data file (its valid voxels; 0 when not stored).
+    #[inline]
+    pub fn stored_bytes(&self, node: usize) -> u64 {
+        if self.nodes[node].is_constant() {
+            0
+        } else {
+            (self.brick_indexer(node).voxels() * self.header.dtype.size()) as u64
+        }
+    }
+
     /// Index of the top (coarsest) level.
     pub fn top_level(&self) -> usize {
         self.geometry.level_count() - 1
@@ -165,36 +226,40 @@ impl TreeVolume {
         &self.nodes[self.geometry.node_index(l, b) as usize]
     }
 
-    /// The stored bytes of a node's brick, or `None` when it is not stored.
+    /// The stored bytes of node `node`'s brick, or `None` when it is not stored.
     #[inline]
-    pub fn brick_bytes(&self, node: &Node) -> Option<&[u8]> {
-        if node.is_constant() {
+    pub fn brick_bytes(&self, node: usize) -> Option<&[u8]> {
+        let n = &self.nodes[node];
+        if n.is_constant() {
             return None;
         }
+        let len = self.stored_bytes(node);
         match &self.data {
             Store::Mapped(m) => {
-                let start = node.offset as usize;
-                Some(&m.bytes()[start..start + self.header.brick_bytes() as usize])
+                // In bounds: opening checked every brick's end against data_bytes <= the length.
+                let start = n.offset as usize;
+                Some(&m.bytes()[start..start + len as usize])
             }
-            Store::Read(r) => Some(r.brick(node.offset, node.crc)),
+            Store::Read(r) => Some(r.brick(n.offset, len, n.crc)),
         }
     }
 
-    /// A node's brick typed as `T`. `T` must be the dataset's voxel type.
+    /// Node `node`'s brick typed as `T`. `T` must be the dataset's voxel type.
     #[inline]
-    pub fn brick<T: Voxel>(&self, node: &Node) -> Brick<'_, T> {
+    pub fn brick<T: Voxel>(&self, node: usize) -> Brick<'_, T> {
         debug_assert_eq!(T::DTYPE, self.header.dtype);
         match self.brick_bytes(node) {
             // Bricks are page-aligned in a page-aligned mapping, so the cast cannot fail.
-            Some(b) => Brick::Stored(bytemuck::cast_slice(b)),
-            None => Brick::Constant(node.brick_min as f32),
+            Some(b) => Brick::Stored(bytemuck::cast_slice(b), self.brick_indexer(node)),
+            None => Brick::Constant(self.nodes[node].brick_min as f32),
         }
     }
 
-    /// Ask the kernel to read a node's brick now (whole brick, asynchronously).
-    pub fn prefetch(&self, node: &Node) {
+    /// Ask the kernel to read node `node`'s brick now (whole brick, asynchronously).
+    pub fn prefetch(&self, node: usize) {
+        let n = &self.nodes[node];
         match &self.data {
-            Store::Mapped(m) if !node.is_constant() => m.will_need(node.offset, self.header.brick_bytes()),
+            Store::Mapped(m) if !n.is_constant() => m.will_need(n.offset, self.stored_bytes(node)),
             _ => {}
         }
     }
@@ -207,7 +272,7 @@ impl TreeVolume {
             .par_iter()
             .enumerate()
             .filter_map(|(i, n)| {
-                let bytes = self.brick_bytes(n)?;
+                let bytes = self.brick_bytes(i)?;
                 let computed = checksum(bytes);
                 progress(bytes.len() as u64);
                 (computed != n.crc).then_some((i, computed))
@@ -300,8 +365,8 @@ mod tests {
             .unwrap()
             .set_len(0)
             .unwrap();
-        for n in vol.nodes().iter().filter(|n| !n.is_constant()) {
-            assert!(vol.brick_bytes(n).unwrap().iter().all(|&b| b == 0));
+        for i in (0..vol.nodes().len()).filter(|&i| !vol.nodes()[i].is_constant()) {
+            assert!(vol.brick_bytes(i).unwrap().iter().all(|&b| b == 0));
         }
         assert!(vol.read_error().is_some());
     }

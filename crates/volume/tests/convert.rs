@@ -129,8 +129,8 @@ fn trilinear<T: Voxel>(v: &[T], d: [u64; 3], p: [f32; 3]) -> f64 {
 
 /// The stored voxel (u, v, w) of a node's brick.
 fn brick_voxel<T: Voxel>(tv: &TreeVolume, node: usize, u: usize, v: usize, w: usize) -> T {
-    match tv.brick::<T>(&tv.nodes()[node]) {
-        Brick::Stored(d) => d[tv.indexer().index(u, v, w)],
+    match tv.brick::<T>(node) {
+        Brick::Stored(d, ix) => d[ix.index(u, v, w)],
         Brick::Constant(_) => T::from_f64(tv.nodes()[node].brick_min),
     }
 }
@@ -658,6 +658,6 @@ fn thread_count_does_not_change_the_dataset() {
             (nb.range_min, nb.range_max, nb.brick_min, nb.brick_max, nb.crc, nb.flags),
             "node {i}"
         );
-        assert_eq!(a.brick_bytes(na), b.brick_bytes(nb));
+        assert_eq!(a.brick_bytes(i), b.brick_bytes(i));
     }
 }
