@@ -220,9 +220,9 @@ fn tight_loop(data: &[u16], ix: &BrickIndexer, pos: &[([f32; 16], [f32; 16], [f3
                 // SAFETY: u, v, w <= 62 so u+1 etc. index the 64-entry tables, and table sums are
                 // below 64^3 = data.len().
                 let at = |a: usize, b: usize, c: usize| unsafe {
-                    *data
-                        .get_unchecked((ix.x.get_unchecked(a) + ix.y.get_unchecked(b) + ix.z.get_unchecked(c)) as usize)
-                        as f32
+                    *data.get_unchecked(
+                        (ix.x().get_unchecked(a) + ix.y().get_unchecked(b) + ix.z().get_unchecked(c)) as usize,
+                    ) as f32
                 };
                 let c00 = at(u, v, w) + (at(u + 1, v, w) - at(u, v, w)) * fx;
                 let c10 = at(u, v + 1, w) + (at(u + 1, v + 1, w) - at(u, v + 1, w)) * fx;

@@ -137,7 +137,8 @@ impl Geometry {
         b.map(|i| i * (self.brick - 1))
     }
 
-    /// Voxels of brick `b` at level `l` that hold real data (the rest is padding), per axis.
+    /// Valid voxels of brick `b` at level `l` per axis, `min(n - origin, B)`: what the brick
+    /// stores (B on every axis for a full brick, fewer for an edge brick).
     pub fn brick_valid(&self, l: usize, b: [u64; 3]) -> [u64; 3] {
         let o = self.brick_origin(b);
         let d = self.levels[l].dims;

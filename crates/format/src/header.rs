@@ -415,13 +415,18 @@ mod tests {
         let (h, g, nodes) = sample();
         let check = |h: &Header, nodes: &[Node]| {
             let (oct, crc) = Header::encode_octree(nodes);
-            let h = Header { octree_crc: crc, ..h.clone() };
+            let h = Header {
+                octree_crc: crc,
+                ..h.clone()
+            };
             h.decode_octree(&g, &oct).map(|_| ())
         };
         check(&h, &nodes).unwrap();
         let stored: Vec<usize> = (0..nodes.len()).filter(|&i| !nodes[i].is_constant()).collect();
         // An edge brick takes less than a full one: [100, 70, 40] with B = 32 has edge bricks.
-        assert!(stored.windows(2).any(|w| nodes[w[1]].offset - nodes[w[0]].offset < h.brick_bytes()));
+        assert!(stored
+            .windows(2)
+            .any(|w| nodes[w[1]].offset - nodes[w[0]].offset < h.brick_bytes()));
         for (what, delta) in [("gap", PAGE as i64), ("overlap", -(PAGE as i64))] {
             let mut bad = nodes.clone();
             bad[stored[1]].offset = (bad[stored[1]].offset as i64 + delta) as u64;

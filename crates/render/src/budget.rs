@@ -133,7 +133,7 @@ impl BudgetState {
         let top = vol.geometry().node_index(vol.top_level(), [0; 3]) as usize;
         s.allowed.insert(top);
         if !vol.nodes()[top].is_constant() {
-            s.spent.store(vol.header().brick_bytes(), Ordering::Relaxed);
+            s.spent.store(vol.stored_bytes(top), Ordering::Relaxed);
         }
         s
     }
@@ -267,14 +267,16 @@ fn costs_bytes(node: &Node, tables: &TfTables) -> bool {
 /// of those bytes are resident now.
 fn children_cost(vol: &TreeVolume, tables: &TfTables, l: usize, b: [u64; 3], residency: bool) -> (u64, u64) {
     let g = vol.geometry();
-    let bytes = vol.header().brick_bytes();
     let (mut cost, mut resident) = (0, 0);
     for c in 0..8u8 {
         if let Some(child) = g.child(l, b, c) {
-            let node = &vol.nodes()[g.node_index(l - 1, child) as usize];
+            let index = g.node_index(l - 1, child) as usize;
+            let node = &vol.nodes()[index];
             if costs_bytes(node, tables) {
+                // An edge brick costs only its valid voxels.
+                let bytes = vol.stored_bytes(index);
                 cost += bytes;
-                if residency && vol.is_resident(node) {
+                if residency && vol.is_resident(index) {
                     resident += bytes;
                 }
             }

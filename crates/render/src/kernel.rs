@@ -23,8 +23,8 @@ use voxcast_volume::Brick;
 
 /// What every ray integrating one brick shares.
 pub(crate) struct BrickArgs<'a, T> {
+    /// The brick, with its own indexer when stored (an edge brick holds only its valid voxels).
     pub brick: Brick<'a, T>,
-    pub ix: &'a BrickIndexer,
     /// Brick edge B.
     pub edge: usize,
     /// Index-space position of the brick's voxel (0, 0, 0).
@@ -38,16 +38,17 @@ pub(crate) struct BrickArgs<'a, T> {
     pub tables: &'a TfTables,
 }
 
-/// True when every index the tables of `ix` can form is below `edge^3` and the tables cover
-/// `edge` entries: what [`Sampler`]'s unchecked reads rely on. Checked once per frame.
+/// True when every index the tables of `ix` can form is below `ix.voxels()` and the tables
+/// cover `edge` entries: what [`Sampler`]'s unchecked reads rely on. `BrickIndexer` keeps this
+/// by construction; checked once per frame for the dataset's full-brick indexer all the same.
 pub(crate) fn indexer_fits(ix: &BrickIndexer, edge: usize) -> bool {
     let max = |t: &[u32]| t.iter().take(edge).copied().max().unwrap_or(0) as usize;
     edge >= 2
-        && ix.edge as usize == edge
-        && ix.x.len() >= edge
-        && ix.y.len() >= edge
-        && ix.z.len() >= edge
-        && max(&ix.x) + max(&ix.y) + max(&ix.z) < edge * edge * edge
+        && ix.edge() as usize == edge
+        && ix.x().len() >= edge
+        && ix.y().len() >= edge
+        && ix.z().len() >= edge
+        && max(ix.x()) + max(ix.y()) + max(ix.z()) < ix.voxels()
 }
 
 /// A brick ready for scalar trilinear sampling at brick-local coordinates.
@@ -61,12 +62,16 @@ pub(crate) enum Sampler<'a, T> {
 }
 
 impl<'a, T: Voxel> Sampler<'a, T> {
-    /// `fits` must be [`indexer_fits`]`(ix, edge)` (computed once per frame).
+    /// `fits` must be [`indexer_fits`] of the dataset's full-brick indexer (computed once per
+    /// frame); an edge brick's indexer keeps the same invariant by construction.
     #[inline(always)]
-    pub fn new(brick: Brick<'a, T>, ix: &'a BrickIndexer, edge: usize, fits: bool) -> Self {
+    pub fn new(brick: Brick<'a, T>, edge: usize, fits: bool) -> Self {
         match brick {
-            Brick::Stored(data) => {
-                assert!(fits && data.len() >= edge * edge * edge, "brick and indexer disagree");
+            Brick::Stored(data, ix) => {
+                assert!(
+                    fits && ix.edge() as usize == edge && data.len() >= ix.voxels(),
+                    "brick and indexer disagree"
+                );
                 Sampler::Stored {
                     data,
                     ix,
@@ -89,13 +94,13 @@ impl<'a, T: Voxel> Sampler<'a, T> {
                 let c = p.map(|v| v.clamp(0.0, max) as u32 as f32);
                 let f = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
                 let (u, v, w) = (c[0] as usize, c[1] as usize, c[2] as usize);
-                // SAFETY: u, v, w <= edge - 2, so u + 1 etc. index the tables, which hold at least
-                // `edge` entries; every sum of one entry per table is below edge^3 <= data.len()
-                // (both checked in `new`, the tables by `indexer_fits`).
+                // SAFETY: u, v, w <= edge - 2, so u + 1 etc. index the tables, which hold `edge`
+                // entries; every sum of one entry per table is below ix.voxels() <= data.len()
+                // (the BrickIndexer invariant; the length and edge checked in `new`).
                 unsafe {
-                    let (x0, x1) = (*ix.x.get_unchecked(u), *ix.x.get_unchecked(u + 1));
-                    let (y0, y1) = (*ix.y.get_unchecked(v), *ix.y.get_unchecked(v + 1));
-                    let (z0, z1) = (*ix.z.get_unchecked(w), *ix.z.get_unchecked(w + 1));
+                    let (x0, x1) = (*ix.x().get_unchecked(u), *ix.x().get_unchecked(u + 1));
+                    let (y0, y1) = (*ix.y().get_unchecked(v), *ix.y().get_unchecked(v + 1));
+                    let (z0, z1) = (*ix.z().get_unchecked(w), *ix.z().get_unchecked(w + 1));
                     let at = |i: u32| data.get_unchecked(i as usize).to_f32();
                     let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
                     let c00 = lerp(at(x0 + y0 + z0), at(x1 + y0 + z0), f[0]);
@@ -190,7 +195,7 @@ pub(crate) fn rays<T: Voxel, const N: usize, const PRE: bool>(
     tb: &[f32; N],
     mut mask: u64,
 ) -> u64 {
-    let s = Sampler::new(a.brick, a.ix, a.edge, fits);
+    let s = Sampler::new(a.brick, a.edge, fits);
     let mut samples = 0;
     while mask != 0 {
         let i = mask.trailing_zeros() as usize;
@@ -294,18 +299,41 @@ pub(crate) trait Lanes: Copy {
     /// Table entry `base[i]` per lane (`crate::transfer::entry`): extinction and the three
     /// unscaled colour channels, with 64-bit gathers.
     unsafe fn gather_entry(base: *const u64, i: Self::I) -> (Self, [Self; 3]);
-    /// Trilinear samples of a stored brick (`B^3` voxels of `T` in `data`, edge B = `edge`) at
-    /// brick-local coordinates, clamped to the brick's cells; the same arithmetic as
-    /// `voxcast_volume::simd` (gathers read 32 bits, clamped so they never pass the slice end).
-    /// `data.len() >= edge^3` and `16 <= edge <= 256` are the caller's to check.
-    unsafe fn trilinear<T: Voxel>(data: &[T], morton: bool, edge: usize, x: Self, y: Self, z: Self) -> Self;
+    /// Trilinear samples of a stored brick (`ix.voxels()` voxels of `T` in `data`, edge
+    /// B = `ix.edge()`) at brick-local coordinates, clamped to the brick's cells; the same
+    /// arithmetic as `voxcast_volume::simd` (gathers read 32 bits, clamped so they never pass
+    /// the slice end). Offsets by `addr`: a full brick's layout, or an edge brick's row-major
+    /// extent (`ix.extent()`), corners clamped to its last valid voxel. `data.len() >= ix.voxels()`, `size_of_val(data) >= 4`,
+    /// `16 <= B <= 256` and `addr == Addr::of(ix)` are the caller's to check.
+    unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self;
+}
+
+/// How the vector kernels form a brick's voxel offsets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Addr {
+    /// A full Morton brick: bit spreading.
+    Morton,
+    /// A full row-major brick: strides B and B^2.
+    Linear,
+    /// An edge brick: row-major strides over its extent, corners clamped to its last voxel.
+    Extent,
+}
+
+impl Addr {
+    pub(crate) fn of(ix: &BrickIndexer) -> Addr {
+        match (ix.is_full(), ix.layout()) {
+            (false, _) => Addr::Extent,
+            (true, Layout::Morton) => Addr::Morton,
+            (true, Layout::Linear) => Addr::Linear,
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::Lanes;
+    use super::{Addr, Lanes};
     use std::arch::x86_64::*;
-    use voxcast_format::{DType, Voxel};
+    use voxcast_format::{BrickIndexer, DType, Voxel};
 
     // The trilinear gathers follow `voxcast_volume::simd` (same offsets, clamps and lerps), but
     // take and return registers so they inline into the kernels' loops.
@@ -523,8 +551,9 @@ mod x86 {
             )
         }
         #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(data: &[T], morton: bool, edge: usize, x: Self, y: Self, z: Self) -> Self {
+        unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self {
             let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
+            let edge = ix.edge() as usize;
             let maxc = _mm512_set1_ps((edge - 2) as f32);
             let zero = _mm512_setzero_ps();
             // Cell corner (clamped to [0, B-2]; NaN becomes 0) and fraction per axis.
@@ -544,7 +573,24 @@ mod x86 {
             );
             let one = _mm512_set1_epi32(1);
             // Array offsets of the two corner planes per axis, for the brick's layout.
-            let (x0, x1, y0, y1, z0, z1) = if morton {
+            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Extent {
+                // An edge brick: row-major over its extent, each corner clamped to the last
+                // valid voxel (what its indexer's tables hold).
+                let [ex, ey, ez] = ix.extent().map(|e| _mm512_set1_epi32(e as i32 - 1));
+                let (sy, sz) = (
+                    _mm512_set1_epi32(ix.extent()[0] as i32),
+                    _mm512_set1_epi32((ix.extent()[0] * ix.extent()[1]) as i32),
+                );
+                let (uy1, uz1) = (_mm512_add_epi32(uy, one), _mm512_add_epi32(uz, one));
+                (
+                    _mm512_min_epi32(ux, ex),
+                    _mm512_min_epi32(_mm512_add_epi32(ux, one), ex),
+                    _mm512_mullo_epi32(_mm512_min_epi32(uy, ey), sy),
+                    _mm512_mullo_epi32(_mm512_min_epi32(uy1, ey), sy),
+                    _mm512_mullo_epi32(_mm512_min_epi32(uz, ez), sz),
+                    _mm512_mullo_epi32(_mm512_min_epi32(uz1, ez), sz),
+                )
+            } else if addr == Addr::Morton {
                 (
                     spread16(ux),
                     spread16(_mm512_add_epi32(ux, one)),
@@ -722,8 +768,9 @@ mod x86 {
             )
         }
         #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(data: &[T], morton: bool, edge: usize, x: Self, y: Self, z: Self) -> Self {
+        unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self {
             let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
+            let edge = ix.edge() as usize;
             let maxc = _mm256_set1_ps((edge - 2) as f32);
             let zero = _mm256_setzero_ps();
             // Macros, not closures, so everything inlines under the caller's target features.
@@ -741,7 +788,23 @@ mod x86 {
                 _mm256_cvttps_epi32(cz),
             );
             let one = _mm256_set1_epi32(1);
-            let (x0, x1, y0, y1, z0, z1) = if morton {
+            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Extent {
+                // An edge brick: as in the AVX-512 kernel.
+                let [ex, ey, ez] = ix.extent().map(|e| _mm256_set1_epi32(e as i32 - 1));
+                let (sy, sz) = (
+                    _mm256_set1_epi32(ix.extent()[0] as i32),
+                    _mm256_set1_epi32((ix.extent()[0] * ix.extent()[1]) as i32),
+                );
+                let (uy1, uz1) = (_mm256_add_epi32(uy, one), _mm256_add_epi32(uz, one));
+                (
+                    _mm256_min_epi32(ux, ex),
+                    _mm256_min_epi32(_mm256_add_epi32(ux, one), ex),
+                    _mm256_mullo_epi32(_mm256_min_epi32(uy, ey), sy),
+                    _mm256_mullo_epi32(_mm256_min_epi32(uy1, ey), sy),
+                    _mm256_mullo_epi32(_mm256_min_epi32(uz, ez), sz),
+                    _mm256_mullo_epi32(_mm256_min_epi32(uz1, ez), sz),
+                )
+            } else if addr == Addr::Morton {
                 (
                     spread8(ux),
                     spread8(_mm256_add_epi32(ux, one)),
@@ -894,8 +957,7 @@ trait VecSample<V: Lanes> {
 #[cfg(target_arch = "x86_64")]
 struct BrickVec<'a, V, T> {
     brick: Brick<'a, T>,
-    morton: bool,
-    edge: usize,
+    addr: Addr,
     bo: [V; 3],
     bd: [V; 3],
 }
@@ -906,10 +968,10 @@ impl<V: Lanes, T: Voxel> VecSample<V> for BrickVec<'_, V, T> {
     unsafe fn at(&self, t: V) -> V {
         let (bo, bd) = (&self.bo, &self.bd);
         match self.brick {
-            Brick::Stored(data) => V::trilinear::<T>(
+            Brick::Stored(data, ix) => V::trilinear::<T>(
                 data,
-                self.morton,
-                self.edge,
+                self.addr,
+                ix,
                 t.fma(bd[0], bo[0]),
                 t.fma(bd[1], bo[1]),
                 t.fma(bd[2], bo[2]),
@@ -1055,14 +1117,20 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
         };
     }
     let inv = V::splat(a.inv_scale);
-    if let Brick::Stored(data) = a.brick {
-        assert!(data.len() >= a.edge * a.edge * a.edge && (16..=256).contains(&a.edge));
+    let mut addr = Addr::Morton;
+    if let Brick::Stored(data, ix) = a.brick {
+        if std::mem::size_of_val(data) < 4 {
+            // Under 4 bytes (an edge brick of a volume one voxel thin on two axes): too short
+            // for the 32-bit gathers, so the scalar kernel takes these lanes.
+            return rays::<T, N, PRE>(a, indexer_fits(ix, a.edge), pk, ta, tb, mask << base);
+        }
+        assert!(data.len() >= ix.voxels() && ix.edge() as usize == a.edge && (16..=256).contains(&a.edge));
         assert!(T::DTYPE != DType::U32 || V::W == 16, "AVX2 cannot convert u32 voxels");
+        addr = Addr::of(ix);
     }
     let s = BrickVec {
         brick: a.brick,
-        morton: a.ix.layout == Layout::Morton,
-        edge: a.edge,
+        addr,
         // Brick-local position = bo + t * bd.
         bo: [
             ld!(pk.o[0]).sub(V::splat(a.origin[0])).mul(inv),

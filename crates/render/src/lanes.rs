@@ -107,8 +107,7 @@ pub fn sample_lanes<T: Voxel, const W: usize>(
     z: &[f32; W],
     out: &mut [f32; W],
 ) {
-    assert!(edge >= 2 && data.len() >= edge * edge * edge);
-    assert!(ix.x.len() >= edge && ix.y.len() >= edge && ix.z.len() >= edge);
+    assert!(edge >= 2 && ix.edge() as usize == edge && data.len() >= ix.voxels());
     let max = (edge - 2) as f32;
     let cell = |v: f32| v.floor().clamp(0.0, max);
     for i in 0..W {
@@ -120,16 +119,17 @@ pub fn sample_lanes<T: Voxel, const W: usize>(
             (cz as usize).min(edge - 2),
         );
         // SAFETY: u, v, w <= edge - 2, so u + 1 etc. index the length-`edge` tables (asserted
-        // above), and every table entry of a B-brick indexer is below B^3 <= data.len().
+        // above), and every sum of one entry per table is below ix.voxels() <= data.len() (the
+        // BrickIndexer invariant; the length asserted above).
         let at = |a: u32| unsafe { data.get_unchecked(a as usize).to_f32() };
         let (x0, x1, y0, y1, z0, z1) = unsafe {
             (
-                *ix.x.get_unchecked(u),
-                *ix.x.get_unchecked(u + 1),
-                *ix.y.get_unchecked(v),
-                *ix.y.get_unchecked(v + 1),
-                *ix.z.get_unchecked(w),
-                *ix.z.get_unchecked(w + 1),
+                *ix.x().get_unchecked(u),
+                *ix.x().get_unchecked(u + 1),
+                *ix.y().get_unchecked(v),
+                *ix.y().get_unchecked(v + 1),
+                *ix.z().get_unchecked(w),
+                *ix.z().get_unchecked(w + 1),
             )
         };
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;

@@ -481,7 +481,7 @@ where
 /// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel.
 fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
     use rayon::prelude::*;
-    nodes.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+    nodes.par_iter().for_each(|&i| vol.prefetch(i));
 }
 
 /// Set lane `k` of a packet from an index-space ray, then clip it.
@@ -581,7 +581,6 @@ fn render_typed<T: Voxel>(
     // The budget steers DVR's traversal; the other modes read their level unbudgeted.
     let dvr = settings.mode == Mode::Dvr;
     let limit = if dvr { settings.budget.resolve() } else { None };
-    let brick_bytes = h.brick_bytes();
     // The budget can bind only when the dataset holds more than it.
     let binds_possible = limit.is_some_and(|lim| h.data_bytes > lim);
     // An LOD frame prefetches by planning (see `budget`): the collect pass below would assume
@@ -611,7 +610,7 @@ fn render_typed<T: Voxel>(
                 }
             });
         }
-        let need = candidates.iter().count() as u64 * brick_bytes;
+        let need: u64 = candidates.iter().map(|i| vol.stored_bytes(i)).sum();
         let binds = binds_possible && limit.is_some_and(|lim| need > lim);
         let budget_state = if binds {
             Some(BudgetState::new(vol, limit.unwrap_or(u64::MAX)))
@@ -668,7 +667,7 @@ fn render_typed<T: Voxel>(
                 };
                 let new = bs.refine_by_demand(vol, &tables);
                 // A plan made only to prefetch stops where the data is already in memory.
-                if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(&vol.nodes()[i]))) {
+                if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(i))) {
                     break;
                 }
                 if settings.prefetch {
@@ -723,7 +722,7 @@ fn render_typed<T: Voxel>(
     for i in touched.iter() {
         if let Some((l, _)) = vol.geometry().node_position(i as u64) {
             per_level[l].bricks += 1;
-            per_level[l].bytes += brick_bytes;
+            per_level[l].bytes += vol.stored_bytes(i);
         }
     }
     let prefetched_bricks = prefetched.len() as u64;
@@ -733,7 +732,7 @@ fn render_typed<T: Voxel>(
         (w, hgt),
         &cn,
         per_level,
-        (prefetched_bricks, prefetched_bricks * brick_bytes),
+        (prefetched_bricks, prefetched.iter().map(|&i| vol.stored_bytes(i)).sum()),
         (settings.renderer, isa, threads, range),
     );
     stats.budget_bytes = limit;

@@ -312,7 +312,7 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
         } else {
             f.touched.insert(node_index);
             let origin = lo;
-            let brick = f.vol.brick::<T>(node);
+            let brick = f.vol.brick::<T>(node_index);
             integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);
         }
         // Fidelity: the opacity spent here, and at a coarse level the finer data's value spread.
@@ -388,7 +388,6 @@ fn integrate<T: Voxel, const N: usize, const W: usize>(
     };
     let args = BrickArgs {
         brick,
-        ix: f.vol.indexer(),
         edge: f.vol.geometry().brick() as usize,
         origin,
         inv_scale: 1.0 / (1u64 << l) as f32,

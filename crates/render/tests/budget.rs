@@ -80,7 +80,8 @@ fn a_budget_is_never_exceeded_and_the_report_counts_what_was_read() {
                     "{lod:?} {renderer:?} budget {budget}: read {read} bytes (brick {brick})"
                 );
                 assert_eq!(read, s.bytes_touched, "the report must count exactly the bricks read");
-                assert_eq!(s.bricks_touched * brick, s.bytes_touched);
+                // Edge bricks store (and cost) only their valid voxels.
+                assert!(s.bytes_touched <= s.bricks_touched * brick);
                 assert!(s.budget_spent_bytes <= budget.max(brick));
             }
         }

@@ -836,9 +836,10 @@ fn build_level<T: Voxel>(
                 // Tiles cover consecutive runs of the level's node order (`plan_tile` shrinks
                 // y before x and grows z only for whole slabs), so bricks in tile order are in
                 // node order.
-                debug_assert!(bricks.iter().enumerate().all(|(i, &bi)| {
-                    g.node_index(level, bi) == g.node_index(level, bricks[0]) + i as u64
-                }));
+                debug_assert!(bricks
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &bi)| { g.node_index(level, bi) == g.node_index(level, bricks[0]) + i as u64 }));
                 let results = write_bricks(ctx, pool, level, &bricks, &mut scratch, |bi, ix, out| {
                     make_brick((&buf, lo, size), g.brick_origin(bi), ix, out)
                 })?;

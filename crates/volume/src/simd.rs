@@ -10,8 +10,8 @@
 //! volume one voxel thin on two axes) takes the scalar loop.
 //!
 //! A full brick's offsets are computed from its layout (Morton bit spreading or row-major
-//! strides); an edge brick's come from its indexer's tables by gathers, which also clamp reads
-//! past its extent to the last valid voxel.
+//! strides); an edge brick's are row-major strides over its extent, each corner clamped to the
+//! last valid voxel (the same offsets its indexer's tables hold).
 
 use crate::sampler::sample_brick;
 use std::sync::OnceLock;
@@ -259,17 +259,24 @@ mod x86 {
         let (uz, fz) = split(z.as_ptr());
         let one = _mm512_set1_epi32(1);
         // Array offsets of the two corner planes per axis, for the brick's layout.
-        let table = |t: &[u32], u: __m512i| _mm512_i32gather_epi32::<4>(u, t.as_ptr() as *const i32);
         let layout = if ix.is_full() { Some(ix.layout()) } else { None };
         let (x0, x1, y0, y1, z0, z1) = match layout {
-            None => (
-                table(ix.x(), ux),
-                table(ix.x(), _mm512_add_epi32(ux, one)),
-                table(ix.y(), uy),
-                table(ix.y(), _mm512_add_epi32(uy, one)),
-                table(ix.z(), uz),
-                table(ix.z(), _mm512_add_epi32(uz, one)),
-            ),
+            None => {
+                // An edge brick: row-major over its extent, each corner clamped to the last
+                // valid voxel (what its indexer's tables hold).
+                let e = ix.extent().map(|e| _mm512_set1_epi32(e as i32 - 1));
+                let (sy, sz) = (ix.extent()[0] as i32, (ix.extent()[0] * ix.extent()[1]) as i32);
+                let at =
+                    |u: __m512i, a: usize, k: i32| _mm512_mullo_epi32(_mm512_min_epi32(u, e[a]), _mm512_set1_epi32(k));
+                (
+                    _mm512_min_epi32(ux, e[0]),
+                    _mm512_min_epi32(_mm512_add_epi32(ux, one), e[0]),
+                    at(uy, 1, sy),
+                    at(_mm512_add_epi32(uy, one), 1, sy),
+                    at(uz, 2, sz),
+                    at(_mm512_add_epi32(uz, one), 2, sz),
+                )
+            }
             Some(Layout::Morton) => (
                 spread16(ux),
                 spread16(_mm512_add_epi32(ux, one)),
@@ -323,17 +330,23 @@ mod x86 {
         let (uy, fy) = split(y.as_ptr());
         let (uz, fz) = split(z.as_ptr());
         let one = _mm256_set1_epi32(1);
-        let table = |t: &[u32], u: __m256i| _mm256_i32gather_epi32::<4>(t.as_ptr() as *const i32, u);
         let layout = if ix.is_full() { Some(ix.layout()) } else { None };
         let (x0, x1, y0, y1, z0, z1) = match layout {
-            None => (
-                table(ix.x(), ux),
-                table(ix.x(), _mm256_add_epi32(ux, one)),
-                table(ix.y(), uy),
-                table(ix.y(), _mm256_add_epi32(uy, one)),
-                table(ix.z(), uz),
-                table(ix.z(), _mm256_add_epi32(uz, one)),
-            ),
+            None => {
+                // An edge brick: as in `sample16`.
+                let e = ix.extent().map(|e| _mm256_set1_epi32(e as i32 - 1));
+                let (sy, sz) = (ix.extent()[0] as i32, (ix.extent()[0] * ix.extent()[1]) as i32);
+                let at =
+                    |u: __m256i, a: usize, k: i32| _mm256_mullo_epi32(_mm256_min_epi32(u, e[a]), _mm256_set1_epi32(k));
+                (
+                    _mm256_min_epi32(ux, e[0]),
+                    _mm256_min_epi32(_mm256_add_epi32(ux, one), e[0]),
+                    at(uy, 1, sy),
+                    at(_mm256_add_epi32(uy, one), 1, sy),
+                    at(uz, 2, sz),
+                    at(_mm256_add_epi32(uz, one), 2, sz),
+                )
+            }
             Some(Layout::Morton) => (
                 spread8(ux),
                 spread8(_mm256_add_epi32(ux, one)),

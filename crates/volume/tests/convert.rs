@@ -661,3 +661,135 @@ fn thread_count_does_not_change_the_dataset() {
         assert_eq!(a.brick_bytes(i), b.brick_bytes(i));
     }
 }
+
+/// Issue 16: the same input and options give byte-identical `data.vxd` and `meta.vxm` for any
+/// thread count and any memory budget (bricks are written in node order, each at the
+/// page-rounded end of the one before).
+#[test]
+fn output_is_byte_identical_for_any_threads_and_memory() {
+    let dims = [90, 61, 47];
+    let voxels: Vec<i16> = make_volume(dims, 11, false);
+    let src = MemorySource::from_voxels(dims, &voxels);
+    let dir = tempfile::tempdir().unwrap();
+    let mut first: Option<(Vec<u8>, Vec<u8>)> = None;
+    let mut tilings = Vec::new();
+    for threads in [1usize, 2, 3] {
+        // 1 GiB holds whole slabs; 300 kB forces level-0 tiles of a few rows of bricks.
+        for budget in [1u64 << 30, 300_000] {
+            let out = dir.path().join(format!("t{threads}-{budget}"));
+            let opts = ConvertOptions {
+                brick: 16,
+                threads: Some(threads),
+                memory_budget: budget,
+                ..Default::default()
+            };
+            let report = convert(&src, &out, &opts, &NoProgress).unwrap();
+            tilings.push(report.tile_bricks);
+            let files = (
+                std::fs::read(out.join("data.vxd")).unwrap(),
+                std::fs::read(out.join("meta.vxm")).unwrap(),
+            );
+            match &first {
+                None => first = Some(files),
+                Some(f) => {
+                    assert!(
+                        f.0 == files.0,
+                        "data.vxd differs with {threads} threads, budget {budget}"
+                    );
+                    assert!(
+                        f.1 == files.1,
+                        "meta.vxm differs with {threads} threads, budget {budget}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(
+        tilings.iter().any(|t| *t != tilings[0]),
+        "the budgets gave one tiling: {tilings:?}"
+    );
+}
+
+/// Issue 16: edge bricks store only their valid voxels, yet every sample at every level is the
+/// same, bit for bit, as from a brick padded by replication (format version 1), for sizes 2..300
+/// on each axis. The reference builds the padded B^3 brick from the level's voxels and samples it
+/// with the full-brick indexer, the version-1 reader's code path.
+#[test]
+fn padding_free_edge_bricks_sample_like_padded_ones() {
+    use voxcast_volume::format::BrickIndexer;
+    use voxcast_volume::sampler::sample_brick;
+    let dir = tempfile::tempdir().unwrap();
+    for n in 2u64..=300 {
+        let axis = (n % 3) as usize;
+        let mut dims = [2 + n % 7, 3 + n % 5, 2 + n % 4];
+        dims[axis] = n;
+        let brick = if n % 2 == 0 { 16 } else { 32 };
+        let layout = if n % 4 < 2 { Layout::Morton } else { Layout::Linear };
+        let voxels: Vec<u16> = make_volume(dims, n, false);
+        let out = dir.path().join(format!("n{n}"));
+        let opts = ConvertOptions {
+            brick,
+            layout,
+            threads: Some(1),
+            ..Default::default()
+        };
+        convert(&MemorySource::from_voxels(dims, &voxels), &out, &opts, &NoProgress).unwrap();
+        let tv = TreeVolume::open(&out).unwrap();
+        let g = tv.geometry().clone();
+        let full = BrickIndexer::new(brick as u32, layout);
+        let b = brick as usize;
+        let mut rng = Rng(n);
+        for l in 0..g.level_count() {
+            let lg = *g.level(l);
+            // The level's voxels, read from the valid part of each brick.
+            let d = lg.dims;
+            let mut grid = vec![0u16; (d[0] * d[1] * d[2]) as usize];
+            for z in 0..d[2] {
+                for y in 0..d[1] {
+                    for x in 0..d[0] {
+                        let p = [x, y, z];
+                        let bi = [0, 1, 2].map(|a| (p[a] / (brick - 1)).min(lg.bricks[a] - 1));
+                        let o = g.brick_origin(bi);
+                        let ni = g.node_index(l, bi) as usize;
+                        let (u, v, w) = ((x - o[0]) as usize, (y - o[1]) as usize, (z - o[2]) as usize);
+                        grid[(x + d[0] * (y + d[1] * z)) as usize] = brick_voxel(&tv, ni, u, v, w);
+                    }
+                }
+            }
+            if l == 0 {
+                assert!(grid == voxels, "n {n}: level 0 differs from the input");
+            }
+            // Samples: at lattice points and random points, edges and corners included.
+            let mut padded_bricks = std::collections::HashMap::new();
+            for k in 0..400 {
+                let p: [f32; 3] = std::array::from_fn(|a| {
+                    let m = (dims[a] - 1) as f32;
+                    match k % 4 {
+                        0 => m,
+                        1 => (rng.next() % dims[a]) as f32,
+                        _ => (rng.unit() as f32 * m).min(m),
+                    }
+                });
+                let (node, local) = tv.locate(l, p);
+                let (_, bi) = g.node_position(node as u64).unwrap();
+                let padded = padded_bricks.entry(node).or_insert_with(|| {
+                    let o = g.brick_origin(bi);
+                    let mut padded = vec![0u16; b * b * b];
+                    for w in 0..b {
+                        for v in 0..b {
+                            for u in 0..b {
+                                let q = [u, v, w].map(|i| i as u64);
+                                let c = [0, 1, 2].map(|a| (o[a] + q[a]).min(d[a] - 1));
+                                padded[full.index(u, v, w)] = grid[(c[0] + d[0] * (c[1] + d[1] * c[2])) as usize];
+                            }
+                        }
+                    }
+                    padded
+                });
+                let want = sample_brick(padded, &full, b, local);
+                let got = tv.sample::<u16>(l, p);
+                assert_eq!(got.to_bits(), want.to_bits(), "n {n} dims {dims:?} level {l} at {p:?}");
+            }
+        }
+    }
+}
