@@ -303,9 +303,19 @@ pub(crate) trait Lanes: Copy {
     /// B = `ix.edge()`) at brick-local coordinates, clamped to the brick's cells; the same
     /// arithmetic as `voxcast_volume::simd` (gathers read 32 bits, clamped so they never pass
     /// the slice end). Offsets by `addr`: a full brick's layout, or an edge brick's row-major
-    /// extent (`ix.extent()`), corners clamped to its last valid voxel. `data.len() >= ix.voxels()`, `size_of_val(data) >= 4`,
-    /// `16 <= B <= 256` and `addr == Addr::of(ix)` are the caller's to check.
-    unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self;
+    /// extent (`ix.extent()`), corners clamped to its last valid voxel. `data.len() >=
+    /// ix.voxels()`, `size_of_val(data) >= 4`, `edge == ix.edge()`, `16 <= edge <= 256` and
+    /// `addr == Addr::of(ix)` are the caller's to check.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn trilinear<T: Voxel>(
+        data: &[T],
+        addr: Addr,
+        ix: &BrickIndexer,
+        edge: usize,
+        x: Self,
+        y: Self,
+        z: Self,
+    ) -> Self;
 }
 
 /// How the vector kernels form a brick's voxel offsets.
@@ -551,9 +561,16 @@ mod x86 {
             )
         }
         #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self {
+        unsafe fn trilinear<T: Voxel>(
+            data: &[T],
+            addr: Addr,
+            ix: &BrickIndexer,
+            edge: usize,
+            x: Self,
+            y: Self,
+            z: Self,
+        ) -> Self {
             let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
-            let edge = ix.edge() as usize;
             let maxc = _mm512_set1_ps((edge - 2) as f32);
             let zero = _mm512_setzero_ps();
             // Cell corner (clamped to [0, B-2]; NaN becomes 0) and fraction per axis.
@@ -573,7 +590,30 @@ mod x86 {
             );
             let one = _mm512_set1_epi32(1);
             // Array offsets of the two corner planes per axis, for the brick's layout.
-            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Extent {
+            // Full Morton bricks first: the common case.
+            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Morton {
+                (
+                    spread16(ux),
+                    spread16(_mm512_add_epi32(ux, one)),
+                    _mm512_slli_epi32::<1>(spread16(uy)),
+                    _mm512_slli_epi32::<1>(spread16(_mm512_add_epi32(uy, one))),
+                    _mm512_slli_epi32::<2>(spread16(uz)),
+                    _mm512_slli_epi32::<2>(spread16(_mm512_add_epi32(uz, one))),
+                )
+            } else if addr == Addr::Linear {
+                let b = _mm512_set1_epi32(edge as i32);
+                let bb = _mm512_set1_epi32((edge * edge) as i32);
+                let y0 = _mm512_mullo_epi32(uy, b);
+                let z0 = _mm512_mullo_epi32(uz, bb);
+                (
+                    ux,
+                    _mm512_add_epi32(ux, one),
+                    y0,
+                    _mm512_add_epi32(y0, b),
+                    z0,
+                    _mm512_add_epi32(z0, bb),
+                )
+            } else {
                 // An edge brick: row-major over its extent, each corner clamped to the last
                 // valid voxel (what its indexer's tables hold).
                 let [ex, ey, ez] = ix.extent().map(|e| _mm512_set1_epi32(e as i32 - 1));
@@ -589,28 +629,6 @@ mod x86 {
                     _mm512_mullo_epi32(_mm512_min_epi32(uy1, ey), sy),
                     _mm512_mullo_epi32(_mm512_min_epi32(uz, ez), sz),
                     _mm512_mullo_epi32(_mm512_min_epi32(uz1, ez), sz),
-                )
-            } else if addr == Addr::Morton {
-                (
-                    spread16(ux),
-                    spread16(_mm512_add_epi32(ux, one)),
-                    _mm512_slli_epi32::<1>(spread16(uy)),
-                    _mm512_slli_epi32::<1>(spread16(_mm512_add_epi32(uy, one))),
-                    _mm512_slli_epi32::<2>(spread16(uz)),
-                    _mm512_slli_epi32::<2>(spread16(_mm512_add_epi32(uz, one))),
-                )
-            } else {
-                let b = _mm512_set1_epi32(edge as i32);
-                let bb = _mm512_set1_epi32((edge * edge) as i32);
-                let y0 = _mm512_mullo_epi32(uy, b);
-                let z0 = _mm512_mullo_epi32(uz, bb);
-                (
-                    ux,
-                    _mm512_add_epi32(ux, one),
-                    y0,
-                    _mm512_add_epi32(y0, b),
-                    z0,
-                    _mm512_add_epi32(z0, bb),
                 )
             };
             let (y0z0, y1z0, y0z1, y1z1) = (
@@ -768,9 +786,16 @@ mod x86 {
             )
         }
         #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, x: Self, y: Self, z: Self) -> Self {
+        unsafe fn trilinear<T: Voxel>(
+            data: &[T],
+            addr: Addr,
+            ix: &BrickIndexer,
+            edge: usize,
+            x: Self,
+            y: Self,
+            z: Self,
+        ) -> Self {
             let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
-            let edge = ix.edge() as usize;
             let maxc = _mm256_set1_ps((edge - 2) as f32);
             let zero = _mm256_setzero_ps();
             // Macros, not closures, so everything inlines under the caller's target features.
@@ -788,7 +813,30 @@ mod x86 {
                 _mm256_cvttps_epi32(cz),
             );
             let one = _mm256_set1_epi32(1);
-            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Extent {
+            // Full Morton bricks first: the common case.
+            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Morton {
+                (
+                    spread8(ux),
+                    spread8(_mm256_add_epi32(ux, one)),
+                    _mm256_slli_epi32::<1>(spread8(uy)),
+                    _mm256_slli_epi32::<1>(spread8(_mm256_add_epi32(uy, one))),
+                    _mm256_slli_epi32::<2>(spread8(uz)),
+                    _mm256_slli_epi32::<2>(spread8(_mm256_add_epi32(uz, one))),
+                )
+            } else if addr == Addr::Linear {
+                let b = _mm256_set1_epi32(edge as i32);
+                let bb = _mm256_set1_epi32((edge * edge) as i32);
+                let y0 = _mm256_mullo_epi32(uy, b);
+                let z0 = _mm256_mullo_epi32(uz, bb);
+                (
+                    ux,
+                    _mm256_add_epi32(ux, one),
+                    y0,
+                    _mm256_add_epi32(y0, b),
+                    z0,
+                    _mm256_add_epi32(z0, bb),
+                )
+            } else {
                 // An edge brick: as in the AVX-512 kernel.
                 let [ex, ey, ez] = ix.extent().map(|e| _mm256_set1_epi32(e as i32 - 1));
                 let (sy, sz) = (
@@ -803,28 +851,6 @@ mod x86 {
                     _mm256_mullo_epi32(_mm256_min_epi32(uy1, ey), sy),
                     _mm256_mullo_epi32(_mm256_min_epi32(uz, ez), sz),
                     _mm256_mullo_epi32(_mm256_min_epi32(uz1, ez), sz),
-                )
-            } else if addr == Addr::Morton {
-                (
-                    spread8(ux),
-                    spread8(_mm256_add_epi32(ux, one)),
-                    _mm256_slli_epi32::<1>(spread8(uy)),
-                    _mm256_slli_epi32::<1>(spread8(_mm256_add_epi32(uy, one))),
-                    _mm256_slli_epi32::<2>(spread8(uz)),
-                    _mm256_slli_epi32::<2>(spread8(_mm256_add_epi32(uz, one))),
-                )
-            } else {
-                let b = _mm256_set1_epi32(edge as i32);
-                let bb = _mm256_set1_epi32((edge * edge) as i32);
-                let y0 = _mm256_mullo_epi32(uy, b);
-                let z0 = _mm256_mullo_epi32(uz, bb);
-                (
-                    ux,
-                    _mm256_add_epi32(ux, one),
-                    y0,
-                    _mm256_add_epi32(y0, b),
-                    z0,
-                    _mm256_add_epi32(z0, bb),
                 )
             };
             let (y0z0, y1z0, y0z1, y1z1) = (
@@ -958,6 +984,7 @@ trait VecSample<V: Lanes> {
 struct BrickVec<'a, V, T> {
     brick: Brick<'a, T>,
     addr: Addr,
+    edge: usize,
     bo: [V; 3],
     bd: [V; 3],
 }
@@ -972,6 +999,7 @@ impl<V: Lanes, T: Voxel> VecSample<V> for BrickVec<'_, V, T> {
                 data,
                 self.addr,
                 ix,
+                self.edge,
                 t.fma(bd[0], bo[0]),
                 t.fma(bd[1], bo[1]),
                 t.fma(bd[2], bo[2]),
@@ -1119,11 +1147,10 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
     let inv = V::splat(a.inv_scale);
     let mut addr = Addr::Morton;
     if let Brick::Stored(data, ix) = a.brick {
-        if std::mem::size_of_val(data) < 4 {
-            // Under 4 bytes (an edge brick of a volume one voxel thin on two axes): too short
-            // for the 32-bit gathers, so the scalar kernel takes these lanes.
-            return rays::<T, N, PRE>(a, indexer_fits(ix, a.edge), pk, ta, tb, mask << base);
-        }
+        assert!(
+            std::mem::size_of_val(data) >= 4,
+            "bricks under 4 bytes take the scalar kernel"
+        );
         assert!(data.len() >= ix.voxels() && ix.edge() as usize == a.edge && (16..=256).contains(&a.edge));
         assert!(T::DTYPE != DType::U32 || V::W == 16, "AVX2 cannot convert u32 voxels");
         addr = Addr::of(ix);
@@ -1131,6 +1158,7 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
     let s = BrickVec {
         brick: a.brick,
         addr,
+        edge: a.edge,
         // Brick-local position = bo + t * bd.
         bo: [
             ld!(pk.o[0]).sub(V::splat(a.origin[0])).mul(inv),
@@ -1250,6 +1278,9 @@ pub(crate) unsafe fn lanes_avx512<T: Voxel, const N: usize, const PRE: bool>(
     tb: &[f32; N],
     mask: u64,
 ) -> u64 {
+    if tiny(a) {
+        return rays_avx512::<T, N, PRE>(a, true, pk, ta, tb, mask << base);
+    }
     lanes::<V16, T, N, 16, PRE>(a, pk, base, ta, tb, mask)
 }
 
@@ -1267,7 +1298,19 @@ pub(crate) unsafe fn lanes_avx2<T: Voxel, const N: usize, const PRE: bool>(
     tb: &[f32; N],
     mask: u64,
 ) -> u64 {
+    if tiny(a) {
+        return rays_avx2::<T, N, PRE>(a, true, pk, ta, tb, mask << base);
+    }
     lanes::<V8, T, N, 8, PRE>(a, pk, base, ta, tb, mask)
+}
+
+/// A stored brick under 4 bytes (an edge brick of a volume one voxel thin on two axes): too short
+/// for the vector kernels' 32-bit gathers, so the scalar kernel takes its lanes (its indexer
+/// fits by the `BrickIndexer` invariant).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn tiny<T: Voxel>(a: &BrickArgs<'_, T>) -> bool {
+    matches!(a.brick, Brick::Stored(data, _) if std::mem::size_of_val(data) < 4)
 }
 
 #[cfg(test)]
