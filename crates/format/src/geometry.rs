@@ -137,11 +137,17 @@ impl Geometry {
         b.map(|i| i * (self.brick - 1))
     }
 
-    /// Voxels of brick `b` at level `l` that hold real data (the rest is padding), per axis.
+    /// Valid voxels of brick `b` at level `l` per axis, `min(n - origin, B)`: what the brick
+    /// stores (B on every axis for a full brick, fewer for an edge brick).
     pub fn brick_valid(&self, l: usize, b: [u64; 3]) -> [u64; 3] {
         let o = self.brick_origin(b);
         let d = self.levels[l].dims;
         [0, 1, 2].map(|a| (d[a] - o[a]).min(self.brick))
+    }
+
+    /// Voxels brick `b` of level `l` stores: the product of [`Geometry::brick_valid`].
+    pub fn brick_stored_voxels(&self, l: usize, b: [u64; 3]) -> u64 {
+        self.brick_valid(l, b).iter().product()
     }
 
     /// The existing children of brick `b` at level `l` (bricks at level `l - 1`).

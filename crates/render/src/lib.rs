@@ -582,7 +582,7 @@ where
 /// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel.
 fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
     use rayon::prelude::*;
-    nodes.par_iter().for_each(|&i| vol.prefetch(&vol.nodes()[i]));
+    nodes.par_iter().for_each(|&i| vol.prefetch(i));
 }
 
 /// Set lane `k` of a packet from an index-space ray, then clip it.
@@ -700,7 +700,6 @@ fn render_typed<T: Voxel>(
     // The budget steers DVR's traversal; the other modes read their level unbudgeted.
     let dvr = settings.mode == Mode::Dvr;
     let limit = if dvr { settings.budget.resolve() } else { None };
-    let brick_bytes = h.brick_bytes();
     // An LOD frame is always planned (see `budget`): under the budget, so it never reads more
     // than that, and so it prefetches what its rays will use at the levels they use.
     let lod = dvr_lod(settings) && !empty;
@@ -752,7 +751,7 @@ fn render_typed<T: Voxel>(
                 }
             });
         }
-        let need = candidates.iter().count() as u64 * brick_bytes;
+        let need: u64 = candidates.iter().map(|i| vol.stored_bytes(i)).sum();
         // An LOD frame's need is not known before it runs (coarse bricks may come on top of fine
         // ones), so its budget binds whenever the dataset holds more than the budget.
         let (binds, budget_state) = if lod {
@@ -808,7 +807,7 @@ fn render_typed<T: Voxel>(
                 };
                 let new = bs.refine_by_demand(vol, &tables);
                 // A plan made only to prefetch stops where the data is already in memory.
-                if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(&vol.nodes()[i]))) {
+                if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(i))) {
                     break;
                 }
                 if settings.prefetch {
@@ -864,24 +863,24 @@ fn render_typed<T: Voxel>(
     for i in touched.iter() {
         if let Some((l, _)) = vol.geometry().node_position(i as u64) {
             per_level[l].bricks += 1;
-            per_level[l].bytes += brick_bytes;
+            per_level[l].bytes += vol.stored_bytes(i);
         }
     }
     let prefetched_bricks = prefetched.len() as u64;
-    let plan_only = probed.iter().filter(|&i| !touched.contains(i)).count() as u64;
+    let plan_only: Vec<usize> = probed.iter().filter(|&i| !touched.contains(i)).collect();
     let mut stats = finish_stats(
         start,
         prefetch_s,
         (rw, rh),
         &cn,
         per_level,
-        (prefetched_bricks, prefetched_bricks * brick_bytes),
+        (prefetched_bricks, prefetched.iter().map(|&i| vol.stored_bytes(i)).sum()),
         (settings.renderer, isa, threads, range),
     );
     stats.budget_bytes = limit;
     stats.plan_s = plan_s;
-    stats.plan_bricks = plan_only;
-    stats.plan_bytes = plan_only * brick_bytes;
+    stats.plan_bricks = plan_only.len() as u64;
+    stats.plan_bytes = plan_only.iter().map(|&i| vol.stored_bytes(i)).sum();
     if let Some((bytes, refused)) = spent {
         stats.budget_limited = true;
         stats.budget_spent_bytes = bytes;

@@ -86,7 +86,8 @@ fn a_budget_is_never_exceeded_and_the_report_counts_what_was_read() {
                     s.bytes_touched + s.plan_bytes,
                     "the report must count exactly the bricks read (the rays' and the plan's)"
                 );
-                assert_eq!(s.bricks_touched * brick, s.bytes_touched);
+                // Edge bricks store (and cost) only their valid voxels.
+                assert!(s.bytes_touched <= s.bricks_touched * brick);
                 assert!(s.budget_spent_bytes <= budget.max(brick));
             }
         }
