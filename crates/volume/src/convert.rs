@@ -25,12 +25,13 @@
 //! fit, the thread count is reduced, and then [`convert`] refuses with the numbers.
 //!
 //! # Atomicity
-//! The dataset is written into a sibling temporary directory `.NAME.voxcast-tmp-PID-N`, data
-//! file first (fsynced), then metadata (fsynced), then the directory is fsynced and renamed to
-//! its final name and the parent fsynced. Any error, or a cancellation, removes the temporary
-//! directory; a killed run leaves one behind, which the next conversion in the same parent
-//! removes once its process id is no longer alive.
+//! The dataset is written into a locked sibling staging directory, data file first (fsynced),
+//! then metadata (fsynced), then the directory is fsynced and exchanged with (or renamed to) its
+//! final name and the parent fsynced: see [`publish`](crate::publish) for the replacement and
+//! for how what a killed writer left behind is cleaned up. Any error, or a cancellation, removes
+//! the staging directory.
 
+use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
 use rayon::prelude::*;
 use std::fs::{File, OpenOptions};
@@ -202,62 +203,10 @@ pub fn convert(
     }
 }
 
-/// The temporary output directory; removed on drop unless committed.
-struct TempDir {
-    path: PathBuf,
-    committed: bool,
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        if !self.committed {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-const TMP_TAG: &str = ".voxcast-tmp-";
-const OLD_TAG: &str = ".voxcast-old-";
-
 fn fsync_dir(path: &Path) -> Result<(), VolumeError> {
     File::open(path)
         .and_then(|f| f.sync_all())
         .map_err(VolumeError::io(path))
-}
-
-/// Remove `.*.voxcast-tmp-PID-*` and `.*.voxcast-old-PID-*` entries of `parent` whose process is gone.
-fn remove_stale(parent: &Path) {
-    let Ok(entries) = std::fs::read_dir(parent) else { return };
-    for e in entries.flatten() {
-        let name = e.file_name();
-        let Some(name) = name.to_str() else { continue };
-        if !name.starts_with('.') {
-            continue;
-        }
-        let Some(rest) = name.split(TMP_TAG).nth(1).or_else(|| name.split(OLD_TAG).nth(1)) else {
-            continue;
-        };
-        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
-            continue;
-        };
-        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
-            let _ = std::fs::remove_dir_all(e.path());
-        }
-    }
-}
-
-fn parent_and_name(out_dir: &Path) -> Result<(PathBuf, String), VolumeError> {
-    let name = out_dir
-        .file_name()
-        .and_then(|n| n.to_str())
-        .ok_or_else(|| VolumeError::Invalid(format!("output path {} has no usable file name", out_dir.display())))?
-        .to_string();
-    let parent = match out_dir.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    Ok((parent, name))
 }
 
 /// Free bytes for unprivileged users on the filesystem holding `dir`.
@@ -863,13 +812,15 @@ fn convert_typed<T: Voxel>(
         .max(1);
 
     // Output location: refuse to clobber, check space, clean stale temporaries.
-    let (parent, name) = parent_and_name(out_dir)?;
+    let (parent, _name) = parent_and_name(out_dir)?;
     if !parent.is_dir() {
         return Err(VolumeError::Invalid(format!(
             "output directory's parent {} does not exist",
             parent.display()
         )));
     }
+    // First clean up after dead writers here (which may put a dataset back under its name).
+    publish::recover(&parent);
     let exists = std::fs::symlink_metadata(out_dir).is_ok();
     let replace_old = if exists {
         let is_dataset = DatasetPaths::new(out_dir).exists();
@@ -898,7 +849,6 @@ fn convert_typed<T: Voxel>(
             std::io::Error::last_os_error()
         )));
     }
-    remove_stale(&parent);
     let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
     let meta_bytes = voxcast_format::HEADER_BYTES as u64 + geometry.node_count() * NODE_BYTES as u64;
     let worst = geometry
@@ -915,14 +865,8 @@ fn convert_typed<T: Voxel>(
         }
     }
 
-    let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp_path = parent.join(format!(".{name}{TMP_TAG}{}-{n}", std::process::id()));
-    std::fs::create_dir(&tmp_path)
-        .map_err(|e| VolumeError::Invalid(format!("cannot create the output next to {}: {e}", out_dir.display())))?;
-    let mut tmp = TempDir {
-        path: tmp_path.clone(),
-        committed: false,
-    };
+    let staging = Staging::create(out_dir)?;
+    let tmp_path = staging.path().to_path_buf();
     let data_path = tmp_path.join(DATA_FILE);
     let data = OpenOptions::new()
         .read(true)
@@ -1080,27 +1024,8 @@ fn convert_typed<T: Voxel>(
     drop(octree_bytes);
     fsync_dir(&tmp_path)?;
 
-    // Publish: move an old dataset aside, rename, fsync the parent, delete the old one.
-    let old_path = parent.join(format!(".{name}{OLD_TAG}{}-{n}", std::process::id()));
-    if replace_old {
-        std::fs::rename(out_dir, &old_path).map_err(VolumeError::io(out_dir))?;
-    } else if exists {
-        // An empty directory: rename() over it replaces it atomically.
-    }
-    if let Err(e) = std::fs::rename(&tmp_path, out_dir) {
-        if replace_old {
-            let _ = std::fs::rename(&old_path, out_dir);
-        }
-        return Err(VolumeError::Io {
-            path: out_dir.to_path_buf(),
-            source: e,
-        });
-    }
-    tmp.committed = true;
-    fsync_dir(&parent)?;
-    if replace_old {
-        let _ = std::fs::remove_dir_all(&old_path);
-    }
+    // Publish: exchange with the old dataset (or rename into place), fsync the parent.
+    staging.publish(replace_old)?;
 
     let levels = geometry
         .levels()

@@ -11,6 +11,7 @@ mod dataset;
 mod error;
 pub mod generate;
 mod mapped;
+pub mod publish;
 mod raw;
 pub mod sampler;
 pub mod simd;

@@ -4,6 +4,8 @@ use crate::VolumeError;
 use memmap2::{Advice, Mmap, MmapOptions};
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
+use std::sync::{Condvar, Mutex, OnceLock};
 
 /// The largest range given to one `MADV_WILLNEED`: the smallest readahead window Linux uses by
 /// default (128 KiB), so no advised byte is dropped on any device.
@@ -109,19 +111,138 @@ impl MappedFile {
     }
 }
 
+/// The first error a store met, kept for the caller to report (a frame that touched a bad
+/// brick fails instead of showing it).
+#[derive(Default)]
+struct FirstError(Mutex<Option<String>>);
+
+impl FirstError {
+    fn set(&self, problem: String) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(problem);
+    }
+    fn get(&self) -> Option<String> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+}
+
+/// A zeroed, page-aligned brick handed out in place of one that failed its check (page
+/// alignment keeps the cast to any voxel type valid).
+struct Zeros(OnceLock<Option<memmap2::Mmap>>);
+
+impl Zeros {
+    fn get(&self, len: usize) -> &[u8] {
+        let map = self.0.get_or_init(|| {
+            MmapOptions::new()
+                .len(len)
+                .map_anon()
+                .ok()
+                .and_then(|m| m.make_read_only().ok())
+        });
+        map.as_deref().unwrap_or(&[])
+    }
+}
+
+/// The memory map of a data file with each brick's checksum checked the first time this
+/// process hands the brick out: a flipped bit on disk fails the frame that reads it (the brick
+/// reads as zeros and [`error`](Self::error) says which), as with plain reads. Checking costs one
+/// CRC32C pass over a brick once (hardware CRC32C runs at several GB/s, faster than the disk
+/// that brings the brick in); afterwards a brick costs one relaxed atomic load.
+pub struct CheckedMap {
+    map: MappedFile,
+    brick_bytes: usize,
+    /// One bit per brick slot of the data file: checked and good.
+    good: Vec<AtomicU64>,
+    zeros: Zeros,
+    error: FirstError,
+}
+
+impl CheckedMap {
+    pub fn new(map: MappedFile, brick_bytes: u64) -> CheckedMap {
+        let slots = (map.len() / brick_bytes.max(1)) as usize;
+        CheckedMap {
+            map,
+            brick_bytes: brick_bytes as usize,
+            good: (0..slots.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
+            zeros: Zeros(OnceLock::new()),
+            error: FirstError::default(),
+        }
+    }
+
+    pub fn map(&self) -> &MappedFile {
+        &self.map
+    }
+
+    /// The brick at byte `offset` without any check (for `verify`, which reports the bytes).
+    #[inline]
+    pub fn raw(&self, offset: u64) -> &[u8] {
+        let start = offset as usize;
+        &self.map.bytes()[start..start + self.brick_bytes]
+    }
+
+    /// The brick at byte `offset`, checked against `crc` on first use; zeros if it fails.
+    #[inline]
+    pub fn brick(&self, offset: u64, crc: u32) -> &[u8] {
+        let slot = offset as usize / self.brick_bytes;
+        let (word, bit) = (&self.good[slot / 64], 1u64 << (slot % 64));
+        // The mapped bytes never change under us (a dataset is immutable), so once a brick has
+        // been seen good it stays good: no ordering is needed beyond the bit itself.
+        if word.load(Ordering::Relaxed) & bit != 0 {
+            return self.raw(offset);
+        }
+        self.check(offset, crc, word, bit)
+    }
+
+    #[cold]
+    fn check(&self, offset: u64, crc: u32, word: &AtomicU64, bit: u64) -> &[u8] {
+        let bytes = self.raw(offset);
+        // Two threads may check the same brick at once; both get the same answer.
+        if voxcast_format::checksum(bytes) == crc {
+            word.fetch_or(bit, Ordering::Relaxed);
+            bytes
+        } else {
+            self.error.set(format!(
+                "{}: brick at offset {offset} fails its checksum",
+                self.map.path().display()
+            ));
+            self.zeros.get(self.brick_bytes)
+        }
+    }
+
+    /// The first checksum error since opening, if any.
+    pub fn error(&self) -> Option<String> {
+        self.error.get()
+    }
+}
+
 /// The plain-read store for a data file: no file mapping. Bricks are read with `pread` into
 /// private anonymous memory the first time they are asked for, and their checksum is checked
 /// then. A file that changes or shrinks after opening gives zeroed bricks and a recorded error,
-/// never SIGBUS. Memory grows with the bricks touched (at most the data file's size).
+/// never SIGBUS. Memory grows with the bricks touched (at most the data file's size); the
+/// anonymous region is reserved without swap accounting (`MAP_NORESERVE`), so a dataset larger
+/// than memory plus swap opens.
 pub struct ReadStore {
     file: File,
     path: PathBuf,
-    buf: Option<memmap2::MmapMut>,
+    /// Owns the anonymous region; never touched through a reference after construction.
+    _buf: Option<memmap2::MmapMut>,
+    /// The region's base, taken once from the owning `MmapMut`: every access goes through it,
+    /// so writers and readers of different slots never meet in one Rust borrow.
+    base: *mut u8,
     brick_bytes: usize,
     /// Per brick slot: 0 not loaded, 1 loading, 2 ready.
-    state: Vec<std::sync::atomic::AtomicU8>,
-    error: std::sync::Mutex<Option<String>>,
+    state: Vec<AtomicU8>,
+    /// Woken when any slot becomes ready, for threads waiting on a slot another thread loads.
+    loaded: (Mutex<()>, Condvar),
+    error: FirstError,
 }
+
+// SAFETY: `base` points into the anonymous region owned by `_buf`, which lives as long as the
+// store and is never moved or unmapped before it. Each slot is written by exactly one thread
+// (the one that moved its state 0 -> 1) and read only after its state became 2 (Release/Acquire),
+// so sharing the store between threads never races on a byte.
+unsafe impl Send for ReadStore {}
+// SAFETY: as for Send.
+unsafe impl Sync for ReadStore {}
 
 impl ReadStore {
     pub fn open(path: &Path, len: u64, brick_bytes: u64) -> Result<ReadStore, VolumeError> {
@@ -134,24 +255,28 @@ impl ReadStore {
                 actual,
             });
         }
-        let buf = if len == 0 {
+        let mut buf = if len == 0 {
             None
         } else {
             Some(
                 MmapOptions::new()
                     .len(len as usize)
+                    .no_reserve_swap()
                     .map_anon()
                     .map_err(VolumeError::io(path))?,
             )
         };
+        let base = buf.as_mut().map_or(std::ptr::null_mut(), |b| b.as_mut_ptr());
         let slots = (len / brick_bytes) as usize;
         Ok(ReadStore {
             file,
             path: path.to_path_buf(),
-            buf,
+            _buf: buf,
+            base,
             brick_bytes: brick_bytes as usize,
-            state: (0..slots).map(|_| std::sync::atomic::AtomicU8::new(0)).collect(),
-            error: std::sync::Mutex::new(None),
+            state: (0..slots).map(|_| AtomicU8::new(0)).collect(),
+            loaded: (Mutex::new(()), Condvar::new()),
+            error: FirstError::default(),
         })
     }
 
@@ -159,8 +284,7 @@ impl ReadStore {
     /// checked against `crc` on first use.
     pub fn brick(&self, offset: u64, crc: u32) -> &[u8] {
         use std::os::unix::fs::FileExt;
-        use std::sync::atomic::Ordering;
-        let buf = self.buf.as_ref().expect("a stored brick implies a non-empty data file");
+        assert!(!self.base.is_null(), "a stored brick implies a non-empty data file");
         let slot = offset as usize / self.brick_bytes;
         let start = slot * self.brick_bytes;
         let state = &self.state[slot];
@@ -169,12 +293,10 @@ impl ReadStore {
                 .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
                 .is_ok()
             {
-                // SAFETY: state 1 makes this thread the only writer of this slot, and no reader
-                // looks at the slot before it becomes 2; the range lies inside `buf`.
-                let dst =
-                    unsafe { std::slice::from_raw_parts_mut(buf.as_ptr().add(start) as *mut u8, self.brick_bytes) };
-                let result = self.file.read_exact_at(dst, offset);
-                let problem = match result {
+                // SAFETY: state 1 makes this thread the only one touching this slot (no reader
+                // looks at it before it becomes 2), and the slot lies inside the region.
+                let dst = unsafe { std::slice::from_raw_parts_mut(self.base.add(start), self.brick_bytes) };
+                let problem = match self.file.read_exact_at(dst, offset) {
                     Err(e) => Some(format!(
                         "{}: reading brick at offset {offset}: {e}",
                         self.path.display()
@@ -187,38 +309,38 @@ impl ReadStore {
                 };
                 if let Some(p) = problem {
                     dst.fill(0);
-                    self.error.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(p);
+                    self.error.set(p);
                 }
+                let _guard = self.loaded.0.lock().unwrap_or_else(|e| e.into_inner());
                 state.store(2, Ordering::Release);
+                self.loaded.1.notify_all();
             } else {
+                // Another thread is reading this brick: sleep until it is ready.
+                let mut guard = self.loaded.0.lock().unwrap_or_else(|e| e.into_inner());
                 while state.load(Ordering::Acquire) != 2 {
-                    std::thread::yield_now();
+                    guard = self.loaded.1.wait(guard).unwrap_or_else(|e| e.into_inner());
                 }
             }
         }
-        &buf[start..start + self.brick_bytes]
+        // SAFETY: the slot is ready (state 2, acquired above): it is never written again, and
+        // it lies inside the region, which outlives `&self`.
+        unsafe { std::slice::from_raw_parts(self.base.add(start), self.brick_bytes) }
     }
 
     /// The first read or checksum error since opening, if any.
     pub fn error(&self) -> Option<String> {
-        self.error.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        self.error.get()
     }
 
     /// Whether the brick at byte `offset` has been read already.
     pub fn is_loaded(&self, offset: u64) -> bool {
         let slot = offset as usize / self.brick_bytes;
-        self.state
-            .get(slot)
-            .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
+        self.state.get(slot).is_some_and(|s| s.load(Ordering::Relaxed) == 2)
     }
 
     /// Bytes of bricks loaded so far.
     pub fn loaded_bytes(&self) -> u64 {
-        let ready = self
-            .state
-            .iter()
-            .filter(|s| s.load(std::sync::atomic::Ordering::Relaxed) == 2)
-            .count();
+        let ready = self.state.iter().filter(|s| s.load(Ordering::Relaxed) == 2).count();
         (ready * self.brick_bytes) as u64
     }
 }
@@ -251,5 +373,46 @@ mod tests {
             std::thread::sleep(std::time::Duration::from_millis(20));
         }
         assert_eq!(m.resident_bytes(0, len), len, "advised bytes were not read");
+    }
+
+    fn meminfo_bytes(key: &str) -> u64 {
+        let s = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
+        let line = s.lines().find(|l| l.starts_with(key)).unwrap_or("");
+        line.split_whitespace()
+            .nth(1)
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0)
+            * 1024
+    }
+
+    /// Issue 22 item 8: plain reads of a dataset larger than memory plus swap open (the private
+    /// region is reserved without swap accounting); a sparse file stands in for the dataset.
+    #[test]
+    fn plain_reads_open_a_data_file_larger_than_memory_plus_swap() {
+        let overcommit = std::fs::read_to_string("/proc/sys/vm/overcommit_memory").unwrap_or_default();
+        if overcommit.trim() != "0" {
+            eprintln!(
+                "skipped: vm.overcommit_memory is {} (only 0 refuses without MAP_NORESERVE)",
+                overcommit.trim()
+            );
+            return;
+        }
+        let brick = 1u64 << 20;
+        let len = (2 * (meminfo_bytes("MemTotal:") + meminfo_bytes("SwapTotal:"))).div_ceil(brick) * brick;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big");
+        if File::create(&path).and_then(|f| f.set_len(len)).is_err() {
+            eprintln!("skipped: this filesystem cannot hold a sparse file of {len} bytes");
+            return;
+        }
+        let store = ReadStore::open(&path, len, brick).unwrap();
+        // A brick near the end reads: zeros, as a sparse file holds, matching their checksum.
+        let last = len - brick;
+        assert!(store
+            .brick(last, voxcast_format::checksum(&vec![0u8; brick as usize]))
+            .iter()
+            .all(|&b| b == 0));
+        assert_eq!(store.error(), None);
+        assert_eq!(store.loaded_bytes(), brick);
     }
 }

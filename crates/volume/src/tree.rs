@@ -1,6 +1,6 @@
 //! The tree volume: a converted dataset, memory-mapped, with its octree in memory.
 
-use crate::mapped::ReadStore;
+use crate::mapped::{CheckedMap, ReadStore};
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
 use std::path::Path;
@@ -18,7 +18,8 @@ pub enum Brick<'a, T> {
 /// How a dataset's bricks are read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Access {
-    /// Memory-map the data file (the default): the page cache is the brick cache.
+    /// Memory-map the data file (the default): the page cache is the brick cache. Each brick's
+    /// checksum is checked the first time this process hands it out.
     #[default]
     Mmap,
     /// Plain reads into private memory, each brick checksummed when first read: for network
@@ -28,7 +29,7 @@ pub enum Access {
 }
 
 enum Store {
-    Mapped(MappedFile),
+    Mapped(CheckedMap),
     Read(ReadStore),
 }
 
@@ -78,7 +79,7 @@ impl TreeVolume {
                     });
                 }
                 data.advise_random();
-                Store::Mapped(data)
+                Store::Mapped(CheckedMap::new(data, header.brick_bytes()))
             }
             Access::Read => Store::Read(ReadStore::open(&data_path, header.data_bytes, header.brick_bytes())?),
         };
@@ -108,7 +109,7 @@ impl TreeVolume {
     /// The memory map of the data file (`None` in [`Access::Read`] mode).
     pub fn data_file(&self) -> Option<&MappedFile> {
         match &self.data {
-            Store::Mapped(m) => Some(m),
+            Store::Mapped(m) => Some(m.map()),
             Store::Read(_) => None,
         }
     }
@@ -121,11 +122,11 @@ impl TreeVolume {
         }
     }
 
-    /// In [`Access::Read`] mode, the first read or checksum error met since opening (its brick
-    /// reads as zeros). Always `None` for a memory map, where such a change is undefined.
+    /// The first read or checksum error met since opening (that brick reads as zeros): a frame
+    /// rendered after this returns `Some` must not be shown as data.
     pub fn read_error(&self) -> Option<String> {
         match &self.data {
-            Store::Mapped(_) => None,
+            Store::Mapped(m) => m.error(),
             Store::Read(r) => r.error(),
         }
     }
@@ -133,7 +134,7 @@ impl TreeVolume {
     /// Bytes of the data file in memory: resident pages of the map (mincore), or bricks read.
     pub fn resident_bytes(&self) -> u64 {
         match &self.data {
-            Store::Mapped(m) => m.resident_bytes(0, m.len()),
+            Store::Mapped(m) => m.map().resident_bytes(0, m.map().len()),
             Store::Read(r) => r.loaded_bytes(),
         }
     }
@@ -146,7 +147,7 @@ impl TreeVolume {
         }
         let len = self.header.brick_bytes();
         match &self.data {
-            Store::Mapped(m) => m.resident_bytes(node.offset, len) >= len,
+            Store::Mapped(m) => m.map().resident_bytes(node.offset, len) >= len,
             Store::Read(r) => r.is_loaded(node.offset),
         }
     }
@@ -172,10 +173,7 @@ impl TreeVolume {
             return None;
         }
         match &self.data {
-            Store::Mapped(m) => {
-                let start = node.offset as usize;
-                Some(&m.bytes()[start..start + self.header.brick_bytes() as usize])
-            }
+            Store::Mapped(m) => Some(m.brick(node.offset, node.crc)),
             Store::Read(r) => Some(r.brick(node.offset, node.crc)),
         }
     }
@@ -194,7 +192,7 @@ impl TreeVolume {
     /// Ask the kernel to read a node's brick now (whole brick, asynchronously).
     pub fn prefetch(&self, node: &Node) {
         match &self.data {
-            Store::Mapped(m) if !node.is_constant() => m.will_need(node.offset, self.header.brick_bytes()),
+            Store::Mapped(m) if !node.is_constant() => m.map().will_need(node.offset, self.header.brick_bytes()),
             _ => {}
         }
     }
@@ -207,7 +205,12 @@ impl TreeVolume {
             .par_iter()
             .enumerate()
             .filter_map(|(i, n)| {
-                let bytes = self.brick_bytes(n)?;
+                // The map's raw bytes: the checked path would hide a bad brick behind zeros.
+                let bytes = match &self.data {
+                    _ if n.is_constant() => return None,
+                    Store::Mapped(m) => m.raw(n.offset),
+                    Store::Read(r) => r.brick(n.offset, n.crc),
+                };
                 let computed = checksum(bytes);
                 progress(bytes.len() as u64);
                 (computed != n.crc).then_some((i, computed))
@@ -304,5 +307,34 @@ mod tests {
             assert!(vol.brick_bytes(n).unwrap().iter().all(|&b| b == 0));
         }
         assert!(vol.read_error().is_some());
+    }
+
+    /// Issue 22 item 7: a flipped byte in a brick the view reads fails the frame under the
+    /// memory map too (it reads as zeros and `read_error` names it), the way plain reads do.
+    #[test]
+    fn a_flipped_brick_is_caught_on_first_touch_under_mmap_and_plain_reads() {
+        for access in [Access::Mmap, Access::Read] {
+            let tmp = tempfile::tempdir().unwrap();
+            let dir = tmp.path().join("d.vxc");
+            dataset(&dir);
+            let data = DatasetPaths::new(&dir).data();
+            let mut bytes = std::fs::read(&data).unwrap();
+            bytes[4097] ^= 0x01;
+            std::fs::write(&data, &bytes).unwrap();
+            let vol = TreeVolume::open_with(&dir, access).unwrap();
+            // A good brick first: no error, real data.
+            let good = vol.nodes().iter().find(|n| !n.is_constant() && n.offset != 0).unwrap();
+            assert!(vol.brick_bytes(good).unwrap().iter().any(|&b| b != 0));
+            assert_eq!(vol.read_error(), None, "{access:?}");
+            let bad = vol.nodes().iter().find(|n| n.offset == 0).unwrap();
+            assert!(vol.brick_bytes(bad).unwrap().iter().all(|&b| b == 0), "{access:?}");
+            let err = vol.read_error().unwrap_or_default();
+            assert!(err.contains("checksum"), "{access:?}: {err:?}");
+            // `verify` still reports the stored and computed checksums of the real bytes.
+            assert!(matches!(
+                vol.verify(&|_| {}),
+                Err(VolumeError::BrickChecksum { offset: 0, .. })
+            ));
+        }
     }
 }

@@ -628,10 +628,14 @@ fn output_is_atomic_and_not_clobbered() {
     )
     .unwrap_err();
     assert!(err.to_string().contains("device on fire"));
-    // A stale temporary of a dead process is cleaned up by the next conversion.
-    std::fs::create_dir(dir.path().join(".old.voxcast-tmp-4000000000-0")).unwrap();
+    // A stale staging folder of a dead writer (its lock file not locked) is cleaned up by the
+    // next conversion; a folder without a lock file (another tool's, or an older version's) is
+    // left alone, since nothing says its writer is gone (issue 22).
+    std::fs::create_dir(dir.path().join(".old.voxcast-tmp-elsewhere-4000000000-0")).unwrap();
+    std::fs::write(dir.path().join(".old.voxcast-lock-elsewhere-4000000000-0"), b"").unwrap();
+    std::fs::create_dir(dir.path().join(".older.voxcast-tmp-4000000000-0")).unwrap();
     convert(&src, &dir.path().join("g"), &opts, &NoProgress).unwrap();
-    assert_no_leftovers(dir.path(), &["ds", "g", "notes.txt"]);
+    assert_no_leftovers(dir.path(), &[".older.voxcast-tmp-4000000000-0", "ds", "g", "notes.txt"]);
 }
 
 #[test]
