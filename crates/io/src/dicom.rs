@@ -542,6 +542,28 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         slices.sort_by(|a, b| key(&a.1).unwrap_or(0.0).total_cmp(&key(&b.1).unwrap_or(0.0)));
         zs = slices.iter().map(|(_, s)| key(s).unwrap_or(0.0)).collect();
     } else {
+        // Without positions the order comes from InstanceNumber alone: every slice needs one,
+        // and no two may share it (file order would be a guess).
+        if slices.len() > 1 {
+            let mut seen = std::collections::HashSet::new();
+            for (_, s) in &slices {
+                match s.instance {
+                    None => {
+                        return Err(ImportError::invalid(
+                            &dir,
+                            "slices have no ImagePositionPatient and one has no InstanceNumber: their order is unknown",
+                        ))
+                    }
+                    Some(n) if !seen.insert(n) => {
+                        return Err(ImportError::invalid(
+                            &dir,
+                            format!("slices have no ImagePositionPatient and two share InstanceNumber {n}: their order is unknown"),
+                        ))
+                    }
+                    Some(_) => {}
+                }
+            }
+        }
         slices.sort_by_key(|(_, s)| s.instance.unwrap_or(0));
     }
     let mut dz = first.spacing_between.or(first.thickness).unwrap_or(1.0).abs();

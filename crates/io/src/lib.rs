@@ -24,6 +24,7 @@ mod region;
 pub mod select;
 pub mod tiff;
 pub mod zarr;
+pub mod zarr_guard;
 
 pub use element::RescaleMode;
 pub use error::ImportError;

@@ -148,6 +148,10 @@ pub fn parse_header(path: &Path, bytes: &[u8], complete: bool) -> Result<NrrdHea
     let mut fields = std::collections::HashMap::new();
     for line in lines.iter().skip(1) {
         let line = std::str::from_utf8(line).map_err(|_| bad("header line is not text".into()))?;
+        // Control characters (NUL included) are never echoed into a message: refuse the line.
+        if line.chars().any(|c| c.is_control() && c != '\t') {
+            return Err(bad("header line is not text (it holds a NUL or control character)".into()));
+        }
         if line.starts_with('#') || line.contains(":=") {
             continue;
         }
@@ -507,5 +511,18 @@ mod tests {
         assert!(data_path(p, "../etc/passwd").is_err());
         assert!(data_path(p, "/etc/passwd").is_err());
         assert!(data_path(p, "LIST").is_err());
+    }
+
+    /// Issue 22 item 9: NUL and control bytes of a header line are not echoed into the message.
+    #[test]
+    fn control_bytes_of_a_header_are_not_echoed() {
+        for line in [&b"type: uint8\0\0evil"[..], b"bogus\0line", b"sizes: 1 1\x1b[2J"] {
+            let mut h = b"NRRD0004\n".to_vec();
+            h.extend_from_slice(line);
+            h.extend_from_slice(b"\n\n");
+            let err = parse_header(Path::new("x.nrrd"), &h, true).unwrap_err().to_string();
+            assert!(!err.chars().any(|c| c.is_control()), "{err:?}");
+            assert!(err.contains("control character"), "{err:?}");
+        }
     }
 }

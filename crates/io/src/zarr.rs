@@ -7,7 +7,9 @@
 //! reaches the store: relative, `/`-separated, no empty, `.` or `..` components, no backslashes
 //! (the `zarrs` filesystem store does not check). Metadata files are capped at
 //! [`limits::MAX_HEADER_BYTES`]; an uncompressed chunk (or, for sharded arrays, an inner chunk)
-//! may hold at most [`limits::MAX_DECODED_UNIT`] bytes.
+//! may hold at most [`limits::MAX_DECODED_UNIT`] bytes, and each chunk is checked to decompress
+//! to no more than its shape allows, with bounded memory, before `zarrs` decodes it
+//! ([`zarr_guard`](crate::zarr_guard)).
 //!
 //! Axes: OME `axes` (type or name), else zarr v3 `dimension_names` (`t`, `c`, `z`, `y`, `x`), else
 //! all spatial. The three spatial axes are x, y, z from fastest to slowest; `t` is chosen with
@@ -17,6 +19,7 @@
 use crate::element::{Decode, SrcType};
 use crate::error::ImportError;
 use crate::select::{select, Axis, AxisKind};
+use crate::zarr_guard::{self, ChunkGuard};
 use crate::{limits, ImportOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -162,6 +165,10 @@ fn transforms(v: Option<&Value>, n: usize) -> (Vec<f64>, Vec<f64>) {
 pub struct ZarrSource {
     array: Array<FilesystemStore>,
     path: PathBuf,
+    /// The store's folder (chunk keys are relative to it).
+    root: PathBuf,
+    /// Bounds each chunk's decompression before zarrs decodes it.
+    guard: ChunkGuard,
     /// Per array dimension (C order): `Some(k)` = spatial axis k (0 = x), `None` = fixed at `fixed[d]`.
     spatial: Vec<Option<usize>>,
     fixed: Vec<u64>,
@@ -204,9 +211,17 @@ impl VolumeSource for ZarrSource {
             })
             .collect();
         let err = |e: String| VolumeError::Invalid(format!("{}: {e}", self.path.display()));
+        let subset = ArraySubset::new_with_ranges(&ranges);
+        // Every chunk the box touches decompresses within its shape's size, checked first.
+        let chunks = self.array.chunks_in_array_subset(&subset).map_err(|e| err(e.to_string()))?;
+        for idx in chunks.iter().flat_map(|c| c.indices()) {
+            let key = self.array.chunk_key(&idx);
+            let file = zarr_guard::chunk_file(&self.root, key.as_str());
+            self.guard.check(&idx, &file).map_err(err)?;
+        }
         let bytes: ArrayBytes<'static> = self
             .array
-            .retrieve_array_subset(&ArraySubset::new_with_ranges(&ranges))
+            .retrieve_array_subset(&subset)
             .map_err(|e| err(e.to_string()))?;
         let raw = bytes.into_fixed().map_err(|e| err(e.to_string()))?;
         let n = size.iter().product::<u64>() as usize;
@@ -318,6 +333,8 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
             ))
         }
     }
+    let (chunk_layout, chunk_bytes) =
+        zarr_guard::layout(&meta, src.size() as u64).map_err(|m| ImportError::unsupported(&array_dir, m))?;
     // Axis meanings, C order.
     let mut kinds = vec![AxisKind::Space; nd];
     let ome_axes = ms
@@ -399,6 +416,8 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     Ok(Box::new(ZarrSource {
         array,
         path: array_dir,
+        root,
+        guard: ChunkGuard::new(chunk_layout, chunk_bytes),
         spatial,
         fixed,
         dims: sel.layout.dims,
