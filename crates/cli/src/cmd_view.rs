@@ -22,12 +22,20 @@ pub struct Args {
     /// Most viewer sessions (browser tabs) open at once.
     #[arg(long, default_value_t = 4)]
     pub max_sessions: usize,
+    /// Read bricks with plain reads instead of a memory map (network filesystems, untrusted files).
+    #[arg(long)]
+    pub no_mmap: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let config = ViewerConfig {
         bind: SocketAddr::new(args.bind, args.port),
         max_sessions: args.max_sessions,
+        access: if args.no_mmap {
+            voxcast_volume::Access::Read
+        } else {
+            voxcast_volume::Access::Mmap
+        },
         ..Default::default()
     };
     let dataset = args.dataset.clone();
@@ -41,10 +49,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 viewer.local_addr()
             );
         }
-        println!(
-            "Through SSH: ssh -L {0}:127.0.0.1:{0} THIS-HOST, then open the URL above. Ctrl-C stops.",
-            viewer.local_addr().port()
-        );
+        for note in viewer.notes() {
+            if note.starts_with("warning") {
+                eprintln!("{note}");
+            } else {
+                println!("{note}");
+            }
+        }
+        println!("Ctrl-C stops.");
         if !args.no_browser {
             open_browser(&url);
         }

@@ -22,6 +22,7 @@
 
 pub mod histogram;
 pub mod protocol;
+pub mod schedule;
 pub mod security;
 pub mod server;
 pub mod session;
@@ -31,8 +32,9 @@ use std::future::Future;
 use std::net::{Ipv4Addr, SocketAddr};
 use std::path::Path;
 use std::sync::Arc;
+use std::time::Duration;
 use thiserror::Error;
-use voxcast_volume::{TreeVolume, VolumeError};
+use voxcast_volume::{Access, TreeVolume, VolumeError};
 
 /// Errors of the viewer.
 #[derive(Debug, Error)]
@@ -74,6 +76,13 @@ pub struct ViewerConfig {
     pub max_sessions: usize,
     /// The token (`None`: a fresh random one).
     pub token: Option<Token>,
+    /// How bricks are read: memory map (default) or plain reads (`--no-mmap`).
+    pub access: Access,
+    /// Time a client has to send a request's headers (default 10 s).
+    pub header_timeout: Duration,
+    /// Most HTTP connections at once (`None`: from the open-file limit, see
+    /// [`server::max_connections`]).
+    pub max_connections: Option<usize>,
 }
 
 impl Default for ViewerConfig {
@@ -83,6 +92,9 @@ impl Default for ViewerConfig {
             host_policy: None,
             max_sessions: 4,
             token: None,
+            access: Access::Mmap,
+            header_timeout: Duration::from_secs(10),
+            max_connections: None,
         }
     }
 }
@@ -97,8 +109,15 @@ pub struct Viewer {
 impl Viewer {
     /// Open the dataset in `dir`, compute its histogram and bind the listener.
     pub async fn start(dir: impl AsRef<Path>, config: ViewerConfig) -> Result<Viewer, ViewError> {
-        let dir = dir.as_ref();
-        let volume = TreeVolume::open(dir)?;
+        let dir = dir.as_ref().to_path_buf();
+        let access = config.access;
+        // Opening reads and checks the whole octree: not on a runtime thread.
+        let volume = {
+            let dir = dir.clone();
+            tokio::task::spawn_blocking(move || TreeVolume::open_with(&dir, access))
+                .await
+                .map_err(|e| ViewError::Config(format!("opening the dataset failed: {e}")))??
+        };
         let name = dir
             .canonicalize()
             .ok()
@@ -119,7 +138,11 @@ impl Viewer {
         config.host_policy.get_or_insert(server::default_policy(&config.bind));
         let listener = server::bind(config.bind).await?;
         let addr = listener.local_addr().map_err(ViewError::Serve)?;
-        let state = server::AppState::new(volume, name, config, token, addr.port());
+        // The histogram reads a level of the data: off the runtime's threads too.
+        let port = addr.port();
+        let state = tokio::task::spawn_blocking(move || server::AppState::new(volume, name, config, token, port))
+            .await
+            .map_err(|e| ViewError::Config(format!("preparing the dataset failed: {e}")))?;
         Ok(Viewer {
             listener,
             state: Arc::new(state),
@@ -155,13 +178,43 @@ impl Viewer {
         )
     }
 
+    /// What a person starting the viewer should be told besides the URL: how to reach it
+    /// through SSH for this bind address, and a warning when other machines can reach it.
+    pub fn notes(&self) -> Vec<String> {
+        let (ip, port) = (self.addr.ip(), self.addr.port());
+        let mut notes = Vec::new();
+        if !ip.is_loopback() {
+            notes.push(format!(
+                "warning: listening on {}: anyone who can reach this address and learns the token can \
+                 view the dataset, and the connection is not encrypted (plain HTTP). The token is the \
+                 only protection; prefer the default loopback address and an SSH tunnel.",
+                self.addr
+            ));
+        }
+        // The tunnel ends where the server listens: loopback for a wildcard or loopback bind.
+        let target = if ip.is_unspecified() || ip.is_loopback() {
+            "127.0.0.1".to_string()
+        } else if ip.is_ipv6() {
+            format!("[{ip}]")
+        } else {
+            ip.to_string()
+        };
+        notes.push(format!(
+            "Through SSH: ssh -L {port}:{target}:{port} THIS-HOST, then open http://127.0.0.1:{port}/?token={}",
+            self.state.token.as_str()
+        ));
+        notes
+    }
+
     /// Serve until `shutdown` completes.
     pub async fn serve(self, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ViewError> {
         let app = server::router(self.state.clone());
-        axum::serve(self.listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await
-            .map_err(ViewError::Serve)
+        let cap = self
+            .state
+            .config
+            .max_connections
+            .unwrap_or_else(server::max_connections);
+        server::serve_connections(self.listener, app, cap, self.state.config.header_timeout, shutdown).await
     }
 
     /// Run the viewer on its own tokio runtime until Ctrl-C: `ready` is called once the

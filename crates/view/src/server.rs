@@ -6,6 +6,7 @@
 
 use crate::histogram::{histogram, histogram_level, Histogram, MAX_HISTOGRAM_VOXELS};
 use crate::protocol::{parse_message, TfPoints, MAX_MESSAGE_BYTES};
+use crate::schedule::Scheduler;
 use crate::security::{cookie_name, cookie_value, host_allowed, origin_allowed, query_value, HostPolicy, Token};
 use crate::session::{run_worker, Mailbox, Outgoing};
 use crate::{ViewError, ViewerConfig};
@@ -38,6 +39,9 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(90);
 pub const PING_INTERVAL: Duration = Duration::from_secs(20);
 /// A single WebSocket send that takes longer than this ends the session (vanished client).
 pub const SEND_TIMEOUT: Duration = Duration::from_secs(30);
+/// A request (headers, then body and answer) that takes longer than this is dropped: slow or
+/// idle clients cannot hold connections.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// What the page learns about the dataset (`GET /api/info`).
 #[derive(Debug, Clone, Serialize)]
@@ -86,8 +90,10 @@ pub struct AppState {
     pub port: u16,
     /// Dataset description, computed once.
     pub info: Info,
-    /// Open WebSocket sessions.
+    /// Open WebSocket sessions (counted until their render worker ends).
     pub sessions: AtomicUsize,
+    /// Admits every session's render passes, fairly.
+    pub scheduler: Arc<Scheduler>,
 }
 
 impl AppState {
@@ -129,6 +135,7 @@ impl AppState {
             port,
             info,
             sessions: AtomicUsize::new(0),
+            scheduler: Arc::new(Scheduler::default()),
         }
     }
 }
@@ -163,8 +170,32 @@ fn plain(status: StatusCode, text: &str) -> Response {
         .into_response()
 }
 
-/// Host check, token check, and security headers on every response.
+/// Host check, token check, body size, a time limit, and security headers on every response
+/// (refusals included).
 async fn guard(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    let host = req
+        .headers()
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .map(str::to_string);
+    let mut resp = check(&st, req, next).await;
+    let h = resp.headers_mut();
+    let csp = format!(
+        "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; \
+         connect-src 'self' ws://{}; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
+        host.unwrap_or_default()
+    );
+    if let Ok(v) = HeaderValue::from_str(&csp) {
+        h.insert(header::CONTENT_SECURITY_POLICY, v);
+    }
+    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
+    h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    resp
+}
+
+async fn check(st: &AppState, req: Request, next: Next) -> Response {
     let headers = req.headers();
     let host = headers
         .get(header::HOST)
@@ -214,21 +245,31 @@ async fn guard(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Res
         }
         return r;
     }
-    let mut resp = next.run(req).await;
-    let h = resp.headers_mut();
-    let csp = format!(
-        "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; \
-         connect-src 'self' ws://{}; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
-        host.unwrap_or_default()
-    );
-    if let Ok(v) = HeaderValue::from_str(&csp) {
-        h.insert(header::CONTENT_SECURITY_POLICY, v);
+    // A declared body over the limit is refused before any of it is read.
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > MAX_BODY_BYTES as u64) {
+        let mut r = plain(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            &format!("413: request bodies are limited to {MAX_BODY_BYTES} bytes\n"),
+        );
+        r.headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+        return r;
     }
-    h.insert(header::X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff"));
-    h.insert(header::REFERRER_POLICY, HeaderValue::from_static("no-referrer"));
-    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
-    h.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
-    resp
+    // Reading the body and answering must finish in time (a WebSocket upgrade answers at once).
+    match tokio::time::timeout(REQUEST_TIMEOUT, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => {
+            let mut r = plain(StatusCode::REQUEST_TIMEOUT, "408: the request took too long\n");
+            r.headers_mut()
+                .insert(header::CONNECTION, HeaderValue::from_static("close"));
+            r
+        }
+    }
 }
 
 fn asset(body: &'static str, ctype: &'static str) -> Response {
@@ -345,11 +386,12 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
     let st = slot.0.clone();
     let mailbox = Arc::new(Mailbox::default());
     let (tx, mut rx) = tokio::sync::watch::channel::<Option<Arc<Outgoing>>>(None);
+    // The worker owns the slot: the session counts against the cap until its last pass ends.
     let worker = {
-        let (vol, mb) = (st.volume.clone(), mailbox.clone());
+        let (vol, mb, sc) = (st.volume.clone(), mailbox.clone(), st.scheduler.clone());
         std::thread::Builder::new()
             .name("voxcast-view-session".into())
-            .spawn(move || run_worker(vol, mb, tx))
+            .spawn(move || run_worker(vol, mb, tx, sc, slot))
     };
     if worker.is_err() {
         let _ = send(&mut socket, Message::Text(error_json("cannot start a render worker"))).await;
@@ -403,10 +445,8 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
             }
         }
     }
-    // Closing the mailbox ends the worker after its current pass; the slot is freed when this
-    // function returns.
+    // Closing the mailbox ends the worker after its current pass; it then frees the slot.
     mailbox.close();
-    drop(slot);
 }
 
 /// Bind the listener (the port may be 0 for any free port).
@@ -422,5 +462,132 @@ pub fn default_policy(addr: &SocketAddr) -> HostPolicy {
         HostPolicy::LoopbackOnly
     } else {
         HostPolicy::Any
+    }
+}
+
+/// The open HTTP connections: how many, and which are idle (between requests, or still sending
+/// their first request's headers) in the order they were accepted, so the oldest idle one can
+/// make room for a new one.
+#[derive(Default)]
+struct Connections {
+    /// id -> (requests in flight on it, its eviction signal).
+    open: std::sync::Mutex<BTreeMap<u64, (Arc<AtomicUsize>, Arc<tokio::sync::Notify>)>>,
+    next_id: std::sync::atomic::AtomicU64,
+}
+
+impl Connections {
+    /// Register a connection when there is room, evicting the oldest idle one at the cap;
+    /// `None` when every open connection is busy.
+    fn admit(&self, cap: usize) -> Option<(u64, Arc<AtomicUsize>, Arc<tokio::sync::Notify>)> {
+        let mut open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        if open.len() >= cap {
+            let oldest_idle = open
+                .iter()
+                .find(|(_, (busy, _))| busy.load(Ordering::SeqCst) == 0)
+                .map(|(id, _)| *id)?;
+            if let Some((_, evict)) = open.remove(&oldest_idle) {
+                evict.notify_one();
+            }
+        }
+        let id = self.next_id.fetch_add(1, Ordering::SeqCst);
+        let entry = (Arc::new(AtomicUsize::new(0)), Arc::new(tokio::sync::Notify::new()));
+        open.insert(id, entry.clone());
+        Some((id, entry.0, entry.1))
+    }
+
+    fn remove(&self, id: u64) {
+        self.open.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+    }
+}
+
+/// Raise the soft limit on open files to the hard one and return it.
+fn raise_file_limit() -> u64 {
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: plain syscalls with a valid out/in parameter.
+    unsafe {
+        if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) != 0 {
+            return 1024;
+        }
+        if lim.rlim_cur < lim.rlim_max {
+            let raised = libc::rlimit {
+                rlim_cur: lim.rlim_max,
+                rlim_max: lim.rlim_max,
+            };
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) == 0 {
+                lim = raised;
+            }
+        }
+    }
+    lim.rlim_cur as u64
+}
+
+/// Most HTTP connections held at once: half the open-file limit less a reserve for the dataset,
+/// WebSocket sessions and the runtime, between 16 and 1,024.
+pub fn max_connections() -> usize {
+    let limit = raise_file_limit();
+    (limit.saturating_sub(128) / 2).clamp(16, 1024) as usize
+}
+
+/// Serve `app` on `listener` until `shutdown`: HTTP/1.1 with WebSocket upgrades, at most
+/// `max_conns` connections (a new one evicts the oldest idle one at the cap, so idle or
+/// half-sent connections cannot lock real clients out), and request headers that must arrive
+/// within `header_timeout`.
+pub async fn serve_connections(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    max_conns: usize,
+    header_timeout: Duration,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ViewError> {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use tower::ServiceExt;
+    let conns = Arc::new(Connections::default());
+    tokio::pin!(shutdown);
+    loop {
+        let accepted = tokio::select! {
+            _ = &mut shutdown => return Ok(()),
+            a = listener.accept() => a,
+        };
+        let stream = match accepted {
+            Ok((s, _)) => s,
+            // Out of descriptors or a connection reset before accept: wait a little, go on.
+            Err(_) => {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+                continue;
+            }
+        };
+        let Some((id, busy, evict)) = conns.admit(max_conns) else {
+            drop(stream); // every connection is mid-request: refuse this one
+            continue;
+        };
+        let (app, conns) = (app.clone(), conns.clone());
+        tokio::spawn(async move {
+            let service = hyper::service::service_fn(move |req: hyper::Request<hyper::body::Incoming>| {
+                let (app, busy) = (app.clone(), busy.clone());
+                busy.fetch_add(1, Ordering::SeqCst);
+                async move {
+                    let r = app.oneshot(req.map(axum::body::Body::new)).await;
+                    busy.fetch_sub(1, Ordering::SeqCst);
+                    r
+                }
+            });
+            let conn = hyper::server::conn::http1::Builder::new()
+                .timer(TokioTimer::new())
+                .header_read_timeout(header_timeout)
+                .serve_connection(TokioIo::new(stream), service)
+                .with_upgrades();
+            tokio::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = evict.notified() => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = tokio::time::timeout(Duration::from_secs(1), conn.as_mut()).await;
+                }
+            }
+            conns.remove(id);
+        });
     }
 }

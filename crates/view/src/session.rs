@@ -11,6 +11,7 @@
 //! as PNG. Before each pass the worker checks for a newer request and drops the rest of the plan.
 
 use crate::protocol::Job;
+use crate::schedule::Scheduler;
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -270,39 +271,107 @@ pub fn encode(pixels: &[u8], w: u32, h: u32, png: bool) -> Result<Vec<u8>, Strin
     Ok(out)
 }
 
-/// Run one session's worker until its mailbox closes.
-pub fn run_worker(vol: Arc<TreeVolume>, mailbox: Arc<Mailbox>, frames: watch::Sender<Option<Arc<Outgoing>>>) {
+/// Most refinement frames one still request may take (each at four times the budget of the
+/// one before, so this is far more than any budget cap needs).
+pub const MAX_REFINEMENTS: usize = 24;
+/// The smallest budget a refinement frame grows to (a budget of 0 would otherwise stay 0).
+pub const MIN_REFINE_BUDGET: u64 = 64 << 10;
+
+/// A session's render threads: one rayon pool, built when the session first renders and again
+/// only when a request asks for another thread count, never more threads than cores.
+#[derive(Default)]
+pub struct SessionPool {
+    pool: Option<(usize, rayon::ThreadPool)>,
+}
+
+impl SessionPool {
+    /// The pool for a request of `requested` threads (`None`: all cores), capped at the cores.
+    pub fn get(&mut self, requested: Option<usize>) -> Result<&rayon::ThreadPool, String> {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = requested.unwrap_or(cores).clamp(1, cores);
+        if self.pool.as_ref().is_none_or(|(k, _)| *k != n) {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .thread_name(|i| format!("voxcast-view-render-{i}"))
+                .build()
+                .map_err(|e| format!("cannot start {n} render threads: {e}"))?;
+            self.pool = Some((n, pool));
+        }
+        Ok(&self.pool.as_ref().expect("just built").1)
+    }
+
+    /// Threads of the pool now (0 before the first render).
+    pub fn threads(&self) -> usize {
+        self.pool.as_ref().map_or(0, |(n, _)| *n)
+    }
+}
+
+/// Run one session's worker until its mailbox closes. Each pass waits for its turn from the
+/// shared `scheduler` and renders on the session's own pool. `slot` (what counts the session
+/// against the server's cap) is dropped when the worker ends, not when the socket closes.
+pub fn run_worker<S: Send>(
+    vol: Arc<TreeVolume>,
+    mailbox: Arc<Mailbox>,
+    frames: watch::Sender<Option<Arc<Outgoing>>>,
+    scheduler: Arc<Scheduler>,
+    slot: S,
+) {
     let mut pacer = Pacer::default();
+    let mut pool = SessionPool::default();
     while let Some((mut job, generation)) = mailbox.take() {
         let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job).into();
+        let mut refinements = 0;
         while let Some(pass) = passes.pop_front() {
-            if mailbox.generation() != generation || mailbox.is_closed() {
+            let stale = || mailbox.generation() != generation || mailbox.is_closed();
+            if stale() {
                 break;
             }
+            // Wait for this session's turn; a newer request or closing gives the place up.
+            let Some(_turn) = scheduler.turn(job.interactive, stale) else {
+                break;
+            };
             let cancel = mailbox.start_render();
             if mailbox.generation() != generation {
                 break;
             }
+            let threads = match pool.get(job.settings.threads) {
+                Ok(p) => p,
+                Err(e) => {
+                    frames.send_replace(Some(Arc::new(Outgoing::Error(e))));
+                    break;
+                }
+            };
+            // The pool's size is the thread count: the renderer uses the pool it runs in.
+            let mut pooled = job.clone();
+            pooled.settings.threads = None;
             // A newer request cancels the render in flight: nothing is sent for it.
-            let Some(out) = render_pass(&vol, &job, pass, &mut pacer, Some(cancel)) else {
+            let Some(out) = threads.install(|| render_pass(&vol, &pooled, pass, &mut pacer, Some(cancel))) else {
                 break;
             };
+            drop(_turn);
             // A still view whose final frame hit its budget refines with more, frame by frame.
             if let Some(budget) = out.next_budget() {
                 job.settings.budget = Budget::Bytes(budget);
                 passes.push_back(pass);
+                refinements += 1;
             }
             frames.send_replace(Some(Arc::new(out)));
+            if refinements > MAX_REFINEMENTS {
+                break;
+            }
         }
     }
+    drop(slot);
 }
 
 /// The budget of the next refinement frame when the last one was limited by its budget and the
-/// auto budget (the memory-derived cap) leaves room for more: four times as much, at most that cap.
+/// auto budget (the memory-derived cap) leaves room for more: four times as much, at least
+/// [`MIN_REFINE_BUDGET`], at most that cap. So a budget of 0 reaches the cap in a few frames.
 fn next_budget(stats: &RenderStats) -> Option<u64> {
     let cap = Budget::Auto.resolve()?;
     let used = stats.budget_bytes?;
-    (stats.budget_limited && used < cap).then(|| used.saturating_mul(4).min(cap))
+    let next = used.saturating_mul(4).max(MIN_REFINE_BUDGET).min(cap);
+    (stats.budget_limited && used < cap && next > used).then_some(next)
 }
 
 /// Render and encode one pass; `None` when `cancel` stopped it.
@@ -321,6 +390,10 @@ pub fn render_pass(
         Err(RenderError::Cancelled) => return None,
         Err(e) => return Some(Outgoing::Error(e.to_string())),
     };
+    // A brick that failed its checksum (or could not be read) was drawn as zeros: no frame.
+    if let Some(e) = vol.read_error() {
+        return Some(Outgoing::Error(format!("{e}; the frame is not shown")));
+    }
     let t1 = Instant::now();
     let bytes = match encode(&img.pixels, img.width, img.height, pass.is_final) {
         Ok(b) => b,
@@ -557,5 +630,104 @@ mod tests {
         assert_eq!(&jpeg[..2], &[0xFF, 0xD8]);
         let back = image::load_from_memory(&jpeg).unwrap();
         assert_eq!((back.width(), back.height()), (w, h));
+    }
+
+    fn small_dataset(dir: &std::path::Path) -> TreeVolume {
+        let out = dir.join("ct");
+        let source = voxcast_volume::generate::Generator::new(
+            voxcast_volume::generate::Kind::Ct,
+            [48, 48, 48],
+            voxcast_volume::format::DType::U16,
+            3,
+        )
+        .unwrap();
+        let opts = voxcast_volume::ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        voxcast_volume::convert(&source, &out, &opts, &voxcast_volume::NoProgress).unwrap();
+        TreeVolume::open(&out).unwrap()
+    }
+
+    /// Issue 22 item 4: a still request with a budget of 0 ends in a final frame after a few
+    /// refinements (it used to refine at 0 bytes forever).
+    #[test]
+    fn a_budget_of_zero_ends_in_a_final_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let vol = Arc::new(small_dataset(dir.path()));
+        let mailbox = Arc::new(Mailbox::default());
+        let (tx, mut rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
+        let worker = {
+            let (vol, mb) = (vol.clone(), mailbox.clone());
+            std::thread::spawn(move || run_worker(vol, mb, tx, Arc::new(Scheduler::default()), ()))
+        };
+        let mut j = job(false, 32, 32);
+        j.settings.budget = Budget::Bytes(0);
+        mailbox.post(j);
+        let start = Instant::now();
+        let mut frames = 0;
+        let final_seen = loop {
+            if start.elapsed() > Duration::from_secs(30) {
+                break false;
+            }
+            if rx.has_changed().unwrap_or(false) {
+                let out = rx.borrow_and_update().clone();
+                if let Some(Outgoing::Frame { meta, .. }) = out.as_deref() {
+                    frames += 1;
+                    let meta: serde_json::Value = serde_json::from_str(meta).unwrap();
+                    if meta["final"] == true {
+                        break true;
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        };
+        mailbox.close();
+        worker.join().unwrap();
+        assert!(final_seen, "no final frame within 30 s ({frames} frames)");
+        assert!(frames <= MAX_REFINEMENTS + 2, "{frames} frames");
+    }
+
+    /// Issue 22 item 6: the session's slot is released when its worker ends, not before.
+    #[test]
+    fn a_session_counts_until_its_worker_ends() {
+        let dir = tempfile::tempdir().unwrap();
+        let vol = Arc::new(small_dataset(dir.path()));
+        let mailbox = Arc::new(Mailbox::default());
+        let (tx, _rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
+        let count = Arc::new(AtomicU64::new(1));
+        struct Slot(Arc<AtomicU64>);
+        impl Drop for Slot {
+            fn drop(&mut self) {
+                self.0.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
+        // A render in flight holds the worker; closing the mailbox does not free the slot yet.
+        let scheduler = Arc::new(Scheduler::default());
+        let blocker = scheduler.turn(false, || false).unwrap();
+        let worker = {
+            let (vol, mb, sc, slot) = (vol.clone(), mailbox.clone(), scheduler.clone(), Slot(count.clone()));
+            std::thread::spawn(move || run_worker(vol, mb, tx, sc, slot))
+        };
+        mailbox.post(job(false, 16, 16));
+        while scheduler.waiting() == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert_eq!(count.load(Ordering::SeqCst), 1);
+        mailbox.close();
+        worker.join().unwrap();
+        assert_eq!(count.load(Ordering::SeqCst), 0, "the slot outlived its worker");
+        drop(blocker);
+    }
+
+    /// A session's pool never has more threads than cores, however many are asked for.
+    #[test]
+    fn session_pools_are_capped_at_the_cores() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let mut p = SessionPool::default();
+        assert_eq!(p.get(Some(256)).unwrap().current_num_threads(), cores);
+        assert_eq!(p.get(None).unwrap().current_num_threads(), cores);
+        assert_eq!(p.get(Some(1)).unwrap().current_num_threads(), 1);
+        assert_eq!(p.threads(), 1);
     }
 }

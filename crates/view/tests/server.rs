@@ -477,3 +477,37 @@ async fn transfer_function_files_round_trip_and_bodies_are_capped() {
     .await
     .unwrap();
 }
+
+/// Issue 22 item 9: refusals (401, 403, 413) carry the same security headers as the page.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refusals_carry_the_security_headers() {
+    let (addr, _stop) = start(ViewerConfig::default()).await;
+    tokio::task::spawn_blocking(move || {
+        let auth = ("Authorization", format!("token {TOKEN}"));
+        let replies = [
+            http(addr, "GET", "/", &[host(addr)], b""),
+            http(addr, "GET", "/", &[("Host", "evil.example".to_string())], b""),
+            http(
+                addr,
+                "POST",
+                "/api/tf/parse",
+                &[host(addr), auth],
+                &vec![b'x'; (1 << 20) + 1],
+            ),
+        ];
+        for (r, want) in replies.iter().zip([401, 403, 413]) {
+            assert_eq!(r.status, want);
+            let head = r.head.to_ascii_lowercase();
+            for h in [
+                "content-security-policy",
+                "x-content-type-options: nosniff",
+                "x-frame-options: deny",
+                "referrer-policy",
+            ] {
+                assert!(head.contains(h), "{want} lacks {h}: {}", r.head);
+            }
+        }
+    })
+    .await
+    .unwrap();
+}
