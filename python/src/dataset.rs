@@ -25,10 +25,18 @@ pub struct Dataset {
 }
 
 /// Open a converted dataset directory. Raises `VoxcastError` when it is missing or invalid
-/// (checksums of the header and octree, every field and brick address are checked).
+/// (checksums of the header and octree, every field and brick address are checked). With
+/// `mmap=False` bricks are read with plain reads instead of a memory map (network filesystems,
+/// disks that may fail: no SIGBUS), each checked against its checksum when first read.
 #[pyfunction]
-pub fn open(py: Python<'_>, path: PathBuf) -> PyResult<Dataset> {
-    let vol = py.detach(|| TreeVolume::open(&path)).map_err(volume)?;
+#[pyo3(signature = (path, mmap=true))]
+pub fn open(py: Python<'_>, path: PathBuf, mmap: bool) -> PyResult<Dataset> {
+    let access = if mmap {
+        voxcast_volume::Access::Mmap
+    } else {
+        voxcast_volume::Access::Read
+    };
+    let vol = py.detach(|| TreeVolume::open_with(&path, access)).map_err(volume)?;
     Ok(Dataset {
         vol: Arc::new(vol),
         path,

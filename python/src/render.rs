@@ -2,6 +2,7 @@
 
 use crate::dataset::Dataset;
 use crate::errors::vx;
+use crate::VoxcastError;
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -527,15 +528,40 @@ impl Dataset {
                 ..Shading::default()
             }),
             clip,
-            cancel: None,
+            cancel: Some(voxcast_render::Cancel::new()),
         };
         let vol = &*self.vol;
-        let (img, stats) = py
-            .detach(|| voxcast_render::render(vol, &cam, &tf, &settings))
-            .map_err(|e| match e {
-                voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
-                e => vx(e),
-            })?;
+        let cancel = settings.cancel.clone().expect("set above");
+        // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
+        // and raises the render's cancel flag when one arrives.
+        let (result, interrupt) = py.detach(|| {
+            std::thread::scope(|scope| {
+                let job = scope.spawn(|| voxcast_render::render(vol, &cam, &tf, &settings));
+                let mut interrupt = None;
+                while !job.is_finished() {
+                    std::thread::sleep(std::time::Duration::from_millis(20));
+                    if interrupt.is_none() {
+                        if let Err(e) = Python::attach(|py| py.check_signals()) {
+                            cancel.cancel();
+                            interrupt = Some(e);
+                        }
+                    }
+                }
+                (job.join(), interrupt)
+            })
+        });
+        if let Some(e) = interrupt {
+            return Err(e);
+        }
+        let result = result.map_err(|_| VoxcastError::new_err("the render thread panicked"))?;
+        let (img, stats) = result.map_err(|e| match e {
+            voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
+            e => vx(e),
+        })?;
+        // A brick that failed its checksum was drawn as zeros: raise instead of returning it.
+        if let Some(e) = vol.read_error() {
+            return Err(VoxcastError::new_err(format!("{e}; no image returned")));
+        }
         let (h, w) = (img.height as usize, img.width as usize);
         let pixels = PyArray1::from_vec(py, img.pixels).reshape([h, w, 3])?;
         let stats = py.import("json")?.getattr("loads")?.call1((stats.to_json(),))?;

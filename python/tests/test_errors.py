@@ -130,3 +130,45 @@ def test_sample_argument_errors(ds):
         ds.sample([["a", "b", "c"]])
     with pytest.raises(OverflowError):
         ds.sample([[0, 0, 0]], level=-1)
+
+
+def test_ctrl_c_interrupts_a_render(tmp_path):
+    """Issue 22: a render checks Python's signals, so Ctrl-C (here SIGINT from a timer) stops it."""
+    import signal
+    import time
+    import numpy as np
+    import pytest
+    import voxcast
+    vol = (np.arange(96 ** 3, dtype=np.uint16).reshape(96, 96, 96) % 4096)
+    voxcast.convert(vol, str(tmp_path / "ct.vxc"))
+    ds = voxcast.open(str(tmp_path / "ct.vxc"))
+    signal.setitimer(signal.ITIMER_REAL, 0.2)
+    old = signal.signal(signal.SIGALRM, lambda *_: signal.raise_signal(signal.SIGINT))
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            for _ in range(1000):
+                ds.render(size=(1024, 1024), lossless=True, threads=1)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+    assert time.monotonic() - t0 < 30
+
+
+def test_plain_reads_render_like_the_map_and_refuse_a_flipped_brick(tmp_path):
+    """Issue 22: open(mmap=False) renders the same image; a flipped brick raises in both modes."""
+    import numpy as np
+    import pytest
+    import voxcast
+    vol = (np.arange(48 ** 3, dtype=np.uint16).reshape(48, 48, 48) * 7 % 60000).astype(np.uint16)
+    voxcast.convert(vol, str(tmp_path / "d.vxc"), brick=16)
+    a = voxcast.open(str(tmp_path / "d.vxc")).render(size=(32, 32), lossless=True)
+    b = voxcast.open(str(tmp_path / "d.vxc"), mmap=False).render(size=(32, 32), lossless=True)
+    assert np.array_equal(np.asarray(a), np.asarray(b))
+    data = tmp_path / "d.vxc" / "data.vxd"
+    raw = bytearray(data.read_bytes())
+    raw[100] ^= 0xFF
+    data.write_bytes(bytes(raw))
+    for mmap in (True, False):
+        with pytest.raises(voxcast.VoxcastError, match="checksum"):
+            voxcast.open(str(tmp_path / "d.vxc"), mmap=mmap).render(size=(32, 32), lossless=True)
