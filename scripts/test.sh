@@ -25,6 +25,9 @@ RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --quiet
 step "cargo test"
 cargo test --workspace
 
+step "fuzz corpus replay (stable)"
+cargo test --manifest-path fuzz/Cargo.toml
+
 for part in scripts/ci/*.sh; do
   [ -e "$part" ] || continue
   step "$part"

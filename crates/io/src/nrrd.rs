@@ -150,7 +150,9 @@ pub fn parse_header(path: &Path, bytes: &[u8], complete: bool) -> Result<NrrdHea
         let line = std::str::from_utf8(line).map_err(|_| bad("header line is not text".into()))?;
         // Control characters (NUL included) are never echoed into a message: refuse the line.
         if line.chars().any(|c| c.is_control() && c != '\t') {
-            return Err(bad("header line is not text (it holds a NUL or control character)".into()));
+            return Err(bad(
+                "header line is not text (it holds a NUL or control character)".into()
+            ));
         }
         if line.starts_with('#') || line.contains(":=") {
             continue;

@@ -213,7 +213,10 @@ impl VolumeSource for ZarrSource {
         let err = |e: String| VolumeError::Invalid(format!("{}: {e}", self.path.display()));
         let subset = ArraySubset::new_with_ranges(&ranges);
         // Every chunk the box touches decompresses within its shape's size, checked first.
-        let chunks = self.array.chunks_in_array_subset(&subset).map_err(|e| err(e.to_string()))?;
+        let chunks = self
+            .array
+            .chunks_in_array_subset(&subset)
+            .map_err(|e| err(e.to_string()))?;
         for idx in chunks.iter().flat_map(|c| c.indices()) {
             let key = self.array.chunk_key(&idx);
             let file = zarr_guard::chunk_file(&self.root, key.as_str());

@@ -122,9 +122,16 @@ pub(crate) fn layout(meta: &Value, elem: u64) -> Result<(Layout, u64), String> {
         let bytes = shape_bytes(chunk, elem).ok_or("chunk size overflows")?;
         return Ok((Layout::Plain(v3_stages(codecs)?), bytes));
     }
-    let chunk = meta.get("chunks").and_then(Value::as_array).ok_or("array metadata has no chunks")?;
+    let chunk = meta
+        .get("chunks")
+        .and_then(Value::as_array)
+        .ok_or("array metadata has no chunks")?;
     let bytes = shape_bytes(chunk, elem).ok_or("chunk size overflows")?;
-    if meta.get("filters").and_then(Value::as_array).is_some_and(|f| !f.is_empty()) {
+    if meta
+        .get("filters")
+        .and_then(Value::as_array)
+        .is_some_and(|f| !f.is_empty())
+    {
         return Err("zarr v2 filters are not supported".into());
     }
     let stages = match meta.get("compressor") {
@@ -165,7 +172,10 @@ pub(crate) fn check_unit(stages: &[Stage], bytes: &[u8], decoded: u64) -> Result
             Stage::Zlib => Box::new(flate2::read::ZlibDecoder::new(input)),
             Stage::Zstd => Box::new(zstd::stream::read::Decoder::new(input).map_err(|e| format!("zstd: {e}"))?),
             Stage::Crc32c => {
-                let n = input.len().checked_sub(4).ok_or("a crc32c chunk shorter than its checksum")?;
+                let n = input
+                    .len()
+                    .checked_sub(4)
+                    .ok_or("a crc32c chunk shorter than its checksum")?;
                 let rest = input[..n].to_vec();
                 owned = Some(rest);
                 continue;
@@ -198,7 +208,9 @@ pub(crate) fn check_unit(stages: &[Stage], bytes: &[u8], decoded: u64) -> Result
             limited.read_to_end(&mut out).map_err(|e| format!("{stage:?}: {e}"))?;
             drop(limited);
             if out.len() as u64 > cap {
-                return Err(format!("a chunk's {stage:?} stage decompresses to more than {cap} bytes"));
+                return Err(format!(
+                    "a chunk's {stage:?} stage decompresses to more than {cap} bytes"
+                ));
             }
             owned = Some(out);
         }
@@ -206,7 +218,9 @@ pub(crate) fn check_unit(stages: &[Stage], bytes: &[u8], decoded: u64) -> Result
     if stages.is_empty() || stages.iter().all(|s| *s == Stage::Crc32c) {
         let n = owned.as_ref().map_or(bytes.len(), Vec::len) as u64;
         if n > decoded {
-            return Err(format!("an uncompressed chunk of {n} bytes is larger than its {decoded} bytes"));
+            return Err(format!(
+                "an uncompressed chunk of {n} bytes is larger than its {decoded} bytes"
+            ));
         }
     }
     Ok(())
@@ -334,7 +348,9 @@ mod tests {
         let mut blosc = vec![2u8, 1, 0, 2];
         blosc.extend_from_slice(&(1u32 << 30).to_le_bytes());
         blosc.extend_from_slice(&[0; 8]);
-        assert!(check_unit(&[Stage::Blosc], &blosc, 8192).unwrap_err().contains("declares"));
+        assert!(check_unit(&[Stage::Blosc], &blosc, 8192)
+            .unwrap_err()
+            .contains("declares"));
         assert!(check_unit(&[], &[0; 10], 8).is_err());
     }
 
@@ -347,7 +363,15 @@ mod tests {
             "codecs": [{"name": "bytes"}, {"name": "zstd"}],
             "index_codecs": [{"name": "bytes"}, {"name": "crc32c"}]}}]});
         match layout(&v3, 2).unwrap() {
-            (Layout::Shard { inner, count, index_crc, .. }, 320) => {
+            (
+                Layout::Shard {
+                    inner,
+                    count,
+                    index_crc,
+                    ..
+                },
+                320,
+            ) => {
                 assert_eq!(inner, vec![Stage::Zstd]);
                 assert_eq!(count, 8);
                 assert!(index_crc);

@@ -101,15 +101,74 @@ fn zarr_decompression_bombs_of_every_codec_stay_under_the_memory_bound() {
         "chunk_shape": [8, 8, 8],
         "codecs": [bytes, {"name": "gzip", "configuration": {"level": 1}}],
         "index_codecs": [bytes, {"name": "crc32c"}], "index_location": "end"}}]);
-    let cases: Vec<(&str, Box<dyn Fn(&Path)>)> = vec![
-        ("v3 gzip", Box::new(|d| v3(d, serde_json::json!([bytes, {"name": "gzip", "configuration": {"level": 1}}]), "c/0/0/0", &gz))),
-        ("v3 zstd", Box::new(|d| v3(d, serde_json::json!([bytes, {"name": "zstd", "configuration": {"level": 3, "checksum": false}}]), "c/0/0/0", &zs))),
-        ("v3 blosc", Box::new(|d| v3(d, serde_json::json!([bytes, {"name": "blosc", "configuration": {"cname": "lz4", "clevel": 5, "shuffle": "noshuffle", "typesize": 2, "blocksize": 0}}]), "c/0/0/0", &blosc_bomb()))),
-        ("v3 gzip+crc32c", Box::new(|d| v3(d, serde_json::json!([bytes, {"name": "gzip", "configuration": {"level": 1}}, named("crc32c")]), "c/0/0/0", &gz_crc))),
-        ("v3 sharded gzip", Box::new(|d| v3(d, sharding.clone(), "c/0/0/0", &shard(&gz)))),
-        ("v2 gzip", Box::new(|d| v2(d, serde_json::json!({"id": "gzip", "level": 1}), &gz))),
-        ("v2 zstd", Box::new(|d| v2(d, serde_json::json!({"id": "zstd", "level": 3}), &zs))),
-        ("v2 blosc", Box::new(|d| v2(d, serde_json::json!({"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 0, "blocksize": 0}), &blosc_bomb()))),
+    type Make<'a> = Box<dyn Fn(&Path) + 'a>;
+    let cases: Vec<(&str, Make)> = vec![
+        (
+            "v3 gzip",
+            Box::new(|d| {
+                v3(
+                    d,
+                    serde_json::json!([bytes, {"name": "gzip", "configuration": {"level": 1}}]),
+                    "c/0/0/0",
+                    &gz,
+                )
+            }),
+        ),
+        (
+            "v3 zstd",
+            Box::new(|d| {
+                v3(
+                    d,
+                    serde_json::json!([bytes, {"name": "zstd", "configuration": {"level": 3, "checksum": false}}]),
+                    "c/0/0/0",
+                    &zs,
+                )
+            }),
+        ),
+        (
+            "v3 blosc",
+            Box::new(|d| {
+                v3(
+                    d,
+                    serde_json::json!([bytes, {"name": "blosc", "configuration": {"cname": "lz4", "clevel": 5, "shuffle": "noshuffle", "typesize": 2, "blocksize": 0}}]),
+                    "c/0/0/0",
+                    &blosc_bomb(),
+                )
+            }),
+        ),
+        (
+            "v3 gzip+crc32c",
+            Box::new(|d| {
+                v3(
+                    d,
+                    serde_json::json!([bytes, {"name": "gzip", "configuration": {"level": 1}}, named("crc32c")]),
+                    "c/0/0/0",
+                    &gz_crc,
+                )
+            }),
+        ),
+        (
+            "v3 sharded gzip",
+            Box::new(|d| v3(d, sharding.clone(), "c/0/0/0", &shard(&gz))),
+        ),
+        (
+            "v2 gzip",
+            Box::new(|d| v2(d, serde_json::json!({"id": "gzip", "level": 1}), &gz)),
+        ),
+        (
+            "v2 zstd",
+            Box::new(|d| v2(d, serde_json::json!({"id": "zstd", "level": 3}), &zs)),
+        ),
+        (
+            "v2 blosc",
+            Box::new(|d| {
+                v2(
+                    d,
+                    serde_json::json!({"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 0, "blocksize": 0}),
+                    &blosc_bomb(),
+                )
+            }),
+        ),
     ];
     let before = peak_rss();
     for (i, (name, make)) in cases.iter().enumerate() {
@@ -136,6 +195,11 @@ fn zarr_decompression_bombs_of_every_codec_stay_under_the_memory_bound() {
         );
     }
     let grown = peak_rss().saturating_sub(before);
-    eprintln!("peak memory grew by {} KiB over {} bombs of {} MiB", grown >> 10, cases.len(), BOMB >> 20);
+    eprintln!(
+        "peak memory grew by {} KiB over {} bombs of {} MiB",
+        grown >> 10,
+        cases.len(),
+        BOMB >> 20
+    );
     assert!(grown < BOUND, "peak memory grew by {grown} bytes (bound {BOUND})");
 }

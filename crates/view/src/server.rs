@@ -465,13 +465,16 @@ pub fn default_policy(addr: &SocketAddr) -> HostPolicy {
     }
 }
 
+/// One open connection: requests in flight on it, and the signal that closes it.
+type ConnEntry = (Arc<AtomicUsize>, Arc<tokio::sync::Notify>);
+
 /// The open HTTP connections: how many, and which are idle (between requests, or still sending
 /// their first request's headers) in the order they were accepted, so the oldest idle one can
 /// make room for a new one.
 #[derive(Default)]
 struct Connections {
     /// id -> (requests in flight on it, its eviction signal).
-    open: std::sync::Mutex<BTreeMap<u64, (Arc<AtomicUsize>, Arc<tokio::sync::Notify>)>>,
+    open: std::sync::Mutex<BTreeMap<u64, ConnEntry>>,
     next_id: std::sync::atomic::AtomicU64,
 }
 
@@ -521,7 +524,7 @@ fn raise_file_limit() -> u64 {
             }
         }
     }
-    lim.rlim_cur as u64
+    lim.rlim_cur
 }
 
 /// Most HTTP connections held at once: half the open-file limit less a reserve for the dataset,
