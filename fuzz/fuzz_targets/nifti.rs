@@ -1,13 +1,5 @@
 #![no_main]
-//! Fuzz the Nifti reader: the input is one file.
+//! Fuzz target `nifti`: see `voxcast_fuzz::nifti`.
 use libfuzzer_sys::fuzz_target;
 
-#[path = "common.rs"]
-mod common;
-
-fuzz_target!(|data: &[u8]| {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("a.nii");
-    std::fs::write(&path, data).unwrap();
-    common::run(voxcast_io::Format::Nifti, dir.path(), &path);
-});
+fuzz_target!(|data: &[u8]| voxcast_fuzz::nifti(data));

@@ -1,13 +1,5 @@
 #![no_main]
-//! Fuzz the Nrrd reader: the input is one file.
+//! Fuzz target `nrrd`: see `voxcast_fuzz::nrrd`.
 use libfuzzer_sys::fuzz_target;
 
-#[path = "common.rs"]
-mod common;
-
-fuzz_target!(|data: &[u8]| {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("a.nrrd");
-    std::fs::write(&path, data).unwrap();
-    common::run(voxcast_io::Format::Nrrd, dir.path(), &path);
-});
+fuzz_target!(|data: &[u8]| voxcast_fuzz::nrrd(data));
