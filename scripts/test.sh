@@ -44,7 +44,14 @@ step "cargo doc"
 RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --quiet
 
 step "cargo test"
+# The publish tests kill conversions at chosen syscalls with strace (Debian package strace).
+if ! command -v strace >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  apt-get update -qq && apt-get install -y -qq --no-install-recommends strace >/dev/null
+fi
 cargo test --workspace
+
+step "fuzz corpus replay (stable)"
+cargo test --manifest-path fuzz/Cargo.toml
 
 for part in scripts/ci/*.sh; do
   [ -e "$part" ] || continue
