@@ -9,7 +9,7 @@
 //! [`limits::MAX_HEADER_BYTES`]; an uncompressed chunk (or, for sharded arrays, an inner chunk)
 //! may hold at most [`limits::MAX_DECODED_UNIT`] bytes, and each chunk is checked to decompress
 //! to no more than its shape allows, with bounded memory, before `zarrs` decodes it
-//! ([`zarr_guard`](crate::zarr_guard)).
+//! ([`zarr_guard`]).
 //!
 //! Axes: OME `axes` (type or name), else zarr v3 `dimension_names` (`t`, `c`, `z`, `y`, `x`), else
 //! all spatial. The three spatial axes are x, y, z from fastest to slowest; `t` is chosen with

@@ -2,7 +2,7 @@
 //!
 //! `zarrs` decompresses a gzip or zstd chunk whole (`read_to_end`, `decode_all`) and sizes a
 //! blosc chunk's output by its header, so a 3 MB chunk could expand to gigabytes before any size
-//! check. The principal type, [`ChunkGuard`], reads each chunk's stored bytes once (for sharded
+//! check. The principal type, `ChunkGuard`, reads each chunk's stored bytes once (for sharded
 //! arrays: the shard index, then each inner chunk) and decodes its bytes-to-bytes codecs with
 //! every stage's output capped while decoding: the innermost stage at exactly the chunk's
 //! decoded size (elements times element size), outer stages at that plus the codecs' worst-case

@@ -31,7 +31,7 @@
 //! # Atomicity
 //! The dataset is written into a locked sibling staging directory, data file first (fsynced),
 //! then metadata (fsynced), then the directory is fsynced and exchanged with (or renamed to) its
-//! final name and the parent fsynced: see [`publish`](crate::publish) for the replacement and
+//! final name and the parent fsynced: see [`publish`] for the replacement and
 //! for how what a killed writer left behind is cleaned up. Any error, or a cancellation, removes
 //! the staging directory.
 
