@@ -7,7 +7,7 @@
 # count and result, and exits nonzero if any target found a crash.
 #
 #   scripts/fuzz.sh [SECONDS] [TARGET...]     env: FUZZ_SANITIZER=address|none (default address),
-#                                              FUZZ_JOBS (default 1), FUZZ_WORK (scratch folder)
+#                                              FUZZ_WORK (scratch folder)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SECONDS_EACH=${1:-600}
@@ -33,7 +33,7 @@ for t in "${TARGETS[@]}"; do
     echo "==> $t for ${SECONDS_EACH}s (log $log)"
     set +e
     (cd fuzz && cargo +nightly fuzz run -s "$SAN" -O "$t" "$WORK/corpus/$t" "corpus/$t" -- \
-        -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -timeout=20 -jobs="${FUZZ_JOBS:-1}" \
+        -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -timeout=20 \
         -print_final_stats=1) >"$log" 2>&1
     rc=$?
     set -e
