@@ -194,7 +194,10 @@ def test_plain_reads_render_like_the_map_and_refuse_a_flipped_brick(tmp_path):
     assert np.array_equal(np.asarray(a), np.asarray(b))
     data = tmp_path / "d.vxc" / "data.vxd"
     raw = bytearray(data.read_bytes())
-    raw[100] ^= 0xFF
+    # One flipped byte in every stored brick (each starts on a 4096-byte page), so whichever
+    # bricks the view reads, one of them is bad.
+    for page in range(0, len(raw), 4096):
+        raw[page + 100] ^= 0xFF
     data.write_bytes(bytes(raw))
     for mmap in (True, False):
         with pytest.raises(voxcast.VoxcastError, match="checksum"):
