@@ -286,6 +286,19 @@ def fig_lod(ctx):
     (ctx.out / "lod.json").write_text(json.dumps(rows, indent=1))
 
 
+def real_scan_datasets(ctx):
+    """(name, dataset, TF) of the real scans scripts/fetch-real-scans.sh fetched, converted once."""
+    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
+    sets = []
+    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
+        if (scans / name).exists():
+            ds = ctx.data / f"{name.split('.')[0]}.vxc"
+            if not ds.exists():
+                run(["convert", scans / name, "-o", ds])
+            sets.append((name.split(".")[0], ds, tf))
+    return sets
+
+
 LOD_RULE_CASES = [
     ("both q1", ["--quality", 1]), ("both q0.25", ["--quality", 0.25]), ("both q4", ["--quality", 4]),
     ("opacity q1", ["--lod-rule", "opacity", "--quality", 1]),
@@ -307,13 +320,7 @@ def fig_lod_rules(ctx):
         raw = ensure_raw(ctx.data, kind, [n] * 3, "u16")
         sets.append((f"{kind}-{n}@{size}", ensure_dataset(ctx.data, raw, [n] * 3, "u16", 64),
                      "bone" if kind == "ct" else "em", size))
-    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
-    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
-        if (scans / name).exists():
-            ds = ctx.data / f"{name.split('.')[0]}.vxc"
-            if not ds.exists():
-                run(["convert", scans / name, "-o", ds])
-            sets.append((name.split(".")[0] + "@512x512", ds, tf, "512x512"))
+    sets += [(name + "@512x512", ds, tf, "512x512") for name, ds, tf in real_scan_datasets(ctx)]
     out = ctx.out / "lod-rules.json"
     res = json.loads(out.read_text()) if out.exists() else {}
     for name, ds, tf, size in sets:
@@ -622,13 +629,7 @@ def fig_fidelity(ctx):
                 continue
             raw = ensure_raw(ctx.data, kind, [n] * 3, "u16")
             sets.append((f"{kind}-{n}", ensure_dataset(ctx.data, raw, [n] * 3, "u16", 64), tf))
-    scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
-    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
-        if (scans / name).exists():
-            ds = ctx.data / f"{name.split('.')[0]}.vxc"
-            if not ds.exists():
-                run(["convert", scans / name, "-o", ds])
-            sets.append((name.split(".")[0], ds, tf))
+    sets += real_scan_datasets(ctx)
     points = []
     for name, ds, tf in sets:
         base = ["--size", ctx.size, "--tf", tf]
