@@ -19,7 +19,7 @@ pub mod source;
 mod tree;
 
 pub use convert::{convert, ConvertOptions, ConvertReport, NoProgress, Progress};
-pub use dataset::{DatasetPaths, DATA_FILE, META_FILE};
+pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;
 pub use mapped::MappedFile;
 pub use raw::RawVolume;

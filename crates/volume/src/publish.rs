@@ -10,14 +10,14 @@
 //!
 //! Publishing exchanges the staging directory with the final name in one `renameat2(..,
 //! RENAME_EXCHANGE)`: the name holds the old dataset before that call and the new one after, at
-//! every instant. On a filesystem without exchange, the old dataset is renamed to
-//! `.NAME.voxcast-old-ID` and the new one into place; a writer killed between those two renames
-//! leaves the name empty, and the next cleanup in that folder (any conversion there, or
-//! [`recover`]) renames the old dataset back. Cleanup never deletes the last complete copy of a
-//! dataset: a dead writer's complete copy is deleted only while the name it belongs to holds a
-//! dataset.
+//! every instant. On a filesystem without exchange (NFS, for one), the new dataset is moved into
+//! the old one's directory as a generation `.gen-ID` and a `current` link is renamed into place
+//! over the old state (one atomic rename), so the name holds a complete dataset at every instant
+//! there too; the old generation is deleted afterwards, by the writer or, if it was killed, by
+//! the next cleanup. Cleanup never deletes the last complete copy of a dataset.
 
-use crate::{DatasetPaths, TreeVolume, VolumeError};
+use crate::dataset::{current_generation, GENERATION_PREFIX};
+use crate::{DatasetPaths, TreeVolume, VolumeError, CURRENT_LINK, DATA_FILE, META_FILE};
 use std::fs::{File, OpenOptions};
 use std::os::unix::ffi::OsStrExt;
 use std::os::unix::io::AsRawFd;
@@ -27,6 +27,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 const TMP_TAG: &str = ".voxcast-tmp-";
 const OLD_TAG: &str = ".voxcast-old-";
 const LOCK_TAG: &str = ".voxcast-lock-";
+/// A `current` link being made, inside a dataset directory.
+const LINK_TMP_PREFIX: &str = ".current-";
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
@@ -130,8 +132,11 @@ pub struct Staging {
     parent: PathBuf,
     out_dir: PathBuf,
     path: PathBuf,
-    old_path: PathBuf,
     lock_path: PathBuf,
+    /// This writer's `HOST-PID-N`.
+    id: String,
+    /// The dataset's file name in `parent`.
+    name: String,
     /// Holds the `flock` for as long as this writer lives.
     _lock: File,
     done: bool,
@@ -181,11 +186,12 @@ impl Staging {
             )));
         }
         Ok(Staging {
-            old_path: parent.join(format!(".{name}{OLD_TAG}{id}")),
             parent,
             out_dir: out_dir.to_path_buf(),
             path,
             lock_path,
+            id,
+            name,
             _lock: lock,
             done: false,
         })
@@ -216,16 +222,7 @@ impl Staging {
                 Err(e) if exchange_unsupported(&e) => {}
                 Err(e) => return Err(VolumeError::io(&out)(e)),
             }
-            // No exchange here: old aside, new in, old deleted. A kill between the two renames
-            // leaves the old one at `old_path`, restored by the next cleanup.
-            std::fs::rename(&out, &self.old_path).map_err(VolumeError::io(&out))?;
-            if let Err(e) = std::fs::rename(&self.path, &out) {
-                let _ = std::fs::rename(&self.old_path, &out);
-                return Err(VolumeError::io(&out)(e));
-            }
-            self.done = true;
-            fsync_dir(&self.parent)?;
-            let _ = std::fs::remove_dir_all(&self.old_path);
+            self.publish_as_generation()?;
         } else {
             // Nothing there, or an empty directory: rename() over it is atomic.
             std::fs::rename(&self.path, &out).map_err(VolumeError::io(&out))?;
@@ -233,6 +230,61 @@ impl Staging {
             fsync_dir(&self.parent)?;
         }
         Ok(())
+    }
+}
+
+impl Staging {
+    /// Replacement without `RENAME_EXCHANGE`: the new dataset moves into the old one's directory
+    /// as a generation `.gen-ID`, and a `current` link switches to it with one rename, so the name
+    /// holds a complete dataset at every instant. Then the old generation is deleted.
+    fn publish_as_generation(&mut self) -> Result<(), VolumeError> {
+        let out = self.out_dir.clone();
+        let generation = format!("{GENERATION_PREFIX}{}", self.id);
+        let gen_path = out.join(&generation);
+        let link_tmp = out.join(format!("{LINK_TMP_PREFIX}{}", self.id));
+        std::fs::rename(&self.path, &gen_path).map_err(VolumeError::io(&out))?;
+        // From here the staging folder is the generation (Drop removes it unless switched to).
+        self.path = gen_path;
+        std::os::unix::fs::symlink(&generation, &link_tmp).map_err(VolumeError::io(&link_tmp))?;
+        if let Err(e) = std::fs::rename(&link_tmp, out.join(CURRENT_LINK)) {
+            let _ = std::fs::remove_file(&link_tmp);
+            return Err(VolumeError::io(&out)(e));
+        }
+        self.done = true;
+        fsync_dir(&out)?;
+        collect_generations(&self.parent, &self.name, &self.id);
+        Ok(())
+    }
+}
+
+/// Delete what is dead inside the dataset directory `parent/name`: once its `current` link names a
+/// complete generation, the top-level files and every other generation or half-made link whose
+/// writer is `dead_id` or has no lock file left (a writer that has one is still live, or is
+/// collected when its own lock is).
+fn collect_generations(parent: &Path, name: &str, dead_id: &str) {
+    let out = parent.join(name);
+    let current = current_generation(&out);
+    let Ok(entries) = std::fs::read_dir(&out) else {
+        return;
+    };
+    let current_ok = current.as_ref().is_some_and(|g| is_complete(&out.join(g)));
+    let writer_gone =
+        |id: &str| id == dead_id || std::fs::symlink_metadata(parent.join(format!(".{name}{LOCK_TAG}{id}"))).is_err();
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let Some(file) = file.to_str() else { continue };
+        let path = entry.path();
+        if let Some(id) = file.strip_prefix(GENERATION_PREFIX) {
+            if current.as_deref() != Some(file) && writer_gone(id) {
+                let _ = std::fs::remove_dir_all(&path);
+            }
+        } else if let Some(id) = file.strip_prefix(LINK_TMP_PREFIX) {
+            if writer_gone(id) {
+                let _ = std::fs::remove_file(&path);
+            }
+        } else if current_ok && (file == META_FILE || file == DATA_FILE) {
+            let _ = std::fs::remove_file(&path);
+        }
     }
 }
 
@@ -294,7 +346,8 @@ pub fn recover(parent: &Path) -> Vec<PathBuf> {
         let tmp = parent.join(format!(".{}{TMP_TAG}{}", w.name, w.id));
         let old = parent.join(format!(".{}{OLD_TAG}{}", w.name, w.id));
         if !is_complete(&out) && std::fs::symlink_metadata(&out).is_err() {
-            // The name is empty: a kill between the fallback's two renames. Put the old one back
+            // The name is empty: a kill between the two renames of an older build's fallback
+            // (old aside, new in). Put the old one back
             // (the conversion did not finish, so the name keeps what it had), else the new one.
             for candidate in [&old, &tmp] {
                 if is_complete(candidate) && std::fs::rename(candidate, &out).is_ok() {
@@ -310,6 +363,7 @@ pub fn recover(parent: &Path) -> Vec<PathBuf> {
                 let _ = std::fs::remove_dir_all(dir);
             }
         }
+        collect_generations(parent, &w.name, &w.id);
         if std::fs::symlink_metadata(&tmp).is_err() && std::fs::symlink_metadata(&old).is_err() {
             let _ = std::fs::remove_file(&lock_path);
         }

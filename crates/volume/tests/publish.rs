@@ -107,62 +107,118 @@ fn hidden_entries(parent: &Path) -> Vec<String> {
     v
 }
 
+/// What a dataset directory holds: its two files, or a `current` link and one generation.
+fn layout(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with(".gen-") {
+                ".gen-*".to_string()
+            } else {
+                n
+            }
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+const NO_EXCHANGE: &str = "inject=renameat2:error=EINVAL";
+
+/// Run the child conversion of `value` into `out` under strace with `injections`.
+fn convert_under_strace(injections: &[&str], out: &Path, value: u16) -> bool {
+    let mut prefix = vec!["strace", "-f", "-qq", "-o", "/dev/null"];
+    for inj in injections {
+        prefix.extend(["-e", inj]);
+    }
+    child_command(&prefix, &format!("convert {} {value}", out.display()))
+        .stdout(Stdio::null())
+        .status()
+        .unwrap()
+        .success()
+}
+
 /// Kill the replacing conversion at the exchange, after it, and (on a filesystem without
-/// exchange, simulated by failing renameat2 with EINVAL) at each of the two renames and after
-/// them: the name always holds a verifying dataset (old or new), at once with the exchange and
-/// after the next cleanup with the fallback, and that cleanup leaves nothing hidden behind.
+/// exchange, simulated by failing renameat2 with EINVAL) at each step of the generation switch:
+/// the move of the new dataset into the old one's folder, the link, its rename into place, the
+/// deletion of the old files, an fsync. The name holds a verifying dataset (old or new) at every
+/// instant, and the next cleanup leaves nothing hidden behind, in the parent or in the dataset.
 #[test]
 fn kills_at_every_rename_never_leave_the_name_without_a_dataset() {
     if !have("strace") {
         return;
     }
-    let no_exchange = "inject=renameat2:error=EINVAL";
-    // (strace injections, whether the name must verify before any cleanup)
-    let cases: [(&[&str], bool); 5] = [
-        (&["inject=renameat2:signal=SIGKILL:when=1"], true),
-        (&["inject=fsync:signal=SIGKILL:when=4"], true),
-        (&[no_exchange, "inject=rename:signal=SIGKILL:when=1"], true),
-        (&[no_exchange, "inject=rename:signal=SIGKILL:when=2"], false),
-        (&[no_exchange, "inject=fsync:signal=SIGKILL:when=4"], true),
+    // (injections, the dataset the name must hold right after the kill: None = old or new)
+    let cases: [(&[&str], Option<u16>); 7] = [
+        (&["inject=renameat2:signal=SIGKILL:when=1"], Some(1000)),
+        (&["inject=fsync:signal=SIGKILL:when=4"], None),
+        (&[NO_EXCHANGE, "inject=rename:signal=SIGKILL:when=1"], Some(1000)),
+        (
+            &[NO_EXCHANGE, "inject=symlink,symlinkat:signal=SIGKILL:when=1"],
+            Some(1000),
+        ),
+        (&[NO_EXCHANGE, "inject=rename:signal=SIGKILL:when=2"], Some(1000)),
+        (
+            &[NO_EXCHANGE, "inject=unlink,unlinkat:signal=SIGKILL:when=1"],
+            Some(2000),
+        ),
+        (&[NO_EXCHANGE, "inject=fsync:signal=SIGKILL:when=4"], None),
     ];
-    for (injections, at_once) in cases {
+    let two_files = vec!["data.vxd".to_string(), "meta.vxm".to_string()];
+    let generation = vec![".gen-*".to_string(), "current".to_string()];
+    for (injections, expected) in cases {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("d.vxc");
         convert(&volume(1000), &out, &opts(), &NoProgress).unwrap();
-        let mut prefix = vec!["strace", "-f", "-qq", "-o", "/dev/null"];
-        for inj in injections {
-            prefix.extend(["-e", inj]);
-        }
-        let status = child_command(&prefix, &format!("convert {} 2000", out.display()))
-            .stdout(Stdio::null())
-            .status()
-            .unwrap();
-        assert!(!status.success(), "{injections:?}: the child was not killed");
+        assert!(
+            !convert_under_strace(injections, &out, 2000),
+            "{injections:?}: the child was not killed"
+        );
         let before = verified_value(&out);
-        if at_once {
-            assert!(
-                matches!(before, Some(1000 | 2000)),
-                "{injections:?}: no verifying dataset at the name right after the kill ({:?})",
-                hidden_entries(tmp.path())
-            );
-        }
+        assert!(
+            matches!(before, Some(1000 | 2000)) && (expected.is_none() || before == expected),
+            "{injections:?}: {before:?} at the name right after the kill, not {expected:?} ({:?}, {:?})",
+            hidden_entries(tmp.path()),
+            layout(&out)
+        );
         // The next conversion in the same folder, under another name, cleans up.
         convert(&volume(7), &tmp.path().join("other.vxc"), &opts(), &NoProgress).unwrap();
         let after = verified_value(&out);
-        assert!(
-            matches!(after, Some(1000 | 2000)),
-            "{injections:?}: no verifying dataset at the name after cleanup ({:?})",
-            hidden_entries(tmp.path())
-        );
-        if let Some(b) = before {
-            assert_eq!(after, Some(b), "{injections:?}: cleanup changed the dataset");
-        }
+        assert_eq!(after, before, "{injections:?}: cleanup changed the dataset");
         assert_eq!(
             hidden_entries(tmp.path()),
             Vec::<String>::new(),
             "{injections:?}: leftovers"
         );
+        let inside = layout(&out);
+        assert!(
+            inside == two_files || inside == generation,
+            "{injections:?}: leftovers in the dataset: {inside:?}"
+        );
     }
+}
+
+/// Without exchange, replacing twice leaves the newest dataset behind one `current` link and one
+/// generation, and a replacement with exchange afterwards goes back to the two plain files.
+#[test]
+fn replacing_without_exchange_keeps_one_generation() {
+    if !have("strace") {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("g.vxc");
+    convert(&volume(1000), &out, &opts(), &NoProgress).unwrap();
+    for value in [2000, 3000] {
+        assert!(convert_under_strace(&[NO_EXCHANGE], &out, value), "conversion failed");
+        assert_eq!(verified_value(&out), Some(value));
+        assert_eq!(layout(&out), vec![".gen-*".to_string(), "current".to_string()]);
+        assert_eq!(hidden_entries(tmp.path()), Vec::<String>::new());
+    }
+    convert(&volume(4000), &out, &opts(), &NoProgress).unwrap();
+    assert_eq!(verified_value(&out), Some(4000));
+    assert_eq!(layout(&out), vec!["data.vxd".to_string(), "meta.vxm".to_string()]);
 }
 
 /// A conversion running in another PID namespace (as in a container) keeps its staging folder
