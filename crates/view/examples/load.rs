@@ -1,8 +1,10 @@
 //! Fairness measurement (issue 22 item 6): N clients against one viewer, each dragging (a moving
 //! request every 50 ms for 2 s, each waited for) then standing still (a still request waited for
 //! until its final frame), for a given time. Prints the median and p95 latency of moving and final
-//! frames. `cargo run --release -p voxcast-view --example load -- CLIENTS SECONDS [SIZE]`
-//! (the viewer runs in this process on a generated 192^3 CT; report the machine's load with it).
+//! frames, first for one client alone (for SECONDS / 3, the reference the goals are stated
+//! against), then for all of them, side by side in one run, with the load average.
+//! `cargo run --release -p voxcast-view --example load -- CLIENTS SECONDS [SIZE]`
+//! (the viewer runs in this process on a generated 192^3 CT).
 
 use futures_util::{SinkExt, StreamExt};
 use std::time::{Duration, Instant};
@@ -74,12 +76,29 @@ async fn main() {
     voxcast_volume::convert(&src, &out, &Default::default(), &voxcast_volume::NoProgress).unwrap();
     let config = ViewerConfig {
         token: Some(Token::from_string(TOKEN).unwrap()),
-        max_sessions: clients.max(4),
+        max_sessions: clients + 1,
         ..Default::default()
     };
     let viewer = Viewer::start(&out, config).await.unwrap();
     let addr = viewer.local_addr();
     tokio::spawn(viewer.serve(std::future::pending()));
+    println!("load average at start: {}", loadavg());
+    for n in [1, clients] {
+        let secs = if n == 1 { seconds / 3.0 } else { seconds };
+        run(addr, n, secs, size).await;
+    }
+    println!("load average at end: {}", loadavg());
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .trim()
+        .to_string()
+}
+
+/// `clients` clients for `seconds`; prints their latencies.
+async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32) {
     let end = Instant::now() + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
     for c in 0..clients {

@@ -4,7 +4,8 @@
 //! render pass and holds the turn while it renders. At most one moving (interactive) pass and one
 //! still pass run at once, each with its session's pool (threads capped at the core count), so a
 //! drag stays responsive while another tab refines a final frame, and the machine is never asked
-//! for more than two renders at a time however many tabs are open. Waiting passes of each kind are
+//! for more than two renders at a time however many tabs are open. "Moving" is any reduced pass
+//! (a drag's frame or a still request's preview); "still" is a full-resolution pass. Waiting passes of each kind are
 //! served in the order they asked; since a worker asks for one pass at a time, that order is
 //! round-robin over the sessions. A waiting worker gives up its place as soon as its request is
 //! superseded (`give_up` returns true), so stale passes never hold up others.
@@ -100,6 +101,12 @@ impl Scheduler {
             }
             st = self.changed.wait_timeout(st, POLL).unwrap_or_else(|e| e.into_inner()).0;
         }
+    }
+
+    /// Moving passes running or waiting now: how many share the moving slots' time.
+    pub fn moving_demand(&self) -> usize {
+        let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        st.running_moving + st.queue.iter().filter(|(_, moving)| *moving).count()
     }
 
     /// Passes waiting for a turn now.

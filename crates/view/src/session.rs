@@ -23,6 +23,10 @@ use voxcast_volume::TreeVolume;
 /// Target time of one interactive frame (render and encode), for at least 10 frames a second
 /// with room for transfer and display.
 pub const INTERACTIVE_BUDGET: Duration = Duration::from_millis(40);
+/// Latency a moving frame should keep when sessions contend for the moving slot: each session's
+/// interactive budget shrinks to this divided by the sessions dragging at once, so a round of
+/// all of them fits (at a lower resolution) instead of each waiting for the others' full budget.
+pub const MOVING_LATENCY: Duration = Duration::from_millis(160);
 /// Smallest resolution scale used while moving.
 pub const MIN_SCALE: f64 = 0.08;
 /// A still view gets a preview first when the full frame is estimated to take longer than this.
@@ -206,10 +210,11 @@ impl Pacer {
         s.clamp(MIN_SCALE, 1.0)
     }
 
-    /// The passes for a request.
-    pub fn plan(&mut self, job: &Job) -> Vec<Pass> {
+    /// The passes for a request, while `contenders` sessions (this one included) want moving
+    /// frames.
+    pub fn plan(&mut self, job: &Job, contenders: usize) -> Vec<Pass> {
         let (w, h) = (job.settings.width, job.settings.height);
-        let s = self.scale_for(w, h, INTERACTIVE_BUDGET);
+        let s = self.scale_for(w, h, interactive_budget(contenders));
         if job.interactive {
             self.scale = s;
             return vec![Pass {
@@ -231,6 +236,11 @@ impl Pacer {
         });
         passes
     }
+}
+
+/// The time one moving frame may take while `contenders` sessions want one.
+pub fn interactive_budget(contenders: usize) -> Duration {
+    INTERACTIVE_BUDGET.min(MOVING_LATENCY / contenders.max(1) as u32)
 }
 
 /// The settings of one pass: the requested ones at `scale` of the size (at least 1 pixel). A
@@ -319,7 +329,8 @@ pub fn run_worker<S: Send>(
     let mut pacer = Pacer::default();
     let mut pool = SessionPool::default();
     while let Some((mut job, generation)) = mailbox.take() {
-        let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job).into();
+        let contenders = scheduler.moving_demand() + 1;
+        let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job, contenders).into();
         let mut refinements = 0;
         while let Some(pass) = passes.pop_front() {
             let stale = || mailbox.generation() != generation || mailbox.is_closed();
@@ -327,7 +338,8 @@ pub fn run_worker<S: Send>(
                 break;
             }
             // Wait for this session's turn; a newer request or closing gives the place up.
-            let Some(_turn) = scheduler.turn(job.interactive, stale) else {
+            // A reduced pass (a drag's frame, a still view's preview) is a moving one.
+            let Some(_turn) = scheduler.turn(!pass.is_final, stale) else {
                 break;
             };
             let cancel = mailbox.start_render();
@@ -564,11 +576,11 @@ mod tests {
             seconds_per_pixel: 1e-6,
             scale: 1.0,
         };
-        let moving = p.plan(&job(true, 1000, 1000));
+        let moving = p.plan(&job(true, 1000, 1000), 1);
         assert_eq!(moving.len(), 1);
         assert!(!moving[0].is_final && moving[0].scale < 1.0);
         // A 1 s full frame gets a preview first.
-        let still = p.plan(&job(false, 1000, 1000));
+        let still = p.plan(&job(false, 1000, 1000), 1);
         assert_eq!(still.len(), 2);
         assert_eq!(
             still[1],
@@ -579,12 +591,29 @@ mod tests {
         );
         // A fast one goes straight to the final frame.
         assert_eq!(
-            p.plan(&job(false, 50, 50)),
+            p.plan(&job(false, 50, 50), 1),
             vec![Pass {
                 scale: 1.0,
                 is_final: true
             }]
         );
+    }
+
+    /// Eight sessions dragging at once each get an eighth of the moving latency, so a round of
+    /// all eight fits in it: their frames are smaller, not later.
+    #[test]
+    fn contending_sessions_get_smaller_moving_frames() {
+        assert_eq!(interactive_budget(1), INTERACTIVE_BUDGET);
+        assert_eq!(interactive_budget(8), MOVING_LATENCY / 8);
+        assert!(interactive_budget(8) * 8 <= MOVING_LATENCY);
+        let mut p = Pacer {
+            seconds_per_pixel: 1e-6,
+            scale: 1.0,
+        };
+        let alone = p.plan(&job(true, 384, 384), 1)[0].scale;
+        let crowded = p.plan(&job(true, 384, 384), 8)[0].scale;
+        let expected = (interactive_budget(8).as_secs_f64() / INTERACTIVE_BUDGET.as_secs_f64()).sqrt();
+        assert!((crowded / alone - expected).abs() < 1e-9, "{alone} {crowded}");
     }
 
     #[test]
