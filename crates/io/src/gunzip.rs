@@ -12,6 +12,10 @@ use std::io::{Read, Write};
 use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
 
+/// Bytes of compressed input read per system call: large enough that reading costs little next
+/// to inflating (the default 8 KiB buffer took one call per 8 KiB).
+pub const READ_BUFFER: usize = 1 << 20;
+
 /// The directory that temporary copies go to.
 pub fn temp_dir(opts: &ImportOptions) -> PathBuf {
     opts.temp_dir.clone().unwrap_or_else(std::env::temp_dir)

@@ -286,7 +286,7 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     let mut layout = sel.layout;
     if data_gz {
         let f = File::open(&data_path).map_err(ImportError::io(&data_path))?;
-        let r = flate2::read::MultiGzDecoder::new(BufReader::new(f));
+        let r = flate2::read::MultiGzDecoder::new(BufReader::with_capacity(gunzip::READ_BUFFER, f));
         let tmp = gunzip::to_temp(&data_path, r, h.vox_offset, total, opts)?;
         return Ok(Box::new(RegionSource::new(
             tmp, &data_path, layout, decode, spacing, h.origin,

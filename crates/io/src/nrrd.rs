@@ -410,7 +410,7 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     if h.byte_skip == -1 {
         return Err(ImportError::unsupported(path, "'byte skip: -1' with gzip encoding"));
     }
-    let mut raw = BufReader::new(data);
+    let mut raw = BufReader::with_capacity(gunzip::READ_BUFFER, data);
     raw.seek(SeekFrom::Start(start)).map_err(ImportError::io(&data_path))?;
     let gz = flate2::bufread::MultiGzDecoder::new(raw);
     let tmp = gunzip::to_temp(&data_path, gz, h.byte_skip as u64, total_elems, opts)?;
