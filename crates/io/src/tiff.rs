@@ -3,15 +3,18 @@
 //! 32-bit integers and 32/64-bit floats, any compression the `tiff` crate decodes, strips or tiles.
 //! Multi-sample pixels (RGB, multiband) need `--channel`.
 //!
-//! Pages are decoded whole, one at a time, so memory is one page (capped at
-//! [`limits::MAX_DECODED_UNIT`]) plus the converter's slab; the source reports
-//! `sequential() == true` so the converter reads whole z-slabs in increasing z and each page is
-//! decoded once. Spacing is not read from TIFF tags (they rarely hold a z spacing): it is 1.
+//! Pages are decoded whole, the pages of one box in parallel on the caller's rayon pool (one
+//! decoder per worker; a multi-page file's decoders walk forward from where they stopped), so
+//! memory is about two pages (each capped at [`limits::MAX_DECODED_UNIT`]) per worker plus the
+//! converter's slab; the source reports `sequential() == true` so the converter reads whole
+//! z-slabs in increasing z and each page is decoded once. Spacing is not read from TIFF tags (they
+//! rarely hold a z spacing): it is 1.
 
 use crate::element::{Decode, SrcType};
 use crate::error::{to_volume, ImportError};
 use crate::select::{select, Axis, AxisKind};
 use crate::{limits, ImportOptions};
+use rayon::prelude::*;
 use std::cmp::Ordering;
 use std::fs::File;
 use std::io::BufReader;
@@ -122,9 +125,15 @@ fn decode_page(path: &Path, d: &mut Dec) -> Result<(SrcType, Vec<u8>), ImportErr
         .read_image()
         .map_err(|e| ImportError::invalid(path, format!("TIFF: {e}")))?;
     macro_rules! le {
-        ($v:expr, $t:expr) => {
-            ($t, $v.iter().flat_map(|x| x.to_le_bytes()).collect())
-        };
+        ($v:expr, $t:expr) => {{
+            // A plain loop over fixed-size chunks: it compiles to a copy (or a byte swap).
+            let n = std::mem::size_of_val(&$v[0]);
+            let mut out = vec![0u8; $v.len() * n];
+            for (o, x) in out.chunks_exact_mut(n).zip($v.iter()) {
+                o.copy_from_slice(&x.to_le_bytes());
+            }
+            ($t, out)
+        }};
     }
     Ok(match r {
         DecodingResult::U8(v) => (SrcType::U8, v),
@@ -149,8 +158,8 @@ enum Pages {
 }
 
 struct State {
-    /// The open multi-page decoder and the page it is on.
-    dec: Option<(u64, Dec)>,
+    /// Idle multi-page decoders and the page each is on (at most one per worker that used one).
+    decs: Vec<(u64, Dec)>,
     /// The last decoded page.
     page: Option<(u64, Arc<Vec<u8>>)>,
 }
@@ -174,35 +183,51 @@ impl TiffSource {
     }
 
     /// Decode page `z` (or return it from the one-page cache) and check it matches page 0.
+    /// Several threads may decode different pages at once.
     fn page(&self, z: u64) -> Result<Arc<Vec<u8>>, ImportError> {
-        let mut st = self.state.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((pz, p)) = &st.page {
+        let lock = || self.state.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((pz, p)) = &lock().page {
             if *pz == z {
                 return Ok(p.clone());
             }
         }
         let path = self.page_path(z).to_path_buf();
-        let mut fresh;
-        let dec: &mut Dec = match &self.pages {
-            Pages::Files(_) => {
-                fresh = open_decoder(&path)?;
-                &mut fresh
-            }
+        let mut dec = match &self.pages {
+            Pages::Files(_) => open_decoder(&path)?,
             Pages::Multi(..) => {
-                // Walk forward from the open decoder when we can; start over otherwise.
-                let reuse = matches!(&st.dec, Some((at, _)) if *at <= z);
-                if !reuse {
-                    st.dec = Some((0, open_decoder(&path)?));
-                }
-                let (at, d) = st.dec.as_mut().expect("decoder was just set");
-                while *at < z {
+                // Walk forward from the idle decoder nearest below z; start over when none is.
+                let taken = {
+                    let mut st = lock();
+                    let best = (0..st.decs.len())
+                        .filter(|&i| st.decs[i].0 <= z)
+                        .max_by_key(|&i| st.decs[i].0);
+                    best.map(|i| st.decs.swap_remove(i))
+                };
+                let (mut at, mut d) = match taken {
+                    Some(t) => t,
+                    None => (0, open_decoder(&path)?),
+                };
+                while at < z {
                     d.next_image()
-                        .map_err(|e| ImportError::invalid(&path, format!("TIFF page {}: {e}", *at + 1)))?;
-                    *at += 1;
+                        .map_err(|e| ImportError::invalid(&path, format!("TIFF page {}: {e}", at + 1)))?;
+                    at += 1;
                 }
                 d
             }
         };
+        let p = self.decode_checked(z, &path, &mut dec)?;
+        let mut st = lock();
+        // Keep at most one idle decoder per worker (a reader going backwards opens new ones).
+        if matches!(self.pages, Pages::Multi(..)) && st.decs.len() < rayon::current_num_threads() {
+            st.decs.push((z, dec));
+        }
+        st.page = Some((z, p.clone()));
+        Ok(p)
+    }
+
+    /// Decode the page `dec` is on (page `z`) and check it matches page 0.
+    fn decode_checked(&self, z: u64, path: &Path, dec: &mut Dec) -> Result<Arc<Vec<u8>>, ImportError> {
+        let path = path.to_path_buf();
         let info = page_info(&path, dec)?;
         if info != self.info {
             return Err(ImportError::invalid(
@@ -227,9 +252,7 @@ impl TiffSource {
                 format!("page {z} decoded to {} bytes, expected {expect}", bytes.len()),
             ));
         }
-        let p = Arc::new(bytes);
-        st.page = Some((z, p.clone()));
-        Ok(p)
+        Ok(Arc::new(bytes))
     }
 }
 
@@ -266,18 +289,23 @@ impl VolumeSource for TiffSource {
         let spp = self.info.samples as usize;
         let w = self.info.width as usize;
         let row = size[0] as usize * self.decode.out.size();
-        let mut dst = out.chunks_exact_mut(row);
-        for z in origin[2]..origin[2] + size[2] {
-            let page = self.page(z).map_err(to_volume)?;
-            for y in origin[1]..origin[1] + size[1] {
-                let first = (y as usize * w + origin[0] as usize) * spp + self.channel as usize;
-                let d = dst
-                    .next()
-                    .ok_or_else(|| VolumeError::Invalid("output buffer too small".into()))?;
-                self.decode.run(&page[first * es..], spp, size[0] as usize, d);
-            }
+        let plane = row * size[1] as usize;
+        if out.len() < plane * size[2] as usize {
+            return Err(VolumeError::Invalid("output buffer too small".into()));
         }
-        Ok(())
+        // One page per task: the caller's pool decodes the box's pages in parallel.
+        out[..plane * size[2] as usize]
+            .par_chunks_mut(plane)
+            .enumerate()
+            .try_for_each(|(k, dst)| {
+                let page = self.page(origin[2] + k as u64).map_err(to_volume)?;
+                for (j, d) in dst.chunks_exact_mut(row).enumerate() {
+                    let y = origin[1] as usize + j;
+                    let first = (y * w + origin[0] as usize) * spp + self.channel as usize;
+                    self.decode.run(&page[first * es..], spp, size[0] as usize, d);
+                }
+                Ok(())
+            })
     }
 }
 
@@ -359,7 +387,10 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         src,
         decode,
         channel: sel.layout.base,
-        state: Mutex::new(State { dec: None, page: None }),
+        state: Mutex::new(State {
+            decs: Vec::new(),
+            page: None,
+        }),
     }))
 }
 
