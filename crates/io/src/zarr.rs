@@ -21,6 +21,7 @@ use crate::error::ImportError;
 use crate::select::{select, Axis, AxisKind};
 use crate::zarr_guard::{self, ChunkGuard};
 use crate::{limits, ImportOptions};
+use rayon::prelude::*;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -217,11 +218,14 @@ impl VolumeSource for ZarrSource {
             .array
             .chunks_in_array_subset(&subset)
             .map_err(|e| err(e.to_string()))?;
-        for idx in chunks.iter().flat_map(|c| c.indices()) {
-            let key = self.array.chunk_key(&idx);
+        // Checked in parallel on the caller's rayon pool (as zarrs then decodes them): each check
+        // holds at most about twice one decoded chunk, so memory stays threads x that bound.
+        let indices: Vec<_> = chunks.iter().flat_map(|c| c.indices()).collect();
+        indices.par_iter().try_for_each(|idx| {
+            let key = self.array.chunk_key(idx);
             let file = zarr_guard::chunk_file(&self.root, key.as_str());
-            self.guard.check(&idx, &file).map_err(err)?;
-        }
+            self.guard.check(idx, &file).map_err(err)
+        })?;
         let bytes: ArrayBytes<'static> = self
             .array
             .retrieve_array_subset(&subset)
