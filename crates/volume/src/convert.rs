@@ -388,14 +388,22 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                             *v = T::from_le_slice(bytemuck::bytes_of(v));
                         }
                     }
+                    let (n, u0) = ((x1 - x0 + 1) as usize, (x0 - bo[0]) as usize);
+                    let rows_contiguous = !ix.is_full() || ix.layout() == Layout::Linear;
                     for z in z0..=z1 {
                         let iz = ix.z()[(z - bo[2]) as usize];
                         for y in y0..=y1 {
-                            let iyz = iz + ix.y()[(y - bo[1]) as usize];
+                            let iyz = (iz + ix.y()[(y - bo[1]) as usize]) as usize;
                             let row = (((z - z0) * size[1] + (y - origin[1])) * size[0]) as usize;
-                            for x in x0..=x1 {
-                                chunk[row + (x - origin[0]) as usize] =
-                                    scratch[(iyz + ix.x()[(x - bo[0]) as usize]) as usize];
+                            let dst = &mut chunk[row + (x0 - origin[0]) as usize..][..n];
+                            if rows_contiguous {
+                                // Row-major in the brick: the row is a slice of it.
+                                dst.copy_from_slice(&scratch[iyz + u0..][..n]);
+                            } else {
+                                let tx = &ix.x()[u0..u0 + n];
+                                for (d, &t) in dst.iter_mut().zip(tx) {
+                                    *d = scratch[iyz + t as usize];
+                                }
                             }
                         }
                     }
@@ -433,6 +441,146 @@ fn tap3(a: f64, b: f64, c: f64) -> f64 {
     (0.25 * a + 0.5 * b) + 0.25 * c
 }
 
+/// Where the filter reads and writes: per-axis taps (from [`taps`]), the coarse box's x and y size
+/// and the fine box's x and y size (both row-major, x fastest).
+struct FilterShape<'a> {
+    taps: [&'a [[usize; 3]]; 3],
+    coarse: [usize; 2],
+    fine: [usize; 2],
+}
+
+/// Voxel types whose filter sums fit an `i32` (at most 64 times the largest magnitude): for
+/// them the filter runs in integers, which is exact, so it gives bit for bit what the f64 filter
+/// gives (every partial sum of the f64 filter is exact too: a multiple of 1/64 below 2^23).
+trait SmallInt: bytemuck::Pod + Send + Sync {
+    fn widen(self) -> i32;
+    /// `v` is in range (a weighted mean of values of this type).
+    fn narrow(v: i32) -> Self;
+}
+
+macro_rules! small_int {
+    ($($t:ty),*) => {$(
+        impl SmallInt for $t {
+            #[inline(always)]
+            fn widen(self) -> i32 {
+                self as i32
+            }
+            #[inline(always)]
+            fn narrow(v: i32) -> Self {
+                v as $t
+            }
+        }
+    )*};
+}
+small_int!(u8, i8, u16, i16);
+
+/// `s / 64` rounded to nearest, ties away from zero: what `T::from_f64` does with the f64 filter's
+/// (exact) value `s / 64`.
+#[inline(always)]
+fn div64_round(s: i32) -> i32 {
+    let m = (s.unsigned_abs() + 32) >> 6;
+    if s < 0 {
+        -(m as i32)
+    } else {
+        m as i32
+    }
+}
+
+/// Level l+1 from a box of level l: the (1/4, 1/2, 1/4) filter along x, then y, then z, each
+/// coarse z-plane on its own task. 8- and 16-bit types run in `i32` (weights 1, 2, 1, one
+/// rounding at the end), the others in f64 as [`tap3`] orders it; both give the f64 27-tap
+/// triple sum's value rounded once: exactly for every integer type (u32's partial sums are exact
+/// in f64 as well); for f32 (the f64 code of before, unchanged) within one f32 unit in the last
+/// place plus `8 * f64::EPSILON` times the largest input magnitude (the separable order rounds
+/// its f64 sums differently from the triple sum, which shows when terms cancel; see the test).
+fn filter_box<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
+    use bytemuck::{cast_slice, cast_slice_mut};
+    match T::DTYPE {
+        DType::U8 => filter_int::<u8>(cast_slice(fine), cast_slice_mut(out), shape),
+        DType::I8 => filter_int::<i8>(cast_slice(fine), cast_slice_mut(out), shape),
+        DType::U16 => filter_int::<u16>(cast_slice(fine), cast_slice_mut(out), shape),
+        DType::I16 => filter_int::<i16>(cast_slice(fine), cast_slice_mut(out), shape),
+        DType::U32 | DType::F32 => filter_f64(fine, out, shape),
+    }
+}
+
+fn filter_int<P: SmallInt>(fine: &[P], out: &mut [P], shape: &FilterShape<'_>) {
+    let [tx, ty, tz] = shape.taps;
+    let [cx, cy] = shape.coarse;
+    let [fx, fy] = shape.fine;
+    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+        || (vec![0i32; fy * cx], vec![0i32; cx * cy], vec![0i32; cx * cy]),
+        |(xpass, plane, acc), (k, dst)| {
+            for (t, &fz) in tz[k].iter().enumerate() {
+                let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
+                // Along x, every fine row of this fine plane.
+                for (row, xp) in fplane.chunks_exact(fx).zip(xpass.chunks_exact_mut(cx)) {
+                    for (o, tp) in xp.iter_mut().zip(tx) {
+                        *o = row[tp[0]].widen() + 2 * row[tp[1]].widen() + row[tp[2]].widen();
+                    }
+                }
+                // Along y: whole rows at once.
+                for (p, tp) in plane.chunks_exact_mut(cx).zip(ty) {
+                    let (a, b, c) = (
+                        &xpass[tp[0] * cx..][..cx],
+                        &xpass[tp[1] * cx..][..cx],
+                        &xpass[tp[2] * cx..][..cx],
+                    );
+                    for i in 0..cx {
+                        p[i] = a[i] + 2 * b[i] + c[i];
+                    }
+                }
+                // Along z.
+                let w = if t == 1 { 2 } else { 1 };
+                if t == 0 {
+                    acc.copy_from_slice(plane);
+                } else {
+                    acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += w * p);
+                }
+            }
+            for (d, &a) in dst.iter_mut().zip(acc.iter()) {
+                *d = P::narrow(div64_round(a));
+            }
+        },
+    );
+}
+
+fn filter_f64<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
+    let [tx, ty, tz] = shape.taps;
+    let [cx, cy] = shape.coarse;
+    let [fx, fy] = shape.fine;
+    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+        || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy]),
+        |(xpass, plane, acc), (k, dst)| {
+            for (t, &fz) in tz[k].iter().enumerate() {
+                let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
+                // Filter along x every fine row of this fine plane.
+                for y in 0..fy {
+                    let row = &fplane[y * fx..(y + 1) * fx];
+                    for (i, tp) in tx.iter().enumerate() {
+                        xpass[y * cx + i] = tap3(row[tp[0]].to_f64(), row[tp[1]].to_f64(), row[tp[2]].to_f64());
+                    }
+                }
+                // Then along y.
+                for (j, tp) in ty.iter().enumerate() {
+                    for i in 0..cx {
+                        plane[j * cx + i] = tap3(xpass[tp[0] * cx + i], xpass[tp[1] * cx + i], xpass[tp[2] * cx + i]);
+                    }
+                }
+                // Then along z, accumulated in the same order as `tap3`.
+                match t {
+                    0 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a = 0.25 * p),
+                    1 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.5 * p),
+                    _ => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.25 * p),
+                }
+            }
+            for (d, a) in dst.iter_mut().zip(acc.iter()) {
+                *d = T::from_f64(*a);
+            }
+        },
+    );
+}
+
 /// The fine box (level l) needed for the coarse box `[origin, origin+size)` at level l+1.
 fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) -> ([u64; 3], [u64; 3]) {
     let lo = [0, 1, 2].map(|a| (2 * origin[a]).saturating_sub(1).min(fine_dims[a] - 1));
@@ -449,39 +597,12 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
         let tx = taps(origin[0], size[0], self.fine_dims[0], flo[0]);
         let ty = taps(origin[1], size[1], self.fine_dims[1], flo[1]);
         let tz = taps(origin[2], size[2], self.fine_dims[2], flo[2]);
-        let (cx, cy) = (size[0] as usize, size[1] as usize);
-        let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
-        out.par_chunks_mut(cx * cy).enumerate().for_each_init(
-            || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy]),
-            |(xpass, plane, acc), (k, dst)| {
-                for (t, &fz) in tz[k].iter().enumerate() {
-                    let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
-                    // Filter along x every fine row of this fine plane.
-                    for y in 0..fy {
-                        let row = &fplane[y * fx..(y + 1) * fx];
-                        for (i, tp) in tx.iter().enumerate() {
-                            xpass[y * cx + i] = tap3(row[tp[0]].to_f64(), row[tp[1]].to_f64(), row[tp[2]].to_f64());
-                        }
-                    }
-                    // Then along y.
-                    for (j, tp) in ty.iter().enumerate() {
-                        for i in 0..cx {
-                            plane[j * cx + i] =
-                                tap3(xpass[tp[0] * cx + i], xpass[tp[1] * cx + i], xpass[tp[2] * cx + i]);
-                        }
-                    }
-                    // Then along z, accumulated in the same order as `tap3`.
-                    match t {
-                        0 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a = 0.25 * p),
-                        1 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.5 * p),
-                        _ => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 0.25 * p),
-                    }
-                }
-                for (d, a) in dst.iter_mut().zip(acc.iter()) {
-                    *d = T::from_f64(*a);
-                }
-            },
-        );
+        let shape = FilterShape {
+            taps: [&tx, &ty, &tz],
+            coarse: [size[0] as usize, size[1] as usize],
+            fine: [fsize[0] as usize, fsize[1] as usize],
+        };
+        filter_box(&fine, out, &shape);
         let errs = brick_errors(
             (&fine, flo, fsize),
             (out, origin, size),
@@ -541,8 +662,31 @@ fn brick_errors<T: Voxel>(
                     (j, j + 1, 0.5)
                 }
             };
+            let frame = ErrorFrame {
+                flo,
+                fsize,
+                co,
+                csize,
+                clo,
+                chi: chi_b,
+                fhi,
+            };
+            use bytemuck::cast_slice;
+            let exact = match T::DTYPE {
+                DType::U8 => int_errors::<u8>(cast_slice(fine), cast_slice(coarse), &frame),
+                DType::I8 => int_errors::<i8>(cast_slice(fine), cast_slice(coarse), &frame),
+                DType::U16 => int_errors::<u16>(cast_slice(fine), cast_slice(coarse), &frame),
+                DType::I16 => int_errors::<i16>(cast_slice(fine), cast_slice(coarse), &frame),
+                DType::U32 | DType::F32 => None,
+            };
+            let sat = |v: f64| v.min(f32::MAX as f64) as f32;
+            if let Some((emax, sum2, n)) = exact {
+                let rms = if n > 0 { (sum2 / n as f64).sqrt() } else { 0.0 };
+                return (g.node_index(level, bi) as usize, sat(emax), sat(rms));
+            }
             let (mut emax, mut sum2, mut n) = (0f64, 0f64, 0u64);
             let mut row = vec![0f64; (chi_b[0] - clo[0] + 1) as usize];
+            let mut recon: Vec<f64> = Vec::with_capacity(2 * row.len());
             for z in 2 * clo[2]..=fhi[2] {
                 let (z0, z1, wz) = tap(2, z);
                 for y in 2 * clo[1]..=fhi[1] {
@@ -556,15 +700,21 @@ fn brick_errors<T: Voxel>(
                         *r = a * (1.0 - wz) + b * wz;
                     }
                     let frow = ((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx;
-                    for x in 2 * clo[0]..=fhi[0] {
-                        let k = (x / 2 - clo[0]) as usize;
-                        let recon = if x.is_multiple_of(2) {
-                            row[k]
+                    let fr = &fine[frow + (2 * clo[0] - flo[0]) as usize..=frow + (fhi[0] - flo[0]) as usize];
+                    // The reconstruction at each finer x: a coarse voxel (even) or the mean of two.
+                    recon.clear();
+                    recon.extend((0..fr.len()).map(|d| {
+                        if d % 2 == 0 {
+                            row[d / 2]
                         } else {
-                            0.5 * (row[k] + row[k + 1])
-                        };
-                        let e = (fine[frow + (x - flo[0]) as usize].to_f64() - recon).abs();
-                        if e.is_nan() {
+                            0.5 * (row[d / 2] + row[d / 2 + 1])
+                        }
+                    }));
+                    // The same terms in the same order as ever, so the sums are bit for bit too.
+                    for (f, r) in fr.iter().zip(&recon) {
+                        let e = (f.to_f64() - r).abs();
+                        // Only floats can be NaN; the test folds away for integers.
+                        if T::DTYPE.is_float() && e.is_nan() {
                             continue;
                         }
                         emax = emax.max(e);
@@ -575,10 +725,91 @@ fn brick_errors<T: Voxel>(
             }
             let rms = if n > 0 { (sum2 / n as f64).sqrt() } else { 0.0 };
             // Saturate: f32 data spanning +-f32::MAX has an error f32 cannot hold.
-            let sat = |v: f64| v.min(f32::MAX as f64) as f32;
             (g.node_index(level, bi) as usize, sat(emax), sat(rms))
         })
         .collect()
+}
+
+/// One coarse brick's place in the boxes of [`brick_errors`] (absolute voxel indices): the fine
+/// and coarse boxes, the brick's first and last coarse voxel and last finer voxel.
+struct ErrorFrame {
+    flo: [u64; 3],
+    fsize: [u64; 3],
+    co: [u64; 3],
+    csize: [u64; 3],
+    clo: [u64; 3],
+    chi: [u64; 3],
+    fhi: [u64; 3],
+}
+
+/// [`brick_errors`]' f64 loop for 8- and 16-bit types, in integers: every term of that loop is
+/// a multiple of 1/64 (the reconstruction of 1/8, its square of 1/64), so with everything scaled
+/// by 8 the errors are exact integers. The f64 loop adds the squares in order; while their exact
+/// sum stays below 2^53 / 64 every partial sum is exact too, so the integer sum is bit for bit
+/// the f64 loop's. Returns (max, sum of squares, count) as the f64 loop would, or `None` when
+/// the sum is too large to be sure (the caller then runs the f64 loop).
+fn int_errors<P: SmallInt>(fine: &[P], coarse: &[P], f: &ErrorFrame) -> Option<(f64, f64, u64)> {
+    let (cx, cy) = (f.csize[0] as usize, f.csize[1] as usize);
+    let (fx, fy) = (f.fsize[0] as usize, f.fsize[1] as usize);
+    // Coarse taps (box-relative) of a finer voxel and whether it lies between two of them.
+    let tap = |a: usize, v: u64| -> (usize, usize, bool) {
+        let j = (v / 2 - f.co[a]) as usize;
+        if v.is_multiple_of(2) {
+            (j, j, false)
+        } else {
+            (j, j + 1, true)
+        }
+    };
+    let ncx = (f.chi[0] - f.clo[0] + 1) as usize;
+    let i0 = (f.clo[0] - f.co[0]) as usize;
+    let mut row4 = vec![0i32; ncx];
+    let mut recon8: Vec<i32> = Vec::with_capacity(2 * ncx);
+    let (mut emax, mut sum, mut n) = (0i32, 0u128, 0u64);
+    for z in 2 * f.clo[2]..=f.fhi[2] {
+        let (z0, z1, hz) = tap(2, z);
+        for y in 2 * f.clo[1]..=f.fhi[1] {
+            let (y0, y1, hy) = tap(1, y);
+            // 4 x the coarse row's bilinear value at this (y, z).
+            let at = |zz: usize, yy: usize| &coarse[(zz * cy + yy) * cx + i0..][..ncx];
+            let (a0, a1, b0, b1) = (at(z0, y0), at(z0, y1), at(z1, y0), at(z1, y1));
+            for k in 0..ncx {
+                let a = if hy {
+                    a0[k].widen() + a1[k].widen()
+                } else {
+                    2 * a0[k].widen()
+                };
+                let b = if hy {
+                    b0[k].widen() + b1[k].widen()
+                } else {
+                    2 * b0[k].widen()
+                };
+                row4[k] = if hz { a + b } else { 2 * a };
+            }
+            let frow = ((z - f.flo[2]) as usize * fy + (y - f.flo[1]) as usize) * fx;
+            let fr = &fine[frow + (2 * f.clo[0] - f.flo[0]) as usize..=frow + (f.fhi[0] - f.flo[0]) as usize];
+            // 8 x the reconstruction at each finer x: a coarse voxel (even) or the mean of two.
+            recon8.clear();
+            recon8.extend((0..fr.len()).map(|d| {
+                if d % 2 == 0 {
+                    2 * row4[d / 2]
+                } else {
+                    row4[d / 2] + row4[d / 2 + 1]
+                }
+            }));
+            // |8 fine - 8 recon| < 2^20, its square < 2^40: a row's sum fits an u64.
+            let (mut rmax, mut rsum) = (0i32, 0u64);
+            for (v, r) in fr.iter().zip(&recon8) {
+                let e = (8 * v.widen() - r).abs();
+                rmax = rmax.max(e);
+                rsum += (e as i64 * e as i64) as u64;
+            }
+            emax = emax.max(rmax);
+            sum += rsum as u128;
+            n += fr.len() as u64;
+        }
+    }
+    // The f64 loop's values: max e = emax / 8, sum of e^2 = sum / 64, both exact here.
+    (sum < 1u128 << 53).then(|| (emax as f64 / 8.0, sum as f64 / 64.0, n))
 }
 
 /// A tile: a box of bricks at one level.
@@ -654,14 +885,32 @@ fn make_brick<T: Voxel>(
     let [ex, ey, ez] = ix.extent().map(|e| e as usize);
     let at = |a: usize, i: usize| (brick_lo[a] - box_lo[a]) as usize + i;
     let (sx, sy) = (box_size[0] as usize, box_size[1] as usize);
-    for w in 0..ez {
-        let z = at(2, w);
-        for v in 0..ey {
-            let y = at(1, v);
-            let row = &data[(z * sy + y) * sx + at(0, 0)..][..ex];
+    let row = |v: usize, w: usize| &data[(at(2, w) * sy + at(1, v)) * sx + at(0, 0)..][..ex];
+    if !ix.is_full() || ix.layout() == Layout::Linear {
+        // Row-major in the brick (an edge brick, or the linear layout): rows are contiguous.
+        for (i, dst) in out.chunks_exact_mut(ex).enumerate() {
+            dst.copy_from_slice(row(i % ey, i / ey));
+        }
+        return;
+    }
+    // A full Morton brick: each 2x2x2 block of voxels is 8 consecutive entries (x is bit 0,
+    // y bit 1, z bit 2 of the index), so it is written at once from four rows.
+    for w in (0..ez).step_by(2) {
+        for v in (0..ey).step_by(2) {
+            let (r00, r10, r01, r11) = (row(v, w), row(v + 1, w), row(v, w + 1), row(v + 1, w + 1));
             let base = ix.y()[v] + ix.z()[w];
-            for (u, &x) in row.iter().enumerate() {
-                out[(base + ix.x()[u]) as usize] = x;
+            for u in (0..ex).step_by(2) {
+                let o = (base + ix.x()[u]) as usize;
+                out[o..o + 8].copy_from_slice(&[
+                    r00[u],
+                    r00[u + 1],
+                    r10[u],
+                    r10[u + 1],
+                    r01[u],
+                    r01[u + 1],
+                    r11[u],
+                    r11[u + 1],
+                ]);
             }
         }
     }
@@ -692,17 +941,7 @@ fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
             value: first,
         };
     }
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for v in brick.iter() {
-        let f = v.to_f64();
-        // NaN fails both comparisons and so is ignored.
-        if f < lo {
-            lo = f;
-        }
-        if f > hi {
-            hi = f;
-        }
-    }
+    let (lo, hi) = value_range(brick);
     if cfg!(target_endian = "big") {
         for v in brick.iter_mut() {
             let mut le = [0u8; 4];
@@ -726,6 +965,37 @@ fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
             err_rms: 0.0,
         },
         value: T::default(),
+    }
+}
+
+/// The smallest and largest value of a brick that is not constant; NaN is ignored. Integers are
+/// compared in their own type (which the compiler vectorizes), floats in f64.
+fn value_range<T: Voxel>(brick: &[T]) -> (f64, f64) {
+    fn int<P: Copy + Ord + Into<f64>>(v: &[P]) -> (f64, f64) {
+        let (lo, hi) = v.iter().fold((v[0], v[0]), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+        (lo.into(), hi.into())
+    }
+    use bytemuck::cast_slice;
+    match T::DTYPE {
+        DType::U8 => int::<u8>(cast_slice(brick)),
+        DType::I8 => int::<i8>(cast_slice(brick)),
+        DType::U16 => int::<u16>(cast_slice(brick)),
+        DType::I16 => int::<i16>(cast_slice(brick)),
+        DType::U32 => int::<u32>(cast_slice(brick)),
+        DType::F32 => {
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for v in brick.iter() {
+                let f = v.to_f64();
+                // NaN fails both comparisons and so is ignored.
+                if f < lo {
+                    lo = f;
+                }
+                if f > hi {
+                    hi = f;
+                }
+            }
+            (lo, hi)
+        }
     }
 }
 
@@ -1257,4 +1527,110 @@ fn convert_typed<T: Voxel>(
         tile_bricks: tile0,
         peak_rss: peak_rss(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The filter by its definition: the 27-term triple sum in f64, edges clamped, rounded once.
+    fn brute<T: Voxel>(fine: &[T], fd: [u64; 3], origin: [u64; 3], size: [u64; 3]) -> Vec<T> {
+        let w = [0.25, 0.5, 0.25];
+        let at = |x: i64, y: i64, z: i64| {
+            let c = |v: i64, n: u64| v.clamp(0, n as i64 - 1) as u64;
+            fine[(c(x, fd[0]) + fd[0] * (c(y, fd[1]) + fd[1] * c(z, fd[2]))) as usize].to_f64()
+        };
+        let mut out = Vec::new();
+        for z in origin[2]..origin[2] + size[2] {
+            for y in origin[1]..origin[1] + size[1] {
+                for x in origin[0]..origin[0] + size[0] {
+                    let (x, y, z) = (2 * x as i64, 2 * y as i64, 2 * z as i64);
+                    let mut s = 0.0;
+                    for (tz, wz) in w.iter().enumerate() {
+                        for (ty, wy) in w.iter().enumerate() {
+                            for (tx, wx) in w.iter().enumerate() {
+                                s += wx * wy * wz * at(x + tx as i64 - 1, y + ty as i64 - 1, z + tz as i64 - 1);
+                            }
+                        }
+                    }
+                    out.push(T::from_f64(s));
+                }
+            }
+        }
+        out
+    }
+
+    /// `filter_box` on the fine box behind a coarse box against [`brute`]: bit for bit for the
+    /// integer types; for f32 within one f32 unit in the last place of the result plus
+    /// `8 * f64::EPSILON` times the largest input magnitude.
+    fn check<T: Voxel>(fd: [u64; 3], pick: [u64; 6], seed: u64, gen: impl Fn(u64) -> T) {
+        let cd = fd.map(|n| n.div_ceil(2));
+        let origin = [0, 1, 2].map(|a| pick[a] % cd[a]);
+        let size = [0, 1, 2].map(|a| 1 + pick[a + 3] % (cd[a] - origin[a]));
+        let mut state = seed | 1;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let all: Vec<T> = (0..fd.iter().product::<u64>()).map(|_| gen(next())).collect();
+        let (flo, fsize) = fine_box(origin, size, fd);
+        let mut fine = Vec::new();
+        for z in flo[2]..flo[2] + fsize[2] {
+            for y in flo[1]..flo[1] + fsize[1] {
+                let row = ((z * fd[1] + y) * fd[0] + flo[0]) as usize;
+                fine.extend_from_slice(&all[row..row + fsize[0] as usize]);
+            }
+        }
+        let t = [0, 1, 2].map(|a| taps(origin[a], size[a], fd[a], flo[a]));
+        let shape = FilterShape {
+            taps: [&t[0], &t[1], &t[2]],
+            coarse: [size[0] as usize, size[1] as usize],
+            fine: [fsize[0] as usize, fsize[1] as usize],
+        };
+        let mut got = vec![T::default(); size.iter().product::<u64>() as usize];
+        filter_box(&fine, &mut got, &shape);
+        let want = brute(&all, fd, origin, size);
+        // f32: both sums are f64 with different orders, so they differ by a few f64 roundings of
+        // the largest term (which matters when terms cancel), then by one rounding to f32.
+        let big = fine.iter().map(|v| v.to_f64().abs()).fold(0.0, f64::max);
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            let ok = if T::DTYPE.is_float() {
+                let (g, w) = (g.to_f64(), w.to_f64());
+                let ulp = (w.abs() as f32).max(f32::MIN_POSITIVE) as f64 * f32::EPSILON as f64;
+                (g - w).abs() <= ulp + big * 8.0 * f64::EPSILON
+            } else {
+                g == w
+            };
+            assert!(
+                ok,
+                "{:?} voxel {i}: got {g:?}, want {w:?} (fine {fd:?}, box {origin:?}+{size:?})",
+                T::DTYPE
+            );
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+        #[test]
+        fn filter_matches_the_triple_sum(
+            half in prop::array::uniform3(0u64..9), odd in prop::array::uniform3(any::<bool>()),
+            pick in prop::array::uniform6(any::<u64>()), seed in any::<u64>(), narrow in any::<bool>(),
+        ) {
+            // Odd and even sizes 1..=18, values over the full range or a narrow one (ties).
+            let fd = [0, 1, 2].map(|a| (2 * half[a] + odd[a] as u64).max(1));
+            let m = |r: u64| if narrow { r % 8 } else { r };
+            check::<u8>(fd, pick, seed, |r| m(r) as u8);
+            check::<i8>(fd, pick, seed, |r| m(r) as i8);
+            check::<u16>(fd, pick, seed, |r| m(r) as u16);
+            check::<i16>(fd, pick, seed, |r| m(r) as i16);
+            check::<u32>(fd, pick, seed, |r| m(r) as u32);
+            check::<f32>(fd, pick, seed, |r| {
+                let f = f32::from_bits((r >> 32) as u32);
+                if narrow { (r % 8) as f32 * 0.3 } else if f.is_finite() { f.clamp(-1e30, 1e30) } else { 1.5 }
+            });
+        }
+    }
 }
