@@ -19,8 +19,8 @@
 //!   shared z-plane carried between full slabs) + `2*t*B^3*s` (two bricks per worker waiting
 //!   for their offsets);
 //! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
-//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 3*B^3*s)` (filter planes in f64, a read-back brick and
-//!   two waiting bricks per worker);
+//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 3*B^3*s)` (filter planes in f64, or i32 for 8- and
+//!   16-bit types, a read-back brick and two waiting bricks per worker);
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
 //! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
