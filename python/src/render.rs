@@ -296,14 +296,8 @@ fn tf_arg(py: Python<'_>, tf: &Bound<'_, PyAny>) -> PyResult<RTf> {
 }
 
 fn isa_arg(s: &str) -> PyResult<Isa> {
-    match s {
-        "avx512" => Ok(Isa::Avx512),
-        "avx2" => Ok(Isa::Avx2),
-        "portable" => Ok(Isa::Portable),
-        _ => Err(PyValueError::new_err(format!(
-            "isa='{s}' must be 'avx512', 'avx2' or 'portable'"
-        ))),
-    }
+    s.parse()
+        .map_err(|_| PyValueError::new_err(format!("isa='{s}' must be 'avx512', 'avx2' or 'portable'")))
 }
 
 /// The transfer function `render` uses when none is given.
@@ -454,22 +448,6 @@ impl Dataset {
                 }
             }
         };
-        let mode = match (mode, iso) {
-            ("iso", Some(v)) => Mode::Iso(v),
-            ("iso", None) => return Err(PyValueError::new_err("mode=\"iso\" needs iso=VALUE")),
-            (_, Some(_)) => return Err(PyValueError::new_err("iso= is only used with mode=\"iso\"")),
-            ("dvr", None) => Mode::Dvr,
-            ("mip", None) => Mode::Mip,
-            ("minip", None) => Mode::MinIp,
-            (m, None) => {
-                return Err(PyValueError::new_err(format!(
-                    "unknown mode '{m}' (dvr, mip, minip or iso)"
-                )))
-            }
-        };
-        if gradient_opacity && !shading {
-            return Err(PyValueError::new_err("gradient_opacity=True needs shading=True"));
-        }
         let clip = Clip {
             crop: crop.map(|(lo, hi)| [[lo.0, lo.1, lo.2], [hi.0, hi.1, hi.2]]),
             planes: clip_planes
@@ -491,37 +469,16 @@ impl Dataset {
             Some(t) => tf_arg(py, t)?,
             None => RTf::preset(DEFAULT_TF).ok_or_else(|| vx("the default preset is missing"))?,
         };
-        let lod = match (quality, lossless, level) {
-            (None, false, None) => Lod::Quality(1.0),
-            (Some(q), false, None) => Lod::Quality(q),
-            (None, true, None) => Lod::Lossless,
-            (None, false, Some(l)) => {
-                let top = self.vol.top_level();
-                if l > top {
-                    return Err(PyValueError::new_err(format!(
-                        "level {l} does not exist: this dataset has levels 0..={top}"
-                    )));
-                }
-                Lod::Level(l)
-            }
-            _ => {
-                return Err(PyValueError::new_err(
-                    "give at most one of quality=, lossless=True and level=",
-                ))
-            }
+        let invalid = |e: voxcast_render::RenderError| match e {
+            voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
+            e => vx(e),
         };
         let background = [background.0, background.1, background.2];
-        if background.iter().any(|v| !(0.0..=1.0).contains(v)) {
-            return Err(PyValueError::new_err(format!(
-                "background {background:?} components must lie in [0, 1]"
-            )));
-        }
         let settings = RenderSettings {
             width: size.0,
             height: size.1,
             step,
             termination,
-            lod,
             lod_rule: lod_rule
                 .parse()
                 .map_err(|e: voxcast_render::RenderError| PyValueError::new_err(e.to_string()))?,
@@ -540,14 +497,17 @@ impl Dataset {
             prefetch,
             isa: isa.map(isa_arg).transpose()?,
             budget,
-            mode,
-            shading: shading.then(|| Shading {
-                gradient_opacity,
-                ..Shading::default()
-            }),
             clip,
             cancel: Some(voxcast_render::Cancel::new()),
-        };
+            ..RenderSettings::default()
+        }
+        // The shared choices and checks, as the CLI and the viewer make them.
+        .builder()
+        .lod(quality, lossless, level)
+        .mode(mode, iso)
+        .shading(shading, gradient_opacity)
+        .build(self.vol.geometry().level_count())
+        .map_err(invalid)?;
         let vol = &*self.vol;
         let cancel = settings.cancel.clone().expect("set above");
         // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
@@ -572,10 +532,7 @@ impl Dataset {
             return Err(e);
         }
         let result = result.map_err(|_| VoxcastError::new_err("the render thread panicked"))?;
-        let (img, stats) = result.map_err(|e| match e {
-            voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
-            e => vx(e),
-        })?;
+        let (img, stats) = result.map_err(invalid)?;
         // A brick that failed its checksum was drawn as zeros: raise instead of returning it.
         if let Some(e) = vol.read_error() {
             return Err(VoxcastError::new_err(format!("{e}; no image returned")));

@@ -14,8 +14,9 @@ use std::os::unix::io::AsRawFd;
 use std::path::Path;
 use std::time::Instant;
 use voxcast_format::{BrickIndexer, Layout};
+use voxcast_volume::isa::Isa;
 use voxcast_volume::sampler::sample_brick;
-use voxcast_volume::simd::{sample_brick_lanes_with, SimdLevel};
+use voxcast_volume::simd::sample_brick_lanes_with;
 use voxcast_volume::MappedFile;
 
 /// Median of a non-empty list.
@@ -170,8 +171,10 @@ pub fn sampler_throughput(runs: usize) -> Vec<SamplerRate> {
             ),
             ("tight", Box::new(|| tight_loop(&data, &ix, &pos, reps))),
         ];
-        for level in [SimdLevel::Avx2, SimdLevel::Avx512] {
-            if level <= SimdLevel::detect() {
+        // The vector kernels are `voxcast_volume::lanes::trilinear`, the sample the renderer's
+        // brick loops run.
+        for level in [Isa::Avx2, Isa::Avx512] {
+            if level <= Isa::detect() {
                 let (data, ix, pos) = (&data, &ix, &pos);
                 kernels.push((
                     level.name(),
@@ -258,6 +261,6 @@ pub fn machine() -> String {
         })
         .map(|kb| format!("{:.1} GiB", kb as f64 / (1 << 20) as f64))
         .unwrap_or_default();
-    let simd = SimdLevel::detect().name();
+    let simd = Isa::detect().name();
     format!("{cpu}, {cores} cores, {mem} RAM, SIMD {simd}")
 }

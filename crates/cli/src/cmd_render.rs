@@ -5,8 +5,8 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Budget, Camera, Clip, Lod, LodRule, Mode, Projection, RenderSettings, RenderStats,
-    RendererKind, Shading, TransferFunction, MAX_CLIP_PLANES,
+    render, render_raw, Budget, Camera, Clip, LodRule, Projection, RenderSettings, RenderStats, RendererKind,
+    TransferFunction, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, RawVolume, TreeVolume};
@@ -261,28 +261,14 @@ impl ViewArgs {
         c
     }
 
-    /// The frame settings these options describe.
-    pub fn settings(&self) -> Result<RenderSettings> {
+    /// The frame settings these options describe, for a dataset of `levels` levels (the shared
+    /// choices and checks are `voxcast_render::SettingsBuilder`'s, as in the viewer and Python).
+    pub fn settings(&self, levels: usize) -> Result<RenderSettings> {
         if !(self.fov > 0.0 && self.fov < 180.0) {
             bail!("--fov {} must be between 0 and 180 degrees", self.fov);
         }
         if !(self.distance.is_finite() && self.distance > 0.0) {
             bail!("--distance {} must be a positive number", self.distance);
-        }
-        if self.background.iter().any(|v| !(0.0..=1.0).contains(v)) {
-            bail!("--background components must lie in [0,1]");
-        }
-        let mode = match (self.mode, self.iso) {
-            (ModeArg::Iso, Some(v)) if v.is_finite() => Mode::Iso(v),
-            (ModeArg::Iso, Some(v)) => bail!("--iso {v} must be a finite number"),
-            (ModeArg::Iso, None) => bail!("--mode iso needs --iso VALUE"),
-            (_, Some(_)) => bail!("--iso is only used with --mode iso"),
-            (ModeArg::Dvr, None) => Mode::Dvr,
-            (ModeArg::Mip, None) => Mode::Mip,
-            (ModeArg::Minip, None) => Mode::MinIp,
-        };
-        if self.gradient_opacity && !self.shading {
-            bail!("--gradient-opacity needs --shading");
         }
         if self.clip_planes.len() > MAX_CLIP_PLANES {
             bail!(
@@ -294,19 +280,17 @@ impl ViewArgs {
             crop: self.crop.map(|c| [[c[0], c[1], c[2]], [c[3], c[4], c[5]]]),
             planes: self.clip_planes.clone(),
         };
-        clip.check()?;
-        let lod = match (self.quality, self.lossless, self.level) {
-            (_, true, _) => Lod::Lossless,
-            (_, _, Some(l)) => Lod::Level(l),
-            (Some(q), _, _) => Lod::Quality(q),
-            _ => Lod::Quality(1.0),
+        let mode = match self.mode {
+            ModeArg::Dvr => "dvr",
+            ModeArg::Mip => "mip",
+            ModeArg::Minip => "minip",
+            ModeArg::Iso => "iso",
         };
-        Ok(RenderSettings {
+        let base = RenderSettings {
             width: self.size.0,
             height: self.size.1,
             step: self.step,
             termination: self.termination,
-            lod,
             lod_rule: match self.lod_rule {
                 LodRuleArg::Both => LodRule::Both,
                 LodRuleArg::Opacity => LodRule::Opacity,
@@ -329,14 +313,16 @@ impl ViewArgs {
             prefetch: !self.no_prefetch,
             isa: None,
             budget: self.budget,
-            mode,
-            shading: self.shading.then(|| Shading {
-                gradient_opacity: self.gradient_opacity,
-                ..Shading::default()
-            }),
             clip,
             cancel: None,
-        })
+            ..RenderSettings::default()
+        };
+        Ok(base
+            .builder()
+            .lod(self.quality, self.lossless, self.level)
+            .mode(mode, self.iso)
+            .shading(self.shading, self.gradient_opacity)
+            .build(levels)?)
     }
 
     /// Print the stats as the options ask.
@@ -449,7 +435,8 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
     let vol = TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
     let tf = TransferFunction::load(&view.tf)?;
-    let (img, stats) = render(&vol, &view.camera(), &tf, &view.settings()?)?;
+    let settings = view.settings(vol.geometry().level_count())?;
+    let (img, stats) = render(&vol, &view.camera(), &tf, &settings)?;
     if let Some(e) = vol.read_error() {
         bail!("{e}; no image written");
     }
@@ -504,7 +491,8 @@ pub fn run(a: Args) -> Result<()> {
                 a.spacing.unwrap_or([1.0; 3]),
                 &a.view.camera(),
                 &tf,
-                &a.view.settings()?,
+                // A raw volume has one level.
+                &a.view.settings(1)?,
             )?;
             paths::write_png(&img, &a.output)?;
             stats

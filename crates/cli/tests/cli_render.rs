@@ -237,9 +237,11 @@ fn modes_shading_and_clipping_from_the_command_line() {
         assert!(lit(&img) > 30, "{name}: only {} lit channels", lit(&img));
     }
     for (extra, expect) in [
-        (vec!["--iso", "100"], "--mode iso"),
-        (vec!["--mode", "iso"], "--iso"),
-        (vec!["--gradient-opacity"], "--shading"),
+        // The shared wording of voxcast_render::SettingsBuilder (issue 19), as in Python and the viewer.
+        (vec!["--iso", "100"], "only used with mode iso"),
+        (vec!["--mode", "iso"], "needs an iso value"),
+        (vec!["--gradient-opacity"], "gradient opacity needs shading"),
+        (vec!["--level", "9"], "level 9 does not exist"),
         (vec!["--crop", "10,10,10,5,20,20"], "empty"),
         (vec!["--crop", "1,2,3"], "x0,y0,z0,x1,y1,z1"),
         (vec!["--clip-plane", "0,0,0,1"], "non-zero normal"),

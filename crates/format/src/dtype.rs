@@ -96,8 +96,23 @@ impl FromStr for DType {
     }
 }
 
+mod sealed {
+    /// Only this crate implements [`super::Voxel`]: the vector gathers read `DTYPE.size()` bytes
+    /// per voxel and trust it to be the type's size, so an outside type could make them read
+    /// out of bounds.
+    pub trait Sealed {}
+    impl Sealed for u8 {}
+    impl Sealed for i8 {}
+    impl Sealed for u16 {}
+    impl Sealed for i16 {}
+    impl Sealed for u32 {}
+    impl Sealed for f32 {}
+}
+
 /// A voxel value type: the bridge between stored bytes and the `f32` the samplers compute in.
-pub trait Voxel: bytemuck::Pod + Send + Sync + PartialEq + Default + fmt::Debug + 'static {
+/// Sealed: implemented for exactly the [`DType`]s (u8, i8, u16, i16, u32, f32), each with
+/// `DTYPE.size() == size_of::<Self>()`.
+pub trait Voxel: sealed::Sealed + bytemuck::Pod + Send + Sync + PartialEq + Default + fmt::Debug + 'static {
     const DTYPE: DType;
     fn to_f32(self) -> f32;
     fn to_f64(self) -> f64;
@@ -192,6 +207,19 @@ mod tests {
         }
         assert!(DType::from_code(99).is_err());
         assert!("u64".parse::<DType>().is_err());
+    }
+
+    #[test]
+    fn every_voxel_type_is_as_large_as_its_dtype_says() {
+        fn size<T: Voxel>() {
+            assert_eq!(T::DTYPE.size(), std::mem::size_of::<T>(), "{:?}", T::DTYPE);
+        }
+        size::<u8>();
+        size::<i8>();
+        size::<u16>();
+        size::<i16>();
+        size::<u32>();
+        size::<f32>();
     }
 
     #[test]

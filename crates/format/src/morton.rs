@@ -56,9 +56,25 @@ pub struct BrickIndexer {
     z: Vec<u32>,
 }
 
+/// The edges whose tables keep the [`BrickIndexer`] invariant (see [`BrickIndexer::new`]).
+fn check_edge(brick: u32, layout: Layout) {
+    assert!((2..=1024).contains(&brick), "brick edge {brick} outside 2..=1024");
+    assert!(
+        layout == Layout::Linear || brick.is_power_of_two(),
+        "a Morton brick edge must be a power of two, not {brick}"
+    );
+}
+
 impl BrickIndexer {
     /// The indexer of a full brick of edge `brick` in `layout`.
+    ///
+    /// # Panics
+    /// When `brick` is outside `2..=1024`, or not a power of two in [`Layout::Morton`]: the
+    /// Morton code of a non-power-of-two edge passes `brick^3`, so the invariant would break
+    /// and samplers trusting it would read past the brick. ([`crate::Geometry::new`] admits
+    /// only powers of two from 16 to 256.)
     pub fn new(brick: u32, layout: Layout) -> BrickIndexer {
+        check_edge(brick, layout);
         let r = 0..brick;
         let (x, y, z) = match layout {
             Layout::Morton => (
@@ -84,7 +100,11 @@ impl BrickIndexer {
 
     /// The indexer of a brick with `extent` valid voxels per axis (each in `1..=brick`): the
     /// full brick's when the extent is B on every axis, else row-major over the extent.
+    ///
+    /// # Panics
+    /// As [`BrickIndexer::new`], and when an extent is outside `1..=brick`.
     pub fn with_extent(brick: u32, layout: Layout, extent: [u32; 3]) -> BrickIndexer {
+        check_edge(brick, layout);
         assert!(
             extent.iter().all(|&e| (1..=brick).contains(&e)),
             "brick extent {extent:?} outside 1..={brick}"
@@ -184,6 +204,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Issue 19: a Morton edge that is not a power of two would give table sums past the
+    /// brick; the constructors refuse it, and every edge they accept keeps the invariant.
+    #[test]
+    fn indexers_refuse_edges_that_break_the_invariant() {
+        for (brick, layout) in [
+            (24, Layout::Morton),
+            (1, Layout::Linear),
+            (0, Layout::Morton),
+            (2048, Layout::Linear),
+        ] {
+            let r = std::panic::catch_unwind(|| BrickIndexer::new(brick, layout));
+            assert!(r.is_err(), "edge {brick} {layout:?} accepted");
+            let r = std::panic::catch_unwind(|| BrickIndexer::with_extent(brick, layout, [1, 1, 1]));
+            assert!(r.is_err(), "edge {brick} {layout:?} accepted with an extent");
+        }
+        for layout in [Layout::Morton, Layout::Linear] {
+            for brick in [2u32, 4, 16, 64, 256] {
+                let ix = BrickIndexer::new(brick, layout);
+                let max = |t: &[u32]| *t.iter().max().unwrap() as usize;
+                assert_eq!(ix.x().len(), brick as usize);
+                assert!(max(ix.x()) + max(ix.y()) + max(ix.z()) < ix.voxels());
+            }
+        }
+        // Row-major bricks need no power of two.
+        let ix = BrickIndexer::new(24, Layout::Linear);
+        assert_eq!(ix.index(23, 23, 23), 24 * 24 * 24 - 1);
     }
 
     proptest! {

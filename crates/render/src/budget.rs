@@ -21,7 +21,7 @@
 //! them, so the frame fetches what its rays will use at the levels they will use, instead of the
 //! level-0 bricks a transparent ray would want.
 
-use crate::trace::NodeSet;
+use crate::packet::NodeSet;
 use crate::transfer::TfTables;
 use std::sync::atomic::{AtomicU64, Ordering};
 use voxcast_format::Node;

@@ -4,8 +4,9 @@
 //! and the traversal reads it, so a node outside it is never visited, sampled or counted. The
 //! sample grid stays anchored at `t0`: clipping removes samples, it never moves them.
 
-use crate::trace::Packet;
-use crate::{RenderError, Space};
+use crate::error::RenderError;
+use crate::packet::Packet;
+use crate::space::Space;
 use serde::Serialize;
 
 /// The most clip planes a frame takes.

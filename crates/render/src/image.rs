@@ -1,6 +1,6 @@
 //! 8-bit RGB images, PNG input and output, and the quality metrics (PSNR, SSIM).
 
-use crate::RenderError;
+use crate::error::RenderError;
 use std::io::BufWriter;
 use std::path::Path;
 

@@ -5,7 +5,8 @@
 //! * [`ray`]: one ray, scalar, bounds checks hoisted to [`Sampler::new`]. The scalar renderer and
 //!   the portable instruction set use it (the portable SIMD renderer runs it lane by lane: each
 //!   lane's arithmetic is independent, so the picture is the same as in lockstep).
-//! * `lanes`: 8 or 16 rays in lockstep, written once over the [`Lanes`] trait and instantiated
+//! * `lanes`: 8 or 16 rays in lockstep, written once over `voxcast_volume::lanes::Lanes` (the
+//!   one SIMD layer, which also holds the trilinear sample) and instantiated
 //!   for AVX-512 (16 lanes, mask registers) and AVX2 (8 lanes, vector masks) inside
 //!   `#[target_feature]` entry points, so every helper inlines into straight-line vector code.
 //!   Table lookups are hardware gathers from the compact tables of [`TfTables`]; live lanes are
@@ -14,11 +15,14 @@
 //! Both compute the same arithmetic (the vector code fuses multiply-adds), so every renderer
 //! draws the same picture to float rounding.
 
-use crate::trace::{composite, grid, Packet};
+use crate::packet::{composite, grid, Packet};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use crate::transfer::{TfTables, COLOR_SCALE, POINT_TABLE_SIZE, PREINT_TABLE_SIZE};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
-use voxcast_format::{BrickIndexer, DType, Layout, Voxel};
+use voxcast_format::{BrickIndexer, DType, Voxel};
+#[cfg(target_arch = "x86_64")]
+use voxcast_volume::lanes::{brick_fits, lerp, trilinear, Addr, Lanes, V16, V8};
+use voxcast_volume::sampler::sample_brick_unchecked;
 use voxcast_volume::Brick;
 
 /// What every ray integrating one brick shares.
@@ -53,11 +57,7 @@ pub(crate) fn indexer_fits(ix: &BrickIndexer, edge: usize) -> bool {
 
 /// A brick ready for scalar trilinear sampling at brick-local coordinates.
 pub(crate) enum Sampler<'a, T> {
-    Stored {
-        data: &'a [T],
-        ix: &'a BrickIndexer,
-        max: f32,
-    },
+    Stored { data: &'a [T], ix: &'a BrickIndexer },
     Constant(f32),
 }
 
@@ -72,44 +72,20 @@ impl<'a, T: Voxel> Sampler<'a, T> {
                     fits && ix.edge() as usize == edge && data.len() >= ix.voxels(),
                     "brick and indexer disagree"
                 );
-                Sampler::Stored {
-                    data,
-                    ix,
-                    max: (edge - 2) as f32,
-                }
+                Sampler::Stored { data, ix }
             }
             Brick::Constant(v) => Sampler::Constant(v),
         }
     }
 
-    /// Trilinear sample at `p`; coordinates are clamped to the brick's cells (same arithmetic
-    /// as `voxcast_volume::sampler::sample_brick`).
+    /// Trilinear sample at `p`; coordinates are clamped to the brick's cells
+    /// (`voxcast_volume::sampler::sample_brick`).
     #[inline(always)]
     pub fn sample(&self, p: [f32; 3]) -> f32 {
         match *self {
             Sampler::Constant(v) => v,
-            Sampler::Stored { data, ix, max } => {
-                // Clamp, then truncate: the floor of the clamped value (no libm call where the
-                // target lacks SSE4.1). A NaN coordinate clamps to NaN, which casts to cell 0.
-                let c = p.map(|v| v.clamp(0.0, max) as u32 as f32);
-                let f = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-                let (u, v, w) = (c[0] as usize, c[1] as usize, c[2] as usize);
-                // SAFETY: u, v, w <= edge - 2, so u + 1 etc. index the tables, which hold `edge`
-                // entries; every sum of one entry per table is below ix.voxels() <= data.len()
-                // (the BrickIndexer invariant; the length and edge checked in `new`).
-                unsafe {
-                    let (x0, x1) = (*ix.x().get_unchecked(u), *ix.x().get_unchecked(u + 1));
-                    let (y0, y1) = (*ix.y().get_unchecked(v), *ix.y().get_unchecked(v + 1));
-                    let (z0, z1) = (*ix.z().get_unchecked(w), *ix.z().get_unchecked(w + 1));
-                    let at = |i: u32| data.get_unchecked(i as usize).to_f32();
-                    let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
-                    let c00 = lerp(at(x0 + y0 + z0), at(x1 + y0 + z0), f[0]);
-                    let c10 = lerp(at(x0 + y1 + z0), at(x1 + y1 + z0), f[0]);
-                    let c01 = lerp(at(x0 + y0 + z1), at(x1 + y0 + z1), f[0]);
-                    let c11 = lerp(at(x0 + y1 + z1), at(x1 + y1 + z1), f[0]);
-                    lerp(lerp(c00, c10, f[1]), lerp(c01, c11, f[1]), f[2])
-                }
-            }
+            // SAFETY: `data.len() >= ix.voxels()`, checked in `new`.
+            Sampler::Stored { data, ix, .. } => unsafe { sample_brick_unchecked(data, ix, p) },
         }
     }
 }
@@ -252,636 +228,6 @@ pub(crate) unsafe fn rays_avx2<T: Voxel, const N: usize, const PRE: bool>(
     rays::<T, N, PRE>(a, fits, pk, ta, tb, mask)
 }
 
-/// A vector of `W` f32 lanes with a lane mask, over one instruction set. Every method is
-/// `unsafe`: it may only run where that instruction set is present.
-#[cfg(target_arch = "x86_64")]
-pub(crate) trait Lanes: Copy {
-    /// A lane mask.
-    type M: Copy;
-    /// A vector of `W` i32 lanes.
-    type I: Copy;
-    /// Lanes per vector.
-    const W: usize;
-    unsafe fn splat(v: f32) -> Self;
-    unsafe fn load(p: *const f32) -> Self;
-    unsafe fn store(self, p: *mut f32);
-    unsafe fn add(self, o: Self) -> Self;
-    unsafe fn sub(self, o: Self) -> Self;
-    unsafe fn mul(self, o: Self) -> Self;
-    /// `self * b + c`, fused.
-    unsafe fn fma(self, b: Self, c: Self) -> Self;
-    /// Minimum; `o` when either is NaN.
-    unsafe fn min(self, o: Self) -> Self;
-    /// Maximum; `o` when either is NaN (so `max(NaN, 0) = 0`).
-    unsafe fn max(self, o: Self) -> Self;
-    unsafe fn floor(self) -> Self;
-    /// Round to nearest, ties to even.
-    unsafe fn round(self) -> Self;
-    /// `2^self` for integral `self` in the normal exponent range.
-    unsafe fn pow2i(self) -> Self;
-    unsafe fn ge(self, o: Self) -> Self::M;
-    unsafe fn lt(self, o: Self) -> Self::M;
-    /// Lanes where either is NaN.
-    unsafe fn unord(self, o: Self) -> Self::M;
-    /// `m ? a : b` per lane.
-    unsafe fn select(m: Self::M, a: Self, b: Self) -> Self;
-    /// `a & !b`.
-    unsafe fn andnot(a: Self::M, b: Self::M) -> Self::M;
-    unsafe fn bits(m: Self::M) -> u64;
-    unsafe fn from_bits(b: u64) -> Self::M;
-    /// Truncate to i32 (lanes hold small non-negative integers).
-    unsafe fn to_i(self) -> Self::I;
-    unsafe fn add_i(i: Self::I, k: i32) -> Self::I;
-    /// `a * k + b` (wrapping).
-    unsafe fn mul_add_i(a: Self::I, k: i32, b: Self::I) -> Self::I;
-    /// `data[i]` per lane as f32 (every `i` below `data.len()`, byte offsets below 2^31 - 4).
-    unsafe fn gather_voxels<T: Voxel>(data: &[T], i: Self::I) -> Self;
-    /// Table entry `base[i]` per lane (`crate::transfer::entry`): extinction and the three
-    /// unscaled colour channels, with 64-bit gathers.
-    unsafe fn gather_entry(base: *const u64, i: Self::I) -> (Self, [Self; 3]);
-    /// Trilinear samples of a stored brick (`ix.voxels()` voxels of `T` in `data`, edge
-    /// B = `ix.edge()`) at brick-local coordinates, clamped to the brick's cells; the same
-    /// arithmetic as `voxcast_volume::simd` (gathers read 32 bits, clamped so they never pass
-    /// the slice end). Offsets by `addr`: a full brick's layout, or an edge brick's row-major
-    /// extent (`ix.extent()`), corners clamped to its last valid voxel. `data.len() >=
-    /// ix.voxels()`, `size_of_val(data) >= 4`, `edge == ix.edge()`, `16 <= edge <= 256` and
-    /// `addr == Addr::of(ix)` are the caller's to check.
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn trilinear<T: Voxel>(
-        data: &[T],
-        addr: Addr,
-        ix: &BrickIndexer,
-        edge: usize,
-        x: Self,
-        y: Self,
-        z: Self,
-    ) -> Self;
-}
-
-/// How the vector kernels form a brick's voxel offsets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Addr {
-    /// A full Morton brick: bit spreading.
-    Morton,
-    /// A full row-major brick: strides B and B^2.
-    Linear,
-    /// An edge brick: row-major strides over its extent, corners clamped to its last voxel.
-    Extent,
-}
-
-impl Addr {
-    pub(crate) fn of(ix: &BrickIndexer) -> Addr {
-        match (ix.is_full(), ix.layout()) {
-            (false, _) => Addr::Extent,
-            (true, Layout::Morton) => Addr::Morton,
-            (true, Layout::Linear) => Addr::Linear,
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-mod x86 {
-    use super::{Addr, Lanes};
-    use std::arch::x86_64::*;
-    use voxcast_format::{BrickIndexer, DType, Voxel};
-
-    // The trilinear gathers follow `voxcast_volume::simd` (same offsets, clamps and lerps), but
-    // take and return registers so they inline into the kernels' loops.
-
-    /// Spread the low 8 bits of each lane so that bit i lands at bit 3i.
-    #[inline(always)]
-    unsafe fn spread16(v: __m512i) -> __m512i {
-        let v = _mm512_and_si512(
-            _mm512_or_si512(v, _mm512_slli_epi32::<8>(v)),
-            _mm512_set1_epi32(0x0300F00F),
-        );
-        let v = _mm512_and_si512(
-            _mm512_or_si512(v, _mm512_slli_epi32::<4>(v)),
-            _mm512_set1_epi32(0x030C30C3),
-        );
-        _mm512_and_si512(
-            _mm512_or_si512(v, _mm512_slli_epi32::<2>(v)),
-            _mm512_set1_epi32(0x09249249),
-        )
-    }
-
-    #[inline(always)]
-    unsafe fn spread8(v: __m256i) -> __m256i {
-        let v = _mm256_and_si256(
-            _mm256_or_si256(v, _mm256_slli_epi32::<8>(v)),
-            _mm256_set1_epi32(0x0300F00F),
-        );
-        let v = _mm256_and_si256(
-            _mm256_or_si256(v, _mm256_slli_epi32::<4>(v)),
-            _mm256_set1_epi32(0x030C30C3),
-        );
-        _mm256_and_si256(
-            _mm256_or_si256(v, _mm256_slli_epi32::<2>(v)),
-            _mm256_set1_epi32(0x09249249),
-        )
-    }
-
-    /// 16 voxels at element indices `idx` (each below `len / size`), as f32.
-    #[inline(always)]
-    unsafe fn gather16<T: Voxel>(base: *const u8, len: usize, idx: __m512i) -> __m512 {
-        match T::DTYPE.size() {
-            4 => {
-                let v = _mm512_i32gather_epi32::<4>(idx, base as *const i32);
-                match T::DTYPE {
-                    DType::F32 => _mm512_castsi512_ps(v),
-                    _ => _mm512_cvtepu32_ps(v),
-                }
-            }
-            s => {
-                // Read 32 bits at the voxel's byte offset, clamped so the read ends inside the slice.
-                let off = _mm512_mullo_epi32(idx, _mm512_set1_epi32(s as i32));
-                let clamped = _mm512_min_epi32(off, _mm512_set1_epi32(len as i32 - 4));
-                let shift = _mm512_slli_epi32::<3>(_mm512_sub_epi32(off, clamped));
-                let v = _mm512_srlv_epi32(_mm512_i32gather_epi32::<1>(clamped, base as *const i32), shift);
-                let bits = (s * 8) as u32;
-                let v = match T::DTYPE {
-                    DType::I8 | DType::I16 => {
-                        let up = _mm512_set1_epi32((32 - bits) as i32);
-                        _mm512_srav_epi32(_mm512_sllv_epi32(v, up), up)
-                    }
-                    _ => _mm512_and_si512(v, _mm512_set1_epi32(((1u64 << bits) - 1) as i32)),
-                };
-                _mm512_cvtepi32_ps(v)
-            }
-        }
-    }
-
-    /// 8 voxels at element indices `idx`, as f32 (not for u32, which AVX2 cannot convert).
-    #[inline(always)]
-    unsafe fn gather8<T: Voxel>(base: *const u8, len: usize, idx: __m256i) -> __m256 {
-        match T::DTYPE.size() {
-            4 => _mm256_i32gather_ps::<4>(base as *const f32, idx),
-            s => {
-                let off = _mm256_mullo_epi32(idx, _mm256_set1_epi32(s as i32));
-                let clamped = _mm256_min_epi32(off, _mm256_set1_epi32(len as i32 - 4));
-                let shift = _mm256_slli_epi32::<3>(_mm256_sub_epi32(off, clamped));
-                let v = _mm256_srlv_epi32(_mm256_i32gather_epi32::<1>(base as *const i32, clamped), shift);
-                let bits = (s * 8) as i32;
-                let v = match T::DTYPE {
-                    DType::I8 | DType::I16 => {
-                        let up = _mm256_set1_epi32(32 - bits);
-                        _mm256_srav_epi32(_mm256_sllv_epi32(v, up), up)
-                    }
-                    _ => _mm256_and_si256(v, _mm256_set1_epi32(((1u64 << bits) - 1) as i32)),
-                };
-                _mm256_cvtepi32_ps(v)
-            }
-        }
-    }
-
-    /// AVX-512: 16 lanes, mask registers.
-    #[derive(Clone, Copy)]
-    pub(crate) struct V16(__m512);
-
-    impl Lanes for V16 {
-        type M = __mmask16;
-        type I = __m512i;
-        const W: usize = 16;
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> Self {
-            V16(_mm512_set1_ps(v))
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            V16(_mm512_loadu_ps(p))
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            _mm512_storeu_ps(p, self.0)
-        }
-        #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            V16(_mm512_add_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn sub(self, o: Self) -> Self {
-            V16(_mm512_sub_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn mul(self, o: Self) -> Self {
-            V16(_mm512_mul_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn fma(self, b: Self, c: Self) -> Self {
-            V16(_mm512_fmadd_ps(self.0, b.0, c.0))
-        }
-        #[inline(always)]
-        unsafe fn min(self, o: Self) -> Self {
-            V16(_mm512_min_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn max(self, o: Self) -> Self {
-            V16(_mm512_max_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn floor(self) -> Self {
-            V16(_mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(
-                self.0,
-            ))
-        }
-        #[inline(always)]
-        unsafe fn round(self) -> Self {
-            V16(_mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(self.0))
-        }
-        #[inline(always)]
-        unsafe fn pow2i(self) -> Self {
-            let e = _mm512_add_epi32(_mm512_cvtps_epi32(self.0), _mm512_set1_epi32(127));
-            V16(_mm512_castsi512_ps(_mm512_slli_epi32::<23>(e)))
-        }
-        #[inline(always)]
-        unsafe fn ge(self, o: Self) -> __mmask16 {
-            _mm512_cmp_ps_mask::<_CMP_GE_OQ>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn lt(self, o: Self) -> __mmask16 {
-            _mm512_cmp_ps_mask::<_CMP_LT_OQ>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn unord(self, o: Self) -> __mmask16 {
-            _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn select(m: __mmask16, a: Self, b: Self) -> Self {
-            V16(_mm512_mask_blend_ps(m, b.0, a.0))
-        }
-        #[inline(always)]
-        unsafe fn andnot(a: __mmask16, b: __mmask16) -> __mmask16 {
-            a & !b
-        }
-        #[inline(always)]
-        unsafe fn bits(m: __mmask16) -> u64 {
-            m as u64
-        }
-        #[inline(always)]
-        unsafe fn from_bits(b: u64) -> __mmask16 {
-            b as __mmask16
-        }
-        #[inline(always)]
-        unsafe fn to_i(self) -> __m512i {
-            _mm512_cvttps_epi32(self.0)
-        }
-        #[inline(always)]
-        unsafe fn add_i(i: __m512i, k: i32) -> __m512i {
-            _mm512_add_epi32(i, _mm512_set1_epi32(k))
-        }
-        #[inline(always)]
-        unsafe fn mul_add_i(a: __m512i, k: i32, b: __m512i) -> __m512i {
-            _mm512_add_epi32(_mm512_mullo_epi32(a, _mm512_set1_epi32(k)), b)
-        }
-        #[inline(always)]
-        unsafe fn gather_voxels<T: Voxel>(data: &[T], i: __m512i) -> Self {
-            V16(gather16::<T>(
-                data.as_ptr() as *const u8,
-                std::mem::size_of_val(data),
-                i,
-            ))
-        }
-        #[inline(always)]
-        unsafe fn gather_entry(base: *const u64, i: __m512i) -> (Self, [Self; 3]) {
-            // Lanes 0..8 and 8..16 as 64-bit gathers, then split the (sigma, colour) pairs.
-            let lo = _mm512_i32gather_epi64::<8>(_mm512_castsi512_si256(i), base as *const i64);
-            let hi = _mm512_i32gather_epi64::<8>(_mm512_extracti64x4_epi64::<1>(i), base as *const i64);
-            let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-            let odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
-            let sigma = _mm512_castsi512_ps(_mm512_permutex2var_epi32(lo, even, hi));
-            let q = _mm512_permutex2var_epi32(lo, odd, hi);
-            let m = _mm512_set1_epi32(1023);
-            (
-                V16(sigma),
-                [
-                    V16(_mm512_cvtepi32_ps(_mm512_and_si512(q, m))),
-                    V16(_mm512_cvtepi32_ps(_mm512_and_si512(_mm512_srli_epi32::<10>(q), m))),
-                    V16(_mm512_cvtepi32_ps(_mm512_and_si512(_mm512_srli_epi32::<20>(q), m))),
-                ],
-            )
-        }
-        #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(
-            data: &[T],
-            addr: Addr,
-            ix: &BrickIndexer,
-            edge: usize,
-            x: Self,
-            y: Self,
-            z: Self,
-        ) -> Self {
-            let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
-            let maxc = _mm512_set1_ps((edge - 2) as f32);
-            let zero = _mm512_setzero_ps();
-            // Cell corner (clamped to [0, B-2]; NaN becomes 0) and fraction per axis.
-            // Macros, not closures, so everything inlines under the caller's target features.
-            macro_rules! c {
-                ($p:expr) => {{
-                    let p: __m512 = $p;
-                    _mm512_min_ps(_mm512_max_ps(_mm512_roundscale_ps::<0x09>(p), zero), maxc)
-                }};
-            }
-            let (cx, cy, cz) = (c!(x.0), c!(y.0), c!(z.0));
-            let (fx, fy, fz) = (_mm512_sub_ps(x.0, cx), _mm512_sub_ps(y.0, cy), _mm512_sub_ps(z.0, cz));
-            let (ux, uy, uz) = (
-                _mm512_cvttps_epi32(cx),
-                _mm512_cvttps_epi32(cy),
-                _mm512_cvttps_epi32(cz),
-            );
-            let one = _mm512_set1_epi32(1);
-            // Array offsets of the two corner planes per axis, for the brick's layout.
-            // Full Morton bricks first: the common case.
-            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Morton {
-                (
-                    spread16(ux),
-                    spread16(_mm512_add_epi32(ux, one)),
-                    _mm512_slli_epi32::<1>(spread16(uy)),
-                    _mm512_slli_epi32::<1>(spread16(_mm512_add_epi32(uy, one))),
-                    _mm512_slli_epi32::<2>(spread16(uz)),
-                    _mm512_slli_epi32::<2>(spread16(_mm512_add_epi32(uz, one))),
-                )
-            } else if addr == Addr::Linear {
-                let b = _mm512_set1_epi32(edge as i32);
-                let bb = _mm512_set1_epi32((edge * edge) as i32);
-                let y0 = _mm512_mullo_epi32(uy, b);
-                let z0 = _mm512_mullo_epi32(uz, bb);
-                (
-                    ux,
-                    _mm512_add_epi32(ux, one),
-                    y0,
-                    _mm512_add_epi32(y0, b),
-                    z0,
-                    _mm512_add_epi32(z0, bb),
-                )
-            } else {
-                // An edge brick: row-major over its extent, each corner clamped to the last
-                // valid voxel (what its indexer's tables hold).
-                let [ex, ey, ez] = ix.extent().map(|e| _mm512_set1_epi32(e as i32 - 1));
-                let (sy, sz) = (
-                    _mm512_set1_epi32(ix.extent()[0] as i32),
-                    _mm512_set1_epi32((ix.extent()[0] * ix.extent()[1]) as i32),
-                );
-                let (uy1, uz1) = (_mm512_add_epi32(uy, one), _mm512_add_epi32(uz, one));
-                (
-                    _mm512_min_epi32(ux, ex),
-                    _mm512_min_epi32(_mm512_add_epi32(ux, one), ex),
-                    _mm512_mullo_epi32(_mm512_min_epi32(uy, ey), sy),
-                    _mm512_mullo_epi32(_mm512_min_epi32(uy1, ey), sy),
-                    _mm512_mullo_epi32(_mm512_min_epi32(uz, ez), sz),
-                    _mm512_mullo_epi32(_mm512_min_epi32(uz1, ez), sz),
-                )
-            };
-            let (y0z0, y1z0, y0z1, y1z1) = (
-                _mm512_add_epi32(y0, z0),
-                _mm512_add_epi32(y1, z0),
-                _mm512_add_epi32(y0, z1),
-                _mm512_add_epi32(y1, z1),
-            );
-            macro_rules! g {
-                ($a:expr, $b:expr) => {
-                    gather16::<T>(base, len, _mm512_add_epi32($a, $b))
-                };
-            }
-            macro_rules! l {
-                ($a:expr, $b:expr, $t:expr) => {{
-                    let a = $a;
-                    _mm512_fmadd_ps(_mm512_sub_ps($b, a), $t, a)
-                }};
-            }
-            let c00 = l!(g!(x0, y0z0), g!(x1, y0z0), fx);
-            let c10 = l!(g!(x0, y1z0), g!(x1, y1z0), fx);
-            let c01 = l!(g!(x0, y0z1), g!(x1, y0z1), fx);
-            let c11 = l!(g!(x0, y1z1), g!(x1, y1z1), fx);
-            V16(l!(l!(c00, c10, fy), l!(c01, c11, fy), fz))
-        }
-    }
-
-    /// AVX2: 8 lanes, vector masks (all ones in a live lane).
-    #[derive(Clone, Copy)]
-    pub(crate) struct V8(__m256);
-
-    impl Lanes for V8 {
-        type M = __m256;
-        type I = __m256i;
-        const W: usize = 8;
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> Self {
-            V8(_mm256_set1_ps(v))
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> Self {
-            V8(_mm256_loadu_ps(p))
-        }
-        #[inline(always)]
-        unsafe fn store(self, p: *mut f32) {
-            _mm256_storeu_ps(p, self.0)
-        }
-        #[inline(always)]
-        unsafe fn add(self, o: Self) -> Self {
-            V8(_mm256_add_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn sub(self, o: Self) -> Self {
-            V8(_mm256_sub_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn mul(self, o: Self) -> Self {
-            V8(_mm256_mul_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn fma(self, b: Self, c: Self) -> Self {
-            V8(_mm256_fmadd_ps(self.0, b.0, c.0))
-        }
-        #[inline(always)]
-        unsafe fn min(self, o: Self) -> Self {
-            V8(_mm256_min_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn max(self, o: Self) -> Self {
-            V8(_mm256_max_ps(self.0, o.0))
-        }
-        #[inline(always)]
-        unsafe fn floor(self) -> Self {
-            V8(_mm256_floor_ps(self.0))
-        }
-        #[inline(always)]
-        unsafe fn round(self) -> Self {
-            V8(_mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-                self.0,
-            ))
-        }
-        #[inline(always)]
-        unsafe fn pow2i(self) -> Self {
-            let e = _mm256_add_epi32(_mm256_cvtps_epi32(self.0), _mm256_set1_epi32(127));
-            V8(_mm256_castsi256_ps(_mm256_slli_epi32::<23>(e)))
-        }
-        #[inline(always)]
-        unsafe fn ge(self, o: Self) -> __m256 {
-            _mm256_cmp_ps::<_CMP_GE_OQ>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn lt(self, o: Self) -> __m256 {
-            _mm256_cmp_ps::<_CMP_LT_OQ>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn unord(self, o: Self) -> __m256 {
-            _mm256_cmp_ps::<_CMP_UNORD_Q>(self.0, o.0)
-        }
-        #[inline(always)]
-        unsafe fn select(m: __m256, a: Self, b: Self) -> Self {
-            V8(_mm256_blendv_ps(b.0, a.0, m))
-        }
-        #[inline(always)]
-        unsafe fn andnot(a: __m256, b: __m256) -> __m256 {
-            _mm256_andnot_ps(b, a)
-        }
-        #[inline(always)]
-        unsafe fn bits(m: __m256) -> u64 {
-            _mm256_movemask_ps(m) as u32 as u64
-        }
-        #[inline(always)]
-        unsafe fn from_bits(b: u64) -> __m256 {
-            let lane = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-            let v = _mm256_and_si256(_mm256_set1_epi32((b & 0xff) as i32), lane);
-            _mm256_castsi256_ps(_mm256_cmpeq_epi32(v, lane))
-        }
-        #[inline(always)]
-        unsafe fn to_i(self) -> __m256i {
-            _mm256_cvttps_epi32(self.0)
-        }
-        #[inline(always)]
-        unsafe fn add_i(i: __m256i, k: i32) -> __m256i {
-            _mm256_add_epi32(i, _mm256_set1_epi32(k))
-        }
-        #[inline(always)]
-        unsafe fn mul_add_i(a: __m256i, k: i32, b: __m256i) -> __m256i {
-            _mm256_add_epi32(_mm256_mullo_epi32(a, _mm256_set1_epi32(k)), b)
-        }
-        #[inline(always)]
-        unsafe fn gather_voxels<T: Voxel>(data: &[T], i: __m256i) -> Self {
-            V8(gather8::<T>(data.as_ptr() as *const u8, std::mem::size_of_val(data), i))
-        }
-        #[inline(always)]
-        unsafe fn gather_entry(base: *const u64, i: __m256i) -> (Self, [Self; 3]) {
-            // Lanes 0..4 and 4..8 as 64-bit gathers, then split the (sigma, colour) pairs:
-            // the shuffles give [0 1 4 5 | 2 3 6 7], the permute restores lane order.
-            let lo = _mm256_i32gather_epi64::<8>(base as *const i64, _mm256_castsi256_si128(i));
-            let hi = _mm256_i32gather_epi64::<8>(base as *const i64, _mm256_extracti128_si256::<1>(i));
-            let (lo, hi) = (_mm256_castsi256_ps(lo), _mm256_castsi256_ps(hi));
-            macro_rules! fix {
-                ($v:expr) => {
-                    _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd($v)))
-                };
-            }
-            let sigma = fix!(_mm256_shuffle_ps::<0b10_00_10_00>(lo, hi));
-            let q = _mm256_castps_si256(fix!(_mm256_shuffle_ps::<0b11_01_11_01>(lo, hi)));
-            let m = _mm256_set1_epi32(1023);
-            (
-                V8(sigma),
-                [
-                    V8(_mm256_cvtepi32_ps(_mm256_and_si256(q, m))),
-                    V8(_mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<10>(q), m))),
-                    V8(_mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<20>(q), m))),
-                ],
-            )
-        }
-        #[inline(always)]
-        unsafe fn trilinear<T: Voxel>(
-            data: &[T],
-            addr: Addr,
-            ix: &BrickIndexer,
-            edge: usize,
-            x: Self,
-            y: Self,
-            z: Self,
-        ) -> Self {
-            let (base, len) = (data.as_ptr() as *const u8, std::mem::size_of_val(data));
-            let maxc = _mm256_set1_ps((edge - 2) as f32);
-            let zero = _mm256_setzero_ps();
-            // Macros, not closures, so everything inlines under the caller's target features.
-            macro_rules! c {
-                ($p:expr) => {{
-                    let p: __m256 = $p;
-                    _mm256_min_ps(_mm256_max_ps(_mm256_floor_ps(p), zero), maxc)
-                }};
-            }
-            let (cx, cy, cz) = (c!(x.0), c!(y.0), c!(z.0));
-            let (fx, fy, fz) = (_mm256_sub_ps(x.0, cx), _mm256_sub_ps(y.0, cy), _mm256_sub_ps(z.0, cz));
-            let (ux, uy, uz) = (
-                _mm256_cvttps_epi32(cx),
-                _mm256_cvttps_epi32(cy),
-                _mm256_cvttps_epi32(cz),
-            );
-            let one = _mm256_set1_epi32(1);
-            // Full Morton bricks first: the common case.
-            let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Morton {
-                (
-                    spread8(ux),
-                    spread8(_mm256_add_epi32(ux, one)),
-                    _mm256_slli_epi32::<1>(spread8(uy)),
-                    _mm256_slli_epi32::<1>(spread8(_mm256_add_epi32(uy, one))),
-                    _mm256_slli_epi32::<2>(spread8(uz)),
-                    _mm256_slli_epi32::<2>(spread8(_mm256_add_epi32(uz, one))),
-                )
-            } else if addr == Addr::Linear {
-                let b = _mm256_set1_epi32(edge as i32);
-                let bb = _mm256_set1_epi32((edge * edge) as i32);
-                let y0 = _mm256_mullo_epi32(uy, b);
-                let z0 = _mm256_mullo_epi32(uz, bb);
-                (
-                    ux,
-                    _mm256_add_epi32(ux, one),
-                    y0,
-                    _mm256_add_epi32(y0, b),
-                    z0,
-                    _mm256_add_epi32(z0, bb),
-                )
-            } else {
-                // An edge brick: as in the AVX-512 kernel.
-                let [ex, ey, ez] = ix.extent().map(|e| _mm256_set1_epi32(e as i32 - 1));
-                let (sy, sz) = (
-                    _mm256_set1_epi32(ix.extent()[0] as i32),
-                    _mm256_set1_epi32((ix.extent()[0] * ix.extent()[1]) as i32),
-                );
-                let (uy1, uz1) = (_mm256_add_epi32(uy, one), _mm256_add_epi32(uz, one));
-                (
-                    _mm256_min_epi32(ux, ex),
-                    _mm256_min_epi32(_mm256_add_epi32(ux, one), ex),
-                    _mm256_mullo_epi32(_mm256_min_epi32(uy, ey), sy),
-                    _mm256_mullo_epi32(_mm256_min_epi32(uy1, ey), sy),
-                    _mm256_mullo_epi32(_mm256_min_epi32(uz, ez), sz),
-                    _mm256_mullo_epi32(_mm256_min_epi32(uz1, ez), sz),
-                )
-            };
-            let (y0z0, y1z0, y0z1, y1z1) = (
-                _mm256_add_epi32(y0, z0),
-                _mm256_add_epi32(y1, z0),
-                _mm256_add_epi32(y0, z1),
-                _mm256_add_epi32(y1, z1),
-            );
-            macro_rules! g {
-                ($a:expr, $b:expr) => {
-                    gather8::<T>(base, len, _mm256_add_epi32($a, $b))
-                };
-            }
-            macro_rules! l {
-                ($a:expr, $b:expr, $t:expr) => {{
-                    let a = $a;
-                    _mm256_fmadd_ps(_mm256_sub_ps($b, a), $t, a)
-                }};
-            }
-            let c00 = l!(g!(x0, y0z0), g!(x1, y0z0), fx);
-            let c10 = l!(g!(x0, y1z0), g!(x1, y1z0), fx);
-            let c01 = l!(g!(x0, y0z1), g!(x1, y0z1), fx);
-            let c11 = l!(g!(x0, y1z1), g!(x1, y1z1), fx);
-            V8(l!(l!(c00, c10, fy), l!(c01, c11, fy), fz))
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-pub(crate) use x86::{V16, V8};
-
 /// `exp(-x)`, the vector twin of [`crate::lanes::exp_neg`] (same reduction and polynomial).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
@@ -897,13 +243,6 @@ unsafe fn exp_neg_v<V: Lanes>(x: V) -> V {
         p = p.fma(f, V::splat(c));
     }
     p.mul(n.pow2i())
-}
-
-/// Bilinear `lerp` helper: `a + (b - a) t`, fused.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-unsafe fn lerp<V: Lanes>(a: V, b: V, t: V) -> V {
-    b.sub(a).fma(t, a)
 }
 
 /// Pre-integrated `(sigma, colour)` for steps from `sf` to `sb` (NaN at either end: zero
@@ -995,7 +334,7 @@ impl<V: Lanes, T: Voxel> VecSample<V> for BrickVec<'_, V, T> {
     unsafe fn at(&self, t: V) -> V {
         let (bo, bd) = (&self.bo, &self.bd);
         match self.brick {
-            Brick::Stored(data, ix) => V::trilinear::<T>(
+            Brick::Stored(data, ix) => trilinear::<V, T>(
                 data,
                 self.addr,
                 ix,
@@ -1147,11 +486,8 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
     let inv = V::splat(a.inv_scale);
     let mut addr = Addr::Morton;
     if let Brick::Stored(data, ix) = a.brick {
-        assert!(
-            std::mem::size_of_val(data) >= 4,
-            "bricks under 4 bytes take the scalar kernel"
-        );
-        assert!(data.len() >= ix.voxels() && ix.edge() as usize == a.edge && (16..=256).contains(&a.edge));
+        // Bricks under 4 bytes take the scalar kernel (`tiny`).
+        assert!(brick_fits(data, ix, a.edge), "brick and indexer disagree");
         assert!(T::DTYPE != DType::U32 || V::W == 16, "AVX2 cannot convert u32 voxels");
         addr = Addr::of(ix);
     }
@@ -1347,12 +683,11 @@ mod tests {
                     unpack(s, c, base, out);
                 }
             }
-            let fma = std::arch::is_x86_feature_detected!("fma");
-            let has512 = Isa::detect() == Isa::Avx512;
-            let has2 = std::arch::is_x86_feature_detected!("avx2") && fma;
+            let (has512, has2) = (Isa::Avx512.supported(), Isa::Avx2.supported());
             let pre = tables.preintegrated();
             for (name, present) in [("avx512", has512), ("avx2", has2)] {
                 if !present {
+                    skipped(name);
                     continue;
                 }
                 let mut out: Out = ([0.0; 16], [[0.0; 16]; 3]);
@@ -1407,25 +742,54 @@ mod tests {
         }
     }
 
+    /// Say once per test process that an instruction set's cases did not run (this CPU lacks it).
+    fn skipped(name: &str) {
+        use std::sync::Mutex;
+        static SAID: Mutex<Vec<String>> = Mutex::new(Vec::new());
+        let mut said = SAID.lock().unwrap();
+        if !said.iter().any(|s| s == name) {
+            eprintln!("skipped: the {name} cases (this CPU lacks it)");
+            said.push(name.to_string());
+        }
+    }
+
     #[test]
     fn exp_neg_vector_matches_scalar() {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        {
             #[target_feature(enable = "avx2,fma")]
-            unsafe fn run(x: &[f32; 8], out: &mut [f32; 8]) {
-                exp_neg_v(V8::load(x.as_ptr())).store(out.as_mut_ptr());
-            }
-            let mut x = 0f32;
-            while x < 90.0 {
-                let xs: [f32; 8] = std::array::from_fn(|i| x + i as f32 * 0.0013);
-                let mut out = [0f32; 8];
-                // SAFETY: AVX2 and FMA were detected above.
-                unsafe { run(&xs, &mut out) };
-                for i in 0..8 {
-                    let (s, v) = (exp_neg(xs[i]), out[i]);
-                    assert!((s - v).abs() <= 4e-7 * s + 1e-38, "x={}: {v} vs {s}", xs[i]);
+            unsafe fn run8(x: &[f32; 16], out: &mut [f32; 16]) {
+                for base in [0, 8] {
+                    exp_neg_v(V8::load(x.as_ptr().add(base))).store(out.as_mut_ptr().add(base));
                 }
-                x += 0.0377;
+            }
+            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma")]
+            unsafe fn run16(x: &[f32; 16], out: &mut [f32; 16]) {
+                exp_neg_v(V16::load(x.as_ptr())).store(out.as_mut_ptr());
+            }
+            for isa in [Isa::Avx2, Isa::Avx512] {
+                if !isa.supported() {
+                    skipped(isa.name());
+                    continue;
+                }
+                let mut x = 0f32;
+                while x < 90.0 {
+                    let xs: [f32; 16] = std::array::from_fn(|i| x + i as f32 * 0.0013);
+                    let mut out = [0f32; 16];
+                    // SAFETY: the instruction set's features were detected just above.
+                    unsafe {
+                        if isa == Isa::Avx2 {
+                            run8(&xs, &mut out)
+                        } else {
+                            run16(&xs, &mut out)
+                        }
+                    };
+                    for i in 0..16 {
+                        let (s, v) = (exp_neg(xs[i]), out[i]);
+                        assert!((s - v).abs() <= 4e-7 * s + 1e-38, "{isa:?} x={}: {v} vs {s}", xs[i]);
+                    }
+                    x += 0.0377;
+                }
             }
         }
     }

@@ -10,46 +10,13 @@
 //!   at its interval's end points as well as at the grid points inside, so a crossing inside a
 //!   node is found inside that node; it is then refined by bisection and shaded.
 
+use crate::frame::Frame;
 use crate::kernel::Sampler;
+use crate::packet::{grid, Counters, Packet};
+use crate::settings::Lod;
+pub use crate::settings::Mode;
 use crate::shade::{gradient_at, WorldAxes};
-use crate::trace::{grid, Counters, Frame, Packet};
-use crate::{Lod, RenderError};
-use serde::Serialize;
 use voxcast_format::Voxel;
-
-/// What each ray computes.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
-pub enum Mode {
-    /// Direct volume rendering (emission-absorption; the default).
-    #[default]
-    Dvr,
-    /// Maximum intensity projection.
-    Mip,
-    /// Minimum intensity projection.
-    MinIp,
-    /// The first crossing of this value (in the data's own units), shaded.
-    Iso(f32),
-}
-
-impl Mode {
-    /// Check the iso value.
-    pub fn check(&self) -> Result<(), RenderError> {
-        match *self {
-            Mode::Iso(v) if !v.is_finite() => Err(RenderError::Invalid(format!("iso value {v} must be finite"))),
-            _ => Ok(()),
-        }
-    }
-
-    /// The name used by `--mode`.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Mode::Dvr => "dvr",
-            Mode::Mip => "mip",
-            Mode::MinIp => "minip",
-            Mode::Iso(_) => "iso",
-        }
-    }
-}
 
 /// Bisection steps refining an isosurface crossing (the bracket shrinks 2^-10 of a step).
 const ISO_REFINE: usize = 10;

@@ -5,12 +5,17 @@
 //! (AVX2) rays with gathers (volumes under 2 GiB; larger ones, and the portable instruction set,
 //! fall back to one ray at a time).
 
+use crate::camera::Camera;
+use crate::error::RenderError;
+use crate::image::Image;
 use crate::kernel;
-use crate::trace::{composite, grid, Counters, Packet};
-use crate::{
-    finish_stats, run_tiles, value_range, Camera, Image, LevelStats, RenderError, RenderSettings, RenderStats,
-};
-use crate::{Isa, RendererKind, Space, TfTables, TransferFunction};
+use crate::lanes::Isa;
+use crate::packet::{composite, grid, Counters, Packet};
+use crate::settings::{cancelled, value_range, RenderSettings, RendererKind};
+use crate::space::Space;
+use crate::stats::{finish_stats, LevelStats, RenderStats};
+use crate::tiles::{run_tiles, with_pool};
+use crate::transfer::{TfTables, TransferFunction};
 use std::time::Instant;
 use voxcast_format::{DType, Voxel};
 use voxcast_volume::RawVolume;
@@ -124,14 +129,14 @@ pub(crate) fn render<T: Voxel>(
             }
         };
     }
-    let ((img, cn), threads) = crate::with_pool(settings.threads, || match (vector, isa) {
+    let ((img, cn), threads) = with_pool(settings.threads, || match (vector, isa) {
         #[cfg(target_arch = "x86_64")]
         (true, Isa::Avx512) => run_tiles(w, h, 1, 16, 1, 1, &settings.cancel, shade_lanes!(16, raw_lanes_avx512)),
         #[cfg(target_arch = "x86_64")]
         (true, _) => run_tiles(w, h, 1, 8, 1, 1, &settings.cancel, shade_lanes!(8, raw_lanes_avx2)),
         _ => run_tiles(w, h, 1, 1, 1, 1, &settings.cancel, shade),
     })?;
-    if crate::cancelled(&settings.cancel) {
+    if cancelled(&settings.cancel) {
         return Err(crate::RenderError::Cancelled);
     }
     let level = LevelStats {

@@ -7,75 +7,13 @@
 //! through the volume's level sampler ([`TreeVolume::sample`]), which finds the neighbouring brick
 //! in O(1). Both read the same stored voxels, so the gradient is continuous across bricks.
 
+use crate::frame::Frame;
 use crate::kernel::{ray_with, BrickArgs, Ray, Sampler};
-use crate::trace::{composite, Frame, Packet};
-use serde::Serialize;
+use crate::packet::{composite, Packet};
 use voxcast_format::Voxel;
 use voxcast_volume::TreeVolume;
 
-/// Blinn-Phong with a headlight (the light sits at the eye, so the half vector is the view
-/// direction): a sample of TF colour `c` and unit normal `n` seen along `v` has colour
-/// `c * (ambient + diffuse * |n.v|) + specular * |n.v|^shininess` (two-sided: the normal is
-/// turned towards the viewer).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Shading {
-    /// Ambient weight.
-    pub ambient: f32,
-    /// Diffuse weight.
-    pub diffuse: f32,
-    /// Specular weight (white light).
-    pub specular: f32,
-    /// Specular exponent.
-    pub shininess: f32,
-    /// Scale each DVR sample's extinction by `min(1, |grad| / g_ref)` with `g_ref` =
-    /// [`GRADIENT_OPACITY_REF`] of the TF value range per level-0 voxel: flat regions fade out,
-    /// boundaries stay.
-    pub gradient_opacity: bool,
-}
-
-/// The gradient magnitude (as a fraction of the TF value range per level-0 voxel) at which
-/// gradient-magnitude opacity modulation keeps a sample's full extinction.
-pub const GRADIENT_OPACITY_REF: f32 = 1.0 / 32.0;
-
-impl Default for Shading {
-    fn default() -> Shading {
-        Shading {
-            ambient: 0.3,
-            diffuse: 0.7,
-            specular: 0.3,
-            shininess: 32.0,
-            gradient_opacity: false,
-        }
-    }
-}
-
-impl Shading {
-    /// Check the weights: finite and non-negative, shininess at least 1.
-    pub fn check(&self) -> Result<(), crate::RenderError> {
-        let w = [self.ambient, self.diffuse, self.specular];
-        if w.iter().any(|v| !(v.is_finite() && *v >= 0.0)) || !(self.shininess.is_finite() && self.shininess >= 1.0) {
-            return Err(crate::RenderError::Invalid(format!(
-                "shading weights {w:?} must be finite and >= 0, shininess {} finite and >= 1",
-                self.shininess
-            )));
-        }
-        Ok(())
-    }
-
-    /// Shade colour `c` for a world-space gradient `g` seen along the unit world direction `v`.
-    /// A zero gradient (flat data) has no normal: the colour is left as it is.
-    #[inline]
-    pub(crate) fn apply(&self, c: [f32; 3], g: [f32; 3], v: [f32; 3]) -> [f32; 3] {
-        let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-        if len.is_nan() || len <= 1e-20 {
-            return c;
-        }
-        let ndv = ((g[0] * v[0] + g[1] * v[1] + g[2] * v[2]) / len).abs().min(1.0);
-        let k = self.ambient + self.diffuse * ndv;
-        let s = self.specular * ndv.powf(self.shininess);
-        c.map(|x| x * k + s)
-    }
-}
+pub use crate::settings::{Shading, GRADIENT_OPACITY_REF};
 
 /// What shading needs to know about the volume's world mapping.
 #[derive(Debug, Clone, Copy)]

@@ -11,241 +11,14 @@
 //! skipping a node whose TF is zero on its value range is exact (the pre-integration segment
 //! restarts at the next node's entry).
 
-use crate::budget::BudgetState;
+use crate::frame::Frame;
 use crate::kernel::{self, BrickArgs};
 use crate::lanes::{exp_neg, Isa};
-use crate::transfer::TfTables;
-use crate::{Lod, LodRule, RenderSettings};
-use std::sync::atomic::{AtomicU64, Ordering};
+use crate::packet::{composite, grid, Counters, NodeSet, Packet};
+use crate::settings::{Lod, LodRule};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use voxcast_format::{DType, Voxel};
-use voxcast_volume::{Brick, TreeVolume};
-
-/// Per-thread counters, merged into [`crate::RenderStats`].
-#[derive(Debug, Clone, Default)]
-pub(crate) struct Counters {
-    pub samples: u64,
-    pub level_samples: Vec<u64>,
-    pub skipped: u64,
-    pub homogeneous: u64,
-    /// Per level: opacity spent there, summed over rays.
-    pub level_opacity: Vec<f64>,
-    /// Sum over rays of the squared error estimate (see [`crate::fidelity`]).
-    pub err2: f64,
-}
-
-impl Counters {
-    pub fn new(levels: usize) -> Counters {
-        Counters {
-            level_samples: vec![0; levels],
-            level_opacity: vec![0.0; levels],
-            ..Default::default()
-        }
-    }
-    pub fn merge(&mut self, o: &Counters) {
-        self.samples += o.samples;
-        for (a, b) in self.level_samples.iter_mut().zip(&o.level_samples) {
-            *a += b;
-        }
-        self.skipped += o.skipped;
-        self.homogeneous += o.homogeneous;
-        for (a, b) in self.level_opacity.iter_mut().zip(&o.level_opacity) {
-            *a += b;
-        }
-        self.err2 += o.err2;
-    }
-}
-
-/// A set of node indices that many threads insert into (one bit per node).
-pub(crate) struct NodeSet {
-    bits: Vec<AtomicU64>,
-}
-
-impl NodeSet {
-    pub fn new(n: usize) -> NodeSet {
-        NodeSet {
-            bits: (0..n.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
-        }
-    }
-    /// Insert; true when it was not there before.
-    #[inline]
-    pub fn insert(&self, i: usize) -> bool {
-        let (w, b) = (i / 64, 1u64 << (i % 64));
-        if self.bits[w].load(Ordering::Relaxed) & b != 0 {
-            return false;
-        }
-        self.bits[w].fetch_or(b, Ordering::Relaxed) & b == 0
-    }
-    #[inline]
-    pub fn contains(&self, i: usize) -> bool {
-        self.bits[i / 64].load(Ordering::Relaxed) & (1u64 << (i % 64)) != 0
-    }
-    pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
-        self.bits.iter().enumerate().flat_map(|(w, a)| {
-            let v = a.load(Ordering::Relaxed);
-            (0..64).filter(move |b| v & (1 << b) != 0).map(move |b| w * 64 + b)
-        })
-    }
-}
-
-/// What one frame shares between all its packets.
-pub(crate) struct Frame<'a> {
-    pub vol: &'a TreeVolume,
-    pub tables: &'a TfTables,
-    pub settings: &'a RenderSettings,
-    pub isa: Isa,
-    /// World length of one level-0 step.
-    pub dt: f32,
-    pub touched: &'a NodeSet,
-    pub top: usize,
-    pub lod_scale: f32,
-    /// The pixel footprint's level along a ray.
-    pub footprint: Footprint,
-    /// The error allowance of [`LodRule::Both`] (see [`crate::LOD_ERROR_ALLOWANCE`]).
-    pub lod_tau: f32,
-    /// [`kernel::indexer_fits`] for the volume's brick indexer (checked once per frame).
-    pub ix_fits: bool,
-    /// The brick budget, when it binds (`None`: descend wherever a ray wants).
-    pub budget: Option<&'a BudgetState>,
-    /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
-    pub inv_range: f32,
-}
-
-/// The level whose voxel matches a pixel's footprint: at ray distance `t` (world units) a pixel
-/// covers `w = 2 t tan(fov/2) / h` (perspective) or the pixel's world size (orthographic), and
-/// level `l`'s voxel is `2^l` finest voxels `v`; the footprint level is
-/// `log2(w / v) - 1 + bias`, the coarsest level with at least two voxels across the pixel
-/// (Nyquist): a ray may integrate level `floor` of it.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct Footprint {
-    /// Perspective: log2 of the pixel's size per unit of distance, in finest voxels, plus the
-    /// bias. Orthographic: the (constant) level itself.
-    base: f32,
-    perspective: bool,
-}
-
-impl Footprint {
-    pub fn new(camera: &crate::Camera, space: &crate::Space, rays_high: u32, bias: f32) -> Footprint {
-        let smin = space.spacing.iter().cloned().fold(f64::INFINITY, f64::min);
-        // The finest voxel's smallest edge in world units.
-        let voxel = if space.max_extent > 0.0 {
-            smin / space.max_extent
-        } else {
-            1.0
-        };
-        let tan = (camera.fov_deg.to_radians() * 0.5).tan();
-        let per_t = 2.0 * tan / rays_high.max(1) as f64 / voxel;
-        match camera.projection {
-            crate::Projection::Perspective => Footprint {
-                base: per_t.log2() as f32 - 1.0 + bias,
-                perspective: true,
-            },
-            crate::Projection::Orthographic => {
-                let d = (0..3)
-                    .map(|a| (camera.target[a] - camera.eye[a]).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
-                Footprint {
-                    base: (per_t * d).log2() as f32 - 1.0 + bias,
-                    perspective: false,
-                }
-            }
-        }
-    }
-
-    /// The footprint level (fractional) at world distance `t` along a ray.
-    #[inline]
-    pub fn level(&self, t: f32) -> f32 {
-        if self.perspective {
-            t.max(1e-6).log2() + self.base
-        } else {
-            self.base
-        }
-    }
-}
-
-/// A packet of `N` rays in index space; `t` is world length along the ray.
-pub(crate) struct Packet<const N: usize> {
-    pub o: [[f32; N]; 3],
-    pub d: [[f32; N]; 3],
-    pub inv: [[f32; N]; 3],
-    /// Entry into and exit from the volume box (the grid anchor is `t0`).
-    pub t0: [f32; N],
-    pub t1: [f32; N],
-    /// The visible part `[v0, v1]` of `[t0, t1]`: clipping narrows it, traversal reads it.
-    pub v0: [f32; N],
-    pub v1: [f32; N],
-    pub c: [[f32; N]; 3],
-    pub trans: [f32; N],
-    /// The ray's error estimate: opacity spent at coarse levels times the value spread of the
-    /// finer data there (see [`crate::fidelity`]).
-    pub err: [f32; N],
-}
-
-impl<const N: usize> Packet<N> {
-    pub fn new() -> Self {
-        Packet {
-            o: [[0.0; N]; 3],
-            d: [[0.0; N]; 3],
-            inv: [[0.0; N]; 3],
-            t0: [0.0; N],
-            t1: [-1.0; N],
-            v0: [0.0; N],
-            v1: [-1.0; N],
-            c: [[0.0; N]; 3],
-            trans: [1.0; N],
-            err: [0.0; N],
-        }
-    }
-
-    /// Set lane `i` from an index-space ray and clip it against the box `[0, hi]`.
-    pub fn set(&mut self, i: usize, o: [f32; 3], d: [f32; 3], hi: [f32; 3]) {
-        let mut t0 = 0f32;
-        let mut t1 = f32::INFINITY;
-        for a in 0..3 {
-            // Nudge zero components so slabs never compute 0 * inf.
-            let da = if d[a].abs() < 1e-20 {
-                1e-20f32.copysign(d[a])
-            } else {
-                d[a]
-            };
-            let inv = 1.0 / da;
-            self.o[a][i] = o[a];
-            self.d[a][i] = da;
-            self.inv[a][i] = inv;
-            let (p, q) = ((0.0 - o[a]) * inv, (hi[a] - o[a]) * inv);
-            t0 = t0.max(p.min(q));
-            t1 = t1.min(p.max(q));
-        }
-        self.t0[i] = t0;
-        self.t1[i] = t1;
-        self.v0[i] = t0;
-        self.v1[i] = t1;
-    }
-
-    /// Lane `i`'s interval inside box `[lo, hi]`, within its visible part (slab test).
-    #[inline(always)]
-    pub fn interval(&self, i: usize, lo: [f32; 3], hi: [f32; 3]) -> (f32, f32) {
-        let (mut a, mut b) = (self.v0[i], self.v1[i]);
-        for ax in 0..3 {
-            let p = (lo[ax] - self.o[ax][i]) * self.inv[ax][i];
-            let q = (hi[ax] - self.o[ax][i]) * self.inv[ax][i];
-            a = a.max(p.min(q));
-            b = b.min(p.max(q));
-        }
-        (a, b)
-    }
-
-    /// Lanes whose visible part is not empty.
-    pub fn live_mask(&self) -> u64 {
-        (0..N).filter(|&i| self.v0[i] < self.v1[i]).fold(0, |m, i| m | 1 << i)
-    }
-
-    /// The direction-sign octant of lane `i` (bit a set when component a is negative).
-    pub fn sign(&self, i: usize) -> u8 {
-        (0..3).fold(0, |s, a| s | (((self.d[a][i] < 0.0) as u8) << a))
-    }
-}
+use voxcast_volume::Brick;
 
 /// Interval of each lane of `mask` inside box `[lo, hi]`, clipped to the lane's visible part.
 #[inline(always)]
@@ -267,17 +40,6 @@ fn intervals<const N: usize>(
         }
     }
     active
-}
-
-/// Composite one step of extinction/colour `e` over world length `len` into lane `i`.
-#[inline(always)]
-pub(crate) fn composite(c: &mut [f32; 3], trans: &mut f32, e: [f32; 4], len: f32) {
-    let a = 1.0 - exp_neg(e[0] * len);
-    let w = *trans * a;
-    c[0] += w * e[1];
-    c[1] += w * e[2];
-    c[2] += w * e[3];
-    *trans -= w;
 }
 
 /// The level ray `i` wants at its current transmittance (equation 4.3 with q = 1/Q).
@@ -339,17 +101,6 @@ fn relative_error(rate: f32, sigma_max: f32) -> f32 {
 #[inline]
 fn node_error(rel: f32, sigma_max: f32, trans: f32, len: f32) -> f32 {
     trans * (1.0 - exp_neg(sigma_max * len.max(0.0))) * rel
-}
-
-/// Number of grid points `t0 + k h` (k >= 0 integer) in `[ta, tb)`, and the first of them.
-#[inline(always)]
-pub(crate) fn grid(t0: f32, h: f32, ta: f32, tb: f32) -> (f32, f32) {
-    let k = ((ta - t0) / h).ceil().max(0.0);
-    let mut first = t0 + k * h;
-    if first < ta {
-        first += h;
-    }
-    (first, ((tb - first) / h).ceil().max(0.0))
 }
 
 /// Traverse node (level `l`, brick `b`) with the lanes in `mask` (all sharing direction octant
@@ -609,53 +360,6 @@ pub(crate) fn collect<const N: usize>(
     for c in 0..8u8 {
         if let Some(child) = g.child(l, b, c ^ sign) {
             collect(f, pk, l - 1, child, active, sign, set);
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::{Camera, Projection, Space};
-
-    fn space() -> Space {
-        Space::new([257, 129, 65], [1.0, 1.0, 2.0], 0.5)
-    }
-
-    #[test]
-    fn the_footprint_level_follows_the_pixel_cone() {
-        // 256 x 128 x 128 extent: the finest voxel is 1/256 of a world unit.
-        let cam = Camera::default();
-        let f = Footprint::new(&cam, &space(), 512, 0.0);
-        let pixel_at = |t: f64| 2.0 * t * (35f64.to_radians() / 2.0).tan() / 512.0;
-        for t in [0.5f32, 1.0, 2.2, 3.7] {
-            let want = (pixel_at(t as f64) * 256.0).log2() - 1.0;
-            assert!(
-                (f.level(t) as f64 - want).abs() < 1e-4,
-                "t {t}: {} vs {want}",
-                f.level(t)
-            );
-        }
-        // Twice as far, one level coarser; a bias shifts it.
-        assert!((f.level(4.0) - f.level(2.0) - 1.0).abs() < 1e-5);
-        let b = Footprint::new(&cam, &space(), 512, -1.5);
-        assert!((b.level(2.0) - f.level(2.0) + 1.5).abs() < 1e-5);
-        // Half the rays per side: one level coarser.
-        let h = Footprint::new(&cam, &space(), 256, 0.0);
-        assert!((h.level(2.0) - f.level(2.0) - 1.0).abs() < 1e-5);
-    }
-
-    #[test]
-    fn the_orthographic_footprint_is_constant() {
-        let cam = Camera {
-            projection: Projection::Orthographic,
-            ..Camera::default()
-        };
-        let f = Footprint::new(&cam, &space(), 512, 0.0);
-        // The view's half height at the target is distance * tan(fov/2).
-        let pixel = 2.0 * 2.2 * (35f64.to_radians() / 2.0).tan() / 512.0;
-        for t in [0.1f32, 1.0, 5.0] {
-            assert!((f.level(t) as f64 - (pixel * 256.0).log2() + 1.0).abs() < 1e-4);
         }
     }
 }

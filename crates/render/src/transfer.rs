@@ -3,7 +3,7 @@
 //! lookup tables the integrators use (point-sampled, pre-integrated, and the maximum-extinction
 //! query behind empty-space skipping).
 
-use crate::RenderError;
+use crate::error::RenderError;
 use serde_json::Value;
 use std::path::Path;
 

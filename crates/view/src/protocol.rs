@@ -10,7 +10,7 @@
 //! come as `{"type":"error","message":...}`.
 
 use serde::{Deserialize, Serialize};
-use voxcast_render::{Camera, Clip, Lod, Mode, RendererKind, Shading, TransferFunction};
+use voxcast_render::{Camera, Clip, RendererKind, TransferFunction};
 
 use crate::ViewError;
 
@@ -330,14 +330,14 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
     if c.background.iter().any(|v| !(0.0..=1.0).contains(v)) {
         return Err(ViewError::Protocol("background components must lie in `[0,1]`".into()));
     }
-    let lod = match c.lod {
+    // The viewer's own caps on quality; whether a level exists is the shared builder's check.
+    let (quality, lossless, level) = match c.lod {
         LodChoice::Quality { quality } if quality.is_finite() && (0.01..=100.0).contains(&quality) => {
-            Lod::Quality(quality)
+            (Some(quality), false, None)
         }
         LodChoice::Quality { .. } => return Err(ViewError::Protocol("quality must be in 0.01..100".into())),
-        LodChoice::Lossless => Lod::Lossless,
-        LodChoice::Level { level } if level < levels => Lod::Level(level),
-        LodChoice::Level { .. } => return Err(ViewError::Protocol(format!("level must be below {levels}"))),
+        LodChoice::Lossless => (None, true, None),
+        LodChoice::Level { level } => (None, false, Some(level)),
     };
     let renderer: RendererKind = c
         .renderer
@@ -352,14 +352,6 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         None => voxcast_render::Budget::Auto,
         Some(m) if m.is_finite() && (0.0..=1e9).contains(&m) => voxcast_render::Budget::Bytes((m * 1048576.0) as u64),
         Some(_) => return Err(ViewError::Protocol("budget_mib must be in 0..1e9".into())),
-    };
-    let mode = match (c.mode.as_str(), c.iso) {
-        ("dvr", _) => Mode::Dvr,
-        ("mip", _) => Mode::Mip,
-        ("minip", _) => Mode::MinIp,
-        ("iso", Some(v)) if v.is_finite() => Mode::Iso(v),
-        ("iso", _) => return Err(ViewError::Protocol("mode iso needs a finite iso value".into())),
-        (m, _) => return Err(ViewError::Protocol(format!("unknown mode '{m}'"))),
     };
     if c.clip_planes.len() > voxcast_render::MAX_CLIP_PLANES {
         return Err(ViewError::Protocol(format!(
@@ -378,7 +370,6 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         height: r.height,
         step: c.step,
         termination: c.termination,
-        lod,
         renderer,
         preintegration: c.preintegration,
         background: c.background,
@@ -386,14 +377,16 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         range: c.range,
         level_step: c.level_step,
         budget,
-        mode,
-        shading: c.shading.then(|| Shading {
-            gradient_opacity: c.gradient_opacity,
-            ..Shading::default()
-        }),
         clip,
         ..Default::default()
-    };
+    }
+    // The shared choices and checks, as the CLI and Python make them.
+    .builder()
+    .lod(quality, lossless, level)
+    .mode(&c.mode, if c.mode == "iso" { c.iso } else { None })
+    .shading(c.shading, c.gradient_opacity)
+    .build(levels)
+    .map_err(|e| ViewError::Protocol(e.to_string()))?;
     Ok(Job {
         seq: r.seq,
         interactive: r.interactive,
@@ -406,6 +399,7 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use voxcast_render::{Lod, Mode};
 
     fn request() -> RenderRequest {
         RenderRequest {

@@ -10,6 +10,8 @@ pub mod convert;
 mod dataset;
 mod error;
 pub mod generate;
+pub mod isa;
+pub mod lanes;
 mod mapped;
 pub mod publish;
 mod raw;

@@ -6,17 +6,40 @@ use voxcast_format::{BrickIndexer, Voxel};
 
 /// Trilinear sample of a stored brick at brick-local coordinates `p` in `[0, B-1]^3`. `ix` is
 /// the brick's own indexer (for an edge brick, reads past its extent return the last valid
-/// voxel, so the result is the same as from a brick padded by replication).
+/// voxel, so the result is the same as from a brick padded by replication). Coordinates are
+/// clamped to the brick's cells; a NaN coordinate reads cell 0.
+///
+/// # Panics
+/// When `brick` is not `ix.edge()` or `data` holds fewer than `ix.voxels()` voxels.
 #[inline(always)]
 pub fn sample_brick<T: Voxel>(data: &[T], ix: &BrickIndexer, brick: usize, p: [f32; 3]) -> f32 {
-    let max = (brick - 2) as f32;
-    let c = p.map(|v| v.floor().clamp(0.0, max));
+    assert!(
+        ix.edge() as usize == brick && data.len() >= ix.voxels(),
+        "brick and indexer disagree"
+    );
+    // SAFETY: the contract, checked just above.
+    unsafe { sample_brick_unchecked(data, ix, p) }
+}
+
+/// [`sample_brick`] without its checks: the scalar trilinear sample, written once (the vector
+/// one is [`crate::lanes::trilinear`]).
+///
+/// # Safety
+/// `data.len() >= ix.voxels()`. (Then every read is in bounds: cells are clamped to
+/// `[0, B-2]`, so `u + 1` etc. index the indexer's `B`-entry tables, and every sum of one entry
+/// per table is below `ix.voxels()`, the [`BrickIndexer`] invariant.)
+#[inline(always)]
+pub unsafe fn sample_brick_unchecked<T: Voxel>(data: &[T], ix: &BrickIndexer, p: [f32; 3]) -> f32 {
+    let max = (ix.edge() - 2) as f32;
+    // Clamp, then truncate: the floor of the clamped value (no libm call where the target
+    // lacks SSE4.1). A NaN coordinate clamps to NaN, which casts to cell 0.
+    let c = p.map(|v| v.clamp(0.0, max) as u32 as f32);
     let f = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
     let (u, v, w) = (c[0] as usize, c[1] as usize, c[2] as usize);
-    let (x0, x1) = (ix.x()[u], ix.x()[u + 1]);
-    let (y0, y1) = (ix.y()[v], ix.y()[v + 1]);
-    let (z0, z1) = (ix.z()[w], ix.z()[w + 1]);
-    let at = |i: u32| data[i as usize].to_f32();
+    let (x0, x1) = (*ix.x().get_unchecked(u), *ix.x().get_unchecked(u + 1));
+    let (y0, y1) = (*ix.y().get_unchecked(v), *ix.y().get_unchecked(v + 1));
+    let (z0, z1) = (*ix.z().get_unchecked(w), *ix.z().get_unchecked(w + 1));
+    let at = |i: u32| data.get_unchecked(i as usize).to_f32();
     let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
     let c00 = lerp(at(x0 + y0 + z0), at(x1 + y0 + z0), f[0]);
     let c10 = lerp(at(x0 + y1 + z0), at(x1 + y1 + z0), f[0]);
