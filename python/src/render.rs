@@ -10,9 +10,7 @@ use pyo3::types::{PyBytes, PyString};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
-use voxcast_render::{
-    Camera as RCamera, Clip, Image, Isa, Lod, Mode, Projection, RenderSettings, Shading, TransferFunction as RTf,
-};
+use voxcast_render::{Camera as RCamera, Clip, Image, Isa, Projection, RenderSettings, TransferFunction as RTf};
 
 /// An `(x, y, z)` tuple from Python.
 type Point3 = (f64, f64, f64);

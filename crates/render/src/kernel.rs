@@ -15,7 +15,9 @@
 //! Both compute the same arithmetic (the vector code fuses multiply-adds), so every renderer
 //! draws the same picture to float rounding.
 
+use crate::gradient::{gradient_at, WorldAxes};
 use crate::packet::{composite, grid, Packet};
+use crate::settings::Shading;
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use crate::transfer::{TfTables, COLOR_SCALE, POINT_TABLE_SIZE, PREINT_TABLE_SIZE};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
@@ -23,7 +25,7 @@ use voxcast_format::{BrickIndexer, DType, Voxel};
 #[cfg(target_arch = "x86_64")]
 use voxcast_volume::lanes::{brick_fits, lerp, trilinear, Addr, Lanes, V16, V8};
 use voxcast_volume::sampler::sample_brick_unchecked;
-use voxcast_volume::Brick;
+use voxcast_volume::{Brick, TreeVolume};
 
 /// What every ray integrating one brick shares.
 pub(crate) struct BrickArgs<'a, T> {
@@ -394,8 +396,9 @@ impl<V: Lanes, T: Voxel> VecSample<V> for RawVec<'_, V, T> {
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn march<V: Lanes, S: VecSample<V>, const PRE: bool>(
+unsafe fn march<V: Lanes, S: VecSample<V>, H: StepHook<V, S>, const PRE: bool>(
     s: &S,
+    hook: &mut H,
     tables: &TfTables,
     h: f32,
     thr: f32,
@@ -444,6 +447,8 @@ unsafe fn march<V: Lanes, S: VecSample<V>, const PRE: bool>(
             let (s, col) = point_v(tables, val);
             (s, col, h)
         };
+        // Shading (when on) changes the step's extinction and colour.
+        let (sigma, col) = hook.step(s, pos, bits, sigma, col);
         let alpha = one.sub(exp_neg_v(sigma.mul(len)));
         let w = V::select(live, tr.mul(alpha), zero);
         for ch in 0..3 {
@@ -467,8 +472,10 @@ unsafe fn march<V: Lanes, S: VecSample<V>, const PRE: bool>(
 /// The instruction set of `V` must be present; `V::W == W`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: bool>(
     a: &BrickArgs<'_, T>,
+    shade: Option<&ShadeArgs<'_>>,
     pk: &mut Packet<N>,
     base: usize,
     ta: &[f32; N],
@@ -510,7 +517,37 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
     let mut c = [ld!(pk.c[0]), ld!(pk.c[1]), ld!(pk.c[2])];
     let mut tr = ld!(pk.trans);
     let next = V::load(first.as_ptr());
-    let n = march::<V, _, PRE>(&s, a.tables, a.h, a.thr, next, ld!(ta), ld!(tb), mask, &mut c, &mut tr);
+    let n = match shade {
+        None => march::<V, _, _, PRE>(
+            &s,
+            &mut NoShade,
+            a.tables,
+            a.h,
+            a.thr,
+            next,
+            ld!(ta),
+            ld!(tb),
+            mask,
+            &mut c,
+            &mut tr,
+        ),
+        Some(sa) => {
+            let mut hook = Shade::<W>::new(sa, pk, base);
+            march::<V, _, _, PRE>(
+                &s,
+                &mut hook,
+                a.tables,
+                a.h,
+                a.thr,
+                next,
+                ld!(ta),
+                ld!(tb),
+                mask,
+                &mut c,
+                &mut tr,
+            )
+        }
+    };
     for ch in 0..3 {
         c[ch].store(pk.c[ch].as_mut_ptr().add(base));
     }
@@ -558,7 +595,19 @@ unsafe fn raw_lanes<V: Lanes, T: Voxel, const W: usize, const PRE: bool>(
     let mut c = [ld(&pk.c[0]), ld(&pk.c[1]), ld(&pk.c[2])];
     let mut tr = ld(&pk.trans);
     let (next, ta, tb) = (V::load(first.as_ptr()), ld(&pk.t0), ld(&pk.t1));
-    let n = march::<V, _, PRE>(&s, tables, dt, thr, next, ta, tb, pk.live_mask(), &mut c, &mut tr);
+    let n = march::<V, _, _, PRE>(
+        &s,
+        &mut NoShade,
+        tables,
+        dt,
+        thr,
+        next,
+        ta,
+        tb,
+        pk.live_mask(),
+        &mut c,
+        &mut tr,
+    );
     for ch in 0..3 {
         c[ch].store(pk.c[ch].as_mut_ptr());
     }
@@ -617,7 +666,7 @@ pub(crate) unsafe fn lanes_avx512<T: Voxel, const N: usize, const PRE: bool>(
     if tiny(a) {
         return rays_avx512::<T, N, PRE>(a, true, pk, ta, tb, mask << base);
     }
-    lanes::<V16, T, N, 16, PRE>(a, pk, base, ta, tb, mask)
+    lanes::<V16, T, N, 16, PRE>(a, None, pk, base, ta, tb, mask)
 }
 
 /// 8 lanes with AVX2.
@@ -637,7 +686,176 @@ pub(crate) unsafe fn lanes_avx2<T: Voxel, const N: usize, const PRE: bool>(
     if tiny(a) {
         return rays_avx2::<T, N, PRE>(a, true, pk, ta, tb, mask << base);
     }
-    lanes::<V8, T, N, 8, PRE>(a, pk, base, ta, tb, mask)
+    lanes::<V8, T, N, 8, PRE>(a, None, pk, base, ta, tb, mask)
+}
+
+/// 16 lanes with AVX-512, gradient-shaded: the unshaded kernel with [`Shade`] as its step hook.
+/// `a.brick` is not under 4 bytes (see [`tiny`]: such a brick takes `shade::rays`).
+///
+/// # Safety
+/// The CPU must support the enabled features.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,bmi1,bmi2")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn shaded_lanes_avx512<T: Voxel, const N: usize, const PRE: bool>(
+    a: &BrickArgs<'_, T>,
+    sa: &ShadeArgs<'_>,
+    pk: &mut Packet<N>,
+    base: usize,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mask: u64,
+) -> u64 {
+    lanes::<V16, T, N, 16, PRE>(a, Some(sa), pk, base, ta, tb, mask)
+}
+
+/// 8 lanes with AVX2, gradient-shaded (as [`shaded_lanes_avx512`]; not for u32 voxels).
+///
+/// # Safety
+/// The CPU must support the enabled features.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn shaded_lanes_avx2<T: Voxel, const N: usize, const PRE: bool>(
+    a: &BrickArgs<'_, T>,
+    sa: &ShadeArgs<'_>,
+    pk: &mut Packet<N>,
+    base: usize,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mask: u64,
+) -> u64 {
+    lanes::<V8, T, N, 8, PRE>(a, Some(sa), pk, base, ta, tb, mask)
+}
+
+/// What the shaded vector kernels need besides the brick (the frame's shading, once per brick).
+pub(crate) struct ShadeArgs<'a> {
+    pub vol: &'a TreeVolume,
+    /// The brick's level.
+    pub level: usize,
+    pub shading: Shading,
+    pub axes: WorldAxes,
+    /// Gradient magnitude of full extinction (`GRADIENT_OPACITY_REF` of the value range).
+    pub g_ref: f32,
+}
+
+/// What `march` does to each step's TF entry before compositing it.
+#[cfg(target_arch = "x86_64")]
+trait StepHook<V: Lanes, S> {
+    /// The extinction and colour to composite for the step ending at `pos` (lanes `live`).
+    unsafe fn step(&mut self, s: &S, pos: V, live: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]);
+}
+
+/// Unshaded: the TF entry as it is.
+#[cfg(target_arch = "x86_64")]
+struct NoShade;
+
+#[cfg(target_arch = "x86_64")]
+impl<V: Lanes, S> StepHook<V, S> for NoShade {
+    #[inline(always)]
+    unsafe fn step(&mut self, _: &S, _: V, _: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]) {
+        (sigma, col)
+    }
+}
+
+/// Gradient shading of `W` lanes, as `shade::rays` does it one ray at a time: the gradient by
+/// central differences one level-`l` voxel each side, from the brick (six vector samples) where
+/// all six neighbours lie inside it, else through the level sampler lane by lane; then
+/// Blinn-Phong and (optionally) gradient-magnitude opacity per lane.
+#[cfg(target_arch = "x86_64")]
+struct Shade<'a, const W: usize> {
+    args: &'a ShadeArgs<'a>,
+    /// Index-space origin and direction of each lane's ray, and its unit world direction.
+    o: [[f32; W]; 3],
+    d: [[f32; W]; 3],
+    view: [[f32; 3]; W],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<'a, const W: usize> Shade<'a, W> {
+    #[inline(always)]
+    fn new<const N: usize>(args: &'a ShadeArgs<'a>, pk: &Packet<N>, base: usize) -> Self {
+        let o = std::array::from_fn(|a| std::array::from_fn(|i| pk.o[a][base + i]));
+        let d: [[f32; W]; 3] = std::array::from_fn(|a| std::array::from_fn(|i| pk.d[a][base + i]));
+        let view = std::array::from_fn(|i| args.axes.direction([d[0][i], d[1][i], d[2][i]]));
+        Shade { args, o, d, view }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<V: Lanes, T: Voxel, const W: usize> StepHook<V, BrickVec<'_, V, T>> for Shade<'_, W> {
+    #[inline(always)]
+    unsafe fn step(&mut self, s: &BrickVec<'_, V, T>, pos: V, live: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]) {
+        let sa = self.args;
+        let edge = s.edge as f32;
+        // Brick-local position, and the gradient from the brick (valid where the six neighbours
+        // lie inside it; other lanes are redone below).
+        let q = [
+            pos.fma(s.bd[0], s.bo[0]),
+            pos.fma(s.bd[1], s.bo[1]),
+            pos.fma(s.bd[2], s.bo[2]),
+        ];
+        let inv = V::splat(1.0 / (2 * (1u64 << sa.level)) as f32);
+        let one = V::splat(1.0);
+        let mut g = [V::splat(0.0); 3];
+        if let Brick::Stored(data, ix) = s.brick {
+            for (a, ga) in g.iter_mut().enumerate() {
+                let (mut lo, mut hi) = (q, q);
+                lo[a] = lo[a].sub(one);
+                hi[a] = hi[a].add(one);
+                // Macros, not closures: a closure would not inherit the caller's target features.
+                macro_rules! at {
+                    ($p:expr) => {
+                        trilinear::<V, T>(data, s.addr, ix, s.edge, $p[0], $p[1], $p[2])
+                    };
+                }
+                *ga = at!(hi).sub(at!(lo)).mul(inv);
+            }
+        }
+        // Per lane: the level sampler near a face, then Blinn-Phong and gradient opacity.
+        let mut qa = [[0f32; W]; 3];
+        let mut ga = [[0f32; W]; 3];
+        let mut ca = [[0f32; W]; 3];
+        let (mut sg, mut ts) = ([0f32; W], [0f32; W]);
+        for a in 0..3 {
+            q[a].store(qa[a].as_mut_ptr());
+            g[a].store(ga[a].as_mut_ptr());
+            col[a].store(ca[a].as_mut_ptr());
+        }
+        sigma.store(sg.as_mut_ptr());
+        pos.store(ts.as_mut_ptr());
+        let mut left = live;
+        while left != 0 {
+            let i = left.trailing_zeros() as usize;
+            left &= left - 1;
+            let qi = [qa[0][i], qa[1][i], qa[2][i]];
+            let gi = if qi.iter().all(|&v| v >= 1.0 && v <= edge - 2.0) {
+                [ga[0][i], ga[1][i], ga[2][i]]
+            } else {
+                let t = ts[i];
+                let p = std::array::from_fn(|a| self.o[a][i] + t * self.d[a][i]);
+                gradient_at::<T>(sa.vol, sa.level, p)
+            };
+            if sa.shading.gradient_opacity {
+                let m = (gi[0] * gi[0] + gi[1] * gi[1] + gi[2] * gi[2]).sqrt();
+                sg[i] *= (m / sa.g_ref).min(1.0);
+            }
+            let c = sa
+                .shading
+                .apply([ca[0][i], ca[1][i], ca[2][i]], sa.axes.gradient(gi), self.view[i]);
+            for a in 0..3 {
+                ca[a][i] = c[a];
+            }
+        }
+        (
+            V::load(sg.as_ptr()),
+            [
+                V::load(ca[0].as_ptr()),
+                V::load(ca[1].as_ptr()),
+                V::load(ca[2].as_ptr()),
+            ],
+        )
+    }
 }
 
 /// A stored brick under 4 bytes (an edge brick of a volume one voxel thin on two axes): too short
@@ -645,7 +863,7 @@ pub(crate) unsafe fn lanes_avx2<T: Voxel, const N: usize, const PRE: bool>(
 /// fits by the `BrickIndexer` invariant).
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-fn tiny<T: Voxel>(a: &BrickArgs<'_, T>) -> bool {
+pub(crate) fn tiny<T: Voxel>(a: &BrickArgs<'_, T>) -> bool {
     matches!(a.brick, Brick::Stored(data, _) if std::mem::size_of_val(data) < 4)
 }
 

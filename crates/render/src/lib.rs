@@ -27,6 +27,7 @@ pub mod clip;
 mod error;
 pub mod fidelity;
 mod frame;
+mod gradient;
 pub mod image;
 mod kernel;
 pub mod lanes;

@@ -11,11 +11,11 @@
 //!   node is found inside that node; it is then refined by bisection and shaded.
 
 use crate::frame::Frame;
+use crate::gradient::{gradient_at, WorldAxes};
 use crate::kernel::Sampler;
 use crate::packet::{grid, Counters, Packet};
 use crate::settings::Lod;
 pub use crate::settings::Mode;
-use crate::shade::{gradient_at, WorldAxes};
 use voxcast_format::Voxel;
 
 /// Bisection steps refining an isosurface crossing (the bracket shrinks 2^-10 of a step).

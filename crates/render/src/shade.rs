@@ -1,6 +1,7 @@
 //! Gradient shading: central-difference gradients at the level being sampled, Blinn-Phong with a
-//! headlight, and the shaded DVR brick loop (one ray at a time: every renderer runs it when
-//! shading is on, so they all draw the same picture; the unshaded vector kernels are untouched).
+//! headlight, and the scalar shaded DVR brick loop (one ray at a time: the scalar renderer, the
+//! portable instruction set and tiny bricks run it; the vector kernels shade through the same
+//! gradient rule in `kernel.rs`, with fused multiply-adds, so pictures agree to float rounding).
 //!
 //! Gradients never need a wider brick border: a sample whose six neighbours (one level-`l` voxel
 //! away) lie inside its brick reads them from that brick, and one near a brick face reads them
@@ -8,52 +9,13 @@
 //! in O(1). Both read the same stored voxels, so the gradient is continuous across bricks.
 
 use crate::frame::Frame;
+use crate::gradient::{gradient_at, WorldAxes};
 use crate::kernel::{ray_with, BrickArgs, Ray, Sampler};
 use crate::packet::{composite, Packet};
 use voxcast_format::Voxel;
 use voxcast_volume::TreeVolume;
 
 pub use crate::settings::{Shading, GRADIENT_OPACITY_REF};
-
-/// What shading needs to know about the volume's world mapping.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct WorldAxes {
-    /// Voxel spacing (index -> world is `index * spacing / max_extent`, plus an offset).
-    pub spacing: [f32; 3],
-}
-
-impl WorldAxes {
-    pub fn of(vol: &TreeVolume) -> WorldAxes {
-        WorldAxes {
-            spacing: vol.header().spacing.map(|s| s as f32),
-        }
-    }
-    /// World-space gradient direction (up to a common scale) from an index-space gradient.
-    #[inline]
-    pub fn gradient(&self, g: [f32; 3]) -> [f32; 3] {
-        std::array::from_fn(|a| g[a] / self.spacing[a])
-    }
-    /// Unit world direction from an index-space direction.
-    #[inline]
-    pub fn direction(&self, d: [f32; 3]) -> [f32; 3] {
-        let w: [f32; 3] = std::array::from_fn(|a| d[a] * self.spacing[a]);
-        let len = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(1e-30);
-        w.map(|v| v / len)
-    }
-}
-
-/// Index-space gradient (value per level-0 voxel) at level-0 point `p`, from level `l`, by
-/// central differences one level-`l` voxel each side, through the level sampler (crosses bricks;
-/// clamped at the volume's faces).
-pub(crate) fn gradient_at<T: Voxel>(vol: &TreeVolume, l: usize, p: [f32; 3]) -> [f32; 3] {
-    let s = (1u64 << l) as f32;
-    std::array::from_fn(|a| {
-        let (mut lo, mut hi) = (p, p);
-        lo[a] -= s;
-        hi[a] += s;
-        (vol.sample::<T>(l, hi) - vol.sample::<T>(l, lo)) / (2.0 * s)
-    })
-}
 
 /// [`gradient_at`], reading from the brick `s` when all six neighbours of brick-local point `q`
 /// lie inside it (the common case), else through the level sampler.

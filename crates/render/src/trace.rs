@@ -256,8 +256,12 @@ fn integrate<T: Voxel, const N: usize, const W: usize>(
         thr: f.settings.termination,
         tables: f.tables,
     };
-    let n = if f.settings.shading.is_some() {
-        crate::shade::rays::<T, N>(f, &args, l, pk, ta, tb, mask)
+    let n = if let Some(shading) = f.settings.shading {
+        if f.tables.preintegrated() {
+            shaded_lanes::<T, N, W, true>(f, &args, shading, l, pk, ta, tb, mask)
+        } else {
+            shaded_lanes::<T, N, W, false>(f, &args, shading, l, pk, ta, tb, mask)
+        }
     } else if f.tables.preintegrated() {
         brick_lanes::<T, N, W, true>(f, &args, pk, ta, tb, mask)
     } else {
@@ -265,6 +269,59 @@ fn integrate<T: Voxel, const N: usize, const W: usize>(
     };
     cn.samples += n;
     cn.level_samples[l] += n;
+}
+
+/// Dispatch one brick's shaded lanes to the vector kernels where the frame's instruction set and
+/// `W` allow them (as [`brick_lanes`]), else to `shade::rays` one ray at a time.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn shaded_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
+    f: &Frame,
+    args: &BrickArgs<'_, T>,
+    shading: crate::settings::Shading,
+    l: usize,
+    pk: &mut Packet<N>,
+    ta: &[f32; N],
+    tb: &[f32; N],
+    mask: u64,
+) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    if !kernel::tiny(args) {
+        let sa = kernel::ShadeArgs {
+            vol: f.vol,
+            level: l,
+            shading,
+            axes: crate::gradient::WorldAxes::of(f.vol),
+            g_ref: (crate::settings::GRADIENT_OPACITY_REF as f64 * (f.tables.hi - f.tables.lo)) as f32,
+        };
+        let vector = |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| {
+            let mut n = 0;
+            for base in (0..N).step_by(W) {
+                let m = (mask >> base) & (u64::MAX >> (64 - W));
+                if m != 0 {
+                    n += run(pk, base, m);
+                }
+            }
+            n
+        };
+        match f.isa {
+            // SAFETY (both arms): the frame picked this instruction set only after detecting it
+            // at run time (a forced setting is capped by `Isa::capped`); the brick is not tiny.
+            Isa::Avx512 if W == 16 && N.is_multiple_of(16) => {
+                return vector(pk, &|pk, base, m| unsafe {
+                    kernel::shaded_lanes_avx512::<T, N, PRE>(args, &sa, pk, base, ta, tb, m)
+                })
+            }
+            Isa::Avx512 | Isa::Avx2 if W == 8 && N.is_multiple_of(8) && T::DTYPE != DType::U32 => {
+                return vector(pk, &|pk, base, m| unsafe {
+                    kernel::shaded_lanes_avx2::<T, N, PRE>(args, &sa, pk, base, ta, tb, m)
+                })
+            }
+            _ => {}
+        }
+    }
+    let _ = shading;
+    crate::shade::rays::<T, N>(f, args, l, pk, ta, tb, mask)
 }
 
 /// Dispatch one brick's lanes to the widest kernel the frame's instruction set and `W` allow.

@@ -463,7 +463,14 @@ fn shaded_dvr_agrees_across_renderers_and_brick_sizes() {
                     ..base.clone()
                 };
                 let (img, _) = render(&v16, &cam, &tf, &s).unwrap();
-                assert_eq!(img.pixels, reference.pixels, "{what} {renderer:?}");
+                if renderer == RendererKind::Scalar {
+                    // Issue 19: the vector renderers shade in the vector kernel, which fuses
+                    // multiply-adds; the scalar loop agrees to float rounding, as unshaded.
+                    let p = psnr(&img, &reference).unwrap();
+                    assert!(p >= 50.0, "{what} {renderer:?}: {p:.1} dB from the SIMD picture");
+                } else {
+                    assert_eq!(img.pixels, reference.pixels, "{what} {renderer:?}");
+                }
             }
             // Gradients cross brick faces through the level sampler: other bricks, same picture.
             let (img, _) = render(&v32, &cam, &tf, &base).unwrap();
