@@ -137,7 +137,7 @@ pub(crate) fn render<T: Voxel>(
         _ => run_tiles(w, h, 1, 1, 1, 1, &settings.cancel, shade),
     })?;
     if cancelled(&settings.cancel) {
-        return Err(crate::RenderError::Cancelled);
+        return Err(RenderError::Cancelled);
     }
     let level = LevelStats {
         level: 0,
