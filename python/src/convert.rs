@@ -38,6 +38,9 @@ impl VolumeSource for Respaced<'_> {
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         self.inner.read_box(origin, size, out)
     }
+    fn constant_box(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<u8>> {
+        self.inner.constant_box(origin, size)
+    }
 }
 
 fn endian_arg(s: &str) -> PyResult<Endian> {

@@ -289,85 +289,152 @@ impl Header {
             });
         }
         let bytes = &b[..needed as usize];
-        let computed = checksum(bytes);
-        if computed != self.octree_crc {
+        let mut check = OctreeCheck::new(self, geometry);
+        check.feed(bytes);
+        check.finish()?;
+        Ok(bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect())
+    }
+}
+
+/// Validates the octree records piece by piece, so a reader need not hold the whole octree:
+/// the checks of [`Header::decode_octree`] (checksum, dense in-bounds brick addresses, flags,
+/// ranges, errors), with the same error. Feed every record in order, then [`finish`](Self::finish).
+pub struct OctreeCheck<'a> {
+    header: &'a Header,
+    geometry: &'a Geometry,
+    /// Records seen so far.
+    index: u64,
+    crc: u32,
+    /// Where the next stored brick must start: stored bricks in node order are dense (each
+    /// starts at the page-rounded end of the one before it, the first at 0), so no two overlap
+    /// and the data file has no gaps.
+    next: u64,
+    stored: u64,
+    /// The first bad record; reported only when the checksum matches (a flipped bit is a
+    /// checksum error, as when the whole octree is checked at once).
+    first_error: Option<FormatError>,
+}
+
+impl<'a> OctreeCheck<'a> {
+    pub fn new(header: &'a Header, geometry: &'a Geometry) -> OctreeCheck<'a> {
+        OctreeCheck {
+            header,
+            geometry,
+            index: 0,
+            crc: 0,
+            next: 0,
+            stored: 0,
+            first_error: None,
+        }
+    }
+
+    /// The next records, a whole number of them (`bytes.len()` a multiple of [`NODE_BYTES`]).
+    pub fn feed(&mut self, bytes: &[u8]) {
+        self.crc = crate::checksum_append(self.crc, bytes);
+        for chunk in bytes.chunks_exact(NODE_BYTES) {
+            let i = self.index;
+            self.index += 1;
+            if self.first_error.is_some() {
+                continue;
+            }
+            if let Err(e) = self.check(i, &Node::decode(chunk)) {
+                self.first_error = Some(e);
+            }
+        }
+    }
+
+    fn check(&mut self, i: u64, n: &Node) -> Result<(), FormatError> {
+        let (level, brick) = self.geometry.node_position(i).unwrap_or((0, [0; 3]));
+        let fail = |why: String| FormatError::BadNode {
+            index: i,
+            level: level as u32,
+            brick,
+            why,
+        };
+        if n.offset != NOT_STORED {
+            if n.offset != self.next {
+                return Err(fail(format!(
+                    "brick offset {} but the bricks before it end at byte {} (rounded to a page)",
+                    n.offset, self.next
+                )));
+            }
+            let end = n
+                .offset
+                .checked_add(self.header.stored_bytes(self.geometry, level, brick))
+                .ok_or(FormatError::Overflow("brick end"))?;
+            if end > self.header.data_bytes {
+                return Err(fail(format!(
+                    "brick ends at byte {end}, past the data size {}",
+                    self.header.data_bytes
+                )));
+            }
+            self.next = page_round(end);
+            self.stored += 1;
+        } else if n.crc != 0 {
+            return Err(fail("a brick that is not stored has a checksum".into()));
+        }
+        if n.flags & !Node::KNOWN_FLAGS != 0 {
+            return Err(fail(format!("unknown flags {:#x}", n.flags)));
+        }
+        let range_ok = |lo: f64, hi: f64| {
+            (lo == f64::INFINITY && hi == f64::NEG_INFINITY) || (lo.is_finite() && hi.is_finite() && lo <= hi)
+        };
+        if !(n.err_max.is_finite() && n.err_max >= 0.0 && n.err_rms.is_finite() && n.err_rms >= 0.0) {
+            return Err(fail(format!("bad stored error (max {}, rms {})", n.err_max, n.err_rms)));
+        }
+        if !range_ok(n.range_min, n.range_max) {
+            return Err(fail(format!("bad subtree range [{}, {}]", n.range_min, n.range_max)));
+        }
+        let brick_ok = range_ok(n.brick_min, n.brick_max)
+            || (n.offset == NOT_STORED && n.brick_min.is_nan() && n.brick_max.is_nan());
+        if !brick_ok {
+            return Err(fail(format!("bad brick range [{}, {}]", n.brick_min, n.brick_max)));
+        }
+        if n.offset == NOT_STORED && !(n.brick_min == n.brick_max || n.brick_min.is_nan()) {
+            return Err(fail("a brick that is not stored must have one value".into()));
+        }
+        Ok(())
+    }
+
+    /// The verdict once every record was fed.
+    pub fn finish(self) -> Result<(), FormatError> {
+        let needed = self.geometry.node_count();
+        if self.index != needed {
+            return Err(FormatError::Truncated {
+                what: "octree",
+                needed: needed.saturating_mul(NODE_BYTES as u64),
+                actual: self.index * NODE_BYTES as u64,
+            });
+        }
+        if self.crc != self.header.octree_crc {
             return Err(FormatError::Checksum {
                 what: "octree",
-                stored: self.octree_crc,
-                computed,
+                stored: self.header.octree_crc,
+                computed: self.crc,
             });
         }
-        let mut nodes = Vec::with_capacity(count as usize);
-        let mut stored = 0u64;
-        // Stored bricks in node order are dense: each starts at the page-rounded end of the one
-        // before it (the first at 0), so no two overlap and the data file has no gaps.
-        let mut next = 0u64;
-        for (i, chunk) in bytes.chunks_exact(NODE_BYTES).enumerate() {
-            let n = Node::decode(chunk);
-            let (level, brick) = geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
-            let fail = |why: String| FormatError::BadNode {
-                index: i as u64,
-                level: level as u32,
-                brick,
-                why,
-            };
-            if n.offset != NOT_STORED {
-                if n.offset != next {
-                    return Err(fail(format!(
-                        "brick offset {} but the bricks before it end at byte {next} (rounded to a page)",
-                        n.offset
-                    )));
-                }
-                let end = n
-                    .offset
-                    .checked_add(self.stored_bytes(geometry, level, brick))
-                    .ok_or(FormatError::Overflow("brick end"))?;
-                if end > self.data_bytes {
-                    return Err(fail(format!(
-                        "brick ends at byte {end}, past the data size {}",
-                        self.data_bytes
-                    )));
-                }
-                next = page_round(end);
-                stored += 1;
-            } else if n.crc != 0 {
-                return Err(fail("a brick that is not stored has a checksum".into()));
-            }
-            if n.flags & !Node::KNOWN_FLAGS != 0 {
-                return Err(fail(format!("unknown flags {:#x}", n.flags)));
-            }
-            let range_ok = |lo: f64, hi: f64| {
-                (lo == f64::INFINITY && hi == f64::NEG_INFINITY) || (lo.is_finite() && hi.is_finite() && lo <= hi)
-            };
-            if !(n.err_max.is_finite() && n.err_max >= 0.0 && n.err_rms.is_finite() && n.err_rms >= 0.0) {
-                return Err(fail(format!("bad stored error (max {}, rms {})", n.err_max, n.err_rms)));
-            }
-            if !range_ok(n.range_min, n.range_max) {
-                return Err(fail(format!("bad subtree range [{}, {}]", n.range_min, n.range_max)));
-            }
-            let brick_ok = range_ok(n.brick_min, n.brick_max)
-                || (n.offset == NOT_STORED && n.brick_min.is_nan() && n.brick_max.is_nan());
-            if !brick_ok {
-                return Err(fail(format!("bad brick range [{}, {}]", n.brick_min, n.brick_max)));
-            }
-            if n.offset == NOT_STORED && !(n.brick_min == n.brick_max || n.brick_min.is_nan()) {
-                return Err(fail("a brick that is not stored must have one value".into()));
-            }
-            nodes.push(n);
+        if let Some(e) = self.first_error {
+            return Err(e);
         }
-        if next != self.data_bytes {
+        if self.next != self.header.data_bytes {
             return Err(FormatError::BadField {
                 field: "data_bytes",
-                why: format!("header says {} but the stored bricks end at {next}", self.data_bytes),
+                why: format!(
+                    "header says {} but the stored bricks end at {}",
+                    self.header.data_bytes, self.next
+                ),
             });
         }
-        if stored != self.stored_bricks {
+        if self.stored != self.header.stored_bricks {
             return Err(FormatError::BadField {
                 field: "stored_bricks",
-                why: format!("header says {} but the octree addresses {stored}", self.stored_bricks),
+                why: format!(
+                    "header says {} but the octree addresses {}",
+                    self.header.stored_bricks, self.stored
+                ),
             });
         }
-        Ok(nodes)
+        Ok(())
     }
 }
 

@@ -25,7 +25,7 @@ mod node;
 pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
-pub use header::{Header, Layout, HEADER_BYTES, MAGIC, VERSION};
+pub use header::{Header, Layout, OctreeCheck, HEADER_BYTES, MAGIC, VERSION};
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};
 
@@ -42,4 +42,10 @@ pub const fn page_round(bytes: u64) -> u64 {
 /// CRC32C (Castagnoli) of `bytes`, the checksum used for every brick and the metadata.
 pub fn checksum(bytes: &[u8]) -> u32 {
     crc32c::crc32c(bytes)
+}
+
+/// A [`checksum`] computed piece by piece: `checksum_append(checksum(a), b)` is the checksum of
+/// `a` followed by `b` (and `checksum_append(0, a) == checksum(a)`).
+pub fn checksum_append(crc: u32, bytes: &[u8]) -> u32 {
+    crc32c::crc32c_append(crc, bytes)
 }

@@ -7,7 +7,12 @@ pub const NOT_STORED: u64 = u64::MAX;
 /// One node of the implicit min/max octree: the brick of one level at one position.
 ///
 /// The value ranges ignore NaN; a range with `min > max` (`+inf, -inf`) covers no finite value.
-#[derive(Debug, Clone, Copy, PartialEq)]
+///
+/// In memory the fields are in the record's order with no padding (`repr(C)`, 56 bytes), so on
+/// a little-endian machine a record in the metadata file *is* a `Node` and a memory-mapped
+/// octree is read in place.
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
 pub struct Node {
     /// Minimum over this node's brick and every brick below it in the octree.
     pub range_min: f64,
@@ -29,6 +34,8 @@ pub struct Node {
     /// The root-mean-square of the same difference over the brick's region (an estimate).
     pub err_rms: f32,
 }
+
+const _: () = assert!(std::mem::size_of::<Node>() == NODE_BYTES);
 
 impl Node {
     /// Every brick in this node's subtree is not stored and holds the same value, `brick_min`.

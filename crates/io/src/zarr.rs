@@ -194,6 +194,43 @@ impl VolumeSource for ZarrSource {
     fn input_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.decode.src.size() as u64
     }
+    /// A box whose every chunk (or shard) file is absent holds the fill value: known without
+    /// reading or decoding anything.
+    fn constant_box(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<u8>> {
+        let d = self.dims;
+        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {
+            return None;
+        }
+        let ranges: Vec<std::ops::Range<u64>> = self
+            .spatial
+            .iter()
+            .zip(&self.fixed)
+            .map(|(s, &f)| match s {
+                Some(k) => origin[*k]..origin[*k] + size[*k],
+                None => f..f + 1,
+            })
+            .collect();
+        let chunks = self
+            .array
+            .chunks_in_array_subset(&ArraySubset::new_with_ranges(&ranges))
+            .ok()??;
+        for idx in chunks.indices() {
+            let key = self.array.chunk_key(&idx);
+            let file = zarr_guard::chunk_file(&self.root, key.as_str());
+            match std::fs::symlink_metadata(&file) {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                _ => return None,
+            }
+        }
+        let fill = self.array.fill_value().as_ne_bytes();
+        if fill.len() != self.decode.src.size() {
+            return None;
+        }
+        let mut out = vec![0u8; self.decode.out.size()];
+        // Decoded like any element (zarrs gives native byte order, which `decode` expects).
+        self.decode.run(fill, 1, 1, &mut out);
+        Some(out)
+    }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         let d = self.dims;
         if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {

@@ -21,7 +21,7 @@
 //! them, so the frame fetches what its rays will use at the levels they will use, instead of the
 //! level-0 bricks a transparent ray would want.
 
-use crate::trace::NodeSet;
+use crate::sparse::{NodeCounters, NodeSet};
 use crate::transfer::TfTables;
 use std::sync::atomic::{AtomicU64, Ordering};
 use voxcast_format::Node;
@@ -106,8 +106,9 @@ pub(crate) struct BudgetState {
     /// Claimed nodes whose refinement did not fit.
     denied: NodeSet,
     allowed: NodeSet,
-    /// Planning: transmittance of the lanes that wanted to go below each node, in 2^-20 units.
-    demand: Vec<AtomicU64>,
+    /// Planning: transmittance of the lanes that wanted to go below each node, in 2^-20 units
+    /// (only nodes of level >= 1 ever get any, and only the visited ones take memory).
+    demand: NodeCounters,
     /// During the frame (not the plan): refine on demand from what the plan left.
     on_demand: std::sync::atomic::AtomicBool,
     /// Descents refused for lack of budget.
@@ -126,7 +127,7 @@ impl BudgetState {
             claimed: NodeSet::new(n),
             denied: NodeSet::new(n),
             allowed: NodeSet::new(n),
-            demand: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            demand: NodeCounters::new(n),
             on_demand: false.into(),
             refused: AtomicU64::new(0),
         };
@@ -136,6 +137,16 @@ impl BudgetState {
             s.spent.store(vol.stored_bytes(top), Ordering::Relaxed);
         }
         s
+    }
+
+    /// Bytes the per-node state of this frame holds (sets and demand): it follows the nodes the
+    /// frame visits, not the octree's size.
+    pub fn allocated_bytes(&self) -> u64 {
+        [&self.refined, &self.claimed, &self.denied, &self.allowed]
+            .iter()
+            .map(|s| s.allocated_bytes())
+            .sum::<u64>()
+            + self.demand.allocated_bytes()
     }
 
     /// Bytes reserved so far (the top brick included).
@@ -168,7 +179,7 @@ impl BudgetState {
             return true;
         }
         if !self.on_demand.load(Ordering::Relaxed) {
-            self.demand[index].fetch_add((weight * DEMAND_SCALE) as u64, Ordering::Relaxed);
+            self.demand.add(index, (weight * DEMAND_SCALE) as u64);
         } else if self.claimed.insert(index) {
             // This thread decides; others asking meanwhile wait for its answer below.
             let ok = self.try_refine(vol, tables, l, b, index);
@@ -229,9 +240,8 @@ impl BudgetState {
     pub fn refine_by_demand(&self, vol: &TreeVolume, tables: &TfTables) -> Vec<usize> {
         let g = vol.geometry();
         let mut cands: Vec<(f64, usize, usize, [u64; 3], u64)> = Vec::new();
-        for (i, d) in self.demand.iter().enumerate() {
-            let d = d.swap(0, Ordering::Relaxed);
-            if d == 0 || self.refined.contains(i) {
+        for (i, d) in self.demand.drain() {
+            if self.refined.contains(i) {
                 continue;
             }
             let Some((l, b)) = g.node_position(i as u64) else {

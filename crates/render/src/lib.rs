@@ -30,6 +30,7 @@ mod kernel;
 pub mod lanes;
 pub mod modes;
 mod raw;
+mod sparse;
 pub mod shade;
 mod trace;
 pub mod transfer;
@@ -327,6 +328,9 @@ pub struct RenderStats {
     pub plan_bricks: u64,
     /// Their bytes.
     pub plan_bytes: u64,
+    /// Bytes the frame's per-node bookkeeping held (sets of touched, probed and allowed nodes,
+    /// demand): it grows with the nodes the frame visits, not with the octree.
+    pub node_state_bytes: u64,
     /// Per level, the mean opacity a ray spent in sampled bricks there (index = level).
     pub opacity_by_level: Vec<f64>,
     /// Estimated PSNR in dB against the lossless image (`None`: only exact data was used);
@@ -845,9 +849,10 @@ fn render_typed<T: Voxel>(
             .as_ref()
             .map_or(0, |bs| bs.refused.load(std::sync::atomic::Ordering::Relaxed));
         let spent = budget_state.as_ref().filter(|_| binds).map(|bs| (bs.spent(), refused));
-        (img, cn, prefetched, plan_s, prefetch_s, spent)
+        let state_bytes = candidates.allocated_bytes() + budget_state.as_ref().map_or(0, |bs| bs.allocated_bytes());
+        (img, cn, prefetched, plan_s, prefetch_s, spent, state_bytes)
     })?;
-    let (img, cn, prefetched, plan_s, prefetch_s, spent) = frame_result;
+    let (img, cn, prefetched, plan_s, prefetch_s, spent, state_bytes) = frame_result;
     if cancelled(&settings.cancel) {
         return Err(RenderError::Cancelled);
     }
@@ -881,6 +886,7 @@ fn render_typed<T: Voxel>(
     stats.plan_s = plan_s;
     stats.plan_bricks = plan_only.len() as u64;
     stats.plan_bytes = plan_only.iter().map(|&i| vol.stored_bytes(i)).sum();
+    stats.node_state_bytes = state_bytes + touched.allocated_bytes() + probed.allocated_bytes();
     if let Some((bytes, refused)) = spent {
         stats.budget_limited = true;
         stats.budget_spent_bytes = bytes;
@@ -936,6 +942,7 @@ fn finish_stats(
         plan_s: 0.0,
         plan_bricks: 0,
         plan_bytes: 0,
+        node_state_bytes: 0,
         opacity_by_level: cn.level_opacity.iter().map(|o| o / rays.max(1) as f64).collect(),
         estimated_psnr_db: fidelity::estimate_psnr(cn.err2, rays),
         error_proxy_db: fidelity::error_proxy_db(cn.err2, rays),

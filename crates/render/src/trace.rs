@@ -16,7 +16,6 @@ use crate::kernel::{self, BrickArgs};
 use crate::lanes::{exp_neg, Isa};
 use crate::transfer::TfTables;
 use crate::{Lod, LodRule, RenderSettings};
-use std::sync::atomic::{AtomicU64, Ordering};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use voxcast_format::{DType, Voxel};
 use voxcast_volume::{Brick, TreeVolume};
@@ -56,37 +55,7 @@ impl Counters {
     }
 }
 
-/// A set of node indices that many threads insert into (one bit per node).
-pub(crate) struct NodeSet {
-    bits: Vec<AtomicU64>,
-}
-
-impl NodeSet {
-    pub fn new(n: usize) -> NodeSet {
-        NodeSet {
-            bits: (0..n.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
-        }
-    }
-    /// Insert; true when it was not there before.
-    #[inline]
-    pub fn insert(&self, i: usize) -> bool {
-        let (w, b) = (i / 64, 1u64 << (i % 64));
-        if self.bits[w].load(Ordering::Relaxed) & b != 0 {
-            return false;
-        }
-        self.bits[w].fetch_or(b, Ordering::Relaxed) & b == 0
-    }
-    #[inline]
-    pub fn contains(&self, i: usize) -> bool {
-        self.bits[i / 64].load(Ordering::Relaxed) & (1u64 << (i % 64)) != 0
-    }
-    pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
-        self.bits.iter().enumerate().flat_map(|(w, a)| {
-            let v = a.load(Ordering::Relaxed);
-            (0..64).filter(move |b| v & (1 << b) != 0).map(move |b| w * 64 + b)
-        })
-    }
-}
+pub(crate) use crate::sparse::NodeSet;
 
 /// What one frame shares between all its packets.
 pub(crate) struct Frame<'a> {

@@ -39,7 +39,6 @@ use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
 use rayon::prelude::*;
 use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -162,6 +161,9 @@ impl ConvertReport {
         self.input_bytes as f64 / 1e6 / self.seconds.max(1e-9)
     }
 }
+
+/// Nodes encoded per write of the metadata file.
+const OCTREE_CHUNK_NODES: usize = 1 << 16;
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
@@ -291,6 +293,11 @@ impl Ctx<'_> {
 /// Reads a box of one level's voxels into a row-major (x fastest) typed buffer.
 trait BoxReader<T>: Sync {
     fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError>;
+    /// The value every voxel of the box holds, when that is known without reading it (then
+    /// `read` would give exactly that value everywhere).
+    fn constant(&self, _origin: [u64; 3], _size: [u64; 3]) -> Option<T> {
+        None
+    }
 }
 
 /// Level 0: the user's source, with the f32 policy applied (+-Inf clamped to +-f32::MAX).
@@ -316,13 +323,64 @@ impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
         }
         Ok(())
     }
+
+    fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
+        // A sequential source is read strictly in order: no hints.
+        if self.source.sequential() {
+            return None;
+        }
+        let bytes = self.source.constant_box(origin, size)?;
+        if bytes.len() != T::DTYPE.size() {
+            return None;
+        }
+        let mut v = [T::from_le_slice(&bytes)];
+        if T::DTYPE.is_float() {
+            let f: &mut [f32] = bytemuck::cast_slice_mut(&mut v);
+            if f[0].is_infinite() {
+                f[0] = f[0].signum() * f32::MAX;
+            }
+        }
+        Some(v[0])
+    }
 }
 
 /// An already written level, read back brick by brick from the temporary data file.
 struct LevelReader<'a, T> {
     ctx: &'a Ctx<'a>,
     level: usize,
-    tree: &'a Octree<T>,
+    /// The nodes (and constant values) of every level up to `level`, by global node index.
+    nodes: &'a [Node],
+    consts: &'a [T],
+}
+
+impl<T: Voxel> LevelReader<'_, T> {
+    /// The value of every voxel of `[origin, origin+size)` when all the bricks holding them are
+    /// constant with the same bits: read from the octree, no voxel touched.
+    fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
+        let g = self.ctx.geometry;
+        let lg = g.level(self.level);
+        let c = self.ctx.brick - 1;
+        // Voxel v lies in brick min(v / c, last), so these bricks hold the whole box.
+        let range =
+            |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=((origin[a] + size[a] - 1) / c).min(lg.bricks[a] - 1);
+        let mut value: Option<T> = None;
+        for bz in range(2) {
+            for by in range(1) {
+                for bx in range(0) {
+                    let ni = g.node_index(self.level, [bx, by, bz]) as usize;
+                    if self.nodes[ni].offset != NOT_STORED {
+                        return None;
+                    }
+                    let v = self.consts[ni];
+                    match value {
+                        Some(w) if w.bits() != v.bits() => return None,
+                        _ => value = Some(v),
+                    }
+                }
+            }
+        }
+        value
+    }
 }
 
 impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
@@ -361,10 +419,10 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                 for bx in range(0) {
                     let (x0, x1) = owned(0, bx);
                     let ni = g.node_index(self.level, [bx, by, bz]) as usize;
-                    let node = &self.tree.nodes[ni];
+                    let node = &self.nodes[ni];
                     let bo = g.brick_origin([bx, by, bz]);
                     if node.offset == NOT_STORED {
-                        let v = self.tree.consts[ni];
+                        let v = self.consts[ni];
                         for z in z0..=z1 {
                             for y in y0..=y1 {
                                 let row = ((z - z0) * size[1] + (y - origin[1])) * size[0];
@@ -433,6 +491,18 @@ fn tap3(a: f64, b: f64, c: f64) -> f64 {
     (0.25 * a + 0.5 * b) + 0.25 * c
 }
 
+/// What the filter makes of a region where every input is `v`, in the same operations as
+/// [`CoarseReader::read`] (so the bits are the same: `v` itself for every finite value).
+fn filter_constant<T: Voxel>(v: T) -> T {
+    let f = v.to_f64();
+    let x = tap3(f, f, f);
+    let y = tap3(x, x, x);
+    let mut acc = 0.25 * y;
+    acc += 0.5 * y;
+    acc += 0.25 * y;
+    T::from_f64(acc)
+}
+
 /// The fine box (level l) needed for the coarse box `[origin, origin+size)` at level l+1.
 fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) -> ([u64; 3], [u64; 3]) {
     let lo = [0, 1, 2].map(|a| (2 * origin[a]).saturating_sub(1).min(fine_dims[a] - 1));
@@ -493,6 +563,15 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
         );
         self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
         Ok(())
+    }
+
+    /// A coarse box is constant when the fine voxels its filter reads are all one value that the
+    /// filter keeps (every finite value; a NaN may change its bits). Its direct error is then 0,
+    /// exactly what `read` would measure.
+    fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
+        let (flo, fsize) = fine_box(origin, size, self.fine_dims);
+        let v = self.fine.constant(flo, fsize)?;
+        (filter_constant(v).bits() == v.bits()).then_some(v)
     }
 }
 
@@ -675,22 +754,7 @@ fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
     let fb = first.bits();
     let constant = brick.iter().all(|v| v.bits() == fb);
     if constant {
-        let v = first.to_f64();
-        return BrickResult {
-            node,
-            node_rec: Node {
-                range_min: f64::INFINITY,
-                range_max: f64::NEG_INFINITY,
-                brick_min: v,
-                brick_max: v,
-                offset: NOT_STORED,
-                crc: 0,
-                flags: 0,
-                err_max: 0.0,
-                err_rms: 0.0,
-            },
-            value: first,
-        };
+        return constant_brick(node, first);
     }
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in brick.iter() {
@@ -729,6 +793,26 @@ fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
     }
 }
 
+/// The result of a brick whose every voxel is `value` (not stored).
+fn constant_brick<T: Voxel>(node: usize, value: T) -> BrickResult<T> {
+    let v = value.to_f64();
+    BrickResult {
+        node,
+        node_rec: Node {
+            range_min: f64::INFINITY,
+            range_max: f64::NEG_INFINITY,
+            brick_min: v,
+            brick_max: v,
+            offset: NOT_STORED,
+            crc: 0,
+            flags: 0,
+            err_max: 0.0,
+            err_rms: 0.0,
+        },
+        value,
+    }
+}
+
 /// Make, check and write `bricks` (of `level`, in node order): workers build and check up to
 /// `scratch.len()` bricks at once, then their offsets are assigned in node order and they are
 /// written in parallel. So the data file is the same for any thread count and any tiling.
@@ -738,10 +822,10 @@ fn write_bricks<T: Voxel>(
     level: usize,
     bricks: &[[u64; 3]],
     scratch: &mut [Vec<T>],
-    make: impl Fn([u64; 3], &BrickIndexer, &mut Vec<T>) + Sync,
-) -> Result<Vec<BrickResult<T>>, VolumeError> {
+    make: impl Fn([u64; 3], &BrickIndexer, &mut Vec<T>) -> Result<Option<T>, VolumeError> + Sync,
+    sink: &mut dyn FnMut(BrickResult<T>),
+) -> Result<(), VolumeError> {
     let g = ctx.geometry;
-    let mut all = Vec::with_capacity(bricks.len());
     for chunk in bricks.chunks(scratch.len()) {
         let scratch = &mut scratch[..chunk.len()];
         let mut results: Vec<BrickResult<T>> = pool.install(|| {
@@ -750,11 +834,14 @@ fn write_bricks<T: Voxel>(
                 .zip(scratch.par_iter_mut())
                 .map(|(&bi, buf)| {
                     let node = g.node_index(level, bi) as usize;
-                    make(bi, ctx.indexer(node), buf);
-                    finish_brick(node, buf)
+                    // `Some`: the brick is known constant, and `buf` was left alone.
+                    Ok(match make(bi, ctx.indexer(node), buf)? {
+                        Some(v) => constant_brick(node, v),
+                        None => finish_brick(node, buf),
+                    })
                 })
-                .collect()
-        });
+                .collect::<Result<_, VolumeError>>()
+        })?;
         for r in results.iter_mut().filter(|r| r.node_rec.offset != NOT_STORED) {
             let len = (ctx.indexer(r.node).voxels() * T::DTYPE.size()) as u64;
             let offset = ctx.next_offset.load(Ordering::Relaxed);
@@ -772,9 +859,9 @@ fn write_bricks<T: Voxel>(
                         .map_err(|e| write_error(ctx.data_path, e))
                 })
         })?;
-        all.extend(results);
+        results.into_iter().for_each(&mut *sink);
     }
-    Ok(all)
+    Ok(())
 }
 
 fn write_error(path: &Path, e: std::io::Error) -> VolumeError {
@@ -788,7 +875,40 @@ fn write_error(path: &Path, e: std::io::Error) -> VolumeError {
     }
 }
 
-/// Build every brick of `level`, reading its voxels through `reader` tile by tile, on `pool`.
+/// What the reader hands the workers for one tile.
+enum TileData<T> {
+    /// Every voxel of the tile is this value: its bricks are made without any voxel.
+    Constant(T),
+    /// Some bricks are known constant (`Some`, in the tile's brick order): those are made
+    /// without voxels and the others read one by one.
+    Bricks(Vec<Option<T>>),
+    /// The tile's voxels, row-major over its box.
+    Full(Vec<T>),
+}
+
+/// The bricks of a tile, in node order.
+fn tile_bricks(t: &Tile) -> Vec<[u64; 3]> {
+    let mut bricks = Vec::new();
+    for z in t.b0[2]..t.b1[2] {
+        for y in t.b0[1]..t.b1[1] {
+            for x in t.b0[0]..t.b1[0] {
+                bricks.push([x, y, z]);
+            }
+        }
+    }
+    bricks
+}
+
+/// The voxel box of one brick: its origin and valid extent.
+fn brick_box(g: &Geometry, level: usize, bi: [u64; 3]) -> ([u64; 3], [u64; 3]) {
+    (g.brick_origin(bi), g.brick_valid(level, bi))
+}
+
+/// Build every brick of `level`, reading its voxels through `reader` tile by tile, on `pool`,
+/// into `out` (the level's nodes and constant values, indexed from the level's first node).
+/// A tile or brick the reader knows to be constant is made without reading its voxels; the
+/// result is the same bytes. Returns the nodes made that way (their direct error is 0).
+#[allow(clippy::too_many_arguments)]
 fn build_level<T: Voxel>(
     ctx: &Ctx<'_>,
     pool: &rayon::ThreadPool,
@@ -796,11 +916,19 @@ fn build_level<T: Voxel>(
     reader: &dyn BoxReader<T>,
     tb: [u64; 3],
     carry_planes: bool,
-) -> Result<Vec<BrickResult<T>>, VolumeError> {
+    out: (&mut [Node], &mut [T]),
+) -> Result<Vec<usize>, VolumeError> {
     let g = ctx.geometry;
     let lg = *g.level(level);
     let c = ctx.brick - 1;
     let vs = T::DTYPE.size() as u64;
+    let first = lg.first_node as usize;
+    let (out_nodes, out_consts) = out;
+    let mut known = Vec::new();
+    let mut store = |r: BrickResult<T>| {
+        out_nodes[r.node - first] = r.node_rec;
+        out_consts[r.node - first] = r.value;
+    };
     let mut tiles = Vec::new();
     for z in (0..lg.bricks[2]).step_by(tb[2] as usize) {
         for y in (0..lg.bricks[1]).step_by(tb[1] as usize) {
@@ -814,9 +942,8 @@ fn build_level<T: Voxel>(
     let whole_slabs = tb[0] == lg.bricks[0] && tb[1] == lg.bricks[1];
     let carry = carry_planes && whole_slabs;
     let stop = AtomicBool::new(false);
-    let mut all = Vec::with_capacity(lg.brick_count() as usize);
     std::thread::scope(|s| -> Result<(), VolumeError> {
-        type Full<T> = Result<(Tile, Vec<T>), VolumeError>;
+        type Full<T> = Result<(Tile, TileData<T>), VolumeError>;
         let (full_tx, full_rx) = mpsc::sync_channel::<Full<T>>(2);
         let (empty_tx, empty_rx) = mpsc::channel::<Vec<T>>();
         for _ in 0..2 {
@@ -831,8 +958,32 @@ fn build_level<T: Voxel>(
                 if stop_r.load(Ordering::Relaxed) {
                     return;
                 }
-                let Ok(mut buf) = empty_rx.recv() else { return };
                 let (lo, size) = tile_box(t, lg.dims, c);
+                // Known constant, whole or in part: nothing to read here.
+                let hint = match reader.constant(lo, size) {
+                    Some(v) => Some(TileData::Constant(v)),
+                    None => {
+                        let per_brick: Vec<Option<T>> = tile_bricks(t)
+                            .into_iter()
+                            .map(|bi| {
+                                let (o, e) = brick_box(g, level, bi);
+                                reader.constant(o, e)
+                            })
+                            .collect();
+                        // Brick by brick reads each shared border twice: worth it only when
+                        // most of the tile need not be read.
+                        let known = per_brick.iter().filter(|h| h.is_some()).count();
+                        (2 * known >= per_brick.len()).then_some(TileData::Bricks(per_brick))
+                    }
+                };
+                if let Some(data) = hint {
+                    last_plane = None;
+                    if full_tx.send(Ok((*t, data))).is_err() {
+                        return;
+                    }
+                    continue;
+                }
+                let Ok(mut buf) = empty_rx.recv() else { return };
                 let plane = (size[0] * size[1]) as usize;
                 buf.clear();
                 buf.resize(plane * size[2] as usize, T::default());
@@ -865,7 +1016,7 @@ fn build_level<T: Voxel>(
                     Ok(())
                 })();
                 let failed = r.is_err();
-                if full_tx.send(r.map(|()| (*t, buf))).is_err() || failed {
+                if full_tx.send(r.map(|()| (*t, TileData::Full(buf)))).is_err() || failed {
                     return;
                 }
             }
@@ -875,17 +1026,10 @@ fn build_level<T: Voxel>(
         let result = (|| {
             for _ in 0..tiles.len() {
                 let msg = full_rx.recv().map_err(|_| VolumeError::Cancelled)?;
-                let (t, buf) = msg?;
+                let (t, data) = msg?;
                 ctx.check_cancel()?;
                 let (lo, size) = tile_box(&t, lg.dims, c);
-                let mut bricks = Vec::new();
-                for z in t.b0[2]..t.b1[2] {
-                    for y in t.b0[1]..t.b1[1] {
-                        for x in t.b0[0]..t.b1[0] {
-                            bricks.push([x, y, z]);
-                        }
-                    }
-                }
+                let bricks = tile_bricks(&t);
                 // Tiles cover consecutive runs of the level's node order (`plan_tile` shrinks
                 // y before x and grows z only for whole slabs), so bricks in tile order are in
                 // node order.
@@ -893,10 +1037,59 @@ fn build_level<T: Voxel>(
                     .iter()
                     .enumerate()
                     .all(|(i, &bi)| { g.node_index(level, bi) == g.node_index(level, bricks[0]) + i as u64 }));
-                let results = write_bricks(ctx, pool, level, &bricks, &mut scratch, |bi, ix, out| {
-                    make_brick((&buf, lo, size), g.brick_origin(bi), ix, out)
-                })?;
-                all.extend(results);
+                match data {
+                    TileData::Constant(v) => {
+                        for &bi in &bricks {
+                            let node = g.node_index(level, bi) as usize;
+                            store(constant_brick(node, v));
+                            known.push(node);
+                        }
+                    }
+                    TileData::Bricks(hints) => {
+                        for (&bi, h) in bricks.iter().zip(&hints) {
+                            if h.is_some() {
+                                known.push(g.node_index(level, bi) as usize);
+                            }
+                        }
+                        let index_of = |bi: [u64; 3]| {
+                            (g.node_index(level, bi) - g.node_index(level, bricks[0])) as usize
+                        };
+                        write_bricks(
+                            ctx,
+                            pool,
+                            level,
+                            &bricks,
+                            &mut scratch,
+                            |bi, ix, out| {
+                                if let Some(v) = hints[index_of(bi)] {
+                                    return Ok(Some(v));
+                                }
+                                // Read only this brick's voxels.
+                                let (o, e) = brick_box(g, level, bi);
+                                let mut vox = vec![T::default(); (e[0] * e[1] * e[2]) as usize];
+                                reader.read(o, e, &mut vox)?;
+                                make_brick((&vox, o, e), o, ix, out);
+                                Ok(None)
+                            },
+                            &mut store,
+                        )?;
+                    }
+                    TileData::Full(buf) => {
+                        write_bricks(
+                            ctx,
+                            pool,
+                            level,
+                            &bricks,
+                            &mut scratch,
+                            |bi, ix, out| {
+                                make_brick((&buf, lo, size), g.brick_origin(bi), ix, out);
+                                Ok(None)
+                            },
+                            &mut store,
+                        )?;
+                        let _ = empty_tx.send(buf);
+                    }
+                }
                 // Progress in voxels this tile owns (the shared border counted once overall).
                 let own = [0, 1, 2].map(|a| {
                     let start = t.b0[a] * c;
@@ -908,7 +1101,6 @@ fn build_level<T: Voxel>(
                     end - start
                 });
                 ctx.progress.advance(own[0] * own[1] * own[2] * vs);
-                let _ = empty_tx.send(buf);
             }
             Ok(())
         })();
@@ -919,7 +1111,7 @@ fn build_level<T: Voxel>(
         drop(full_rx);
         result
     })?;
-    Ok(all)
+    Ok(known)
 }
 
 /// Each level-`level` brick's stored error against level 0, from its direct error against the
@@ -1159,30 +1351,33 @@ fn convert_typed<T: Voxel>(
         } else {
             &pool
         };
-        let results = if level == 0 {
-            (
-                build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true)?,
-                Vec::new(),
-            )
+        // This level's nodes are written while the finer ones are read.
+        let lg = *geometry.level(level);
+        let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
+        let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
+        let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
+        let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
+        let errors = if level == 0 {
+            build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true, out)?;
+            Vec::new()
         } else {
             let reader = CoarseReader {
                 fine: LevelReader {
                     ctx: &ctx,
                     level: level - 1,
-                    tree: &tree,
+                    nodes: finer_nodes,
+                    consts: finer_consts,
                 },
                 fine_dims: geometry.level(level - 1).dims,
                 coarse: *geometry.level(level),
                 errors: Default::default(),
             };
-            let results = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false)?;
-            (results, reader.errors.into_inner().unwrap_or_else(|e| e.into_inner()))
+            let known = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false, out)?;
+            let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
+            // A brick known constant from below has direct error 0 (what `read` measures there).
+            errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
+            errors
         };
-        let (results, errors) = results;
-        for r in results {
-            tree.nodes[r.node] = r.node_rec;
-            tree.consts[r.node] = r.value;
-        }
         set_errors(&geometry, level, &mut tree.nodes, &errors);
     }
     finish_octree(&geometry, &mut tree);
@@ -1199,7 +1394,6 @@ fn convert_typed<T: Voxel>(
         vmin = vmin.min(n.range_min);
         vmax = vmax.max(n.range_max);
     }
-    let (octree_bytes, octree_crc) = Header::encode_octree(&tree.nodes);
     let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
     let header = Header {
         dtype: T::DTYPE,
@@ -1212,21 +1406,34 @@ fn convert_typed<T: Voxel>(
         value_max: vmax,
         stored_bricks: stored,
         data_bytes,
-        octree_crc,
+        octree_crc: 0,
     };
     let meta_path = tmp_path.join(META_FILE);
     {
-        let mut f = OpenOptions::new()
+        let f = OpenOptions::new()
             .write(true)
             .create_new(true)
             .open(&meta_path)
             .map_err(VolumeError::io(&meta_path))?;
-        f.write_all(&header.encode(&geometry))
-            .and_then(|()| f.write_all(&octree_bytes))
+        // The octree in pieces (its bytes would double the octree's memory), then the header
+        // with the octree's checksum.
+        let mut crc = 0;
+        let mut pos = voxcast_format::HEADER_BYTES as u64;
+        let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
+        for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
+            let bytes = &mut buf[..nodes.len() * NODE_BYTES];
+            for (n, rec) in nodes.iter().zip(bytes.chunks_exact_mut(NODE_BYTES)) {
+                n.encode(rec);
+            }
+            crc = voxcast_format::checksum_append(crc, bytes);
+            f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
+            pos += bytes.len() as u64;
+        }
+        let header = Header { octree_crc: crc, ..header };
+        f.write_all_at(&header.encode(&geometry), 0)
             .map_err(|e| write_error(&meta_path, e))?;
         f.sync_all().map_err(|e| write_error(&meta_path, e))?;
     }
-    drop(octree_bytes);
     fsync_dir(&tmp_path)?;
 
     // Publish: exchange with the old dataset (or rename into place), fsync the parent.

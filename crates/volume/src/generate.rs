@@ -14,6 +14,11 @@
 //! * `em`: dense, electron-microscopy-like noise: two octaves of value noise plus white noise,
 //!   never 0 and never constant over a brick. Seeded.
 //! * `ml`: the Marschner-Lobb test signal (f_M = 6, alpha = 0.25) over `[-1,1]^3`. Ignores the seed.
+//! * `sparse`: a few (4) small `ct` phantoms, edges 1/16 to 1/28 of the smallest dimension, at
+//!   seeded positions in a background of exactly 0: almost all of a large volume is constant.
+//!
+//! `ct` and `sparse` know where their background is: a box farther than a few voxels from
+//! every object is constant 0 ([`VolumeSource::constant_box`]), so converting them skips it.
 //!
 //! Every kind produces a normalized value `v` in `[0, 1]`, stored as `round(v * max)` for integer
 //! types (`max` the type's largest value, so 0 stays 0 for signed types too) and `v` for `f32`.
@@ -42,11 +47,13 @@ pub enum Kind {
     Em,
     /// The Marschner-Lobb test signal.
     Ml,
+    /// A few small CT-like phantoms in a large empty volume.
+    Sparse,
 }
 
 impl Kind {
     /// Every kind.
-    pub const ALL: [Kind; 3] = [Kind::Ct, Kind::Em, Kind::Ml];
+    pub const ALL: [Kind; 4] = [Kind::Ct, Kind::Em, Kind::Ml, Kind::Sparse];
 
     /// The name used on the command line.
     pub const fn name(self) -> &'static str {
@@ -54,6 +61,7 @@ impl Kind {
             Kind::Ct => "ct",
             Kind::Em => "em",
             Kind::Ml => "ml",
+            Kind::Sparse => "sparse",
         }
     }
 }
@@ -64,7 +72,7 @@ impl FromStr for Kind {
         Kind::ALL
             .into_iter()
             .find(|k| k.name() == s.to_ascii_lowercase())
-            .ok_or_else(|| VolumeError::Invalid(format!("unknown volume kind '{s}' (expected ct, em or ml)")))
+            .ok_or_else(|| VolumeError::Invalid(format!("unknown volume kind '{s}' (expected ct, em, ml or sparse)")))
     }
 }
 
@@ -130,23 +138,38 @@ pub struct Generator {
     dtype: DType,
     seed: u64,
     objects: Vec<Object>,
+    /// Per object, the voxel box outside which it leaves the background alone (lo, hi inclusive).
+    reach: Vec<([f64; 3], [f64; 3])>,
 }
 
 impl Generator {
     /// A generator of `kind` for a `dims` volume of `dtype`. Fails on zero or overflowing dims.
     pub fn new(kind: Kind, dims: [u64; 3], dtype: DType, seed: u64) -> Result<Generator, VolumeError> {
         crate::source::raw_len(dims, dtype, 0)?;
-        let objects = if kind == Kind::Ct {
-            ct_objects(dims, seed)
-        } else {
-            Vec::new()
+        let objects = match kind {
+            Kind::Ct => ct_objects(dims, seed),
+            Kind::Sparse => sparse_objects(dims, seed),
+            Kind::Em | Kind::Ml => Vec::new(),
         };
+        // `ct_row` evaluates an object only where the normalized distance is within
+        // `1 + band` (x rounded out by a voxel each side): two voxels of margin cover that.
+        let reach = objects
+            .iter()
+            .map(|o| {
+                let r = o.radii.map(|r| r * (1.0 + o.band) + 2.0);
+                (
+                    [0, 1, 2].map(|a| o.center[a] - r[a]),
+                    [0, 1, 2].map(|a| o.center[a] + r[a]),
+                )
+            })
+            .collect();
         Ok(Generator {
             kind,
             dims,
             dtype,
             seed,
             objects,
+            reach,
         })
     }
 
@@ -177,7 +200,7 @@ impl Generator {
     /// Normalized values of voxels `x0 .. x0 + out.len()` of row (y, z).
     fn row(&self, y: u64, z: u64, x0: u64, out: &mut [f64]) {
         match self.kind {
-            Kind::Ct => self.ct_row(y, z, x0, out),
+            Kind::Ct | Kind::Sparse => self.ct_row(y, z, x0, out),
             Kind::Em => {
                 for (i, o) in out.iter_mut().enumerate() {
                     let p = [(x0 + i as u64) as f64, y as f64, z as f64];
@@ -270,6 +293,32 @@ impl Generator {
     }
 }
 
+/// The `sparse` kind's objects: four `ct` phantoms of different sizes at seeded positions.
+fn sparse_objects(dims: [u64; 3], seed: u64) -> Vec<Object> {
+    let mut state = mix(seed.wrapping_add(0x5eed_5a5e));
+    let mut rnd = move || {
+        state = mix(state.wrapping_add(0x9e3779b97f4a7c15));
+        (state >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let small = *dims.iter().min().unwrap_or(&1) as f64;
+    let mut objs = Vec::new();
+    for (k, div) in [16.0, 20.0, 24.0, 28.0].into_iter().enumerate() {
+        let edge = (small / div).max(8.0).floor() as u64;
+        // The phantom's corner, so it lies inside the volume (or from 0 when it cannot).
+        let corner = dims.map(|d| {
+            let room = d.saturating_sub(edge) as f64;
+            (room * (0.15 + 0.7 * rnd())).floor()
+        });
+        for mut o in ct_objects([edge; 3], seed.wrapping_add(k as u64 + 1)) {
+            for a in 0..3 {
+                o.center[a] += corner[a];
+            }
+            objs.push(o);
+        }
+    }
+    objs
+}
+
 /// The `ct` phantom's objects for `dims`, from `seed`.
 fn ct_objects(dims: [u64; 3], seed: u64) -> Vec<Object> {
     let mut state = mix(seed.wrapping_add(0x1234_5678));
@@ -339,6 +388,16 @@ impl VolumeSource for Generator {
     }
     fn input_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.dtype.size() as u64
+    }
+    fn constant_box(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<u8>> {
+        if !matches!(self.kind, Kind::Ct | Kind::Sparse) {
+            return None;
+        }
+        let lo = origin.map(|o| o as f64);
+        let hi = [0, 1, 2].map(|a| (origin[a] + size[a] - 1) as f64);
+        let touches = |(rlo, rhi): &([f64; 3], [f64; 3])| (0..3).all(|a| lo[a] <= rhi[a] && hi[a] >= rlo[a]);
+        // The background is 0 in every type (a normalized 0 quantizes to 0).
+        (!self.reach.iter().any(touches)).then(|| vec![0u8; self.dtype.size()])
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         let plane = (size[0] * size[1]) as usize * self.dtype.size();

@@ -30,12 +30,19 @@ impl MappedFile {
     /// prevent.
     pub fn open(path: &Path) -> Result<MappedFile, VolumeError> {
         let file = File::open(path).map_err(VolumeError::io(path))?;
+        Self::open_file(&file, path)
+    }
+
+    /// Map an already open `file` (named `path` in errors) read-only: the same file a caller
+    /// just validated through `pread`, not whatever the path names now. The safety argument
+    /// of [`open`](Self::open) applies.
+    pub fn open_file(file: &File, path: &Path) -> Result<MappedFile, VolumeError> {
         let len = file.metadata().map_err(VolumeError::io(path))?.len();
         let map = if len == 0 {
             None
         } else {
             // SAFETY: see the function's documentation above.
-            Some(unsafe { MmapOptions::new().map(&file) }.map_err(VolumeError::io(path))?)
+            Some(unsafe { MmapOptions::new().map(file) }.map_err(VolumeError::io(path))?)
         };
         Ok(MappedFile {
             map,

@@ -38,6 +38,15 @@ pub trait VolumeSource: Send + Sync {
     /// Bytes of input this source reads in total (for throughput reports).
     fn input_bytes(&self) -> u64;
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError>;
+    /// The value every voxel of `[origin, origin+size)` is known to hold without reading it (its
+    /// `dtype().size()` little-endian bytes, exactly what `read_box` would give), or `None` when
+    /// that is not known (the default). The converter produces the bricks of a known-constant
+    /// box without reading or generating its voxels, so a source must answer `Some` only when it
+    /// is certain: a Zarr chunk that does not exist (its fill value), or a generator's
+    /// background far from every object. Sequential sources are never asked.
+    fn constant_box(&self, _origin: [u64; 3], _size: [u64; 3]) -> Option<Vec<u8>> {
+        None
+    }
 }
 
 /// Bytes of a raw file holding `dims` voxels of `dtype` after `header` bytes, checked.

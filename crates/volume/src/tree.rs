@@ -1,10 +1,64 @@
-//! The tree volume: a converted dataset, memory-mapped, with its octree in memory.
+//! The tree volume: a converted dataset, memory-mapped, octree included.
+//!
+//! Opening streams the metadata file through a small buffer to validate it (checksum and every
+//! node), then maps it: the octree is read in place, so a frame pages in only the nodes it
+//! visits and memory does not grow with the node count. In [`Access::Read`] mode (no maps) the
+//! octree is decoded into memory instead.
 
 use crate::mapped::{CheckedMap, ReadStore};
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
+use std::fs::File;
+use std::os::unix::fs::FileExt;
 use std::path::Path;
-use voxcast_format::{checksum, BrickIndexer, Geometry, Header, Layout, Node, Voxel, HEADER_BYTES};
+use voxcast_format::{
+    checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, Voxel, HEADER_BYTES, NODE_BYTES,
+};
+
+/// Octree records validated (or verified) per read of the metadata file: 3.5 MiB.
+const RECORDS_PER_READ: usize = 1 << 16;
+
+/// Where the octree's nodes are.
+enum Nodes {
+    /// The metadata file, mapped; the records after the header are the nodes.
+    Mapped(MappedFile),
+    /// Decoded into memory (plain-read mode, or a big-endian machine).
+    Owned(Vec<Node>),
+}
+
+impl Nodes {
+    #[inline]
+    fn get(&self) -> &[Node] {
+        match self {
+            // `open` checked the length, the alignment and every record.
+            Nodes::Mapped(m) => bytemuck::cast_slice(&m.bytes()[HEADER_BYTES..]),
+            Nodes::Owned(v) => v,
+        }
+    }
+}
+
+/// Stream the octree records of `file` (after the header) in pieces of [`RECORDS_PER_READ`],
+/// in order: `each(first_index, records)`, until it returns `false`.
+fn for_each_records(
+    file: &File,
+    path: &Path,
+    count: u64,
+    mut each: impl FnMut(u64, &[u8]) -> Result<bool, VolumeError>,
+) -> Result<(), VolumeError> {
+    let mut buf = vec![0u8; RECORDS_PER_READ * NODE_BYTES];
+    let mut first = 0u64;
+    while first < count {
+        let n = (count - first).min(RECORDS_PER_READ as u64) as usize;
+        let bytes = &mut buf[..n * NODE_BYTES];
+        file.read_exact_at(bytes, HEADER_BYTES as u64 + first * NODE_BYTES as u64)
+            .map_err(VolumeError::io(path))?;
+        if !each(first, bytes)? {
+            break;
+        }
+        first += n as u64;
+    }
+    Ok(())
+}
 
 /// One brick's voxels, as the samplers see them.
 #[derive(Debug, Clone, Copy)]
@@ -38,7 +92,7 @@ enum Store {
 pub struct TreeVolume {
     header: Header,
     geometry: Geometry,
-    nodes: Vec<Node>,
+    nodes: Nodes,
     data: Store,
     /// The indexers of every brick shape (index 0 the full brick), at most 8 per level.
     indexers: Vec<BrickIndexer>,
@@ -90,19 +144,44 @@ impl TreeVolume {
     pub fn open_with(dir: impl AsRef<Path>, access: Access) -> Result<TreeVolume, VolumeError> {
         let paths = DatasetPaths::new(dir);
         let meta_path = paths.meta();
-        let meta = std::fs::read(&meta_path).map_err(VolumeError::io(&meta_path))?;
-        let (header, geometry) = Header::decode(&meta).map_err(VolumeError::format(&meta_path))?;
+        let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
+        let meta_len = meta.metadata().map_err(VolumeError::io(&meta_path))?.len();
+        let mut head = vec![0u8; (meta_len as usize).min(HEADER_BYTES)];
+        meta.read_exact_at(&mut head, 0).map_err(VolumeError::io(&meta_path))?;
+        let (header, geometry) = Header::decode(&head).map_err(VolumeError::format(&meta_path))?;
         let expected = header.meta_bytes(&geometry);
-        if meta.len() as u64 != expected {
+        if meta_len != expected {
             return Err(VolumeError::Invalid(format!(
-                "{}: metadata file is {} bytes but its header requires {expected}",
-                meta_path.display(),
-                meta.len()
+                "{}: metadata file is {meta_len} bytes but its header requires {expected}",
+                meta_path.display()
             )));
         }
-        let nodes = header
-            .decode_octree(&geometry, &meta[HEADER_BYTES..])
-            .map_err(VolumeError::format(&meta_path))?;
+        // Validate every record through a small buffer; keep them only where they cannot be
+        // read in place.
+        let in_place = access == Access::Mmap && cfg!(target_endian = "little");
+        let mut check = OctreeCheck::new(&header, &geometry);
+        let mut owned = Vec::new();
+        for_each_records(&meta, &meta_path, geometry.node_count(), |_, bytes| {
+            check.feed(bytes);
+            if !in_place {
+                owned.extend(bytes.chunks_exact(NODE_BYTES).map(Node::decode));
+            }
+            Ok(true)
+        })?;
+        check.finish().map_err(VolumeError::format(&meta_path))?;
+        let nodes = if in_place {
+            let map = MappedFile::open_file(&meta, &meta_path)?;
+            if map.len() != expected || bytemuck::try_cast_slice::<u8, Node>(&map.bytes()[HEADER_BYTES..]).is_err() {
+                return Err(VolumeError::Invalid(format!(
+                    "{}: changed while it was opened",
+                    meta_path.display()
+                )));
+            }
+            map.advise_random();
+            Nodes::Mapped(map)
+        } else {
+            Nodes::Owned(owned)
+        };
         let data_path = paths.data();
         let data = match access {
             Access::Mmap => {
@@ -137,8 +216,11 @@ impl TreeVolume {
     pub fn geometry(&self) -> &Geometry {
         &self.geometry
     }
+    /// Every node, level-major (docs/format.md section 3). Read in place from the mapped
+    /// metadata: touching a node pages in its 4 KiB, so iterate all of them only when needed.
+    #[inline]
     pub fn nodes(&self) -> &[Node] {
-        &self.nodes
+        self.nodes.get()
     }
     pub fn paths(&self) -> &DatasetPaths {
         &self.paths
@@ -179,7 +261,7 @@ impl TreeVolume {
     /// cache (mincore), or already read in [`Access::Read`] mode. Bricks that are not stored are
     /// always "resident" (reading them costs nothing).
     pub fn is_resident(&self, node: usize) -> bool {
-        let n = &self.nodes[node];
+        let n = &self.nodes()[node];
         if n.is_constant() {
             return true;
         }
@@ -209,7 +291,7 @@ impl TreeVolume {
     /// Bytes node `node`'s brick takes in the data file (its valid voxels; 0 when not stored).
     #[inline]
     pub fn stored_bytes(&self, node: usize) -> u64 {
-        if self.nodes[node].is_constant() {
+        if self.nodes()[node].is_constant() {
             0
         } else {
             (self.brick_indexer(node).voxels() * self.header.dtype.size()) as u64
@@ -224,13 +306,13 @@ impl TreeVolume {
     /// The node of brick `b` at level `l` (O(1)).
     #[inline]
     pub fn node(&self, l: usize, b: [u64; 3]) -> &Node {
-        &self.nodes[self.geometry.node_index(l, b) as usize]
+        &self.nodes()[self.geometry.node_index(l, b) as usize]
     }
 
     /// The stored bytes of node `node`'s brick, or `None` when it is not stored.
     #[inline]
     pub fn brick_bytes(&self, node: usize) -> Option<&[u8]> {
-        let n = &self.nodes[node];
+        let n = &self.nodes()[node];
         if n.is_constant() {
             return None;
         }
@@ -248,13 +330,13 @@ impl TreeVolume {
         match self.brick_bytes(node) {
             // Bricks are page-aligned in a page-aligned mapping, so the cast cannot fail.
             Some(b) => Brick::Stored(bytemuck::cast_slice(b), self.brick_indexer(node)),
-            None => Brick::Constant(self.nodes[node].brick_min as f32),
+            None => Brick::Constant(self.nodes()[node].brick_min as f32),
         }
     }
 
     /// Ask the kernel to read node `node`'s brick now (whole brick, asynchronously).
     pub fn prefetch(&self, node: usize) {
-        let n = &self.nodes[node];
+        let n = &self.nodes()[node];
         match &self.data {
             Store::Mapped(m) if !n.is_constant() => m.map().will_need(n.offset, self.stored_bytes(node)),
             _ => {}
@@ -263,31 +345,44 @@ impl TreeVolume {
 
     /// Check every stored brick's checksum, in parallel. Returns the bytes checked, or the first
     /// bad brick (lowest node index).
+    ///
+    /// Memory stays bounded whatever the dataset's size: the octree records are streamed from the
+    /// metadata file and each brick is read with `pread` into a per-thread buffer (a mapped
+    /// dataset's pages would otherwise all stay resident), so it holds one piece of records plus
+    /// a brick per thread.
     pub fn verify(&self, progress: &(dyn Fn(u64) + Sync)) -> Result<u64, VolumeError> {
-        let bad = self
-            .nodes
-            .par_iter()
-            .enumerate()
-            .filter_map(|(i, n)| {
-                // The map's raw bytes: the checked path would hide a bad brick behind zeros.
-                let len = self.stored_bytes(i);
-                let bytes = match &self.data {
-                    _ if n.is_constant() => return None,
-                    Store::Mapped(m) => m.raw(n.offset, len),
-                    Store::Read(r) => r.brick(n.offset, len, n.crc),
-                };
-                let computed = checksum(bytes);
-                progress(bytes.len() as u64);
-                (computed != n.crc).then_some((i, computed))
-            })
-            .min_by_key(|(i, _)| *i);
+        let (meta_path, data_path) = (self.paths.meta(), self.paths.data());
+        let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
+        let data = File::open(&data_path).map_err(VolumeError::io(&data_path))?;
+        let mut bad = None;
+        for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+            let nodes: Vec<Node> = bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect();
+            let found = nodes
+                .par_iter()
+                .enumerate()
+                .filter(|(_, n)| !n.is_constant())
+                .map_init(Vec::new, |buf, (k, n)| {
+                    let i = first as usize + k;
+                    buf.resize(self.stored_bytes(i) as usize, 0);
+                    data.read_exact_at(buf, n.offset).map_err(VolumeError::io(&data_path))?;
+                    let computed = checksum(buf);
+                    progress(buf.len() as u64);
+                    Ok((computed != n.crc).then_some((i, *n, computed)))
+                })
+                .collect::<Result<Vec<_>, VolumeError>>()?
+                .into_iter()
+                .flatten()
+                .min_by_key(|(i, _, _)| *i);
+            // The lowest bad node is in the first piece that has one.
+            bad = found;
+            Ok(bad.is_none())
+        })?;
         match bad {
             None => Ok(self.header.data_bytes),
-            Some((i, computed)) => {
-                let n = &self.nodes[i];
+            Some((i, n, computed)) => {
                 let (level, brick) = self.geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
                 Err(VolumeError::BrickChecksum {
-                    path: self.paths.data(),
+                    path: data_path,
                     node: i as u64,
                     level,
                     brick,
