@@ -21,16 +21,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let meta_bytes = h.meta_bytes(g);
     let output = meta_bytes + h.data_bytes;
     let raw = h.raw_bytes();
+    // Counted from a stream of the records: the mapped octree is never paged in whole.
+    let mut counts = vec![(0u64, 0u64); g.level_count()];
+    tv.for_each_node(|i, n| {
+        if let Some((l, _)) = g.node_position(i as u64) {
+            counts[l].0 += n.is_constant() as u64;
+            counts[l].1 += n.is_homogeneous() as u64;
+        }
+    })?;
     let levels: Vec<_> = g
         .levels()
         .iter()
         .enumerate()
-        .map(|(l, lg)| {
-            let nodes = &tv.nodes()[lg.first_node as usize..(lg.first_node + lg.brick_count()) as usize];
-            let constant = nodes.iter().filter(|n| n.is_constant()).count() as u64;
-            let homogeneous = nodes.iter().filter(|n| n.is_homogeneous()).count() as u64;
-            (l, *lg, constant, homogeneous)
-        })
+        .map(|(l, lg)| (l, *lg, counts[l].0, counts[l].1))
         .collect();
     let total = g.node_count();
     let constant: u64 = levels.iter().map(|l| l.2).sum();

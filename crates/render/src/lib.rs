@@ -30,8 +30,8 @@ mod kernel;
 pub mod lanes;
 pub mod modes;
 mod raw;
-mod sparse;
 pub mod shade;
+mod sparse;
 mod trace;
 pub mod transfer;
 
@@ -485,7 +485,8 @@ const PROBE_STRIDE: u32 = 4;
 /// Run `shade` on every packet of `pw x ph` rays of every tile, in parallel over tiles, and
 /// assemble the `w x h` image. Rays are traced at `ss` times the image's resolution per axis
 /// (`ss` divides [`TILE`]); each pixel is the mean of its `ss x ss` rays in linear colour, rounded
-/// to 8 bits once. A tile keeps only its 8-bit pixels until assembly. `shade` fills lane colours
+/// to 8 bits once. A tile keeps only its 8-bit pixels until its band (one row of tiles) is
+/// copied into the image. `shade` fills lane colours
 /// (row-major within the packet) for ray-image coordinates.
 #[allow(clippy::too_many_arguments)]
 fn run_tiles<F>(
@@ -504,81 +505,92 @@ where
     use rayon::prelude::*;
     let (rw, rh) = (w * ss, h * ss);
     let tiles_x = rw.div_ceil(TILE);
-    let tiles: Vec<(u32, u32)> = (0..rh.div_ceil(TILE))
-        .flat_map(|ty| (0..tiles_x).map(move |tx| (tx, ty)))
-        .collect();
     // Output pixels per tile edge.
     let ob = TILE / ss;
-    let results: Vec<(u32, u32, Vec<u8>, Counters)> = tiles
-        .par_iter()
-        .map(|&(tx, ty)| {
-            let mut cn = Counters::new(levels);
-            let mut out = vec![[0f32; 3]; (TILE * TILE) as usize];
-            // A cancelled frame skips the tiles it has not started.
-            if cancelled(cancel) {
-                return (tx, ty, Vec::new(), cn);
-            }
-            let mut pixels = Vec::with_capacity((pw * ph) as usize);
-            let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
-            for py in (0..TILE).step_by(ph as usize) {
-                for px in (0..TILE).step_by(pw as usize) {
-                    pixels.clear();
-                    for j in 0..ph {
-                        for i in 0..pw {
-                            pixels.push((tx * TILE + px + i, ty * TILE + py + j));
-                        }
-                    }
-                    if pixels[0].0 >= rw || pixels[0].1 >= rh {
-                        continue;
-                    }
-                    shade(&pixels, &mut colors, &mut cn);
-                    for (k, &(x, y)) in pixels.iter().enumerate() {
-                        if x < rw && y < rh {
-                            out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = colors[k];
-                        }
-                    }
-                }
-            }
-            // Box-filter each pixel's rays, then round once.
-            let inv = 1.0 / (ss * ss) as f32;
-            let mut px8 = vec![0u8; (ob * ob * 3) as usize];
-            for j in 0..ob {
-                for i in 0..ob {
-                    let mut c = [0f32; 3];
-                    for sj in 0..ss {
-                        for si in 0..ss {
-                            let o = out[((j * ss + sj) * TILE + i * ss + si) as usize];
-                            for a in 0..3 {
-                                c[a] += o[a];
-                            }
-                        }
-                    }
-                    for a in 0..3 {
-                        let v = if ss == 1 { c[a] } else { c[a] * inv };
-                        px8[((j * ob + i) * 3) as usize + a] = image::to_u8(v);
-                    }
-                }
-            }
-            (tx, ty, px8, cn)
-        })
-        .collect();
-    let mut img = Image::new(w, h);
-    let mut total = Counters::new(levels);
-    for (tx, ty, px8, cn) in results {
-        total.merge(&cn);
-        if px8.is_empty() {
-            continue;
+    let tile = |tx: u32, ty: u32| -> (Vec<u8>, Counters) {
+        let mut cn = Counters::new(levels);
+        let mut out = vec![[0f32; 3]; (TILE * TILE) as usize];
+        // A cancelled frame skips the tiles it has not started.
+        if cancelled(cancel) {
+            return (Vec::new(), cn);
         }
+        let mut pixels = Vec::with_capacity((pw * ph) as usize);
+        let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
+        for py in (0..TILE).step_by(ph as usize) {
+            for px in (0..TILE).step_by(pw as usize) {
+                pixels.clear();
+                for j in 0..ph {
+                    for i in 0..pw {
+                        pixels.push((tx * TILE + px + i, ty * TILE + py + j));
+                    }
+                }
+                if pixels[0].0 >= rw || pixels[0].1 >= rh {
+                    continue;
+                }
+                shade(&pixels, &mut colors, &mut cn);
+                for (k, &(x, y)) in pixels.iter().enumerate() {
+                    if x < rw && y < rh {
+                        out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = colors[k];
+                    }
+                }
+            }
+        }
+        // Box-filter each pixel's rays, then round once.
+        let inv = 1.0 / (ss * ss) as f32;
+        let mut px8 = vec![0u8; (ob * ob * 3) as usize];
         for j in 0..ob {
             for i in 0..ob {
-                let (x, y) = (tx * ob + i, ty * ob + j);
-                if x < w && y < h {
-                    let p = ((y * w + x) * 3) as usize;
-                    let q = ((j * ob + i) * 3) as usize;
-                    img.pixels[p..p + 3].copy_from_slice(&px8[q..q + 3]);
+                let mut c = [0f32; 3];
+                for sj in 0..ss {
+                    for si in 0..ss {
+                        let o = out[((j * ss + sj) * TILE + i * ss + si) as usize];
+                        for a in 0..3 {
+                            c[a] += o[a];
+                        }
+                    }
+                }
+                for a in 0..3 {
+                    let v = if ss == 1 { c[a] } else { c[a] * inv };
+                    px8[((j * ob + i) * 3) as usize + a] = image::to_u8(v);
                 }
             }
         }
+        (px8, cn)
+    };
+    // The image is written band by band (one row of tiles): only the bands being traced hold
+    // their tiles' pixels, not the whole frame twice.
+    let mut img = Image::new(w, h);
+    let band_bytes = (w * ob * 3) as usize;
+    let bands: Vec<Counters> = img
+        .pixels
+        .par_chunks_mut(band_bytes.max(1))
+        .enumerate()
+        .map(|(ty, band)| {
+            let ty = ty as u32;
+            let tiles: Vec<(Vec<u8>, Counters)> = (0..tiles_x).into_par_iter().map(|tx| tile(tx, ty)).collect();
+            let mut total = Counters::new(levels);
+            for (tx, (px8, cn)) in (0..tiles_x).zip(tiles) {
+                total.merge(&cn);
+                if px8.is_empty() {
+                    continue;
+                }
+                for j in 0..ob {
+                    for i in 0..ob {
+                        let (x, y) = (tx * ob + i, ty * ob + j);
+                        if x < w && y < h {
+                            let p = ((j * w + x) * 3) as usize;
+                            let q = ((j * ob + i) * 3) as usize;
+                            band[p..p + 3].copy_from_slice(&px8[q..q + 3]);
+                        }
+                    }
+                }
+            }
+            total
+        })
+        .collect();
+    let mut total = Counters::new(levels);
+    for cn in &bands {
+        total.merge(cn);
     }
     (img, total)
 }

@@ -50,12 +50,18 @@ impl NodeSet {
 
     /// The members in increasing order (only allocated pages are read).
     pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
-        self.pages.iter().enumerate().filter_map(|(p, s)| s.get().map(|w| (p, w))).flat_map(|(p, words)| {
-            words.iter().enumerate().flat_map(move |(w, a)| {
-                let v = a.load(Ordering::Relaxed);
-                (0..64).filter(move |b| v & (1 << b) != 0).map(move |b| p * PAGE + w * 64 + b)
+        self.pages
+            .iter()
+            .enumerate()
+            .filter_map(|(p, s)| s.get().map(|w| (p, w)))
+            .flat_map(|(p, words)| {
+                words.iter().enumerate().flat_map(move |(w, a)| {
+                    let v = a.load(Ordering::Relaxed);
+                    (0..64)
+                        .filter(move |b| v & (1 << b) != 0)
+                        .map(move |b| p * PAGE + w * 64 + b)
+                })
             })
-        })
     }
 
     /// Bytes this set holds now.

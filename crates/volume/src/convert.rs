@@ -1042,18 +1042,20 @@ fn build_level<T: Voxel>(
                         for &bi in &bricks {
                             let node = g.node_index(level, bi) as usize;
                             store(constant_brick(node, v));
-                            known.push(node);
+                            // Level 0 has no errors to set: no list of its (many) nodes.
+                            if level > 0 {
+                                known.push(node);
+                            }
                         }
                     }
                     TileData::Bricks(hints) => {
                         for (&bi, h) in bricks.iter().zip(&hints) {
-                            if h.is_some() {
+                            if h.is_some() && level > 0 {
                                 known.push(g.node_index(level, bi) as usize);
                             }
                         }
-                        let index_of = |bi: [u64; 3]| {
-                            (g.node_index(level, bi) - g.node_index(level, bricks[0])) as usize
-                        };
+                        let index_of =
+                            |bi: [u64; 3]| (g.node_index(level, bi) - g.node_index(level, bricks[0])) as usize;
                         write_bricks(
                             ctx,
                             pool,
@@ -1429,7 +1431,10 @@ fn convert_typed<T: Voxel>(
             f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
             pos += bytes.len() as u64;
         }
-        let header = Header { octree_crc: crc, ..header };
+        let header = Header {
+            octree_crc: crc,
+            ..header
+        };
         f.write_all_at(&header.encode(&geometry), 0)
             .map_err(|e| write_error(&meta_path, e))?;
         f.sync_all().map_err(|e| write_error(&meta_path, e))?;

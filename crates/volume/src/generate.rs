@@ -310,8 +310,8 @@ fn sparse_objects(dims: [u64; 3], seed: u64) -> Vec<Object> {
             (room * (0.15 + 0.7 * rnd())).floor()
         });
         for mut o in ct_objects([edge; 3], seed.wrapping_add(k as u64 + 1)) {
-            for a in 0..3 {
-                o.center[a] += corner[a];
+            for (c, k) in o.center.iter_mut().zip(corner) {
+                *c += k;
             }
             objs.push(o);
         }

@@ -343,6 +343,20 @@ impl TreeVolume {
         }
     }
 
+    /// Call `each(index, node)` for every node in order, reading the records from the metadata
+    /// file through a small buffer: memory stays bounded whatever the octree's size (walking
+    /// [`nodes`](Self::nodes) would page the whole mapped octree in).
+    pub fn for_each_node(&self, mut each: impl FnMut(usize, &Node)) -> Result<(), VolumeError> {
+        let meta_path = self.paths.meta();
+        let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
+        for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+            for (k, rec) in bytes.chunks_exact(NODE_BYTES).enumerate() {
+                each(first as usize + k, &Node::decode(rec));
+            }
+            Ok(true)
+        })
+    }
+
     /// Check every stored brick's checksum, in parallel. Returns the bytes checked, or the first
     /// bad brick (lowest node index).
     ///

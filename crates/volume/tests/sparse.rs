@@ -81,7 +81,10 @@ fn files(dir: &Path) -> (Vec<u8>, Vec<u8>) {
 fn convert_both(src: &dyn VolumeSource, opts: &ConvertOptions, tmp: &Path, name: &str) -> (u64, u64) {
     let hinted = Counted::new(src, true);
     let dense = Counted::new(src, false);
-    let (a, b) = (tmp.join(format!("{name}-fast.vxc")), tmp.join(format!("{name}-dense.vxc")));
+    let (a, b) = (
+        tmp.join(format!("{name}-fast.vxc")),
+        tmp.join(format!("{name}-dense.vxc")),
+    );
     convert(&hinted, &a, opts, &NoProgress).unwrap();
     convert(&dense, &b, opts, &NoProgress).unwrap();
     let (fa, fb) = (files(&a), files(&b));
