@@ -17,7 +17,7 @@ const FILL: u16 = 7;
 
 /// Which chunks exist: a few along a diagonal band, most of the store is missing.
 fn present(c: [u64; 3]) -> bool {
-    (c[0] + c[1] + c[2]) % 5 == 0 && c[2] < 4
+    (c[0] + c[1] + c[2]).is_multiple_of(5) && c[2] < 4
 }
 
 /// Counts every box read and records those lying wholly inside missing chunks.
