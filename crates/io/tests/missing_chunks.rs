@@ -15,9 +15,10 @@ const SHAPE: [u64; 3] = [70, 52, 90]; // x, y, z
 const CHUNK: u64 = 16;
 const FILL: u16 = 7;
 
-/// Which chunks exist: a few along a diagonal band, most of the store is missing.
+/// Which chunks exist: two of the 5 x 4 x 6 (one inside, one at the far corner, whose chunk is
+/// cut by the array's edge); the rest is missing.
 fn present(c: [u64; 3]) -> bool {
-    (c[0] + c[1] + c[2]).is_multiple_of(5) && c[2] < 4
+    c == [1, 1, 2] || c == [4, 3, 5]
 }
 
 /// Counts every box read and records those lying wholly inside missing chunks.
@@ -121,7 +122,7 @@ fn missing_chunks_are_never_read_and_convert_like_the_fill_value() {
     assert!(missing.is_empty(), "boxes read inside missing chunks only: {missing:?}");
     let total: u64 = SHAPE.iter().product();
     let read = counted.voxels.load(Ordering::Relaxed);
-    assert!(read * 2 < total, "read {read} of {total} voxels");
+    assert!(read * 4 < total, "read {read} of {total} voxels");
     for f in ["meta.vxm", "data.vxd"] {
         assert!(
             std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(),
