@@ -33,12 +33,13 @@ pub struct Args {
     /// The input: a raw file (give --dims and --dtype) or a volume the importers recognise.
     #[arg(required_unless_present = "generate")]
     pub input: Option<PathBuf>,
-    /// Convert a synthetic volume made on the fly (ct, em, ml; give --dims and --dtype) instead
-    /// of an input file: no raw file on disk, so volumes larger than the free disk space twice over work.
+    /// Convert a synthetic volume made on the fly (ct, em, ml, sparse; give --dims and --dtype)
+    /// instead of an input file: no raw file on disk, so volumes larger than the free disk space
+    /// twice over work. The empty space of ct and sparse is skipped, not generated.
     #[arg(long, value_name = "KIND", conflicts_with = "input",
           value_parser = |s: &str| s.parse::<Kind>().map_err(|e| e.to_string()))]
     pub generate: Option<Kind>,
-    /// Seed of --generate (ct, em).
+    /// Seed of --generate (ct, em, sparse).
     #[arg(long, default_value_t = 0, requires = "generate")]
     pub seed: u64,
     /// Output dataset directory.

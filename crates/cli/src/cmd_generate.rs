@@ -8,7 +8,8 @@ use voxcast_volume::generate::{generate, Kind};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// What to make: ct (sparse objects in empty space), em (dense noise), ml (Marschner-Lobb).
+    /// What to make: ct (sparse objects in empty space), em (dense noise), ml (Marschner-Lobb),
+    /// sparse (four small ct phantoms in a large empty volume).
     #[arg(value_parser = |s: &str| s.parse::<Kind>().map_err(|e| e.to_string()))]
     pub kind: Kind,
     /// Output raw file (x fastest, little-endian).
@@ -20,7 +21,7 @@ pub struct Args {
     /// Voxel type (u8, i8, u16, i16, u32, f32).
     #[arg(long, value_parser = parse_dtype)]
     pub dtype: DType,
-    /// Seed for the kinds that use one (ct, em).
+    /// Seed for the kinds that use one (ct, em, sparse).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
