@@ -37,6 +37,7 @@ mod raw;
 pub mod settings;
 pub mod shade;
 mod space;
+mod sparse;
 mod stats;
 mod tiles;
 mod trace;
@@ -341,9 +342,10 @@ fn render_typed<T: Voxel>(
             .as_ref()
             .map_or(0, |bs| bs.refused.load(std::sync::atomic::Ordering::Relaxed));
         let spent = budget_state.as_ref().filter(|_| binds).map(|bs| (bs.spent(), refused));
-        (img, cn, prefetched, plan_s, prefetch_s, spent)
+        let state_bytes = candidates.allocated_bytes() + budget_state.as_ref().map_or(0, |bs| bs.allocated_bytes());
+        (img, cn, prefetched, plan_s, prefetch_s, spent, state_bytes)
     })?;
-    let (img, cn, prefetched, plan_s, prefetch_s, spent) = frame_result;
+    let (img, cn, prefetched, plan_s, prefetch_s, spent, state_bytes) = frame_result;
     if cancelled(&settings.cancel) {
         return Err(RenderError::Cancelled);
     }
@@ -377,6 +379,7 @@ fn render_typed<T: Voxel>(
     stats.plan_s = plan_s;
     stats.plan_bricks = plan_only.len() as u64;
     stats.plan_bytes = plan_only.iter().map(|&i| vol.stored_bytes(i)).sum();
+    stats.node_state_bytes = state_bytes + touched.allocated_bytes() + probed.allocated_bytes();
     if let Some((bytes, refused)) = spent {
         stats.budget_limited = true;
         stats.budget_spent_bytes = bytes;

@@ -4,7 +4,6 @@
 //! it, and it uses none of them.
 
 use crate::lanes::exp_neg;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Per-thread counters, merged into [`crate::RenderStats`].
 #[derive(Debug, Clone, Default)]
@@ -41,37 +40,7 @@ impl Counters {
     }
 }
 
-/// A set of node indices that many threads insert into (one bit per node).
-pub(crate) struct NodeSet {
-    bits: Vec<AtomicU64>,
-}
-
-impl NodeSet {
-    pub fn new(n: usize) -> NodeSet {
-        NodeSet {
-            bits: (0..n.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
-        }
-    }
-    /// Insert; true when it was not there before.
-    #[inline]
-    pub fn insert(&self, i: usize) -> bool {
-        let (w, b) = (i / 64, 1u64 << (i % 64));
-        if self.bits[w].load(Ordering::Relaxed) & b != 0 {
-            return false;
-        }
-        self.bits[w].fetch_or(b, Ordering::Relaxed) & b == 0
-    }
-    #[inline]
-    pub fn contains(&self, i: usize) -> bool {
-        self.bits[i / 64].load(Ordering::Relaxed) & (1u64 << (i % 64)) != 0
-    }
-    pub fn iter(&self) -> impl Iterator<Item = usize> + '_ {
-        self.bits.iter().enumerate().flat_map(|(w, a)| {
-            let v = a.load(Ordering::Relaxed);
-            (0..64).filter(move |b| v & (1 << b) != 0).map(move |b| w * 64 + b)
-        })
-    }
-}
+pub(crate) use crate::sparse::NodeSet;
 
 /// A packet of `N` rays in index space; `t` is world length along the ray.
 pub(crate) struct Packet<const N: usize> {

@@ -64,6 +64,9 @@ pub struct RenderStats {
     pub plan_bricks: u64,
     /// Their bytes.
     pub plan_bytes: u64,
+    /// Bytes the frame's per-node bookkeeping held (sets of touched, probed and allowed nodes,
+    /// demand): it grows with the nodes the frame visits, not with the octree.
+    pub node_state_bytes: u64,
     /// Per level, the mean opacity a ray spent in sampled bricks there (index = level).
     pub opacity_by_level: Vec<f64>,
     /// Estimated PSNR in dB against the lossless image (`None`: only exact data was used);
@@ -140,6 +143,7 @@ pub(crate) fn finish_stats(
         plan_s: 0.0,
         plan_bricks: 0,
         plan_bytes: 0,
+        node_state_bytes: 0,
         opacity_by_level: cn.level_opacity.iter().map(|o| o / rays.max(1) as f64).collect(),
         estimated_psnr_db: fidelity::estimate_psnr(cn.err2, rays),
         error_proxy_db: fidelity::error_proxy_db(cn.err2, rays),
