@@ -184,6 +184,9 @@ pub struct Pacer {
     pub seconds_per_pixel: f64,
     /// The scale of the last interactive frame.
     pub scale: f64,
+    /// Whether the last request planned was interactive: a still request that ends a drag needs
+    /// no preview, the drag's last frame already is one.
+    pub after_drag: bool,
 }
 
 impl Default for Pacer {
@@ -191,6 +194,7 @@ impl Default for Pacer {
         Pacer {
             seconds_per_pixel: 2e-7,
             scale: 0.5,
+            after_drag: false,
         }
     }
 }
@@ -215,6 +219,7 @@ impl Pacer {
     pub fn plan(&mut self, job: &Job, contenders: usize) -> Vec<Pass> {
         let (w, h) = (job.settings.width, job.settings.height);
         let s = self.scale_for(w, h, interactive_budget(contenders));
+        let after_drag = std::mem::replace(&mut self.after_drag, job.interactive);
         if job.interactive {
             self.scale = s;
             return vec![Pass {
@@ -224,7 +229,7 @@ impl Pacer {
         }
         let full = self.seconds_per_pixel * w as f64 * h as f64;
         let mut passes = Vec::new();
-        if full > PREVIEW_ABOVE.as_secs_f64() && s < 1.0 {
+        if full > PREVIEW_ABOVE.as_secs_f64() && s < 1.0 && !after_drag {
             passes.push(Pass {
                 scale: s,
                 is_final: false,
@@ -555,6 +560,7 @@ mod tests {
         let mut p = Pacer {
             seconds_per_pixel: 1e-6,
             scale: 1.0,
+            after_drag: false,
         };
         // 60 ms at 1 us per pixel is 60,000 pixels: sqrt(60000 / 1e6) of a 1000x1000 request.
         let s = p.scale_for(1000, 1000, Duration::from_millis(60));
@@ -575,11 +581,18 @@ mod tests {
         let mut p = Pacer {
             seconds_per_pixel: 1e-6,
             scale: 1.0,
+            after_drag: false,
+        };
+        let full = Pass {
+            scale: 1.0,
+            is_final: true,
         };
         let moving = p.plan(&job(true, 1000, 1000), 1);
         assert_eq!(moving.len(), 1);
         assert!(!moving[0].is_final && moving[0].scale < 1.0);
-        // A 1 s full frame gets a preview first.
+        // The still request that ends a drag needs no preview: the drag's last frame is one.
+        assert_eq!(p.plan(&job(false, 1000, 1000), 1), vec![full]);
+        // Otherwise a 1 s full frame gets a preview first.
         let still = p.plan(&job(false, 1000, 1000), 1);
         assert_eq!(still.len(), 2);
         assert_eq!(
@@ -609,6 +622,7 @@ mod tests {
         let mut p = Pacer {
             seconds_per_pixel: 1e-6,
             scale: 1.0,
+            after_drag: false,
         };
         let alone = p.plan(&job(true, 384, 384), 1)[0].scale;
         let crowded = p.plan(&job(true, 384, 384), 8)[0].scale;
