@@ -124,7 +124,7 @@ pub struct RenderSettings {
     /// Force an instruction set (`None`: the best detected).
     pub isa: Option<Isa>,
     /// Cap on the bytes of bricks the frame may read (default [`Budget::Auto`]); once spent,
-    /// rays integrate coarser bricks already within it (see [`budget`]). DVR only: the other
+    /// rays integrate coarser bricks already within it (see [`crate::budget`]). DVR only: the other
     /// modes read level 0 (or `Lod::Level`) unbudgeted.
     pub budget: Budget,
     /// What each ray computes (default DVR).
