@@ -179,6 +179,27 @@ pub struct ZarrSource {
     origin: [f64; 3],
 }
 
+impl ZarrSource {
+    /// The array's index ranges for the volume box `[origin, origin + size)` (the fixed index on
+    /// non-spatial axes); `None` when the box is empty or leaves the volume.
+    fn array_ranges(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<std::ops::Range<u64>>> {
+        let d = self.dims;
+        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {
+            return None;
+        }
+        Some(
+            self.spatial
+                .iter()
+                .zip(&self.fixed)
+                .map(|(s, &f)| match s {
+                    Some(k) => origin[*k]..origin[*k] + size[*k],
+                    None => f..f + 1,
+                })
+                .collect(),
+        )
+    }
+}
+
 impl VolumeSource for ZarrSource {
     fn dims(&self) -> [u64; 3] {
         self.dims
@@ -198,19 +219,7 @@ impl VolumeSource for ZarrSource {
     /// A box whose every chunk (or shard) file is absent holds the fill value: known without
     /// reading or decoding anything.
     fn constant_box(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<u8>> {
-        let d = self.dims;
-        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {
-            return None;
-        }
-        let ranges: Vec<std::ops::Range<u64>> = self
-            .spatial
-            .iter()
-            .zip(&self.fixed)
-            .map(|(s, &f)| match s {
-                Some(k) => origin[*k]..origin[*k] + size[*k],
-                None => f..f + 1,
-            })
-            .collect();
+        let ranges = self.array_ranges(origin, size)?;
         let chunks = self
             .array
             .chunks_in_array_subset(&ArraySubset::new_with_ranges(&ranges))
@@ -234,20 +243,9 @@ impl VolumeSource for ZarrSource {
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         let d = self.dims;
-        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > d[a])) {
-            return Err(VolumeError::Invalid(format!(
-                "box {origin:?}+{size:?} is outside {d:?}"
-            )));
-        }
-        let ranges: Vec<std::ops::Range<u64>> = self
-            .spatial
-            .iter()
-            .zip(&self.fixed)
-            .map(|(s, &f)| match s {
-                Some(k) => origin[*k]..origin[*k] + size[*k],
-                None => f..f + 1,
-            })
-            .collect();
+        let ranges = self
+            .array_ranges(origin, size)
+            .ok_or_else(|| VolumeError::Invalid(format!("box {origin:?}+{size:?} is outside {d:?}")))?;
         let err = |e: String| VolumeError::Invalid(format!("{}: {e}", self.path.display()));
         let subset = ArraySubset::new_with_ranges(&ranges);
         // Every chunk the box touches decompresses within its shape's size, checked first.

@@ -294,16 +294,8 @@ fn shaded_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
             axes: crate::gradient::WorldAxes::of(f.vol),
             g_ref: (crate::settings::GRADIENT_OPACITY_REF as f64 * (f.tables.hi - f.tables.lo)) as f32,
         };
-        let vector = |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| {
-            let mut n = 0;
-            for base in (0..N).step_by(W) {
-                let m = (mask >> base) & (u64::MAX >> (64 - W));
-                if m != 0 {
-                    n += run(pk, base, m);
-                }
-            }
-            n
-        };
+        let vector =
+            |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| by_vector::<N, W>(pk, mask, run);
         match f.isa {
             // SAFETY (both arms): the frame picked this instruction set only after detecting it
             // at run time (a forced setting is capped by `Isa::capped`); the brick is not tiny.
@@ -324,6 +316,25 @@ fn shaded_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
     crate::shade::rays::<T, N>(f, args, l, pk, ta, tb, mask)
 }
 
+/// Run `run` on each `W`-lane group of the packet's `N` lanes that has a lane set in `mask`
+/// (with the group's base lane and its part of the mask); the sum of what it returns.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn by_vector<const N: usize, const W: usize>(
+    pk: &mut Packet<N>,
+    mask: u64,
+    run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64,
+) -> u64 {
+    let mut n = 0;
+    for base in (0..N).step_by(W) {
+        let m = (mask >> base) & (u64::MAX >> (64 - W));
+        if m != 0 {
+            n += run(pk, base, m);
+        }
+    }
+    n
+}
+
 /// Dispatch one brick's lanes to the widest kernel the frame's instruction set and `W` allow.
 #[inline(always)]
 fn brick_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
@@ -336,16 +347,8 @@ fn brick_lanes<T: Voxel, const N: usize, const W: usize, const PRE: bool>(
 ) -> u64 {
     #[cfg(target_arch = "x86_64")]
     {
-        let vector = |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| {
-            let mut n = 0;
-            for base in (0..N).step_by(W) {
-                let m = (mask >> base) & (u64::MAX >> (64 - W));
-                if m != 0 {
-                    n += run(pk, base, m);
-                }
-            }
-            n
-        };
+        let vector =
+            |pk: &mut Packet<N>, run: &dyn Fn(&mut Packet<N>, usize, u64) -> u64| by_vector::<N, W>(pk, mask, run);
         match f.isa {
             // SAFETY (all arms): the frame picked this instruction set only after detecting it
             // at run time (a forced setting is capped by `Isa::capped`).
