@@ -231,9 +231,7 @@ impl Staging {
         }
         Ok(())
     }
-}
 
-impl Staging {
     /// Replacement without `RENAME_EXCHANGE`: the new dataset moves into the old one's directory
     /// as a generation `.gen-ID`, and a `current` link switches to it with one rename, so the name
     /// holds a complete dataset at every instant. Then the old generation is deleted.
@@ -259,9 +257,9 @@ impl Staging {
 
 /// Delete what is dead inside the dataset directory `parent/name`: once its `current` link names a
 /// complete generation, the top-level files and every other generation or half-made link whose
-/// writer is `dead_id` or has no lock file left (a writer that has one is still live, or is
-/// collected when its own lock is).
-fn collect_generations(parent: &Path, name: &str, dead_id: &str) {
+/// writer is `done_id` (a writer past its switch, or a dead one) or has no lock file left (a
+/// writer that has one is still live, or is collected when its own lock is).
+fn collect_generations(parent: &Path, name: &str, done_id: &str) {
     let out = parent.join(name);
     let current = current_generation(&out);
     let Ok(entries) = std::fs::read_dir(&out) else {
@@ -269,7 +267,7 @@ fn collect_generations(parent: &Path, name: &str, dead_id: &str) {
     };
     let current_ok = current.as_ref().is_some_and(|g| is_complete(&out.join(g)));
     let writer_gone =
-        |id: &str| id == dead_id || std::fs::symlink_metadata(parent.join(format!(".{name}{LOCK_TAG}{id}"))).is_err();
+        |id: &str| id == done_id || std::fs::symlink_metadata(parent.join(format!(".{name}{LOCK_TAG}{id}"))).is_err();
     for entry in entries.flatten() {
         let file = entry.file_name();
         let Some(file) = file.to_str() else { continue };
