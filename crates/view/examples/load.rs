@@ -99,7 +99,8 @@ fn loadavg() -> String {
 
 /// `clients` clients for `seconds`; prints their latencies.
 async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32) {
-    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    let start = Instant::now();
+    let end = start + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
     for c in 0..clients {
         tasks.push(tokio::spawn(async move {
@@ -131,18 +132,26 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
                     .await
                     .unwrap();
                 if let Some(l) = wait(&mut s, seq, true, t0).await {
-                    finals.push(l);
+                    finals.push((l, (t0 - start).as_secs_f64()));
                 }
             }
             (moving, finals)
         }));
     }
-    let (mut moving, mut finals) = (Vec::new(), Vec::new());
+    let (mut moving, mut timed) = (Vec::new(), Vec::new());
     for t in tasks {
         let (m, f) = t.await.unwrap();
         moving.extend(m);
-        finals.extend(f);
+        timed.extend(f);
     }
+    let mut finals: Vec<f64> = timed.iter().map(|(l, _)| *l).collect();
+    // The slowest finals and when they were asked for (a burst shows as equal times).
+    timed.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let slowest: Vec<String> = timed
+        .iter()
+        .take(6)
+        .map(|(l, at)| format!("{:.0} ms at {at:.1} s", l * 1e3))
+        .collect();
     println!(
         "{clients} clients, {size}^2, {seconds} s: moving frames n={} median {:.0} ms p95 {:.0} ms; final frames n={} median {:.0} ms p95 {:.0} ms max {:.0} ms",
         moving.len(),
@@ -153,4 +162,5 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
         pct(&mut finals, 0.95) * 1e3,
         pct(&mut finals, 1.0) * 1e3,
     );
+    println!("  slowest finals: {}", slowest.join(", "));
 }

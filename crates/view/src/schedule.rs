@@ -9,6 +9,10 @@
 //! served in the order they asked; since a worker asks for one pass at a time, that order is
 //! round-robin over the sessions. A waiting worker gives up its place as soon as its request is
 //! superseded (`give_up` returns true), so stale passes never hold up others.
+//!
+//! The two slots do not share the cores equally: while a still pass runs or waits, moving passes
+//! render on one thread ([`Scheduler::still_busy`]) and shrink their resolution to keep their
+//! time, so final frames, which cannot shrink, are not slowed to half speed by a stream of drags.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex};
@@ -109,6 +113,13 @@ impl Scheduler {
         st.running_moving + st.queue.iter().filter(|(_, moving)| *moving).count()
     }
 
+    /// Whether a still pass runs or waits now: moving passes then render on one thread, so the
+    /// still pass (which always takes every core) gets the larger share of the machine.
+    pub fn still_busy(&self) -> bool {
+        let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        st.running_still > 0 || st.queue.iter().any(|(_, moving)| !*moving)
+    }
+
     /// Passes waiting for a turn now.
     pub fn waiting(&self) -> usize {
         self.state.lock().unwrap_or_else(|e| e.into_inner()).queue.len()
@@ -150,6 +161,26 @@ mod tests {
             h.join().unwrap();
         }
         assert_eq!(*order.lock().unwrap(), vec![0, 1, 2, 3]);
+    }
+
+    /// Moving passes yield while a still pass runs or waits, and only then.
+    #[test]
+    fn still_busy_follows_running_and_waiting_still_passes() {
+        let s = Arc::new(Scheduler::default());
+        assert!(!s.still_busy());
+        let moving = s.turn(true, || false).unwrap();
+        assert!(!s.still_busy(), "a moving pass alone does not count");
+        let still = s.turn(false, || false).unwrap();
+        assert!(s.still_busy());
+        let s2 = s.clone();
+        let waiter = std::thread::spawn(move || drop(s2.turn(false, || false)));
+        while s.waiting() == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        drop(still);
+        waiter.join().unwrap();
+        assert!(!s.still_busy());
+        drop(moving);
     }
 
     /// A superseded request leaves the queue without a turn.

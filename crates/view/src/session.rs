@@ -180,8 +180,10 @@ pub struct Pass {
 /// The worker's running estimate of render cost, used to size interactive frames.
 #[derive(Debug, Clone, Copy)]
 pub struct Pacer {
-    /// Seconds per pixel of recent frames (exponentially smoothed).
-    pub seconds_per_pixel: f64,
+    /// Thread-seconds per pixel of recent frames (exponentially smoothed): a frame's time times
+    /// the threads it ran on, so passes on fewer threads (see [`Scheduler::still_busy`]) are
+    /// sized from the same estimate.
+    pub thread_seconds_per_pixel: f64,
     /// The scale of the last interactive frame.
     pub scale: f64,
     /// Whether the last request planned was interactive: a still request that ends a drag needs
@@ -192,7 +194,7 @@ pub struct Pacer {
 impl Default for Pacer {
     fn default() -> Self {
         Pacer {
-            seconds_per_pixel: 2e-7,
+            thread_seconds_per_pixel: 4e-7,
             scale: 0.5,
             after_drag: false,
         }
@@ -200,25 +202,28 @@ impl Default for Pacer {
 }
 
 impl Pacer {
-    /// Account a frame of `pixels` that took `seconds`.
-    pub fn observe(&mut self, pixels: u64, seconds: f64) {
-        let spp = seconds / pixels.max(1) as f64;
-        // Small frames have a fixed cost (prefetch, pool start): weight them a little less.
-        self.seconds_per_pixel = 0.5 * self.seconds_per_pixel + 0.5 * spp;
+    /// Account a frame of `pixels` that took `seconds` on `threads` threads.
+    pub fn observe(&mut self, pixels: u64, seconds: f64, threads: usize) {
+        let tspp = seconds * threads.max(1) as f64 / pixels.max(1) as f64;
+        self.thread_seconds_per_pixel = 0.5 * self.thread_seconds_per_pixel + 0.5 * tspp;
     }
 
-    /// The scale whose frame should take `budget` for a `w x h` request.
-    pub fn scale_for(&self, w: u32, h: u32, budget: Duration) -> f64 {
-        let pixels = w as f64 * h as f64;
-        let s = (budget.as_secs_f64() / (self.seconds_per_pixel * pixels).max(1e-12)).sqrt();
+    /// The time a full `w x h` frame should take on `threads` threads.
+    fn full_frame_s(&self, w: u32, h: u32, threads: usize) -> f64 {
+        self.thread_seconds_per_pixel * w as f64 * h as f64 / threads.max(1) as f64
+    }
+
+    /// The scale whose frame should take `budget` on `threads` threads for a `w x h` request.
+    pub fn scale_for(&self, w: u32, h: u32, budget: Duration, threads: usize) -> f64 {
+        let s = (budget.as_secs_f64() / self.full_frame_s(w, h, threads).max(1e-12)).sqrt();
         s.clamp(MIN_SCALE, 1.0)
     }
 
     /// The passes for a request, while `contenders` sessions (this one included) want moving
-    /// frames.
-    pub fn plan(&mut self, job: &Job, contenders: usize) -> Vec<Pass> {
+    /// frames, for a pool of `threads`.
+    pub fn plan(&mut self, job: &Job, contenders: usize, threads: usize) -> Vec<Pass> {
         let (w, h) = (job.settings.width, job.settings.height);
-        let s = self.scale_for(w, h, interactive_budget(contenders));
+        let s = self.scale_for(w, h, interactive_budget(contenders), threads);
         let after_drag = std::mem::replace(&mut self.after_drag, job.interactive);
         if job.interactive {
             self.scale = s;
@@ -227,7 +232,7 @@ impl Pacer {
                 is_final: false,
             }];
         }
-        let full = self.seconds_per_pixel * w as f64 * h as f64;
+        let full = self.full_frame_s(w, h, threads);
         let mut passes = Vec::new();
         if full > PREVIEW_ABOVE.as_secs_f64() && s < 1.0 && !after_drag {
             passes.push(Pass {
@@ -292,32 +297,43 @@ pub const MAX_REFINEMENTS: usize = 24;
 /// The smallest budget a refinement frame grows to (a budget of 0 would otherwise stay 0).
 pub const MIN_REFINE_BUDGET: u64 = 64 << 10;
 
-/// A session's render threads: one rayon pool, built when the session first renders and again
-/// only when a request asks for another thread count, never more threads than cores.
+/// A session's render threads: rayon pools built when the session first needs them and kept,
+/// never more threads than cores. A session holds at most two: one of the size its requests ask
+/// for, and one of a single thread for moving passes while a still pass runs.
 #[derive(Default)]
 pub struct SessionPool {
-    pool: Option<(usize, rayon::ThreadPool)>,
+    pools: Vec<(usize, rayon::ThreadPool)>,
 }
 
 impl SessionPool {
-    /// The pool for a request of `requested` threads (`None`: all cores), capped at the cores.
-    pub fn get(&mut self, requested: Option<usize>) -> Result<&rayon::ThreadPool, String> {
+    /// The threads a request of `requested` threads (`None`: all cores) gets: capped at the cores.
+    pub fn size_for(requested: Option<usize>) -> usize {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let n = requested.unwrap_or(cores).clamp(1, cores);
-        if self.pool.as_ref().is_none_or(|(k, _)| *k != n) {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(n)
-                .thread_name(|i| format!("voxcast-view-render-{i}"))
-                .build()
-                .map_err(|e| format!("cannot start {n} render threads: {e}"))?;
-            self.pool = Some((n, pool));
-        }
-        Ok(&self.pool.as_ref().expect("just built").1)
+        requested.unwrap_or(cores).clamp(1, cores)
     }
 
-    /// Threads of the pool now (0 before the first render).
+    /// The pool for a request of `requested` threads, see [`size_for`](Self::size_for).
+    pub fn get(&mut self, requested: Option<usize>) -> Result<&rayon::ThreadPool, String> {
+        let n = Self::size_for(requested);
+        if let Some(i) = self.pools.iter().position(|(k, _)| *k == n) {
+            return Ok(&self.pools[i].1);
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .thread_name(|i| format!("voxcast-view-render-{i}"))
+            .build()
+            .map_err(|e| format!("cannot start {n} render threads: {e}"))?;
+        // Keep the single-thread pool and the newest other size.
+        if n > 1 {
+            self.pools.retain(|(k, _)| *k == 1);
+        }
+        self.pools.push((n, pool));
+        Ok(&self.pools.last().expect("just pushed").1)
+    }
+
+    /// Threads held by the session's pools now (0 before the first render).
     pub fn threads(&self) -> usize {
-        self.pool.as_ref().map_or(0, |(n, _)| *n)
+        self.pools.iter().map(|(n, _)| n).sum()
     }
 }
 
@@ -335,9 +351,10 @@ pub fn run_worker<S: Send>(
     let mut pool = SessionPool::default();
     while let Some((mut job, generation)) = mailbox.take() {
         let contenders = scheduler.moving_demand() + 1;
-        let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job, contenders).into();
+        let full_threads = SessionPool::size_for(job.settings.threads);
+        let mut passes: std::collections::VecDeque<Pass> = pacer.plan(&job, contenders, full_threads).into();
         let mut refinements = 0;
-        while let Some(pass) = passes.pop_front() {
+        while let Some(mut pass) = passes.pop_front() {
             let stale = || mailbox.generation() != generation || mailbox.is_closed();
             if stale() {
                 break;
@@ -351,7 +368,14 @@ pub fn run_worker<S: Send>(
             if mailbox.generation() != generation {
                 break;
             }
-            let threads = match pool.get(job.settings.threads) {
+            // A moving pass beside a still one takes one thread, at the scale that keeps its time.
+            let yielding = !pass.is_final && full_threads > 1 && scheduler.still_busy();
+            let requested = if yielding { Some(1) } else { job.settings.threads };
+            if yielding {
+                let (w, h) = (job.settings.width, job.settings.height);
+                pass.scale = pacer.scale_for(w, h, interactive_budget(contenders), 1);
+            }
+            let threads = match pool.get(requested) {
                 Ok(p) => p,
                 Err(e) => {
                     frames.send_replace(Some(Arc::new(Outgoing::Error(e))));
@@ -417,7 +441,9 @@ pub fn render_pass(
         Err(e) => return Some(Outgoing::Error(format!("encoding the frame failed: {e}"))),
     };
     let encode_s = t1.elapsed().as_secs_f64();
-    pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s);
+    // render_pass runs inside the pass's pool: its size is the thread count the time was taken on.
+    let threads = rayon::current_num_threads();
+    pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s, threads);
     let next_budget = if pass.is_final { next_budget(&stats) } else { None };
     let meta = FrameMeta {
         kind: "frame",
@@ -558,28 +584,31 @@ mod tests {
     #[test]
     fn the_pacer_sizes_frames_to_the_budget() {
         let mut p = Pacer {
-            seconds_per_pixel: 1e-6,
+            thread_seconds_per_pixel: 1e-6,
             scale: 1.0,
             after_drag: false,
         };
         // 60 ms at 1 us per pixel is 60,000 pixels: sqrt(60000 / 1e6) of a 1000x1000 request.
-        let s = p.scale_for(1000, 1000, Duration::from_millis(60));
+        let s = p.scale_for(1000, 1000, Duration::from_millis(60), 1);
         assert!((s - 0.06f64.sqrt()).abs() < 1e-9, "{s}");
+        // Two threads render twice the pixels in the same time.
+        let s2 = p.scale_for(1000, 1000, Duration::from_millis(60), 2);
+        assert!((s2 - 0.12f64.sqrt()).abs() < 1e-9, "{s2}");
         // Cheap frames run at full size, very slow ones at the floor.
-        assert_eq!(p.scale_for(10, 10, INTERACTIVE_BUDGET), 1.0);
-        p.seconds_per_pixel = 1.0;
-        assert_eq!(p.scale_for(1000, 1000, INTERACTIVE_BUDGET), MIN_SCALE);
-        // Observing converges to the measured cost.
+        assert_eq!(p.scale_for(10, 10, INTERACTIVE_BUDGET, 1), 1.0);
+        p.thread_seconds_per_pixel = 1.0;
+        assert_eq!(p.scale_for(1000, 1000, INTERACTIVE_BUDGET, 1), MIN_SCALE);
+        // Observing converges to the measured cost per thread: 1 ms for 1000 pixels on 4 threads.
         for _ in 0..40 {
-            p.observe(1000, 1e-3);
+            p.observe(1000, 1e-3, 4);
         }
-        assert!((p.seconds_per_pixel - 1e-6).abs() < 1e-9);
+        assert!((p.thread_seconds_per_pixel - 4e-6).abs() < 1e-9);
     }
 
     #[test]
     fn plans_end_in_one_final_full_frame() {
         let mut p = Pacer {
-            seconds_per_pixel: 1e-6,
+            thread_seconds_per_pixel: 1e-6,
             scale: 1.0,
             after_drag: false,
         };
@@ -587,13 +616,13 @@ mod tests {
             scale: 1.0,
             is_final: true,
         };
-        let moving = p.plan(&job(true, 1000, 1000), 1);
+        let moving = p.plan(&job(true, 1000, 1000), 1, 1);
         assert_eq!(moving.len(), 1);
         assert!(!moving[0].is_final && moving[0].scale < 1.0);
         // The still request that ends a drag needs no preview: the drag's last frame is one.
-        assert_eq!(p.plan(&job(false, 1000, 1000), 1), vec![full]);
+        assert_eq!(p.plan(&job(false, 1000, 1000), 1, 1), vec![full]);
         // Otherwise a 1 s full frame gets a preview first.
-        let still = p.plan(&job(false, 1000, 1000), 1);
+        let still = p.plan(&job(false, 1000, 1000), 1, 1);
         assert_eq!(still.len(), 2);
         assert_eq!(
             still[1],
@@ -604,7 +633,7 @@ mod tests {
         );
         // A fast one goes straight to the final frame.
         assert_eq!(
-            p.plan(&job(false, 50, 50), 1),
+            p.plan(&job(false, 50, 50), 1, 1),
             vec![Pass {
                 scale: 1.0,
                 is_final: true
@@ -620,12 +649,12 @@ mod tests {
         assert_eq!(interactive_budget(8), MOVING_LATENCY / 8);
         assert!(interactive_budget(8) * 8 <= MOVING_LATENCY);
         let mut p = Pacer {
-            seconds_per_pixel: 1e-6,
+            thread_seconds_per_pixel: 1e-6,
             scale: 1.0,
             after_drag: false,
         };
-        let alone = p.plan(&job(true, 384, 384), 1)[0].scale;
-        let crowded = p.plan(&job(true, 384, 384), 8)[0].scale;
+        let alone = p.plan(&job(true, 384, 384), 1, 1)[0].scale;
+        let crowded = p.plan(&job(true, 384, 384), 8, 1)[0].scale;
         let expected = (interactive_budget(8).as_secs_f64() / INTERACTIVE_BUDGET.as_secs_f64()).sqrt();
         assert!((crowded / alone - expected).abs() < 1e-9, "{alone} {crowded}");
     }
@@ -771,6 +800,10 @@ mod tests {
         assert_eq!(p.get(Some(256)).unwrap().current_num_threads(), cores);
         assert_eq!(p.get(None).unwrap().current_num_threads(), cores);
         assert_eq!(p.get(Some(1)).unwrap().current_num_threads(), 1);
-        assert_eq!(p.threads(), 1);
+        // The single-thread pool of moving passes stays beside the full one.
+        let both = if cores == 1 { 1 } else { cores + 1 };
+        assert_eq!(p.threads(), both);
+        assert_eq!(p.get(None).unwrap().current_num_threads(), cores);
+        assert_eq!(p.threads(), both, "no pool was rebuilt");
     }
 }
