@@ -1,11 +1,13 @@
-use crate::{checksum, page_round, DType, FormatError, Geometry, Node, NODE_BYTES, NOT_STORED, PAGE};
+use crate::{checksum, DType, FormatError, Geometry, PAGE};
 use std::fmt;
 use std::str::FromStr;
 
 /// First 8 bytes of every metadata file.
 pub const MAGIC: [u8; 8] = *b"VOXCASTM";
-/// The format version this build writes and reads.
-pub const VERSION: u32 = 2;
+/// The format version this build writes (it also reads version 2).
+pub const VERSION: u32 = 3;
+/// The oldest version this build reads.
+pub const OLDEST_READ: u32 = 2;
 /// Size of the fixed header at the start of the metadata file.
 pub const HEADER_BYTES: usize = 256;
 
@@ -64,6 +66,9 @@ impl FromStr for Layout {
 /// The fixed-size header of the metadata file (see docs/format.md for every byte).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Header {
+    /// The format version the header was read with; [`VERSION`] for one made to be written
+    /// ([`encode`](Header::encode) always writes [`VERSION`]).
+    pub version: u32,
     pub dtype: DType,
     pub layout: Layout,
     /// Brick edge B in voxels (a power of two in 16..=256).
@@ -81,7 +86,7 @@ pub struct Header {
     pub stored_bricks: u64,
     /// Required length of the data file in bytes.
     pub data_bytes: u64,
-    /// CRC32C over the octree records.
+    /// CRC32C over the octree chunk table (version 2: over the octree records).
     pub octree_crc: u32,
 }
 
@@ -114,11 +119,6 @@ impl Header {
     /// Bytes of the level-0 volume as a raw file (W*H*D*size).
     pub fn raw_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.dtype.size() as u64
-    }
-
-    /// Length of the metadata file this header describes.
-    pub fn meta_bytes(&self, geometry: &Geometry) -> u64 {
-        HEADER_BYTES as u64 + geometry.node_count() * NODE_BYTES as u64
     }
 
     /// Encode into the 256-byte header block, checksum included.
@@ -165,7 +165,7 @@ impl Header {
         if version == 1 {
             return Err(FormatError::OldVersion(version));
         }
-        if version != VERSION {
+        if !(OLDEST_READ..=VERSION).contains(&version) {
             return Err(FormatError::UnsupportedVersion(version, VERSION));
         }
         let stored = le_u32(b, HEADER_BYTES - 4);
@@ -223,6 +223,7 @@ impl Header {
             return Err(bad("value range", format!("[{value_min}, {value_max}]")));
         }
         let header = Header {
+            version,
             dtype,
             layout,
             brick,
@@ -264,187 +265,16 @@ impl Header {
         Ok((header, geometry))
     }
 
-    /// Encode the octree records (level-major) and return them with their checksum.
-    pub fn encode_octree(nodes: &[Node]) -> (Vec<u8>, u32) {
-        let mut out = vec![0u8; nodes.len() * NODE_BYTES];
-        for (n, chunk) in nodes.iter().zip(out.chunks_exact_mut(NODE_BYTES)) {
-            n.encode(chunk);
-        }
-        let crc = checksum(&out);
-        (out, crc)
-    }
-
-    /// Decode and validate the octree records that follow the header: checksum, every address
-    /// page-aligned and inside the data file, no brick stored twice, ranges well formed.
-    pub fn decode_octree(&self, geometry: &Geometry, b: &[u8]) -> Result<Vec<Node>, FormatError> {
-        let count = geometry.node_count();
-        let needed = count
-            .checked_mul(NODE_BYTES as u64)
-            .ok_or(FormatError::Overflow("octree size"))?;
-        if (b.len() as u64) < needed {
-            return Err(FormatError::Truncated {
-                what: "octree",
-                needed,
-                actual: b.len() as u64,
-            });
-        }
-        let bytes = &b[..needed as usize];
-        let mut check = OctreeCheck::new(self, geometry);
-        check.feed(bytes);
-        check.finish()?;
-        Ok(bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect())
-    }
-}
-
-/// Validates the octree records piece by piece, so a reader need not hold the whole octree:
-/// the checks of [`Header::decode_octree`] (checksum, dense in-bounds brick addresses, flags,
-/// ranges, errors), with the same error. Feed every record in order, then [`finish`](Self::finish).
-pub struct OctreeCheck<'a> {
-    header: &'a Header,
-    geometry: &'a Geometry,
-    /// Records seen so far.
-    index: u64,
-    crc: u32,
-    /// Where the next stored brick must start: stored bricks in node order are dense (each
-    /// starts at the page-rounded end of the one before it, the first at 0), so no two overlap
-    /// and the data file has no gaps.
-    next: u64,
-    stored: u64,
-    /// The first bad record; reported only when the checksum matches (a flipped bit is a
-    /// checksum error, as when the whole octree is checked at once).
-    first_error: Option<FormatError>,
-}
-
-impl<'a> OctreeCheck<'a> {
-    pub fn new(header: &'a Header, geometry: &'a Geometry) -> OctreeCheck<'a> {
-        OctreeCheck {
-            header,
-            geometry,
-            index: 0,
-            crc: 0,
-            next: 0,
-            stored: 0,
-            first_error: None,
-        }
-    }
-
-    /// The next records, a whole number of them (`bytes.len()` a multiple of [`NODE_BYTES`]).
-    pub fn feed(&mut self, bytes: &[u8]) {
-        self.crc = crate::checksum_append(self.crc, bytes);
-        for chunk in bytes.chunks_exact(NODE_BYTES) {
-            let i = self.index;
-            self.index += 1;
-            if self.first_error.is_some() {
-                continue;
-            }
-            if let Err(e) = self.check(i, &Node::decode(chunk)) {
-                self.first_error = Some(e);
-            }
-        }
-    }
-
-    fn check(&mut self, i: u64, n: &Node) -> Result<(), FormatError> {
-        let (level, brick) = self.geometry.node_position(i).unwrap_or((0, [0; 3]));
-        let fail = |why: String| FormatError::BadNode {
-            index: i,
-            level: level as u32,
-            brick,
-            why,
-        };
-        if n.offset != NOT_STORED {
-            if n.offset != self.next {
-                return Err(fail(format!(
-                    "brick offset {} but the bricks before it end at byte {} (rounded to a page)",
-                    n.offset, self.next
-                )));
-            }
-            let end = n
-                .offset
-                .checked_add(self.header.stored_bytes(self.geometry, level, brick))
-                .ok_or(FormatError::Overflow("brick end"))?;
-            if end > self.header.data_bytes {
-                return Err(fail(format!(
-                    "brick ends at byte {end}, past the data size {}",
-                    self.header.data_bytes
-                )));
-            }
-            self.next = page_round(end);
-            self.stored += 1;
-        } else if n.crc != 0 {
-            return Err(fail("a brick that is not stored has a checksum".into()));
-        }
-        if n.flags & !Node::KNOWN_FLAGS != 0 {
-            return Err(fail(format!("unknown flags {:#x}", n.flags)));
-        }
-        let range_ok = |lo: f64, hi: f64| {
-            (lo == f64::INFINITY && hi == f64::NEG_INFINITY) || (lo.is_finite() && hi.is_finite() && lo <= hi)
-        };
-        if !(n.err_max.is_finite() && n.err_max >= 0.0 && n.err_rms.is_finite() && n.err_rms >= 0.0) {
-            return Err(fail(format!("bad stored error (max {}, rms {})", n.err_max, n.err_rms)));
-        }
-        if !range_ok(n.range_min, n.range_max) {
-            return Err(fail(format!("bad subtree range [{}, {}]", n.range_min, n.range_max)));
-        }
-        let brick_ok = range_ok(n.brick_min, n.brick_max)
-            || (n.offset == NOT_STORED && n.brick_min.is_nan() && n.brick_max.is_nan());
-        if !brick_ok {
-            return Err(fail(format!("bad brick range [{}, {}]", n.brick_min, n.brick_max)));
-        }
-        if n.offset == NOT_STORED && !(n.brick_min == n.brick_max || n.brick_min.is_nan()) {
-            return Err(fail("a brick that is not stored must have one value".into()));
-        }
-        Ok(())
-    }
-
-    /// The verdict once every record was fed.
-    pub fn finish(self) -> Result<(), FormatError> {
-        let needed = self.geometry.node_count();
-        if self.index != needed {
-            return Err(FormatError::Truncated {
-                what: "octree",
-                needed: needed.saturating_mul(NODE_BYTES as u64),
-                actual: self.index * NODE_BYTES as u64,
-            });
-        }
-        if self.crc != self.header.octree_crc {
-            return Err(FormatError::Checksum {
-                what: "octree",
-                stored: self.header.octree_crc,
-                computed: self.crc,
-            });
-        }
-        if let Some(e) = self.first_error {
-            return Err(e);
-        }
-        if self.next != self.header.data_bytes {
-            return Err(FormatError::BadField {
-                field: "data_bytes",
-                why: format!(
-                    "header says {} but the stored bricks end at {}",
-                    self.header.data_bytes, self.next
-                ),
-            });
-        }
-        if self.stored != self.header.stored_bricks {
-            return Err(FormatError::BadField {
-                field: "stored_bricks",
-                why: format!(
-                    "header says {} but the octree addresses {}",
-                    self.header.stored_bricks, self.stored
-                ),
-            });
-        }
-        Ok(())
-    }
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use crate::{page_round, Node, NOT_STORED};
 
-    fn sample() -> (Header, Geometry, Vec<Node>) {
-        let dims = [100, 70, 40];
-        let g = Geometry::new(dims, 32).unwrap();
+    /// A header and octree of `dims` with B = `brick`: every third node stored, 2-byte voxels.
+    pub(crate) fn sample_of(dims: [u64; 3], brick: u64) -> (Header, Geometry, Vec<Node>) {
+        let g = Geometry::new(dims, brick).unwrap();
         let mut nodes = Vec::new();
         let (mut stored, mut end) = (0, 0);
         for i in 0..g.node_count() {
@@ -466,11 +296,12 @@ mod tests {
                 end = page_round(end + 2 * g.brick_stored_voxels(l, b));
             }
         }
-        let (_, crc) = Header::encode_octree(&nodes);
+        let (_, crc) = Header::encode_octree(&nodes, end);
         let h = Header {
+            version: VERSION,
             dtype: DType::U16,
             layout: Layout::Morton,
-            brick: 32,
+            brick,
             dims,
             spacing: [1.0, 1.0, 2.5],
             origin: [0.0; 3],
@@ -483,88 +314,63 @@ mod tests {
         (h, g, nodes)
     }
 
-    /// Issue 16: bricks are dense in node order with page rounding; a gap, an overlap or a
-    /// data size that disagrees is an error.
-    #[test]
-    fn brick_offsets_must_be_dense() {
-        let (h, g, nodes) = sample();
-        let check = |h: &Header, nodes: &[Node]| {
-            let (oct, crc) = Header::encode_octree(nodes);
-            let h = Header {
-                octree_crc: crc,
-                ..h.clone()
-            };
-            h.decode_octree(&g, &oct).map(|_| ())
-        };
-        check(&h, &nodes).unwrap();
-        let stored: Vec<usize> = (0..nodes.len()).filter(|&i| !nodes[i].is_constant()).collect();
-        // An edge brick takes less than a full one: [100, 70, 40] with B = 32 has edge bricks.
-        assert!(stored
-            .windows(2)
-            .any(|w| nodes[w[1]].offset - nodes[w[0]].offset < h.brick_bytes()));
-        for (what, delta) in [("gap", PAGE as i64), ("overlap", -(PAGE as i64))] {
-            let mut bad = nodes.clone();
-            bad[stored[1]].offset = (bad[stored[1]].offset as i64 + delta) as u64;
-            assert!(check(&h, &bad).is_err(), "{what} not detected");
-        }
-        let short = Header {
-            data_bytes: h.data_bytes - PAGE,
-            ..h.clone()
-        };
-        assert!(check(&short, &nodes).is_err());
+    fn sample() -> (Header, Geometry, Vec<Node>) {
+        sample_of([100, 70, 40], 32)
     }
 
     #[test]
     fn header_round_trip() {
-        let (h, g, nodes) = sample();
+        let (h, g, _) = sample();
         let bytes = h.encode(&g);
         let (back, g2) = Header::decode(&bytes).unwrap();
         assert_eq!(back, h);
         assert_eq!(g2, g);
-        let (oct, _) = Header::encode_octree(&nodes);
-        assert_eq!(back.decode_octree(&g, &oct).unwrap(), nodes);
     }
 
     #[test]
     fn every_flipped_bit_is_caught() {
-        let (h, g, nodes) = sample();
+        let (h, g, _) = sample();
         let bytes = h.encode(&g);
         for i in 0..HEADER_BYTES * 8 {
             let mut b = bytes;
             b[i / 8] ^= 1 << (i % 8);
             assert!(Header::decode(&b).is_err(), "bit {i} flip not detected");
         }
-        let (oct, _) = Header::encode_octree(&nodes);
-        for i in (0..oct.len() * 8).step_by(7) {
-            let mut o = oct.clone();
-            o[i / 8] ^= 1 << (i % 8);
-            assert!(h.decode_octree(&g, &o).is_err(), "octree bit {i} flip not detected");
-        }
+    }
+
+    fn with_version(h: &Header, g: &Geometry, version: u32) -> [u8; HEADER_BYTES] {
+        let mut b = h.encode(g);
+        b[8..12].copy_from_slice(&version.to_le_bytes());
+        let crc = checksum(&b[..252]);
+        b[252..256].copy_from_slice(&crc.to_le_bytes());
+        b
     }
 
     #[test]
     fn version_1_datasets_are_refused_with_a_reconvert_message() {
         let (h, g, _) = sample();
-        let mut b = h.encode(&g);
-        b[8..12].copy_from_slice(&1u32.to_le_bytes());
-        let crc = checksum(&b[..252]);
-        b[252..256].copy_from_slice(&crc.to_le_bytes());
-        let e = Header::decode(&b).unwrap_err();
+        let e = Header::decode(&with_version(&h, &g, 1)).unwrap_err();
         assert!(matches!(e, FormatError::OldVersion(1)), "{e}");
         assert!(e.to_string().contains("convert the source again"), "{e}");
+        let e = Header::decode(&with_version(&h, &g, VERSION + 1)).unwrap_err();
+        assert!(matches!(e, FormatError::UnsupportedVersion(..)), "{e}");
+    }
+
+    #[test]
+    fn version_2_headers_are_read_and_say_so() {
+        let (h, g, _) = sample();
+        let (back, _) = Header::decode(&with_version(&h, &g, 2)).unwrap();
+        assert_eq!(back.version, 2);
+        assert_eq!(back.chunk_count(&g), 0, "version 2 has no chunk table");
+        assert!(h.chunk_count(&g) > 0);
     }
 
     #[test]
     fn truncation_is_an_error() {
-        let (h, g, nodes) = sample();
+        let (h, g, _) = sample();
         let bytes = h.encode(&g);
         assert!(matches!(
             Header::decode(&bytes[..100]),
-            Err(FormatError::Truncated { .. })
-        ));
-        let (oct, _) = Header::encode_octree(&nodes);
-        assert!(matches!(
-            h.decode_octree(&g, &oct[..oct.len() - 1]),
             Err(FormatError::Truncated { .. })
         ));
     }

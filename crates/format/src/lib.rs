@@ -21,11 +21,15 @@ mod geometry;
 mod header;
 mod morton;
 mod node;
+mod octree;
 
 pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
-pub use header::{Header, Layout, OctreeCheck, HEADER_BYTES, MAGIC, VERSION};
+pub use header::{Header, Layout, HEADER_BYTES, MAGIC, OLDEST_READ, VERSION};
+pub use octree::{
+    chunk_count, chunk_nodes, ChunkTableBuilder, OctreeCheck, OctreeChunk, CHUNK_ENTRY_BYTES, CHUNK_NODES,
+};
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};
 

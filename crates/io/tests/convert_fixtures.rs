@@ -101,7 +101,7 @@ fn converted_fixtures_equal_converted_raw() {
                 n.flags,
             )
         };
-        if ta.nodes().iter().map(key).ne(tb.nodes().iter().map(key)) {
+        if ta.iter_nodes().map(key).ne(tb.iter_nodes().map(key)) {
             failures.push(format!("{}: octrees differ", c.name));
             continue;
         }

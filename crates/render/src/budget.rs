@@ -119,7 +119,7 @@ const DEMAND_SCALE: f32 = (1 << 20) as f32;
 
 impl BudgetState {
     pub fn new(vol: &TreeVolume, limit: u64) -> BudgetState {
-        let n = vol.nodes().len();
+        let n = vol.node_count();
         let s = BudgetState {
             limit,
             spent: AtomicU64::new(0),
@@ -133,7 +133,7 @@ impl BudgetState {
         };
         let top = vol.geometry().node_index(vol.top_level(), [0; 3]) as usize;
         s.allowed.insert(top);
-        if !vol.nodes()[top].is_constant() {
+        if !vol.node(top).is_constant() {
             s.spent.store(vol.stored_bytes(top), Ordering::Relaxed);
         }
         s
@@ -228,7 +228,7 @@ impl BudgetState {
         for c in 0..8u8 {
             if let Some(child) = g.child(l, b, c) {
                 let i = g.node_index(l - 1, child) as usize;
-                if costs_bytes(&vol.nodes()[i], tables) && self.allowed.insert(i) {
+                if costs_bytes(vol.node(i), tables) && self.allowed.insert(i) {
                     new.push(i);
                 }
             }
@@ -281,7 +281,7 @@ fn children_cost(vol: &TreeVolume, tables: &TfTables, l: usize, b: [u64; 3], res
     for c in 0..8u8 {
         if let Some(child) = g.child(l, b, c) {
             let index = g.node_index(l - 1, child) as usize;
-            let node = &vol.nodes()[index];
+            let node = vol.node(index);
             if costs_bytes(node, tables) {
                 // An edge brick costs only its valid voxels.
                 let bytes = vol.stored_bytes(index);

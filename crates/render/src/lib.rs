@@ -147,9 +147,9 @@ fn render_typed<T: Voxel>(
     let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
-    let touched = NodeSet::new(vol.nodes().len());
+    let touched = NodeSet::new(vol.node_count());
     let probed = NodeSet::new(if settings.mode == Mode::Dvr {
-        vol.nodes().len()
+        vol.node_count()
     } else {
         0
     });
@@ -231,7 +231,7 @@ fn render_typed<T: Voxel>(
     // One pool for the whole frame: collect, plan, prefetch and the rays.
     let (frame_result, threads) = with_pool(settings.threads, || {
         let prefetch_start = Instant::now();
-        let candidates = NodeSet::new(if run_collect { vol.nodes().len() } else { 0 });
+        let candidates = NodeSet::new(if run_collect { vol.node_count() } else { 0 });
         if run_collect {
             // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
             let _ = run_tiles(rw, rh, 1, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {

@@ -84,7 +84,7 @@ impl Cx<'_, '_> {
         let f = self.f;
         let g = f.vol.geometry();
         let node_index = g.node_index(l, b) as usize;
-        let node = &f.vol.nodes()[node_index];
+        let node = f.vol.node(node_index);
         let (lo, hi) = g.brick_box(l, b);
         let (lo, hi) = (lo.map(|v| v as f32), hi.map(|v| v as f32));
         let (ta, tb) = pk.interval(self.lane, lo, hi);

@@ -116,7 +116,7 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
 ) {
     let g = f.vol.geometry();
     let node_index = g.node_index(l, b) as usize;
-    let node = &f.vol.nodes()[node_index];
+    let node = f.vol.node(node_index);
     let (lo, hi) = g.brick_box(l, b);
     let (lo, hi) = (lo.map(|v| v as f32), hi.map(|v| v as f32));
     let thr = f.settings.termination;
@@ -400,7 +400,7 @@ pub(crate) fn collect<const N: usize>(
 ) {
     let g = f.vol.geometry();
     let node_index = g.node_index(l, b) as usize;
-    let node = &f.vol.nodes()[node_index];
+    let node = f.vol.node(node_index);
     let (lo, hi) = g.brick_box(l, b);
     let mut ta = [0f32; N];
     let mut tb = [0f32; N];

@@ -1506,7 +1506,9 @@ fn convert_typed<T: Voxel>(
         )));
     }
     let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
-    let meta_bytes = voxcast_format::HEADER_BYTES as u64 + geometry.node_count() * NODE_BYTES as u64;
+    let meta_bytes = voxcast_format::HEADER_BYTES as u64
+        + geometry.node_count() * NODE_BYTES as u64
+        + voxcast_format::chunk_count(geometry.node_count()) * voxcast_format::CHUNK_ENTRY_BYTES as u64;
     let worst = geometry
         .node_count()
         .checked_mul(brick_bytes)
@@ -1669,6 +1671,7 @@ fn convert_typed<T: Voxel>(
     }
     let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
     let header = Header {
+        version: voxcast_format::VERSION,
         dtype: T::DTYPE,
         layout: opts.layout,
         brick: opts.brick,
@@ -1688,20 +1691,22 @@ fn convert_typed<T: Voxel>(
             .create_new(true)
             .open(&meta_path)
             .map_err(VolumeError::io(&meta_path))?;
-        // The octree in pieces (its bytes would double the octree's memory), then the header
-        // with the octree's checksum.
-        let mut crc = 0;
+        // The octree in pieces (its bytes would double the octree's memory), its chunk table,
+        // then the header with the table's checksum.
+        let mut table = voxcast_format::ChunkTableBuilder::new();
         let mut pos = voxcast_format::HEADER_BYTES as u64;
         let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
         for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
             let bytes = &mut buf[..nodes.len() * NODE_BYTES];
             for (n, rec) in nodes.iter().zip(bytes.chunks_exact_mut(NODE_BYTES)) {
                 n.encode(rec);
+                table.add(n, rec);
             }
-            crc = voxcast_format::checksum_append(crc, bytes);
             f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
             pos += bytes.len() as u64;
         }
+        let (table, crc) = table.finish(data_bytes);
+        f.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
         let header = Header {
             octree_crc: crc,
             ..header

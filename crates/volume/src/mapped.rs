@@ -121,13 +121,13 @@ impl MappedFile {
 /// The first error a store met, kept for the caller to report (a frame that touched a bad
 /// brick fails instead of showing it).
 #[derive(Default)]
-struct FirstError(Mutex<Option<String>>);
+pub(crate) struct FirstError(Mutex<Option<String>>);
 
 impl FirstError {
-    fn set(&self, problem: String) {
+    pub(crate) fn set(&self, problem: String) {
         self.0.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(problem);
     }
-    fn get(&self) -> Option<String> {
+    pub(crate) fn get(&self) -> Option<String> {
         self.0.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
 }

@@ -1,40 +1,60 @@
 //! The tree volume: a converted dataset, memory-mapped, octree included.
 //!
-//! Opening streams the metadata file through a small buffer to validate it (checksum and every
-//! node), then maps it: the octree is read in place, so a frame pages in only the nodes it
-//! visits and memory does not grow with the node count. In [`Access::Read`] mode (no maps) the
-//! octree is decoded into memory instead.
+//! Opening reads the header and the octree's chunk table (16 bytes per 4096 nodes) and maps the
+//! metadata file: the octree is read in place, and each chunk of 4096 records is checked
+//! (checksum and every record) the first time a node of it is used. So opening costs the table,
+//! not the octree, a frame pages in and checks only the nodes it visits, and memory does not grow
+//! with the node count. In [`Access::Read`] mode (no maps), and for a version-2 dataset (which
+//! has no chunk table), every record is checked while opening, through a small buffer.
 
-use crate::mapped::{CheckedMap, ReadStore};
+use crate::mapped::{CheckedMap, FirstError, ReadStore};
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::Path;
+use std::sync::atomic::{AtomicU8, Ordering};
 use voxcast_format::{
-    checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, Voxel, HEADER_BYTES, NODE_BYTES,
+    checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, OctreeChunk, Voxel, CHUNK_NODES,
+    HEADER_BYTES, NODE_BYTES, NOT_STORED,
 };
 
-/// Octree records validated (or verified) per read of the metadata file: 3.5 MiB.
+/// Octree records validated (or verified) per read of the metadata file: 3.5 MiB, a whole
+/// number of chunks.
 const RECORDS_PER_READ: usize = 1 << 16;
+const _: () = assert!(RECORDS_PER_READ % CHUNK_NODES as usize == 0);
+
+/// What a node of a chunk that failed its check reads as: empty (no value, so every transfer
+/// function skips it), not stored, with nothing below it. The frame then reports the error.
+const FAILED_NODE: Node = Node {
+    range_min: f64::INFINITY,
+    range_max: f64::NEG_INFINITY,
+    brick_min: 0.0,
+    brick_max: 0.0,
+    offset: NOT_STORED,
+    crc: 0,
+    flags: Node::SUBTREE_HOMOGENEOUS,
+    err_max: 0.0,
+    err_rms: 0.0,
+};
+
+/// A chunk's state: not checked yet, checked and good, or failed.
+const UNCHECKED: u8 = 0;
+const GOOD: u8 = 1;
+const FAILED: u8 = 2;
 
 /// Where the octree's nodes are.
 enum Nodes {
-    /// The metadata file, mapped; the records after the header are the nodes.
-    Mapped(MappedFile),
-    /// Decoded into memory (plain-read mode, or a big-endian machine).
+    /// The metadata file, mapped; the records after the header are the nodes, each chunk
+    /// checked on first use.
+    Mapped {
+        map: MappedFile,
+        /// Per chunk of the octree: unchecked, good or failed.
+        state: Vec<AtomicU8>,
+        error: FirstError,
+    },
+    /// Decoded into memory and checked (plain-read mode, or a big-endian machine).
     Owned(Vec<Node>),
-}
-
-impl Nodes {
-    #[inline]
-    fn get(&self) -> &[Node] {
-        match self {
-            // `open` checked the length, the alignment and every record.
-            Nodes::Mapped(m) => bytemuck::cast_slice(&m.bytes()[HEADER_BYTES..]),
-            Nodes::Owned(v) => v,
-        }
-    }
 }
 
 /// Stream the octree records of `file` (after the header) in pieces of [`RECORDS_PER_READ`],
@@ -56,6 +76,22 @@ fn for_each_records(
             break;
         }
         first += n as u64;
+    }
+    Ok(())
+}
+
+/// Check the whole chunks of records `bytes` (which start at node `first`, a chunk boundary)
+/// against the chunk table.
+fn check_chunks(
+    header: &Header,
+    geometry: &Geometry,
+    table: &[OctreeChunk],
+    first: u64,
+    bytes: &[u8],
+) -> Result<(), voxcast_format::FormatError> {
+    let k0 = (first / CHUNK_NODES) as usize;
+    for (k, piece) in bytes.chunks(CHUNK_NODES as usize * NODE_BYTES).enumerate() {
+        header.check_chunk(geometry, table, k0 + k, piece)?;
     }
     Ok(())
 }
@@ -93,6 +129,8 @@ pub struct TreeVolume {
     header: Header,
     geometry: Geometry,
     nodes: Nodes,
+    /// The octree's chunk table (empty for version 2).
+    chunk_table: Vec<OctreeChunk>,
     data: Store,
     /// The indexers of every brick shape (index 0 the full brick), at most 8 per level.
     indexers: Vec<BrickIndexer>,
@@ -156,29 +194,58 @@ impl TreeVolume {
                 meta_path.display()
             )));
         }
-        // Validate every record through a small buffer; keep them only where they cannot be
-        // read in place.
-        let in_place = access == Access::Mmap && cfg!(target_endian = "little");
-        let mut check = OctreeCheck::new(&header, &geometry);
-        let mut owned = Vec::new();
-        for_each_records(&meta, &meta_path, geometry.node_count(), |_, bytes| {
-            check.feed(bytes);
-            if !in_place {
-                owned.extend(bytes.chunks_exact(NODE_BYTES).map(Node::decode));
+        let node_count = geometry.node_count();
+        let records_end = HEADER_BYTES as u64 + node_count * NODE_BYTES as u64;
+        // Version 3: the chunk table, checked now; the chunks are checked as they are used.
+        let table = {
+            let mut t = vec![0u8; (expected - records_end) as usize];
+            meta.read_exact_at(&mut t, records_end).map_err(VolumeError::io(&meta_path))?;
+            if header.version >= 3 {
+                header
+                    .decode_chunk_table(&geometry, &t)
+                    .map_err(VolumeError::format(&meta_path))?
+            } else {
+                Vec::new()
             }
-            Ok(true)
-        })?;
-        check.finish().map_err(VolumeError::format(&meta_path))?;
+        };
+        let in_place = access == Access::Mmap && cfg!(target_endian = "little");
+        let checked_at_open = !in_place || header.version < 3;
+        let mut owned = Vec::new();
+        if checked_at_open {
+            // Every record through a small buffer; kept only where they cannot be read in place.
+            let mut v2 = OctreeCheck::new(&header, &geometry);
+            for_each_records(&meta, &meta_path, node_count, |first, bytes| {
+                if header.version >= 3 {
+                    check_chunks(&header, &geometry, &table, first, bytes).map_err(VolumeError::format(&meta_path))?;
+                } else {
+                    v2.feed(bytes);
+                }
+                if !in_place {
+                    owned.extend(bytes.chunks_exact(NODE_BYTES).map(Node::decode));
+                }
+                Ok(true)
+            })?;
+            if header.version < 3 {
+                v2.finish().map_err(VolumeError::format(&meta_path))?;
+            }
+        }
         let nodes = if in_place {
             let map = MappedFile::open_file(&meta, &meta_path)?;
-            if map.len() != expected || bytemuck::try_cast_slice::<u8, Node>(&map.bytes()[HEADER_BYTES..]).is_err() {
+            let records = map.bytes().get(HEADER_BYTES..records_end as usize);
+            if map.len() != expected || records.is_none_or(|r| bytemuck::try_cast_slice::<u8, Node>(r).is_err()) {
                 return Err(VolumeError::Invalid(format!(
                     "{}: changed while it was opened",
                     meta_path.display()
                 )));
             }
             map.advise_random();
-            Nodes::Mapped(map)
+            let first = if checked_at_open { GOOD } else { UNCHECKED };
+            let chunks = voxcast_format::chunk_count(node_count) as usize;
+            Nodes::Mapped {
+                map,
+                state: (0..chunks).map(|_| AtomicU8::new(first)).collect(),
+                error: FirstError::default(),
+            }
         } else {
             Nodes::Owned(owned)
         };
@@ -203,6 +270,7 @@ impl TreeVolume {
             header,
             geometry,
             nodes,
+            chunk_table: table,
             data,
             indexers,
             shapes,
@@ -216,11 +284,77 @@ impl TreeVolume {
     pub fn geometry(&self) -> &Geometry {
         &self.geometry
     }
-    /// Every node, level-major (docs/format.md section 3). Read in place from the mapped
-    /// metadata: touching a node pages in its 4 KiB, so iterate all of them only when needed.
+    /// Nodes in the octree (`geometry().node_count()`).
     #[inline]
-    pub fn nodes(&self) -> &[Node] {
-        self.nodes.get()
+    pub fn node_count(&self) -> usize {
+        self.geometry.node_count() as usize
+    }
+
+    /// Node `i`, level-major (docs/format.md section 3). Read in place from the mapped
+    /// metadata; the first use of a node of a chunk checks that chunk's 4096 records (checksum and
+    /// every field, docs/format.md section 6b). A node of a chunk that fails its check reads as
+    /// empty, and [`read_error`](Self::read_error) says why.
+    #[inline]
+    pub fn node(&self, i: usize) -> &Node {
+        match &self.nodes {
+            Nodes::Owned(v) => &v[i],
+            Nodes::Mapped { map, state, .. } => {
+                let k = i / CHUNK_NODES as usize;
+                if state[k].load(Ordering::Acquire) != GOOD && !self.check_chunk(k) {
+                    return &FAILED_NODE;
+                }
+                // `open` checked the map's length and the records' alignment.
+                let records = &map.bytes()[HEADER_BYTES..HEADER_BYTES + self.node_count() * NODE_BYTES];
+                &bytemuck::cast_slice::<u8, Node>(records)[i]
+            }
+        }
+    }
+
+    /// Check chunk `k` of a mapped octree once; whether it is good.
+    #[cold]
+    fn check_chunk(&self, k: usize) -> bool {
+        let Nodes::Mapped { map, state, error } = &self.nodes
+        else {
+            return true;
+        };
+        match state[k].load(Ordering::Acquire) {
+            GOOD => return true,
+            FAILED => return false,
+            _ => {}
+        }
+        let r = voxcast_format::chunk_nodes(self.geometry.node_count(), k as u64);
+        let bytes = &map.bytes()[HEADER_BYTES + r.start as usize * NODE_BYTES..HEADER_BYTES + r.end as usize * NODE_BYTES];
+        // Two threads may check the same chunk at once; both reach the same verdict.
+        match self.header.check_chunk(&self.geometry, &self.chunk_table, k, bytes) {
+            Ok(()) => {
+                state[k].store(GOOD, Ordering::Release);
+                true
+            }
+            Err(e) => {
+                error.set(format!("{}: {e}", self.paths.meta().display()));
+                state[k].store(FAILED, Ordering::Release);
+                false
+            }
+        }
+    }
+
+    /// Chunks of the octree checked so far, and all of them (a scan or a version-2 dataset
+    /// checks every chunk; a frame only those of the nodes it visits).
+    pub fn checked_chunks(&self) -> (usize, usize) {
+        let total = voxcast_format::chunk_count(self.geometry.node_count()) as usize;
+        match &self.nodes {
+            Nodes::Mapped { state, .. } => (
+                state.iter().filter(|s| s.load(Ordering::Relaxed) != UNCHECKED).count(),
+                total,
+            ),
+            Nodes::Owned(_) => (total, total),
+        }
+    }
+
+    /// Every node in order, through [`node`](Self::node): touching all of them pages in and
+    /// checks the whole octree, so prefer [`for_each_node`](Self::for_each_node) for a scan.
+    pub fn iter_nodes(&self) -> impl ExactSizeIterator<Item = &Node> + '_ {
+        (0..self.node_count()).map(move |i| self.node(i))
     }
     pub fn paths(&self) -> &DatasetPaths {
         &self.paths
@@ -244,6 +378,11 @@ impl TreeVolume {
     /// The first read or checksum error met since opening (that brick reads as zeros): a frame
     /// rendered after this returns `Some` must not be shown as data.
     pub fn read_error(&self) -> Option<String> {
+        if let Nodes::Mapped { error, .. } = &self.nodes {
+            if let Some(e) = error.get() {
+                return Some(e);
+            }
+        }
         match &self.data {
             Store::Mapped(m) => m.error(),
             Store::Read(r) => r.error(),
@@ -261,7 +400,7 @@ impl TreeVolume {
     /// cache (mincore), or already read in [`Access::Read`] mode. Bricks that are not stored are
     /// always "resident" (reading them costs nothing).
     pub fn is_resident(&self, node: usize) -> bool {
-        let n = &self.nodes()[node];
+        let n = self.node(node);
         if n.is_constant() {
             return true;
         }
@@ -291,7 +430,7 @@ impl TreeVolume {
     /// Bytes node `node`'s brick takes in the data file (its valid voxels; 0 when not stored).
     #[inline]
     pub fn stored_bytes(&self, node: usize) -> u64 {
-        if self.nodes()[node].is_constant() {
+        if self.node(node).is_constant() {
             0
         } else {
             (self.brick_indexer(node).voxels() * self.header.dtype.size()) as u64
@@ -305,14 +444,14 @@ impl TreeVolume {
 
     /// The node of brick `b` at level `l` (O(1)).
     #[inline]
-    pub fn node(&self, l: usize, b: [u64; 3]) -> &Node {
-        &self.nodes()[self.geometry.node_index(l, b) as usize]
+    pub fn node_at(&self, l: usize, b: [u64; 3]) -> &Node {
+        self.node(self.geometry.node_index(l, b) as usize)
     }
 
     /// The stored bytes of node `node`'s brick, or `None` when it is not stored.
     #[inline]
     pub fn brick_bytes(&self, node: usize) -> Option<&[u8]> {
-        let n = &self.nodes()[node];
+        let n = self.node(node);
         if n.is_constant() {
             return None;
         }
@@ -330,13 +469,13 @@ impl TreeVolume {
         match self.brick_bytes(node) {
             // Bricks are page-aligned in a page-aligned mapping, so the cast cannot fail.
             Some(b) => Brick::Stored(bytemuck::cast_slice(b), self.brick_indexer(node)),
-            None => Brick::Constant(self.nodes()[node].brick_min as f32),
+            None => Brick::Constant(self.node(node).brick_min as f32),
         }
     }
 
     /// Ask the kernel to read node `node`'s brick now (whole brick, asynchronously).
     pub fn prefetch(&self, node: usize) {
-        let n = &self.nodes()[node];
+        let n = self.node(node);
         match &self.data {
             Store::Mapped(m) if !n.is_constant() => m.map().will_need(n.offset, self.stored_bytes(node)),
             _ => {}
@@ -350,11 +489,22 @@ impl TreeVolume {
         let meta_path = self.paths.meta();
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
         for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+            self.check_records(first, bytes)?;
             for (k, rec) in bytes.chunks_exact(NODE_BYTES).enumerate() {
                 each(first as usize + k, &Node::decode(rec));
             }
             Ok(true)
         })
+    }
+
+    /// Check records read again from the file (a scan's, not the map's) against the chunk table;
+    /// a version-2 octree was checked whole at open.
+    fn check_records(&self, first: u64, bytes: &[u8]) -> Result<(), VolumeError> {
+        if self.header.version < 3 {
+            return Ok(());
+        }
+        check_chunks(&self.header, &self.geometry, &self.chunk_table, first, bytes)
+            .map_err(VolumeError::format(&self.paths.meta()))
     }
 
     /// Check every stored brick's checksum, in parallel. Returns the bytes checked, or the first
@@ -370,6 +520,7 @@ impl TreeVolume {
         let data = File::open(&data_path).map_err(VolumeError::io(&data_path))?;
         let mut bad = None;
         for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+            self.check_records(first, bytes)?;
             let nodes: Vec<Node> = bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect();
             let found = nodes
                 .par_iter()
@@ -463,7 +614,7 @@ mod tests {
         bytes[100] ^= 0x40;
         std::fs::write(&data, &bytes).unwrap();
         let vol = TreeVolume::open_with(&dir, Access::Read).unwrap();
-        let first = vol.nodes().iter().position(|n| n.offset == 0).unwrap();
+        let first = vol.iter_nodes().position(|n| n.offset == 0).unwrap();
         let (l, b) = vol.geometry().node_position(first as u64).unwrap();
         let (lo, _) = vol.geometry().brick_box(l, b);
         let p = lo.map(|v| v as f32 + 1.0);
@@ -477,7 +628,7 @@ mod tests {
             .unwrap()
             .set_len(0)
             .unwrap();
-        for i in (0..vol.nodes().len()).filter(|&i| !vol.nodes()[i].is_constant()) {
+        for i in (0..vol.node_count()).filter(|&i| !vol.node(i).is_constant()) {
             assert!(vol.brick_bytes(i).unwrap().iter().all(|&b| b == 0));
         }
         assert!(vol.read_error().is_some());
@@ -497,7 +648,7 @@ mod tests {
             std::fs::write(&data, &bytes).unwrap();
             let vol = TreeVolume::open_with(&dir, access).unwrap();
             // A good brick first: no error, real data.
-            let n = vol.nodes();
+            let n: Vec<Node> = vol.iter_nodes().copied().collect();
             let good = (0..n.len()).find(|&i| !n[i].is_constant() && n[i].offset != 0).unwrap();
             assert!(vol.brick_bytes(good).unwrap().iter().any(|&b| b != 0));
             assert_eq!(vol.read_error(), None, "{access:?}");
@@ -511,5 +662,65 @@ mod tests {
                 Err(VolumeError::BrickChecksum { offset: 0, .. })
             ));
         }
+    }
+
+    /// Rewrite a dataset's metadata as format version 2 (no chunk table; the checksum over
+    /// every record), the way a version-2 build wrote it.
+    fn downgrade_to_v2(dir: &Path) {
+        let meta = DatasetPaths::new(dir).meta();
+        let m = std::fs::read(&meta).unwrap();
+        let (h, g) = Header::decode(&m).unwrap();
+        let records = &m[HEADER_BYTES..HEADER_BYTES + g.node_count() as usize * NODE_BYTES];
+        let mut head = Header {
+            octree_crc: checksum(records),
+            ..h
+        }
+        .encode(&g);
+        head[8..12].copy_from_slice(&2u32.to_le_bytes());
+        let crc = checksum(&head[..252]);
+        head[252..].copy_from_slice(&crc.to_le_bytes());
+        std::fs::write(&meta, [&head[..], records].concat()).unwrap();
+    }
+
+    /// Issue 17 item 1: opening reads the chunk table, not the octree; a node's first use checks
+    /// its chunk only. A version-2 dataset (no table) is checked whole at open and reads the same.
+    #[test]
+    fn opening_checks_no_chunk_and_a_node_checks_its_own() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s.vxc");
+        let g = crate::generate::Generator::new(crate::generate::Kind::Sparse, [600, 600, 600], voxcast_format::DType::U8, 1).unwrap();
+        let opts = ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        convert(&g, &dir, &opts, &NoProgress).unwrap();
+        let vol = TreeVolume::open(&dir).unwrap();
+        let (checked, total) = vol.checked_chunks();
+        assert!(total >= 10, "{total} chunks");
+        assert_eq!(checked, 0);
+        let i = vol.node_count() / 2;
+        let n = *vol.node(i);
+        assert_eq!(vol.checked_chunks(), (1, total));
+        let p = [300.5, 300.5, 300.5];
+        let sample = vol.sample::<u8>(0, p);
+        assert!(vol.checked_chunks().0 < total);
+        assert_eq!(vol.read_error(), None);
+        // A scan checks every chunk.
+        vol.verify(&|_| {}).unwrap();
+        drop(vol);
+        downgrade_to_v2(&dir);
+        let v2 = TreeVolume::open(&dir).unwrap();
+        assert_eq!(v2.header().version, 2);
+        assert_eq!(v2.checked_chunks(), (total, total));
+        assert_eq!(*v2.node(i), n);
+        assert_eq!(v2.sample::<u8>(0, p), sample);
+        v2.verify(&|_| {}).unwrap();
+        // Its records are still covered by its one checksum.
+        let meta = DatasetPaths::new(&dir).meta();
+        let mut m = std::fs::read(&meta).unwrap();
+        m[HEADER_BYTES + 56 * i + 3] ^= 1;
+        std::fs::write(&meta, &m).unwrap();
+        let e = TreeVolume::open(&dir).err().expect("a flipped version-2 record");
+        assert!(e.to_string().contains("checksum"), "{e}");
     }
 }

@@ -131,7 +131,7 @@ fn trilinear<T: Voxel>(v: &[T], d: [u64; 3], p: [f32; 3]) -> f64 {
 fn brick_voxel<T: Voxel>(tv: &TreeVolume, node: usize, u: usize, v: usize, w: usize) -> T {
     match tv.brick::<T>(node) {
         Brick::Stored(d, ix) => d[ix.index(u, v, w)],
-        Brick::Constant(_) => T::from_f64(tv.nodes()[node].brick_min),
+        Brick::Constant(_) => T::from_f64(tv.node(node).brick_min),
     }
 }
 
@@ -167,7 +167,7 @@ fn check_volume<T: Voxel>(dims: [u64; 3], voxels: &[T], brick: u64, layout: Layo
             let ni = (lg.first_node + i) as usize;
             let (_, pos) = g.node_position(ni as u64).unwrap();
             let o = g.brick_origin(pos);
-            let n = tv.nodes()[ni];
+            let n = *tv.node(ni);
             // Every voxel of the brick, padding by replication included.
             let first = at(
                 o[0].min(lg.dims[0] - 1),
@@ -232,16 +232,16 @@ fn check_volume<T: Voxel>(dims: [u64; 3], voxels: &[T], brick: u64, layout: Layo
             let (_, pos) = g.node_position(ni as u64).unwrap();
             let (mut lo, mut hi) = (node_min[ni], node_max[ni]);
             let mut stack: Vec<(usize, [u64; 3])> = g.children(l, pos).map(|c| (l - 1, c)).collect();
-            let mut homogeneous = tv.nodes()[ni].offset == NOT_STORED;
+            let mut homogeneous = tv.node(ni).offset == NOT_STORED;
             let bits = brick_voxel::<T>(&tv, ni, 0, 0, 0).bits();
             while let Some((cl, c)) = stack.pop() {
                 let ci = g.node_index(cl, c) as usize;
                 lo = lo.min(node_min[ci]);
                 hi = hi.max(node_max[ci]);
-                homogeneous &= tv.nodes()[ci].offset == NOT_STORED && brick_voxel::<T>(&tv, ci, 0, 0, 0).bits() == bits;
+                homogeneous &= tv.node(ci).offset == NOT_STORED && brick_voxel::<T>(&tv, ci, 0, 0, 0).bits() == bits;
                 stack.extend(g.children(cl, c).map(|cc| (cl - 1, cc)));
             }
-            let n = tv.nodes()[ni];
+            let n = *tv.node(ni);
             if !T::DTYPE.is_float() {
                 assert_eq!(
                     (n.range_min, n.range_max),
@@ -302,7 +302,7 @@ fn check_stored_errors<T: Voxel>(tv: &TreeVolume, g: &Geometry, pyramid: &[Vec<T
         let lg = *g.level(l);
         for i in 0..lg.brick_count() {
             let ni = (lg.first_node + i) as usize;
-            let node = tv.nodes()[ni];
+            let node = *tv.node(ni);
             if l == 0 {
                 assert_eq!((node.err_max, node.err_rms), (0.0, 0.0), "level 0 node {ni} error");
                 continue;
@@ -446,8 +446,7 @@ fn constant_volume_is_one_homogeneous_tree() {
     assert_eq!(r.constant_bricks(), r.total_bricks());
     let tv = TreeVolume::open(dir.path().join("c")).unwrap();
     assert!(tv
-        .nodes()
-        .iter()
+        .iter_nodes()
         .all(|n| n.is_homogeneous() && n.brick_min == 7.0 && n.range_max == 7.0));
     assert_eq!(tv.sample::<u16>(0, [50.5, 3.2, 59.0]), 7.0);
 }
@@ -495,8 +494,7 @@ fn float_infinities_are_clamped_and_nan_is_kept() {
     .unwrap();
     let tv = TreeVolume::open(dir.path().join("n")).unwrap();
     assert!(tv
-        .nodes()
-        .iter()
+        .iter_nodes()
         .all(|n| n.offset == NOT_STORED && n.brick_min.is_nan() && n.range_min == f64::INFINITY));
     assert_eq!(tv.header().value_min, f64::INFINITY);
 }
@@ -602,8 +600,7 @@ fn corruption_and_truncation_are_detected() {
     // A flipped byte in a brick: verify names that brick.
     let tv = TreeVolume::open(&out).unwrap();
     let (victim, node) = tv
-        .nodes()
-        .iter()
+        .iter_nodes()
         .enumerate()
         .find(|(_, n)| n.offset != NOT_STORED)
         .map(|(i, n)| (i, *n))
@@ -619,12 +616,29 @@ fn corruption_and_truncation_are_detected() {
     }
     drop(tv);
     std::fs::write(&data, &good_data).unwrap();
-    // A flipped byte anywhere in the metadata: open fails.
+    // A flipped byte anywhere in the metadata: in the header or the chunk table, open fails; in
+    // the records, the first use of its chunk fails (the node reads as empty and `read_error`
+    // says why), and so do `verify` and a scan.
+    let node_count = TreeVolume::open(&out).unwrap().node_count();
+    let records = 256..256 + 56 * node_count;
+    assert_eq!(good_meta.len(), records.end + 16 * node_count.div_ceil(4096));
     for i in (0..good_meta.len()).step_by(13) {
         let mut m = good_meta.clone();
         m[i] ^= 0x01;
         std::fs::write(&meta, &m).unwrap();
-        assert!(TreeVolume::open(&out).is_err(), "metadata byte {i} flip not detected");
+        match TreeVolume::open(&out) {
+            Err(_) => assert!(!records.contains(&i), "record byte {i}: open read the records"),
+            Ok(tv) => {
+                assert!(records.contains(&i), "metadata byte {i} flip not detected at open");
+                let node = (i - 256) / 56;
+                assert_eq!(tv.read_error(), None);
+                let _ = tv.node(node);
+                let err = tv.read_error().unwrap_or_else(|| panic!("record byte {i} flip not detected"));
+                assert!(err.contains("checksum"), "{err}");
+                assert!(tv.verify(&|_| {}).is_err());
+                assert!(tv.for_each_node(|_, _| {}).is_err());
+            }
+        }
     }
     std::fs::write(&meta, &good_meta).unwrap();
     // Truncated files: open fails.
@@ -737,7 +751,7 @@ fn thread_count_does_not_change_the_dataset() {
         trees.push(TreeVolume::open(&out).unwrap());
     }
     let (a, b) = (&trees[0], &trees[1]);
-    for (i, (na, nb)) in a.nodes().iter().zip(b.nodes()).enumerate() {
+    for (i, (na, nb)) in a.iter_nodes().zip(b.iter_nodes()).enumerate() {
         assert_eq!(
             (na.range_min, na.range_max, na.brick_min, na.brick_max, na.crc, na.flags),
             (nb.range_min, nb.range_max, nb.brick_min, nb.brick_max, nb.crc, nb.flags),
