@@ -132,6 +132,33 @@ impl FirstError {
     }
 }
 
+/// Atomic integers whose all-zero bytes are the value 0 (sealed: only these two).
+pub(crate) trait ZeroAtomic: Sized {}
+impl ZeroAtomic for AtomicU8 {}
+impl ZeroAtomic for AtomicU64 {}
+
+/// `n` atomics holding 0, allocated zeroed: the allocator hands a large zeroed block out as
+/// untouched pages, so a per-page table of a 20 TB data file (610 MB of bits, 5 GB of states)
+/// costs memory only where it is used, not at open.
+pub(crate) fn zeroed_atomics<A: ZeroAtomic>(n: usize) -> Result<Box<[A]>, VolumeError> {
+    if n == 0 {
+        return Ok(Box::new([]));
+    }
+    let layout = std::alloc::Layout::array::<A>(n)
+        .map_err(|_| VolumeError::Invalid(format!("a table of {n} entries does not fit in memory")))?;
+    // SAFETY: `layout` has a non-zero size. `A` is AtomicU8 or AtomicU64 (the trait is
+    // implemented for nothing else), which have the size, alignment and bit validity of u8 and
+    // u64, so the zeroed block holds `n` valid atomics of value 0. The block comes from the
+    // global allocator with exactly the layout a `Box<[A]>` of `n` elements frees.
+    unsafe {
+        let p = std::alloc::alloc_zeroed(layout).cast::<A>();
+        if p.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        Ok(Box::from_raw(std::ptr::slice_from_raw_parts_mut(p, n)))
+    }
+}
+
 /// A zeroed, page-aligned brick handed out in place of one that failed its check (page
 /// alignment keeps the cast to any voxel type valid). It holds a full brick; an edge brick gets
 /// its first `len` bytes.
@@ -161,21 +188,21 @@ pub struct CheckedMap {
     brick_bytes: usize,
     /// One bit per page of the data file (every brick starts on its own page): the brick that
     /// starts there was checked and is good.
-    good: Vec<AtomicU64>,
+    good: Box<[AtomicU64]>,
     zeros: Zeros,
     error: FirstError,
 }
 
 impl CheckedMap {
-    pub fn new(map: MappedFile, brick_bytes: u64) -> CheckedMap {
+    pub fn new(map: MappedFile, brick_bytes: u64) -> Result<CheckedMap, VolumeError> {
         let slots = map.len().div_ceil(voxcast_format::PAGE) as usize;
-        CheckedMap {
+        Ok(CheckedMap {
+            good: zeroed_atomics(slots.div_ceil(64))?,
             map,
             brick_bytes: brick_bytes as usize,
-            good: (0..slots.div_ceil(64)).map(|_| AtomicU64::new(0)).collect(),
             zeros: Zeros(OnceLock::new()),
             error: FirstError::default(),
-        }
+        })
     }
 
     pub fn map(&self) -> &MappedFile {
@@ -244,7 +271,7 @@ pub struct ReadStore {
     len: usize,
     /// Per page of the region (every brick starts on its own page): 0 not loaded, 1 loading,
     /// 2 ready, for the brick that starts there.
-    state: Vec<AtomicU8>,
+    state: Box<[AtomicU8]>,
     /// Woken when any brick becomes ready, for threads waiting on one another thread loads.
     ready: (Mutex<()>, Condvar),
     /// Bytes of bricks loaded so far.
@@ -291,7 +318,7 @@ impl ReadStore {
             _buf: buf,
             base,
             len: len as usize,
-            state: (0..pages).map(|_| AtomicU8::new(0)).collect(),
+            state: zeroed_atomics(pages)?,
             ready: (Mutex::new(()), Condvar::new()),
             loaded: AtomicU64::new(0),
             error: FirstError::default(),
@@ -370,6 +397,27 @@ mod tests {
     use super::*;
     use std::io::Write;
     use std::os::unix::io::AsRawFd;
+
+    fn rss_bytes() -> u64 {
+        let status = std::fs::read_to_string("/proc/self/status").unwrap();
+        let line = status.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
+        line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 1024
+    }
+
+    /// The per-page tables of a large data file cost memory only where they are used: 1 GiB
+    /// of states, one touched, adds far less than 1 GiB to the resident set.
+    #[test]
+    fn zeroed_tables_take_memory_only_where_used() {
+        let before = rss_bytes();
+        let t: Box<[AtomicU8]> = zeroed_atomics(1 << 30).unwrap();
+        t[123_456_789].store(2, Ordering::Relaxed);
+        assert!(t[..4096].iter().all(|a| a.load(Ordering::Relaxed) == 0));
+        assert_eq!(t[123_456_789].load(Ordering::Relaxed), 2);
+        let grown = rss_bytes().saturating_sub(before);
+        assert!(grown < 64 << 20, "1 GiB zeroed table made {grown} bytes resident");
+        let empty: Box<[AtomicU64]> = zeroed_atomics(0).unwrap();
+        assert!(empty.is_empty());
+    }
 
     /// A 32 MiB range advised once must come in whole, not just the kernel's per-call window.
     #[test]

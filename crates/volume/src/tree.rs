@@ -261,7 +261,7 @@ impl TreeVolume {
                     });
                 }
                 data.advise_random();
-                Store::Mapped(CheckedMap::new(data, header.brick_bytes()))
+                Store::Mapped(CheckedMap::new(data, header.brick_bytes())?)
             }
             Access::Read => Store::Read(ReadStore::open(&data_path, header.data_bytes)?),
         };
