@@ -71,12 +71,12 @@ fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
     }
 }
 
-/// The extinction change per world length that a node's stored RMS error can cause through the
-/// TF (0 at level 0): the TF's change rate over the node's value range times the error in key
-/// units.
+/// The extinction change per world length that a value error `e` (a node's stored RMS or maximum
+/// error) can cause through the TF over the node's value range: the TF's change rate there times
+/// the error in key units.
 #[inline]
-fn node_error_rate(f: &Frame, node: &voxcast_format::Node) -> f32 {
-    let r = f.tables.change_rate(node.range_min, node.range_max) * node.err_rms * f.inv_range;
+fn node_error_rate(f: &Frame, node: &voxcast_format::Node, e: f32) -> f32 {
+    let r = f.tables.change_rate(node.range_min, node.range_max) * e * f.inv_range;
     if r.is_finite() {
         r
     } else {
@@ -143,13 +143,20 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
         return;
     }
     // Which lanes integrate this brick and which need finer data; at a coarse level the rule
-    // may weigh each lane's expected error (the stored error seen through the TF).
+    // may weigh each lane's expected error (the stored error seen through the TF). Staying
+    // coarser than the opacity and footprint rules ask is decided on the maximum error, a bound:
+    // the RMS over a coarse brick is small when small objects are lost in it, and would let a
+    // ray skip them. The fidelity estimate keeps the RMS (its calibration is on it).
     let mut here = 0u64;
-    let (rel, sigma_max) = if l > 0 {
+    let (rel, rel_max, sigma_max) = if l > 0 {
         let sigma = f.tables.max_sigma(node.range_min, node.range_max);
-        (relative_error(node_error_rate(f, node), sigma), sigma)
+        (
+            relative_error(node_error_rate(f, node, node.err_rms), sigma),
+            relative_error(node_error_rate(f, node, node.err_max), sigma),
+            sigma,
+        )
     } else {
-        (0.0, 0.0)
+        (0.0, 0.0, 0.0)
     };
     for i in 0..N {
         if active >> i & 1 == 0 {
@@ -159,7 +166,7 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             here |= 1 << i;
             continue;
         }
-        let err = node_error(rel, sigma_max, pk.trans[i], tb[i] - ta[i]);
+        let err = node_error(rel_max, sigma_max, pk.trans[i], tb[i] - ta[i]);
         if stays(f, l, pk.trans[i], ta[i], err) {
             here |= 1 << i;
         }
