@@ -264,7 +264,6 @@ impl Header {
         }
         Ok((header, geometry))
     }
-
 }
 
 #[cfg(test)]

@@ -27,11 +27,11 @@ pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
 pub use header::{Header, Layout, HEADER_BYTES, MAGIC, OLDEST_READ, VERSION};
+pub use morton::{morton_decode, morton_encode, BrickIndexer};
+pub use node::{Node, NODE_BYTES, NOT_STORED};
 pub use octree::{
     chunk_count, chunk_nodes, ChunkTableBuilder, OctreeCheck, OctreeChunk, CHUNK_ENTRY_BYTES, CHUNK_NODES,
 };
-pub use morton::{morton_decode, morton_encode, BrickIndexer};
-pub use node::{Node, NODE_BYTES, NOT_STORED};
 
 /// Alignment of every brick in the data file, in bytes.
 pub const PAGE: u64 = 4096;

@@ -225,7 +225,8 @@ impl Header {
         let mut prev = 0u64;
         for (k, c) in table.iter().enumerate() {
             let nodes = chunk_nodes(geometry.node_count(), k as u64);
-            if c.first_offset < prev || !c.first_offset.is_multiple_of(crate::PAGE) || c.first_offset > self.data_bytes {
+            if c.first_offset < prev || !c.first_offset.is_multiple_of(crate::PAGE) || c.first_offset > self.data_bytes
+            {
                 return Err(bad(format!(
                     "chunk {k} starts at byte {} (after {prev}, data size {})",
                     c.first_offset, self.data_bytes
@@ -457,9 +458,7 @@ mod tests {
         assert_eq!(oct.len() as u64 + crate::HEADER_BYTES as u64, h.meta_bytes(&g));
         assert_eq!(h.decode_octree(&g, &oct).unwrap(), nodes);
         // The table agrees with the records: first offsets are the first stored brick's.
-        let table = h
-            .decode_chunk_table(&g, &oct[nodes.len() * NODE_BYTES..])
-            .unwrap();
+        let table = h.decode_chunk_table(&g, &oct[nodes.len() * NODE_BYTES..]).unwrap();
         assert_eq!(table.len() as u64, chunk_count(g.node_count()));
         for (k, c) in table.iter().enumerate() {
             let r = chunk_nodes(g.node_count(), k as u64);
@@ -486,7 +485,11 @@ mod tests {
             o[bit / 8] ^= 1 << (bit % 8);
             let bad = bit / 8 / piece;
             for (k, p) in o[..records].chunks(piece).enumerate() {
-                assert_eq!(h.check_chunk(&g, &table, k, p).is_err(), k == bad, "bit {bit}, chunk {k}");
+                assert_eq!(
+                    h.check_chunk(&g, &table, k, p).is_err(),
+                    k == bad,
+                    "bit {bit}, chunk {k}"
+                );
             }
             assert!(h.decode_octree(&g, &o).is_err(), "bit {bit}");
         }

@@ -443,7 +443,11 @@ pub fn render_pass(
     let encode_s = t1.elapsed().as_secs_f64();
     // render_pass runs inside the pass's pool: its size is the thread count the time was taken on.
     let threads = rayon::current_num_threads();
-    pacer.observe(img.width as u64 * img.height as u64, (t1 - t0).as_secs_f64() + encode_s, threads);
+    pacer.observe(
+        img.width as u64 * img.height as u64,
+        (t1 - t0).as_secs_f64() + encode_s,
+        threads,
+    );
     let next_budget = if pass.is_final { next_budget(&stats) } else { None };
     let meta = FrameMeta {
         kind: "frame",

@@ -15,8 +15,8 @@ use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::sync::atomic::{AtomicU8, Ordering};
 use voxcast_format::{
-    checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, OctreeChunk, Voxel, CHUNK_NODES,
-    HEADER_BYTES, NODE_BYTES, NOT_STORED,
+    checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, OctreeChunk, Voxel, CHUNK_NODES, HEADER_BYTES,
+    NODE_BYTES, NOT_STORED,
 };
 
 /// Octree records validated (or verified) per read of the metadata file: 3.5 MiB, a whole
@@ -199,7 +199,8 @@ impl TreeVolume {
         // Version 3: the chunk table, checked now; the chunks are checked as they are used.
         let table = {
             let mut t = vec![0u8; (expected - records_end) as usize];
-            meta.read_exact_at(&mut t, records_end).map_err(VolumeError::io(&meta_path))?;
+            meta.read_exact_at(&mut t, records_end)
+                .map_err(VolumeError::io(&meta_path))?;
             if header.version >= 3 {
                 header
                     .decode_chunk_table(&geometry, &t)
@@ -313,8 +314,7 @@ impl TreeVolume {
     /// Check chunk `k` of a mapped octree once; whether it is good.
     #[cold]
     fn check_chunk(&self, k: usize) -> bool {
-        let Nodes::Mapped { map, state, error } = &self.nodes
-        else {
+        let Nodes::Mapped { map, state, error } = &self.nodes else {
             return true;
         };
         match state[k].load(Ordering::Acquire) {
@@ -323,7 +323,8 @@ impl TreeVolume {
             _ => {}
         }
         let r = voxcast_format::chunk_nodes(self.geometry.node_count(), k as u64);
-        let bytes = &map.bytes()[HEADER_BYTES + r.start as usize * NODE_BYTES..HEADER_BYTES + r.end as usize * NODE_BYTES];
+        let bytes =
+            &map.bytes()[HEADER_BYTES + r.start as usize * NODE_BYTES..HEADER_BYTES + r.end as usize * NODE_BYTES];
         // Two threads may check the same chunk at once; both reach the same verdict.
         match self.header.check_chunk(&self.geometry, &self.chunk_table, k, bytes) {
             Ok(()) => {
@@ -688,7 +689,13 @@ mod tests {
     fn opening_checks_no_chunk_and_a_node_checks_its_own() {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("s.vxc");
-        let g = crate::generate::Generator::new(crate::generate::Kind::Sparse, [600, 600, 600], voxcast_format::DType::U8, 1).unwrap();
+        let g = crate::generate::Generator::new(
+            crate::generate::Kind::Sparse,
+            [600, 600, 600],
+            voxcast_format::DType::U8,
+            1,
+        )
+        .unwrap();
         let opts = ConvertOptions {
             brick: 16,
             ..Default::default()

@@ -633,7 +633,9 @@ fn corruption_and_truncation_are_detected() {
                 let node = (i - 256) / 56;
                 assert_eq!(tv.read_error(), None);
                 let _ = tv.node(node);
-                let err = tv.read_error().unwrap_or_else(|| panic!("record byte {i} flip not detected"));
+                let err = tv
+                    .read_error()
+                    .unwrap_or_else(|| panic!("record byte {i} flip not detected"));
                 assert!(err.contains("checksum"), "{err}");
                 assert!(tv.verify(&|_| {}).is_err());
                 assert!(tv.for_each_node(|_, _| {}).is_err());
