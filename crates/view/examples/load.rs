@@ -3,7 +3,10 @@
 //! until its final frame), for a given time. Prints the median and p95 latency of moving and final
 //! frames, first for one client alone (for SECONDS / 3, the reference the goals are stated
 //! against), then for all of them, side by side in one run, with the load average.
-//! `cargo run --release -p voxcast-view --example load -- CLIENTS SECONDS [SIZE]`
+//! `cargo run --release -p voxcast-view --example load -- CLIENTS SECONDS [SIZE] [--staggered]`
+//! [--dataset PATH] (`--staggered`: client k starts its first drag k/CLIENTS of a drag later, so
+//! the clients do not all stop dragging at the same moment; by default they start together;
+//! `--dataset`: an existing dataset instead of the generated CT).
 //! (the viewer runs in this process on a generated 192^3 CT).
 
 use futures_util::{SinkExt, StreamExt};
@@ -14,6 +17,9 @@ use voxcast_render::TransferFunction;
 use voxcast_view::protocol::{ClientMessage, Controls, RenderRequest, TfPoints, View};
 use voxcast_view::security::Token;
 use voxcast_view::{Viewer, ViewerConfig};
+
+/// How long each drag lasts.
+const DRAG: Duration = Duration::from_secs(2);
 
 const TOKEN: &str = "0123456789abcdef0123456789abcdef0123456789abcdef";
 
@@ -64,16 +70,24 @@ async fn main() {
     let clients: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(8);
     let seconds: f64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(30.0);
     let size: u32 = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(384);
+    let staggered = args.iter().any(|a| a == "--staggered");
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("ct");
-    let src = voxcast_volume::generate::Generator::new(
-        voxcast_volume::generate::Kind::Ct,
-        [192, 192, 192],
-        voxcast_volume::format::DType::U16,
-        3,
-    )
-    .unwrap();
-    voxcast_volume::convert(&src, &out, &Default::default(), &voxcast_volume::NoProgress).unwrap();
+    // `--dataset PATH`: an existing dataset instead of the generated CT.
+    let out = match args.iter().position(|a| a == "--dataset") {
+        Some(i) => std::path::PathBuf::from(&args[i + 1]),
+        None => {
+            let out = dir.path().join("ct");
+            let src = voxcast_volume::generate::Generator::new(
+                voxcast_volume::generate::Kind::Ct,
+                [192, 192, 192],
+                voxcast_volume::format::DType::U16,
+                3,
+            )
+            .unwrap();
+            voxcast_volume::convert(&src, &out, &Default::default(), &voxcast_volume::NoProgress).unwrap();
+            out
+        }
+    };
     let config = ViewerConfig {
         token: Some(Token::from_string(TOKEN).unwrap()),
         max_sessions: clients + 1,
@@ -85,7 +99,7 @@ async fn main() {
     println!("load average at start: {}", loadavg());
     for n in [1, clients] {
         let secs = if n == 1 { seconds / 3.0 } else { seconds };
-        run(addr, n, secs, size).await;
+        run(addr, n, secs, size, staggered).await;
     }
     println!("load average at end: {}", loadavg());
 }
@@ -98,7 +112,7 @@ fn loadavg() -> String {
 }
 
 /// `clients` clients for `seconds`; prints their latencies.
-async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32) {
+async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32, staggered: bool) {
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(seconds);
     let mut tasks = Vec::new();
@@ -112,8 +126,11 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
             let (mut moving, mut finals) = (Vec::new(), Vec::new());
             let mut seq = 0u64;
             let mut az = 10.0 * c as f64;
+            if staggered {
+                tokio::time::sleep(DRAG.mul_f64(c as f64 / clients as f64)).await;
+            }
             while Instant::now() < end {
-                let drag_end = Instant::now() + Duration::from_secs(2);
+                let drag_end = Instant::now() + DRAG;
                 while Instant::now() < drag_end {
                     seq += 1;
                     az += 2.0;
@@ -153,7 +170,8 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
         .map(|(l, at)| format!("{:.0} ms at {at:.1} s", l * 1e3))
         .collect();
     println!(
-        "{clients} clients, {size}^2, {seconds} s: moving frames n={} median {:.0} ms p95 {:.0} ms; final frames n={} median {:.0} ms p95 {:.0} ms max {:.0} ms",
+        "{clients} clients{}, {size}^2, {seconds} s: moving frames n={} median {:.0} ms p95 {:.0} ms; final frames n={} median {:.0} ms p95 {:.0} ms max {:.0} ms",
+        if staggered && clients > 1 { " (staggered)" } else { "" },
         moving.len(),
         pct(&mut moving, 0.5) * 1e3,
         pct(&mut moving, 0.95) * 1e3,
