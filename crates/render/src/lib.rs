@@ -33,6 +33,7 @@ mod kernel;
 pub mod lanes;
 pub mod modes;
 mod packet;
+pub mod partial;
 mod raw;
 pub mod settings;
 pub mod shade;
@@ -50,6 +51,7 @@ pub use error::RenderError;
 pub use image::{psnr, ssim, Image};
 pub use lanes::Isa;
 pub use modes::Mode;
+pub use partial::Premultiplied;
 pub use settings::{
     value_range, Cancel, Lod, LodRule, RenderSettings, RendererKind, SettingsBuilder, SUPERSAMPLE_FACTORS,
 };
@@ -60,6 +62,7 @@ pub use transfer::{TfTables, TransferFunction, PRESETS};
 use budget::BudgetState;
 use frame::Frame;
 use packet::{Counters, NodeSet, Packet};
+use partial::FrameOutput;
 use settings::cancelled;
 use space::Space;
 use stats::finish_stats;
@@ -112,21 +115,65 @@ pub fn render(
 ) -> Result<(Image, RenderStats), RenderError> {
     settings.validate_for(vol.geometry().level_count())?;
     match vol.header().dtype {
-        DType::U8 => render_typed::<u8>(vol, camera, tf, settings),
-        DType::I8 => render_typed::<i8>(vol, camera, tf, settings),
-        DType::U16 => render_typed::<u16>(vol, camera, tf, settings),
-        DType::I16 => render_typed::<i16>(vol, camera, tf, settings),
-        DType::U32 => render_typed::<u32>(vol, camera, tf, settings),
-        DType::F32 => render_typed::<f32>(vol, camera, tf, settings),
+        DType::U8 => render_typed::<u8, Image>(vol, camera, tf, settings),
+        DType::I8 => render_typed::<i8, Image>(vol, camera, tf, settings),
+        DType::U16 => render_typed::<u16, Image>(vol, camera, tf, settings),
+        DType::I16 => render_typed::<i16, Image>(vol, camera, tf, settings),
+        DType::U32 => render_typed::<u32, Image>(vol, camera, tf, settings),
+        DType::F32 => render_typed::<f32, Image>(vol, camera, tf, settings),
     }
 }
 
-fn render_typed<T: Voxel>(
+/// Render the part of a tree volume inside the level-0 index box `region` (`[lo, hi]`, voxel
+/// units) as a [`Premultiplied`] frame at ray resolution, for sort-last compositing: the rays are
+/// clipped to the box like a crop box (intersected with the settings' own), on the same sample
+/// grid as the whole frame, and the background is left out. Boxes that partition the volume
+/// along brick boundaries composite with [`partial::over`] in visibility order into the whole
+/// frame; see `docs/mpi.md` for what differs (early termination and the opacity part of LOD
+/// start afresh in each box).
+pub fn render_premultiplied(
     vol: &TreeVolume,
     camera: &Camera,
     tf: &TransferFunction,
     settings: &RenderSettings,
-) -> Result<(Image, RenderStats), RenderError> {
+    region: [[f64; 3]; 2],
+) -> Result<(Premultiplied, RenderStats), RenderError> {
+    settings.validate_for(vol.geometry().level_count())?;
+    let [mut lo, mut hi] = region;
+    if let Some([clo, chi]) = settings.clip.crop {
+        for a in 0..3 {
+            lo[a] = lo[a].max(clo[a]);
+            hi[a] = hi[a].min(chi[a]);
+        }
+    }
+    // A box the crop leaves empty traces no ray: a crop outside the volume.
+    if (0..3).any(|a| !(lo[a] < hi[a])) {
+        (lo, hi) = ([-2.0; 3], [-1.0; 3]);
+    }
+    let part = RenderSettings {
+        background: [0.0; 3],
+        clip: Clip {
+            crop: Some([lo, hi]),
+            ..settings.clip.clone()
+        },
+        ..settings.clone()
+    };
+    match vol.header().dtype {
+        DType::U8 => render_typed::<u8, Premultiplied>(vol, camera, tf, &part),
+        DType::I8 => render_typed::<i8, Premultiplied>(vol, camera, tf, &part),
+        DType::U16 => render_typed::<u16, Premultiplied>(vol, camera, tf, &part),
+        DType::I16 => render_typed::<i16, Premultiplied>(vol, camera, tf, &part),
+        DType::U32 => render_typed::<u32, Premultiplied>(vol, camera, tf, &part),
+        DType::F32 => render_typed::<f32, Premultiplied>(vol, camera, tf, &part),
+    }
+}
+
+fn render_typed<T: Voxel, O: FrameOutput>(
+    vol: &TreeVolume,
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<(O, RenderStats), RenderError> {
     let start = Instant::now();
     // Gradient-magnitude opacity makes flat (homogeneous) regions transparent, so they must be
     // sampled (their gradient is zero) rather than integrated in one step at full extinction.
@@ -208,7 +255,7 @@ fn render_typed<T: Voxel>(
     let bg = settings.background;
     macro_rules! shade_with {
         ($frame:expr, $n:literal, $w:literal, $stride:expr) => {
-            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+            |pixels: &[(u32, u32)], colors: &mut [[f32; 4]], cn: &mut Counters| {
                 let frame = $frame;
                 let mut pk = Packet::<$n>::new();
                 setup(
@@ -222,7 +269,8 @@ fn render_typed<T: Voxel>(
                     modes::trace::<T, $n>(frame, &mut pk, cn);
                 }
                 for k in 0..$n {
-                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                    // Colour over the background, then the transmittance (premultiplied output).
+                    colors[k] = std::array::from_fn(|a| if a < 3 { pk.c[a][k] + pk.trans[k] * bg[a] } else { pk.trans[k] });
                     cn.err2 += (pk.err[k] as f64).powi(2);
                 }
             }
@@ -332,11 +380,11 @@ fn render_typed<T: Voxel>(
         let prefetch_s = prefetch_start.elapsed().as_secs_f64();
         let c = &settings.cancel;
         let (img, cn) = match (settings.renderer, isa.width()) {
-            (RendererKind::Scalar, _) => run_tiles(w, hgt, ss, 1, 1, levels, c, shade_with!(&frame, 1, 1, 1)),
-            (RendererKind::Simd, 16) => run_tiles(w, hgt, ss, 16, 1, levels, c, shade_with!(&frame, 16, 16, 1)),
-            (RendererKind::Simd, _) => run_tiles(w, hgt, ss, 8, 1, levels, c, shade_with!(&frame, 8, 8, 1)),
-            (RendererKind::Packlet, 16) => run_tiles(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 16, 1)),
-            (RendererKind::Packlet, _) => run_tiles(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 8, 1)),
+            (RendererKind::Scalar, _) => O::run(w, hgt, ss, 1, 1, levels, c, shade_with!(&frame, 1, 1, 1)),
+            (RendererKind::Simd, 16) => O::run(w, hgt, ss, 16, 1, levels, c, shade_with!(&frame, 16, 16, 1)),
+            (RendererKind::Simd, _) => O::run(w, hgt, ss, 8, 1, levels, c, shade_with!(&frame, 8, 8, 1)),
+            (RendererKind::Packlet, 16) => O::run(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 16, 1)),
+            (RendererKind::Packlet, _) => O::run(w, hgt, ss, 8, 8, levels, c, shade_with!(&frame, 64, 8, 1)),
         };
         let refused = budget_state
             .as_ref()

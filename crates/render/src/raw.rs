@@ -50,7 +50,7 @@ pub(crate) fn render<T: Voxel>(
     let (w, h) = (settings.width, settings.height);
     let (thr, dt, bg) = (settings.termination, space.dt, settings.background);
     let preint = settings.preintegration;
-    let shade = |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+    let shade = |pixels: &[(u32, u32)], colors: &mut [[f32; 4]], cn: &mut Counters| {
         let (x, y) = pixels[0];
         let mut pk = Packet::<1>::new();
         if space.max_extent > 0.0 {
@@ -90,7 +90,7 @@ pub(crate) fn render<T: Voxel>(
             cn.samples += samples;
             cn.level_samples[0] += samples;
         }
-        colors[0] = std::array::from_fn(|a| c[a] + trans * bg[a]);
+        colors[0] = [c[0] + trans * bg[0], c[1] + trans * bg[1], c[2] + trans * bg[2], trans];
     };
     // The SIMD and packlet renderers shade horizontal packets of 16 (AVX-512) or 8 (AVX2) rays
     // in lockstep; everything else, one ray at a time.
@@ -105,7 +105,7 @@ pub(crate) fn render<T: Voxel>(
     let voxels = vol.voxels::<T>();
     macro_rules! shade_lanes {
         ($n:literal, $kernel:ident) => {
-            |pixels: &[(u32, u32)], colors: &mut [[f32; 3]], cn: &mut Counters| {
+            |pixels: &[(u32, u32)], colors: &mut [[f32; 4]], cn: &mut Counters| {
                 let mut pk = Packet::<$n>::new();
                 for (k, &(x, y)) in pixels.iter().enumerate() {
                     if x < w && y < h && space.max_extent > 0.0 {
@@ -124,7 +124,7 @@ pub(crate) fn render<T: Voxel>(
                 cn.samples += samples;
                 cn.level_samples[0] += samples;
                 for k in 0..$n {
-                    colors[k] = std::array::from_fn(|a| pk.c[a][k] + pk.trans[k] * bg[a]);
+                    colors[k] = std::array::from_fn(|a| if a < 3 { pk.c[a][k] + pk.trans[k] * bg[a] } else { pk.trans[k] });
                 }
             }
         };

@@ -29,8 +29,8 @@ pub(crate) const TILE: u32 = 32;
 /// assemble the `w x h` image. Rays are traced at `ss` times the image's resolution per axis
 /// (`ss` divides [`TILE`]); each pixel is the mean of its `ss x ss` rays in linear colour, rounded
 /// to 8 bits once. A tile keeps only its 8-bit pixels until its band (one row of tiles) is
-/// copied into the image. `shade` fills lane colours
-/// (row-major within the packet) for ray-image coordinates.
+/// copied into the image. `shade` fills lane colours over the background and, fourth, the
+/// lanes' transmittance (row-major within the packet) for ray-image coordinates.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn run_tiles<F>(
     w: u32,
@@ -43,7 +43,7 @@ pub(crate) fn run_tiles<F>(
     shade: F,
 ) -> (Image, Counters)
 where
-    F: Fn(&[(u32, u32)], &mut [[f32; 3]], &mut Counters) + Sync,
+    F: Fn(&[(u32, u32)], &mut [[f32; 4]], &mut Counters) + Sync,
 {
     use rayon::prelude::*;
     let (rw, rh) = (w * ss, h * ss);
@@ -58,7 +58,7 @@ where
             return (Vec::new(), cn);
         }
         let mut pixels = Vec::with_capacity((pw * ph) as usize);
-        let mut colors = vec![[0f32; 3]; (pw * ph) as usize];
+        let mut colors = vec![[0f32; 4]; (pw * ph) as usize];
         for py in (0..TILE).step_by(ph as usize) {
             for px in (0..TILE).step_by(pw as usize) {
                 pixels.clear();
@@ -73,7 +73,8 @@ where
                 shade(&pixels, &mut colors, &mut cn);
                 for (k, &(x, y)) in pixels.iter().enumerate() {
                     if x < rw && y < rh {
-                        out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = colors[k];
+                        let c = colors[k];
+                        out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = [c[0], c[1], c[2]];
                     }
                 }
             }

@@ -1,0 +1,145 @@
+//! Parallel frames on a group of in-process ranks (threads) against the single-process render
+//! (issue 18): the decomposition, the parts and the compositing, without an MPI library.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+use voxcast_format::{DType, Layout};
+use voxcast_mpi::{render, LocalGroup, MpiError, Transport};
+use voxcast_render::{psnr, Camera, Clip, Image, Lod, Mode, RenderSettings, RenderStats, TransferFunction};
+use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
+use voxcast_volume::generate::{Generator, Kind};
+use voxcast_volume::TreeVolume;
+
+/// A CT-like volume in 16^3 bricks.
+fn ct(dir: &Path) -> PathBuf {
+    let out = dir.join("ct");
+    let g = Generator::new(Kind::Ct, [80, 72, 64], DType::U16, 5).unwrap();
+    let opts = ConvertOptions {
+        brick: 16,
+        layout: Layout::Morton,
+        threads: Some(2),
+        ..Default::default()
+    };
+    convert(&g, &out, &opts, &NoProgress).unwrap();
+    out
+}
+
+fn single(dir: &Path, cam: &Camera, tf: &TransferFunction, s: &RenderSettings) -> (Image, RenderStats) {
+    voxcast_render::render(&TreeVolume::open(dir).unwrap(), cam, tf, s).unwrap()
+}
+
+/// Render on `n` in-process ranks; rank 0's result.
+fn parallel(n: usize, dir: &Path, cam: &Camera, tf: &TransferFunction, s: &RenderSettings) -> (Image, RenderStats) {
+    let group = LocalGroup::new(n, Duration::from_secs(60));
+    let results: Vec<_> = std::thread::scope(|sc| {
+        let hs: Vec<_> = group
+            .iter()
+            .map(|t| sc.spawn(move || render(t, || TreeVolume::open(dir).map_err(|e| e.to_string()), cam, tf, s)))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let mut it = results.into_iter();
+    let (img, stats, mpi) = it.next().unwrap().unwrap().unwrap();
+    for r in it {
+        assert!(r.unwrap().is_none());
+    }
+    assert_eq!(mpi.ranks, n);
+    (img, stats)
+}
+
+fn settings(lod: Lod) -> RenderSettings {
+    RenderSettings {
+        width: 64,
+        height: 48,
+        lod,
+        threads: Some(1),
+        ..Default::default()
+    }
+}
+
+#[test]
+fn one_to_four_ranks_match_one_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = ct(tmp.path());
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    for (lod, floor) in [(Lod::Lossless, 50.0), (Lod::Quality(1.0), 45.0)] {
+        let s = settings(lod);
+        let (want, want_stats) = single(&dir, &cam, &tf, &s);
+        for n in 1..=4 {
+            let (got, stats) = parallel(n, &dir, &cam, &tf, &s);
+            let p = psnr(&want, &got).unwrap();
+            eprintln!("{lod:?}, {n} ranks: {p:.1} dB against one process");
+            assert!(p >= floor, "{lod:?} on {n} ranks: {p:.1} dB");
+            if n == 1 {
+                assert_eq!(got.pixels, want.pixels, "one rank draws the single-process bytes");
+                assert_eq!(stats.samples, want_stats.samples);
+            }
+        }
+    }
+}
+
+#[test]
+fn options_survive_the_split() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = ct(tmp.path());
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera {
+        eye: [0.3, -1.9, 0.9],
+        ..Camera::default()
+    };
+    let cases = [
+        RenderSettings {
+            supersample: 2,
+            background: [0.2, 0.3, 0.4],
+            ..settings(Lod::Lossless)
+        },
+        RenderSettings {
+            clip: Clip {
+                crop: Some([[5.0, 0.0, 3.0], [60.0, 50.0, 63.0]]),
+                planes: vec![[1.0, 0.5, 0.0, 0.1]],
+            },
+            ..settings(Lod::Lossless)
+        },
+        RenderSettings {
+            mode: Mode::Iso(0.3),
+            ..settings(Lod::Lossless)
+        },
+    ];
+    for s in &cases {
+        let (want, _) = single(&dir, &cam, &tf, s);
+        for n in [2, 3] {
+            let (got, _) = parallel(n, &dir, &cam, &tf, s);
+            let p = psnr(&want, &got).unwrap();
+            assert!(p >= 50.0, "{s:?} on {n} ranks: {p:.1} dB");
+        }
+    }
+}
+
+#[test]
+fn a_rank_that_cannot_open_the_data_fails_the_frame_at_rank_0() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = ct(tmp.path());
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    let s = settings(Lod::Lossless);
+    let group = LocalGroup::new(3, Duration::from_secs(20));
+    let missing = tmp.path().join("missing");
+    let results: Vec<_> = std::thread::scope(|sc| {
+        let hs: Vec<_> = group
+            .iter()
+            .map(|t| {
+                let path = if t.rank() == 2 { missing.as_path() } else { dir.as_path() };
+                let (cam, tf, s) = (&cam, &tf, &s);
+                sc.spawn(move || render(t, || TreeVolume::open(path).map_err(|e| e.to_string()), cam, tf, s))
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    match &results[0] {
+        Err(MpiError::Remote { rank: 2, message }) => assert!(message.contains("missing"), "{message}"),
+        other => panic!("rank 0: {other:?}"),
+    }
+    assert!(matches!(results[1], Err(MpiError::CalledOff)));
+    assert!(matches!(results[2], Err(MpiError::Local(_))));
+}
