@@ -425,6 +425,15 @@ pub struct Args {
     /// Raw input: bytes to skip at the start of the file.
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub header_bytes: u64,
+    /// Render in parallel over MPI (run under mpirun or srun): each rank renders its box of the
+    /// dataset, rank 0 composites and writes the image. Needs a build with --features mpi; see
+    /// docs/mpi.md.
+    #[arg(long)]
+    pub mpi: bool,
+    /// With --mpi: the longest a rank waits for another at one step (the slowest rank's part
+    /// included), in seconds; past it the job fails.
+    #[arg(long, value_name = "SECONDS", default_value_t = 600.0, requires = "mpi")]
+    pub mpi_timeout: f64,
     #[command(flatten)]
     pub view: ViewArgs,
 }
@@ -445,6 +454,9 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
 }
 
 pub fn run(a: Args) -> Result<()> {
+    if a.mpi {
+        return crate::cmd_mpi::render(a);
+    }
     // Before any work: where the image goes, and what the input is.
     paths::check_output_png(&a.output, "output image")?;
     let what = paths::classify(&a.input);

@@ -7,6 +7,7 @@ mod cmd_convert;
 mod cmd_demo;
 mod cmd_generate;
 mod cmd_info;
+mod cmd_mpi;
 mod cmd_render;
 mod cmd_verify;
 mod cmd_view;

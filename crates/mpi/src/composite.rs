@@ -199,13 +199,23 @@ mod tests {
                 (0..len)
                     .map(|i| {
                         let t = ((r * 7 + i) % 5) as f32 / 5.0;
-                        [0.1 * (1.0 - t), 0.05 * r as f32 * (1.0 - t), 0.01 * i as f32 * (1.0 - t), t]
+                        [
+                            0.1 * (1.0 - t),
+                            0.05 * r as f32 * (1.0 - t),
+                            0.01 * i as f32 * (1.0 - t),
+                            t,
+                        ]
                     })
                     .collect()
             };
             // A scrambled visibility order.
             let order: Vec<usize> = (0..n).map(|v| (v * 3 + 1) % n).collect();
-            let order = if { let mut o = order.clone(); o.sort(); o.dedup(); o.len() == n } {
+            let order = if {
+                let mut o = order.clone();
+                o.sort();
+                o.dedup();
+                o.len() == n
+            } {
                 order
             } else {
                 (0..n).rev().collect()

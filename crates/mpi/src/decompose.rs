@@ -52,9 +52,10 @@ pub fn brick_weights(vol: &TreeVolume, tf: &TransferFunction, settings: &RenderS
                 let b = [x, y, z];
                 let node = &vol.nodes()[g.node_index(0, b) as usize];
                 let (lo, hi) = g.brick_box(0, b);
-                let cropped = settings.clip.crop.is_some_and(|[clo, chi]| {
-                    (0..3).any(|a| (hi[a] as f64) < clo[a] || (lo[a] as f64) > chi[a])
-                });
+                let cropped = settings
+                    .clip
+                    .crop
+                    .is_some_and(|[clo, chi]| (0..3).any(|a| (hi[a] as f64) < clo[a] || (lo[a] as f64) > chi[a]));
                 let empty = settings.skip_empty && tf.max_sigma(key(node.range_min), key(node.range_max)) == 0.0;
                 w.push(if node.is_constant() || empty || cropped {
                     IDLE_WEIGHT
@@ -170,12 +171,10 @@ impl Cutter<'_> {
         }
         let below_ranks = ranks / 2;
         // The longest axis (in voxels) that still has two bricks to cut between.
-        let axis = (0..3)
-            .filter(|&a| hi[a] - lo[a] >= 2)
-            .max_by(|&a, &b| {
-                let (ea, eb) = ((hi[a] - lo[a]) * self.cells, (hi[b] - lo[b]) * self.cells);
-                ea.cmp(&eb).then(b.cmp(&a))
-            });
+        let axis = (0..3).filter(|&a| hi[a] - lo[a] >= 2).max_by(|&a, &b| {
+            let (ea, eb) = ((hi[a] - lo[a]) * self.cells, (hi[b] - lo[b]) * self.cells);
+            ea.cmp(&eb).then(b.cmp(&a))
+        });
         let Some(axis) = axis else {
             // One brick left: the first rank takes it, the others get nothing.
             let kd = self.split(lo, hi, first, 1, boxes, weights);

@@ -6,11 +6,14 @@ use crate::decompose::{brick_weights, Decomposition};
 use crate::error::MpiError;
 use crate::transport::{tag, Transport};
 use std::time::Instant;
-use voxcast_render::{render_premultiplied, Camera, Image, LevelStats, Premultiplied, RenderSettings, RenderStats, TransferFunction};
+use voxcast_render::{
+    fidelity, render_premultiplied, Camera, Image, LevelStats, Premultiplied, RenderSettings, RenderStats,
+    TransferFunction,
+};
 use voxcast_volume::TreeVolume;
 
 /// What the parallel part of a frame did (rank 0's view of it).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MpiStats {
     /// Ranks in the job.
     pub ranks: usize,
@@ -41,6 +44,8 @@ fn stats_message(s: &RenderStats, levels: usize, render_s: f64, bytes_sent: u64)
         s.plan_bricks as f64,
         s.plan_bytes as f64,
         s.node_state_bytes as f64,
+        // The squared-error sum behind the fidelity proxy (inverted from it; 0 when exact).
+        s.error_proxy_db.map_or(0.0, |p| s.rays as f64 * 10f64.powf(-p / 10.0)),
     ];
     for l in 0..levels {
         let ls = s.levels.iter().find(|x| x.level == l);
@@ -52,7 +57,7 @@ fn stats_message(s: &RenderStats, levels: usize, render_s: f64, bytes_sent: u64)
     v
 }
 
-const STATS_FIXED: usize = 10;
+const STATS_FIXED: usize = 11;
 
 /// Sum the ranks' messages into rank 0's stats.
 fn sum_stats(mine: &RenderStats, all: &[Vec<f64>], levels: usize, time_s: f64) -> RenderStats {
@@ -72,7 +77,12 @@ fn sum_stats(mine: &RenderStats, all: &[Vec<f64>], levels: usize, time_s: f64) -
         samples,
         samples_per_s: samples as f64 / time_s.max(1e-12),
         us_per_ray: time_s * 1e6 / mine.rays.max(1) as f64,
-        max_level: per_level.iter().filter(|l| l.samples > 0).map(|l| l.level).max().unwrap_or(0),
+        max_level: per_level
+            .iter()
+            .filter(|l| l.samples > 0)
+            .map(|l| l.level)
+            .max()
+            .unwrap_or(0),
         mean_level: if samples > 0 { weighted / samples as f64 } else { 0.0 },
         nodes_skipped: sum(3) as u64,
         nodes_homogeneous: sum(4) as u64,
@@ -84,10 +94,13 @@ fn sum_stats(mine: &RenderStats, all: &[Vec<f64>], levels: usize, time_s: f64) -
         plan_bytes: sum(8) as u64,
         node_state_bytes: sum(9) as u64,
         opacity_by_level: (0..levels).map(|l| sum(STATS_FIXED + 4 * l + 3)).collect(),
-        // The estimate is made per ray over the whole ray; parts do not add up to it.
-        estimated_psnr_db: None,
-        error_proxy_db: None,
-        levels: per_level.into_iter().filter(|l| l.samples > 0 || l.bricks > 0).collect(),
+        // Each part's error as if nothing lay in front of it: an estimate on the safe side.
+        estimated_psnr_db: fidelity::estimate_psnr(sum(10), mine.rays),
+        error_proxy_db: fidelity::error_proxy_db(sum(10), mine.rays),
+        levels: per_level
+            .into_iter()
+            .filter(|l| l.samples > 0 || l.bricks > 0)
+            .collect(),
         ..mine.clone()
     }
 }
@@ -115,6 +128,26 @@ fn bytes_to_f64s(rank: usize, b: &[u8]) -> Result<(Vec<f64>, &[u8]), MpiError> {
         .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
         .collect();
     Ok((v, &b[end..]))
+}
+
+/// The fault tests' hook, between a rank's part and the compositing: with
+/// `VOXCAST_MPI_FAULT=die:R` rank R kills itself (SIGKILL, as an out-of-memory kill would), with
+/// `hang:R` it stops answering (sleeps for a day). Unset, nothing happens.
+fn fault_hook(rank: usize) {
+    let Ok(f) = std::env::var("VOXCAST_MPI_FAULT") else {
+        return;
+    };
+    match f.split_once(':') {
+        Some(("die", r)) if r.parse() == Ok(rank) => {
+            // A kill the process cannot catch, like the OOM killer's.
+            let _ = std::process::Command::new("kill")
+                .args(["-KILL", &std::process::id().to_string()])
+                .status();
+            std::thread::sleep(std::time::Duration::from_secs(86_400));
+        }
+        Some(("hang", r)) if r.parse() == Ok(rank) => std::thread::sleep(std::time::Duration::from_secs(86_400)),
+        _ => {}
+    }
 }
 
 /// Report this rank's failure to rank 0 and return it.
@@ -177,8 +210,16 @@ pub fn render<T: Transport>(
                 });
             }
         }
-        let verdict = if failure.is_some() { b"stop".to_vec() } else { Vec::new() };
-        t.exchange(tag::VERDICT, others.iter().map(|&r| (r, verdict.clone())).collect(), &[])?;
+        let verdict = if failure.is_some() {
+            b"stop".to_vec()
+        } else {
+            Vec::new()
+        };
+        t.exchange(
+            tag::VERDICT,
+            others.iter().map(|&r| (r, verdict.clone())).collect(),
+            &[],
+        )?;
         if let Some(f) = failure {
             return Err(f);
         }
@@ -203,12 +244,14 @@ pub fn render<T: Transport>(
     let (part, stats) = match dec.boxes[rank] {
         Some(region) => render_premultiplied(&vol, camera, tf, settings, region).map_err(|e| fail(t, e.to_string()))?,
         // No bricks for this rank: an empty box renders like a crop that removes everything.
-        None => render_premultiplied(&vol, camera, tf, settings, [[-2.0; 3], [-1.0; 3]]).map_err(|e| fail(t, e.to_string()))?,
+        None => render_premultiplied(&vol, camera, tf, settings, [[-2.0; 3], [-1.0; 3]])
+            .map_err(|e| fail(t, e.to_string()))?,
     };
     if let Some(e) = vol.read_error() {
         return Err(fail(t, format!("{e}; no image written")));
     }
     let render_s = part_start.elapsed().as_secs_f64();
+    fault_hook(rank);
     let composite_start = Instant::now();
     let (rw, rh) = (part.width, part.height);
     let mine = composite(t, &order, part.rgbt)?;

@@ -13,9 +13,9 @@ pub mod composite;
 pub mod decompose;
 mod error;
 pub mod frame;
-pub mod transport;
 #[cfg(feature = "mpi")]
 pub mod mpi_transport;
+pub mod transport;
 
 pub use decompose::Decomposition;
 pub use error::MpiError;

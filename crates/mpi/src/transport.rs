@@ -101,7 +101,11 @@ impl Transport for LocalGroup {
                         return Err(MpiError::Remote { rank, message });
                     }
                 }
-                if let Some(m) = boxes.queues.get_mut(&(peer, self.rank, tag)).and_then(|q| q.pop_front()) {
+                if let Some(m) = boxes
+                    .queues
+                    .get_mut(&(peer, self.rank, tag))
+                    .and_then(|q| q.pop_front())
+                {
                     got.push(m);
                     break;
                 }

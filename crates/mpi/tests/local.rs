@@ -129,7 +129,11 @@ fn a_rank_that_cannot_open_the_data_fails_the_frame_at_rank_0() {
         let hs: Vec<_> = group
             .iter()
             .map(|t| {
-                let path = if t.rank() == 2 { missing.as_path() } else { dir.as_path() };
+                let path = if t.rank() == 2 {
+                    missing.as_path()
+                } else {
+                    dir.as_path()
+                };
                 let (cam, tf, s) = (&cam, &tf, &s);
                 sc.spawn(move || render(t, || TreeVolume::open(path).map_err(|e| e.to_string()), cam, tf, s))
             })

@@ -270,7 +270,13 @@ fn render_typed<T: Voxel, O: FrameOutput>(
                 }
                 for k in 0..$n {
                     // Colour over the background, then the transmittance (premultiplied output).
-                    colors[k] = std::array::from_fn(|a| if a < 3 { pk.c[a][k] + pk.trans[k] * bg[a] } else { pk.trans[k] });
+                    colors[k] = std::array::from_fn(|a| {
+                        if a < 3 {
+                            pk.c[a][k] + pk.trans[k] * bg[a]
+                        } else {
+                            pk.trans[k]
+                        }
+                    });
                     cn.err2 += (pk.err[k] as f64).powi(2);
                 }
             }

@@ -86,13 +86,31 @@ pub(crate) trait FrameOutput: Sized + Send {
     /// Run `shade` over every packet of a `w x h` image traced with `ss x ss` rays per pixel
     /// (see [`run_tiles`]).
     #[allow(clippy::too_many_arguments)]
-    fn run<F>(w: u32, h: u32, ss: u32, pw: u32, ph: u32, levels: usize, cancel: &Option<Cancel>, shade: F) -> (Self, Counters)
+    fn run<F>(
+        w: u32,
+        h: u32,
+        ss: u32,
+        pw: u32,
+        ph: u32,
+        levels: usize,
+        cancel: &Option<Cancel>,
+        shade: F,
+    ) -> (Self, Counters)
     where
         F: Fn(&[(u32, u32)], &mut [[f32; 4]], &mut Counters) + Sync;
 }
 
 impl FrameOutput for Image {
-    fn run<F>(w: u32, h: u32, ss: u32, pw: u32, ph: u32, levels: usize, cancel: &Option<Cancel>, shade: F) -> (Self, Counters)
+    fn run<F>(
+        w: u32,
+        h: u32,
+        ss: u32,
+        pw: u32,
+        ph: u32,
+        levels: usize,
+        cancel: &Option<Cancel>,
+        shade: F,
+    ) -> (Self, Counters)
     where
         F: Fn(&[(u32, u32)], &mut [[f32; 4]], &mut Counters) + Sync,
     {
@@ -103,7 +121,16 @@ impl FrameOutput for Image {
 impl FrameOutput for Premultiplied {
     /// Every ray's `[r, g, b, transmittance]` kept in floats, band by band (one row of tiles)
     /// in parallel.
-    fn run<F>(w: u32, h: u32, ss: u32, pw: u32, ph: u32, levels: usize, cancel: &Option<Cancel>, shade: F) -> (Self, Counters)
+    fn run<F>(
+        w: u32,
+        h: u32,
+        ss: u32,
+        pw: u32,
+        ph: u32,
+        levels: usize,
+        cancel: &Option<Cancel>,
+        shade: F,
+    ) -> (Self, Counters)
     where
         F: Fn(&[(u32, u32)], &mut [[f32; 4]], &mut Counters) + Sync,
     {

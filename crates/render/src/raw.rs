@@ -124,7 +124,13 @@ pub(crate) fn render<T: Voxel>(
                 cn.samples += samples;
                 cn.level_samples[0] += samples;
                 for k in 0..$n {
-                    colors[k] = std::array::from_fn(|a| if a < 3 { pk.c[a][k] + pk.trans[k] * bg[a] } else { pk.trans[k] });
+                    colors[k] = std::array::from_fn(|a| {
+                        if a < 3 {
+                            pk.c[a][k] + pk.trans[k] * bg[a]
+                        } else {
+                            pk.trans[k]
+                        }
+                    });
                 }
             }
         };
