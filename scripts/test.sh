@@ -50,6 +50,27 @@ if ! command -v strace >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/
 fi
 cargo test --workspace
 
+step "MPI: the mpi feature's lints and render --mpi under mpirun (docs/mpi.md)"
+# Debian's OpenMPI and libclang (the MPI bindings' build runs bindgen). Elsewhere install an MPI
+# library with its mpicc wrapper (OpenMPI, MPICH) and libclang, or run this step's commands by hand.
+if ! command -v mpicc >/dev/null || ! ls /usr/lib/llvm-*/lib/libclang.so >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends openmpi-bin libopenmpi-dev libclang-dev >/dev/null
+  fi
+fi
+if command -v mpicc >/dev/null; then
+  # mpirun refuses root unless told; the tests pass --oversubscribe for more ranks than cores.
+  export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
+  cargo clippy -p voxcast-mpi -p voxcast --features voxcast/mpi --all-targets --quiet -- -D warnings
+  cargo test -p voxcast --features mpi --test cli_mpi
+else
+  echo "skipped: no MPI library (mpicc); install openmpi-bin libopenmpi-dev libclang-dev" >&2
+  if [ "${CI:-}" = true ]; then
+    echo "the MPI tests are required under CI=true" >&2
+    exit 1
+  fi
+fi
+
 step "fuzz corpus replay (stable)"
 cargo test --manifest-path fuzz/Cargo.toml
 

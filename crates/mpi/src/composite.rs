@@ -20,7 +20,7 @@ pub fn rounds(n: usize) -> Vec<usize> {
     let mut m = n.max(1);
     let mut p = 2;
     while m > 1 {
-        while m % p == 0 {
+        while m.is_multiple_of(p) {
             f.push(p);
             m /= p;
         }
@@ -208,18 +208,9 @@ mod tests {
                     })
                     .collect()
             };
-            // A scrambled visibility order.
-            let order: Vec<usize> = (0..n).map(|v| (v * 3 + 1) % n).collect();
-            let order = if {
-                let mut o = order.clone();
-                o.sort();
-                o.dedup();
-                o.len() == n
-            } {
-                order
-            } else {
-                (0..n).rev().collect()
-            };
+            // A scrambled visibility order (a permutation when 3 and n are coprime).
+            let scrambled: Vec<usize> = (0..n).map(|v| (v * 3 + 1) % n).collect();
+            let order = if n % 3 != 0 { scrambled } else { (0..n).rev().collect() };
             let mut want = part(order[0]);
             for &r in &order[1..] {
                 over(&mut want, &part(r));

@@ -178,9 +178,7 @@ impl Cutter<'_> {
         let Some(axis) = axis else {
             // One brick left: the first rank takes it, the others get nothing.
             let kd = self.split(lo, hi, first, 1, boxes, weights);
-            for r in first + 1..first + ranks {
-                weights[r] = 0.0;
-            }
+            weights[first + 1..first + ranks].fill(0.0);
             return (first + 1..first + ranks).fold(kd, |kd, r| Kd::Cut {
                 axis: 0,
                 plane: f64::INFINITY,
@@ -247,7 +245,10 @@ mod tests {
             for b in &boxes {
                 for a in 0..3 {
                     for v in [b[0][a], b[1][a]] {
-                        assert!(v as u64 % 15 == 0 || v as u64 == dims[a] - 1, "{v} on axis {a}");
+                        assert!(
+                            (v as u64).is_multiple_of(15) || v as u64 == dims[a] - 1,
+                            "{v} on axis {a}"
+                        );
                     }
                 }
             }
@@ -280,9 +281,11 @@ mod tests {
     #[test]
     fn the_order_puts_the_eye_side_first() {
         let d = Decomposition::new([31, 16, 16], 16, [2, 1, 1], &[1.0, 1.0], 2);
-        let mut cam = Camera::default();
-        cam.eye = [-10.0, 8.0, 8.0];
-        cam.target = [15.0, 8.0, 8.0];
+        let mut cam = Camera {
+            eye: [-10.0, 8.0, 8.0],
+            target: [15.0, 8.0, 8.0],
+            ..Camera::default()
+        };
         assert_eq!(d.visibility_order(&cam, |p| p), vec![0, 1]);
         cam.eye = [40.0, 8.0, 8.0];
         assert_eq!(d.visibility_order(&cam, |p| p), vec![1, 0]);

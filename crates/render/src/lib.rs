@@ -146,8 +146,8 @@ pub fn render_premultiplied(
             hi[a] = hi[a].min(chi[a]);
         }
     }
-    // A box the crop leaves empty traces no ray: a crop outside the volume.
-    if (0..3).any(|a| !(lo[a] < hi[a])) {
+    // A box the crop leaves empty (or NaN) traces no ray: a crop outside the volume.
+    if (0..3).any(|a| lo[a] >= hi[a] || lo[a].is_nan() || hi[a].is_nan()) {
         (lo, hi) = ([-2.0; 3], [-1.0; 3]);
     }
     let part = RenderSettings {
