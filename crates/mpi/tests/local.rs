@@ -63,19 +63,47 @@ fn one_to_four_ranks_match_one_process() {
     let dir = ct(tmp.path());
     let tf = TransferFunction::preset("bone").unwrap();
     let cam = Camera::default();
+    let (lossless, _) = single(&dir, &cam, &tf, &settings(Lod::Lossless));
     for (lod, floor) in [(Lod::Lossless, 50.0), (Lod::Quality(1.0), 45.0)] {
         let s = settings(lod);
         let (want, want_stats) = single(&dir, &cam, &tf, &s);
         for n in 1..=4 {
             let (got, stats) = parallel(n, &dir, &cam, &tf, &s);
             let p = psnr(&want, &got).unwrap();
-            eprintln!("{lod:?}, {n} ranks: {p:.1} dB against one process");
+            // Against lossless too: whether the parts' LOD (opacity restarting per box) is
+            // nearer to lossless than one process's.
+            eprintln!(
+                "{lod:?}, {n} ranks: {p:.1} dB against one process; against lossless {:.1} dB (one process {:.1} dB)",
+                psnr(&lossless, &got).unwrap(),
+                psnr(&lossless, &want).unwrap()
+            );
             assert!(p >= floor, "{lod:?} on {n} ranks: {p:.1} dB");
             if n == 1 {
                 assert_eq!(got.pixels, want.pixels, "one rank draws the single-process bytes");
                 assert_eq!(stats.samples, want_stats.samples);
             }
         }
+    }
+}
+
+/// Without early termination, lossless parts add up to one process's frame but for rounding
+/// and the pre-integration segments cut at the box faces.
+#[test]
+fn without_early_termination_lossless_parts_are_nearly_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = ct(tmp.path());
+    let tf = TransferFunction::preset("bone").unwrap();
+    let cam = Camera::default();
+    let s = RenderSettings {
+        termination: 0.0,
+        ..settings(Lod::Lossless)
+    };
+    let (want, _) = single(&dir, &cam, &tf, &s);
+    for n in [2, 4] {
+        let (got, _) = parallel(n, &dir, &cam, &tf, &s);
+        let p = psnr(&want, &got).unwrap();
+        eprintln!("lossless without early termination, {n} ranks: {p:.1} dB against one process");
+        assert!(p >= 50.0, "{n} ranks: {p:.1} dB");
     }
 }
 

@@ -1,0 +1,92 @@
+#!/usr/bin/env python3
+"""Strong scaling and compositing cost of `voxcast render --mpi` (issue 18, docs/mpi.md).
+
+Runs every configuration once per round, side by side, for several rounds, and writes the raw
+runs and their medians as JSON. Each run records wall time (the whole command: launch, open,
+frame, PNG), the frame's time from --stats-json (rank 0, open to image), the compositing time and
+bytes, the ranks' part times, CPU time of the command and its children, and the load average.
+
+    python3 bench/mpi.py --voxcast target/release/voxcast --out bench/results/2026-12-15-vm/mpi.json
+"""
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import tempfile
+import time
+
+
+def cpu_children():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run(cmd, cwd):
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_btl="self,vader")
+    load = os.getloadavg()[0]
+    c0, t0 = cpu_children(), time.perf_counter()
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - t0, cpu_children() - c0
+    if out.returncode != 0:
+        raise SystemExit(f"{cmd}: {out.stderr}")
+    stats = json.loads(out.stdout)
+    mpi = stats.get("mpi", {})
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "load1": load,
+        "frame_s": stats["time_s"],
+        "samples": stats["samples"],
+        "composite_s": mpi.get("composite_s", 0.0),
+        "bytes_exchanged": mpi.get("bytes_exchanged", 0),
+        "part_s": mpi.get("render_s", []),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--voxcast", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--dims", default="256,256,256")
+    a = ap.parse_args()
+    vx = os.path.abspath(a.voxcast)
+    with tempfile.TemporaryDirectory() as d:
+        subprocess.run([vx, "convert", "--generate", "ct", "--dims", a.dims, "--dtype", "u16", "--brick", "32", "-o", "ct.vxc"],
+                       cwd=d, check=True, capture_output=True)
+
+        def render(n, threads, size, lod):
+            base = [vx, "render", "ct.vxc", "-o", "out.png", "--size", f"{size},{size}", "--threads", str(threads),
+                    "--stats-json", lod]
+            if n == 0:
+                return base
+            return ["mpirun", "--oversubscribe", "-np", str(n)] + base + ["--mpi"]
+
+        configs = {}
+        for lod in ["--lossless", "--quality=1"]:
+            # n = 0: the plain single-process command, the baseline.
+            for n, threads in [(0, 1), (1, 1), (2, 1), (0, 2), (2, 2), (3, 2)]:
+                configs[f"scaling {lod} ranks={n or 'none'} threads={threads} 512"] = render(n, threads, 512, lod)
+        for size in [128, 256, 512, 1024]:
+            configs[f"compositing --lossless ranks=2 threads=1 {size}"] = render(2, 1, size, "--lossless")
+        runs = {k: [] for k in configs}
+        for r in range(a.rounds):
+            for k, cmd in configs.items():
+                runs[k].append(run(cmd, d))
+            print(f"round {r + 1}/{a.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
+    med = {
+        k: {f: statistics.median(x[f] for x in v) for f in ["wall_s", "cpu_s", "load1", "frame_s", "composite_s", "bytes_exchanged"]}
+        for k, v in runs.items()
+    }
+    with open(a.out, "w") as f:
+        json.dump({"dims": a.dims, "brick": 32, "rounds": a.rounds, "medians": med, "runs": runs}, f, indent=1)
+    for k, m in med.items():
+        print(f"{k:55s} wall {m['wall_s']:.3f} frame {m['frame_s']:.3f} cpu {m['cpu_s']:.3f} "
+              f"comp {m['composite_s']:.4f} load {m['load1']:.1f}")
+
+
+if __name__ == "__main__":
+    main()
