@@ -40,6 +40,7 @@ def run(cmd, cwd):
         "load1": load,
         "frame_s": stats["time_s"],
         "samples": stats["samples"],
+        "bricks_touched": stats["bricks_touched"],
         "composite_s": mpi.get("composite_s", 0.0),
         "bytes_exchanged": mpi.get("bytes_exchanged", 0),
         "part_s": mpi.get("render_s", []),

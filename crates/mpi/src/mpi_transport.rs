@@ -98,10 +98,12 @@ impl MpiTransport {
     }
 }
 
-/// A short pause between polls: a wait costs little CPU, an answer is seen within ~0.1 ms.
+/// A pause between polls: a few yields (an answer already on its way is seen at once), then
+/// 100 us sleeps, so a waiting rank leaves the core to ranks still rendering (oversubscribed
+/// nodes, or the rank's own threads).
 fn pause(polls: &mut u32) {
     *polls += 1;
-    if *polls < 1000 {
+    if *polls < 20 {
         std::thread::yield_now();
     } else {
         std::thread::sleep(Duration::from_micros(100));
