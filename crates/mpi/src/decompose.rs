@@ -38,7 +38,7 @@ pub struct Decomposition {
 }
 
 /// Per level-0 brick (x fastest), the work a frame does there: 1 for a stored brick whose value
-/// range the TF does not make empty and that the crop box keeps, [`IDLE_WEIGHT`] otherwise.
+/// range the TF does not make empty and that the crop box keeps, 0.001 otherwise.
 pub fn brick_weights(vol: &TreeVolume, tf: &TransferFunction, settings: &RenderSettings) -> Vec<f64> {
     let g = vol.geometry();
     let h = vol.header();

@@ -5,7 +5,7 @@
 //! prime factors of any other count) and rank 0 assembles the image and the summed stats.
 //!
 //! The ranks talk through a [`Transport`]: [`LocalGroup`] runs them as threads of one process
-//! (the tests), and with the feature `mpi` the MPI transport ([`mpi_transport`]) runs them as the
+//! (the tests), and with the feature `mpi` the MPI transport (module `mpi_transport`) runs them as the
 //! processes of an MPI job. Every step waits for a peer at most [`Transport::timeout`]; see
 //! `docs/mpi.md`.
 
