@@ -1,12 +1,25 @@
 //! The errors of parallel rendering.
 
+use crate::transport::tag;
 use thiserror::Error;
+
+/// The step a message tag belongs to, for error lines.
+fn step_name(t: i32) -> String {
+    match t {
+        tag::FAILED => "failure report".into(),
+        tag::STATUS => "status check".into(),
+        tag::VERDICT => "rank 0's verdict".into(),
+        tag::GATHER => "gather at rank 0".into(),
+        r if r >= tag::ROUND => format!("compositing round {}", r - tag::ROUND + 1),
+        other => format!("step {other}"),
+    }
+}
 
 /// What can go wrong in a parallel frame.
 #[derive(Debug, Error)]
 pub enum MpiError {
     /// A peer did not answer one step within the timeout (it died, hangs, or is far slower).
-    #[error("rank {peer} did not answer within {seconds:.0} s (step {tag}): it died, hangs or is still working (raise --mpi-timeout)")]
+    #[error("rank {peer} did not answer within {seconds:.0} s ({}): it died, hangs or is still working (raise --mpi-timeout)", step_name(*tag))]
     Timeout {
         /// The rank waited for.
         peer: usize,
