@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 use voxcast_format::{DType, Layout};
 use voxcast_mpi::{render, LocalGroup, MpiError, Transport};
-use voxcast_render::{psnr, Camera, Clip, Image, Lod, Mode, RenderSettings, RenderStats, TransferFunction};
+use voxcast_render::{psnr, Camera, Clip, Image, Lod, Mode, RenderSettings, RenderStats, Shading, TransferFunction};
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::generate::{Generator, Kind};
 use voxcast_volume::TreeVolume;
@@ -133,13 +133,25 @@ fn options_survive_the_split() {
             mode: Mode::Iso(0.3),
             ..settings(Lod::Lossless)
         },
+        // Gradients next to a box face read the neighbour's voxels, which every rank has.
+        RenderSettings {
+            shading: Some(Shading {
+                ambient: 0.2,
+                diffuse: 0.7,
+                specular: 0.2,
+                shininess: 20.0,
+                gradient_opacity: false,
+            }),
+            ..settings(Lod::Lossless)
+        },
     ];
     for s in &cases {
         let (want, _) = single(&dir, &cam, &tf, s);
         for n in [2, 3] {
             let (got, _) = parallel(n, &dir, &cam, &tf, s);
             let p = psnr(&want, &got).unwrap();
-            assert!(p >= 50.0, "{s:?} on {n} ranks: {p:.1} dB");
+            let floor = if matches!(s.lod, Lod::Lossless) { 50.0 } else { 45.0 };
+            assert!(p >= floor, "{s:?} on {n} ranks: {p:.1} dB");
         }
     }
 }
@@ -174,4 +186,44 @@ fn a_rank_that_cannot_open_the_data_fails_the_frame_at_rank_0() {
     }
     assert!(matches!(results[1], Err(MpiError::CalledOff)));
     assert!(matches!(results[2], Err(MpiError::Local(_))));
+}
+
+/// Shaded LOD: the parts' levels differ from one process's (opacity restarts per box), and
+/// shading makes the level's difference visible; measured, see docs/mpi.md.
+#[test]
+fn shaded_lod_stays_near_lossless() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = ct(tmp.path());
+    let tf = TransferFunction::preset("bone").unwrap();
+    let shaded = |lod| RenderSettings {
+        shading: Some(Shading {
+            ambient: 0.2,
+            diffuse: 0.7,
+            specular: 0.2,
+            shininess: 20.0,
+            gradient_opacity: false,
+        }),
+        ..settings(lod)
+    };
+    let other = Camera {
+        eye: [0.3, -1.9, 0.9],
+        ..Camera::default()
+    };
+    for cam in [Camera::default(), other] {
+        let (lossless, _) = single(&dir, &cam, &tf, &shaded(Lod::Lossless));
+        let (want, _) = single(&dir, &cam, &tf, &shaded(Lod::Quality(1.0)));
+        let one = psnr(&lossless, &want).unwrap();
+        for n in 2..=4 {
+            let (got, _) = parallel(n, &dir, &cam, &tf, &shaded(Lod::Quality(1.0)));
+            let (vs_one, vs_lossless) = (psnr(&want, &got).unwrap(), psnr(&lossless, &got).unwrap());
+            eprintln!(
+                "shaded --quality 1, eye {:?}, {n} ranks: {vs_one:.1} dB against one process, {vs_lossless:.1} dB against lossless (one process {one:.1} dB)",
+                cam.eye
+            );
+            assert!(
+                vs_lossless >= one - 1.0,
+                "{n} ranks: {vs_lossless:.1} dB against lossless, one process {one:.1} dB"
+            );
+        }
+    }
 }
