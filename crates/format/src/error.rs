@@ -6,10 +6,10 @@ pub enum FormatError {
     #[error("not a Voxcast metadata file (bad magic)")]
     BadMagic,
     #[error(
-        "dataset format version {0} is no longer read (this build reads version 2, which stores each coarse brick's error): convert the source again with `voxcast convert`"
+        "dataset format version {0} is no longer read (this build reads versions 2 and 3, which store each coarse brick's error): convert the source again with `voxcast convert`"
     )]
     OldVersion(u32),
-    #[error("unsupported format version {0} (this build reads version {1})")]
+    #[error("unsupported format version {0} (this build reads versions 2 to {1})")]
     UnsupportedVersion(u32, u32),
     #[error("metadata checksum mismatch in {what}: stored {stored:#010x}, computed {computed:#010x}")]
     Checksum {

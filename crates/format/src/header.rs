@@ -4,8 +4,12 @@ use std::str::FromStr;
 
 /// First 8 bytes of every metadata file.
 pub const MAGIC: [u8; 8] = *b"VOXCASTM";
-/// The format version this build writes and reads.
-pub const VERSION: u32 = 2;
+/// The format version this build writes. It also reads version 2 (see [`Header::decode`]).
+pub const VERSION: u32 = 3;
+/// The oldest version this build still reads.
+pub const OLDEST_READ_VERSION: u32 = 2;
+/// Most channels a dataset may hold (each a whole pyramid; docs/format.md section 2b).
+pub const MAX_CHANNELS: u32 = 256;
 /// Size of the fixed header at the start of the metadata file.
 pub const HEADER_BYTES: usize = 256;
 
@@ -72,8 +76,20 @@ pub struct Header {
     pub dims: [u64; 3],
     /// Physical size of a voxel per axis (finite, positive).
     pub spacing: [f64; 3],
-    /// Physical position of voxel (0,0,0); informational, carried from importers.
+    /// Physical position of voxel (0,0,0): the translation column of `affine`, carried from
+    /// importers.
     pub origin: [f64; 3],
+    /// Physical position from index position: row `r` is `(m_r0, m_r1, m_r2, t_r)`, so
+    /// `physical_r = m_r0 x + m_r1 y + m_r2 z + t_r` (version 3; for version 2 the diagonal of
+    /// `spacing` with `origin`, see [`Header::diagonal_affine`]).
+    pub affine: [[f64; 4]; 3],
+    /// A label volume (segmentation): ids, not intensities. Its pyramid takes the most frequent
+    /// id, its stored error counts voxels whose id changed, and renderers sample the nearest
+    /// voxel (docs/format.md section 6b).
+    pub labels: bool,
+    /// Channels, each a whole pyramid with its own octree (docs/format.md section 2b); 1 for
+    /// a single-channel dataset and for every version-2 dataset.
+    pub channels: u32,
     /// Smallest and largest finite level-0 value (`min > max` when there is none).
     pub value_min: f64,
     pub value_max: f64,
@@ -95,7 +111,26 @@ fn le_u32(b: &[u8], o: usize) -> u32 {
     u32::from_le_bytes(b[o..o + 4].try_into().unwrap())
 }
 
+/// Header flag bit 0: the dataset is a label volume ([`Header::labels`]).
+pub const FLAG_LABELS: u32 = 1;
+
 impl Header {
+    /// The affine of an axis-aligned volume: `spacing` on the diagonal, `origin` as translation.
+    pub fn diagonal_affine(spacing: [f64; 3], origin: [f64; 3]) -> [[f64; 4]; 3] {
+        std::array::from_fn(|r| {
+            let mut row = [0.0; 4];
+            row[r] = spacing[r];
+            row[3] = origin[r];
+            row
+        })
+    }
+
+    /// True when the affine has no rotation or shear (every off-diagonal entry of its 3x3
+    /// part is zero; the diagonal may be negative, a flip).
+    pub fn affine_is_diagonal(&self) -> bool {
+        affine_is_diagonal(&self.affine)
+    }
+
     pub fn geometry(&self) -> Result<Geometry, FormatError> {
         Geometry::new(self.dims, self.brick)
     }
@@ -116,9 +151,9 @@ impl Header {
         self.dims.iter().product::<u64>() * self.dtype.size() as u64
     }
 
-    /// Length of the metadata file this header describes.
+    /// Length of the metadata file this header describes: the header and one octree per channel.
     pub fn meta_bytes(&self, geometry: &Geometry) -> u64 {
-        HEADER_BYTES as u64 + geometry.node_count() * NODE_BYTES as u64
+        HEADER_BYTES as u64 + geometry.node_count() * self.channels as u64 * NODE_BYTES as u64
     }
 
     /// Encode into the 256-byte header block, checksum included.
@@ -131,7 +166,8 @@ impl Header {
         b[17] = self.layout.code();
         b[18] = self.brick.trailing_zeros() as u8;
         b[19] = geometry.level_count() as u8;
-        // 20..24: flags, zero.
+        let flags = if self.labels { FLAG_LABELS } else { 0 };
+        b[20..24].copy_from_slice(&flags.to_le_bytes());
         for a in 0..3 {
             b[24 + 8 * a..32 + 8 * a].copy_from_slice(&self.dims[a].to_le_bytes());
             b[48 + 8 * a..56 + 8 * a].copy_from_slice(&self.spacing[a].to_le_bytes());
@@ -144,6 +180,10 @@ impl Header {
         b[104..112].copy_from_slice(&self.data_bytes.to_le_bytes());
         b[112..120].copy_from_slice(&self.raw_bytes().to_le_bytes());
         b[120..124].copy_from_slice(&self.octree_crc.to_le_bytes());
+        b[124..128].copy_from_slice(&self.channels.to_le_bytes());
+        for (i, v) in self.affine.iter().flatten().enumerate() {
+            b[152 + 8 * i..160 + 8 * i].copy_from_slice(&v.to_le_bytes());
+        }
         let crc = checksum(&b[..HEADER_BYTES - 4]);
         b[HEADER_BYTES - 4..].copy_from_slice(&crc.to_le_bytes());
         b
@@ -165,7 +205,7 @@ impl Header {
         if version == 1 {
             return Err(FormatError::OldVersion(version));
         }
-        if version != VERSION {
+        if !(OLDEST_READ_VERSION..=VERSION).contains(&version) {
             return Err(FormatError::UnsupportedVersion(version, VERSION));
         }
         let stored = le_u32(b, HEADER_BYTES - 4);
@@ -190,8 +230,12 @@ impl Header {
             return Err(FormatError::BadBrickSize(u64::MAX));
         }
         let brick = 1u64 << b[18];
-        if le_u32(b, 20) != 0 {
-            return Err(bad("flags", format!("{:#x} has unknown bits", le_u32(b, 20))));
+        // Version 2 defines no flags, no channel count and no affine (those bytes were reserved).
+        let v3 = version >= 3;
+        let flags = le_u32(b, 20);
+        let known = if v3 { FLAG_LABELS } else { 0 };
+        if flags & !known != 0 {
+            return Err(bad("flags", format!("{flags:#x} has unknown bits")));
         }
         let dims = [le_u64(b, 24), le_u64(b, 32), le_u64(b, 40)];
         let spacing = [le_f64(b, 48), le_f64(b, 56), le_f64(b, 64)];
@@ -201,6 +245,17 @@ impl Header {
         }
         if origin.iter().any(|o| !o.is_finite()) {
             return Err(bad("origin", format!("{origin:?} is not finite")));
+        }
+        let affine = if v3 {
+            let a: [[f64; 4]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| le_f64(b, 152 + 8 * (4 * r + c))));
+            check_affine(&a, origin)?;
+            a
+        } else {
+            Header::diagonal_affine(spacing, origin)
+        };
+        let channels = if v3 { le_u32(b, 124) } else { 1 };
+        if !(1..=MAX_CHANNELS).contains(&channels) {
+            return Err(bad("channel_count", format!("{channels} (expected 1 to {MAX_CHANNELS})")));
         }
         let geometry = Geometry::new(dims, brick)?;
         if b[19] as usize != geometry.level_count() {
@@ -229,6 +284,9 @@ impl Header {
             dims,
             spacing,
             origin,
+            affine,
+            labels: flags & FLAG_LABELS != 0,
+            channels,
             value_min,
             value_max,
             stored_bricks: le_u64(b, 96),
@@ -246,9 +304,13 @@ impl Header {
             .stored_bricks
             .checked_mul(header.brick_bytes())
             .ok_or(FormatError::Overflow("data size"))?;
+        let all_nodes = geometry
+            .node_count()
+            .checked_mul(channels as u64)
+            .ok_or(FormatError::Overflow("octree size"))?;
         if !header.data_bytes.is_multiple_of(PAGE)
             || header.data_bytes > max_data
-            || header.stored_bricks > geometry.node_count()
+            || header.stored_bricks > all_nodes
             || (header.stored_bricks > 0) != (header.data_bytes > 0)
         {
             return Err(bad(
@@ -277,7 +339,10 @@ impl Header {
     /// Decode and validate the octree records that follow the header: checksum, every address
     /// page-aligned and inside the data file, no brick stored twice, ranges well formed.
     pub fn decode_octree(&self, geometry: &Geometry, b: &[u8]) -> Result<Vec<Node>, FormatError> {
-        let count = geometry.node_count();
+        let count = geometry
+            .node_count()
+            .checked_mul(self.channels as u64)
+            .ok_or(FormatError::Overflow("octree size"))?;
         let needed = count
             .checked_mul(NODE_BYTES as u64)
             .ok_or(FormatError::Overflow("octree size"))?;
@@ -294,6 +359,32 @@ impl Header {
         check.finish()?;
         Ok(bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect())
     }
+}
+
+fn affine_is_diagonal(a: &[[f64; 4]; 3]) -> bool {
+    (0..3).all(|r| (0..3).all(|c| r == c || a[r][c] == 0.0))
+}
+
+/// A version-3 affine: finite, its 3x3 part invertible, its translation `origin` bit for bit.
+fn check_affine(a: &[[f64; 4]; 3], origin: [f64; 3]) -> Result<(), FormatError> {
+    let bad = |why: String| FormatError::BadField { field: "affine", why };
+    if a.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(bad(format!("{a:?} is not finite")));
+    }
+    let det = affine_det(a);
+    if !(det.is_finite() && det != 0.0) {
+        return Err(bad(format!("{a:?} is singular (determinant {det})")));
+    }
+    if (0..3).any(|r| a[r][3].to_bits() != origin[r].to_bits()) {
+        return Err(bad(format!("translation differs from the origin {origin:?}")));
+    }
+    Ok(())
+}
+
+/// Determinant of the affine's 3x3 part.
+pub fn affine_det(a: &[[f64; 4]; 3]) -> f64 {
+    a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+        + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
 }
 
 /// Validates the octree records piece by piece, so a reader need not hold the whole octree:
@@ -344,7 +435,9 @@ impl<'a> OctreeCheck<'a> {
     }
 
     fn check(&mut self, i: u64, n: &Node) -> Result<(), FormatError> {
-        let (level, brick) = self.geometry.node_position(i).unwrap_or((0, [0; 3]));
+        // Channel-major: channel c's octree is records c * node_count .. (c + 1) * node_count.
+        let per_channel = self.geometry.node_count();
+        let (level, brick) = self.geometry.node_position(i % per_channel).unwrap_or((0, [0; 3]));
         let fail = |why: String| FormatError::BadNode {
             index: i,
             level: level as u32,
@@ -398,7 +491,7 @@ impl<'a> OctreeCheck<'a> {
 
     /// The verdict once every record was fed.
     pub fn finish(self) -> Result<(), FormatError> {
-        let needed = self.geometry.node_count();
+        let needed = self.geometry.node_count().saturating_mul(self.header.channels as u64);
         if self.index != needed {
             return Err(FormatError::Truncated {
                 what: "octree",
@@ -474,6 +567,9 @@ mod tests {
             dims,
             spacing: [1.0, 1.0, 2.5],
             origin: [0.0; 3],
+            affine: Header::diagonal_affine([1.0, 1.0, 2.5], [0.0; 3]),
+            labels: false,
+            channels: 1,
             value_min: 0.0,
             value_max: 10.0,
             stored_bricks: stored,
@@ -552,6 +648,95 @@ mod tests {
         let e = Header::decode(&b).unwrap_err();
         assert!(matches!(e, FormatError::OldVersion(1)), "{e}");
         assert!(e.to_string().contains("convert the source again"), "{e}");
+    }
+
+    /// Issue 21: a version-2 dataset (flags, channel count and affine bytes reserved as zero)
+    /// still reads, as one channel of intensities with the diagonal affine of its spacing and
+    /// origin.
+    #[test]
+    fn version_2_datasets_read_with_the_diagonal_affine() {
+        let (h, g, _) = sample();
+        let h = Header {
+            origin: [3.0, -2.0, 0.5],
+            affine: Header::diagonal_affine(h.spacing, [3.0, -2.0, 0.5]),
+            ..h
+        };
+        let mut b = h.encode(&g);
+        b[8..12].copy_from_slice(&2u32.to_le_bytes());
+        b[124..128].fill(0);
+        b[152..252].fill(0);
+        let crc = checksum(&b[..252]);
+        b[252..256].copy_from_slice(&crc.to_le_bytes());
+        let (back, _) = Header::decode(&b).unwrap();
+        assert_eq!(back, h);
+        assert!(back.affine_is_diagonal() && !back.labels && back.channels == 1);
+        // Version 2 knows no flags: the label bit is an error there.
+        b[20] = 1;
+        let crc = checksum(&b[..252]);
+        b[252..256].copy_from_slice(&crc.to_le_bytes());
+        assert!(Header::decode(&b).is_err());
+    }
+
+    /// Issue 21: the label flag, a rotated affine and the channel count round-trip; a singular
+    /// or non-finite affine, one whose translation is not the origin, or zero channels are
+    /// refused.
+    #[test]
+    fn version_3_fields_round_trip_and_are_checked() {
+        let (h, g, _) = sample();
+        let (c, s) = (0.3f64.cos(), 0.3f64.sin());
+        let h = Header {
+            labels: true,
+            origin: [1.0, 2.0, 3.0],
+            affine: [[c, -s, 0.0, 1.0], [s, c, 0.1, 2.0], [0.0, 0.0, 2.5, 3.0]],
+            ..h
+        };
+        let (back, _) = Header::decode(&h.encode(&g)).unwrap();
+        assert_eq!(back, h);
+        assert!(!back.affine_is_diagonal());
+        let refuse = |h: Header| assert!(Header::decode(&h.encode(&g)).is_err(), "{h:?}");
+        let mut singular = h.clone();
+        singular.affine[2] = [0.0, 0.0, 0.0, 3.0];
+        refuse(singular);
+        let mut nan = h.clone();
+        nan.affine[0][1] = f64::NAN;
+        refuse(nan);
+        let mut moved = h.clone();
+        moved.affine[1][3] = 2.5;
+        refuse(moved);
+        refuse(Header { channels: 0, ..h.clone() });
+        refuse(Header {
+            channels: MAX_CHANNELS + 1,
+            ..h.clone()
+        });
+    }
+
+    /// Channel-major octrees: two channels need twice the records, each channel's stored bricks
+    /// continue the dense sequence of the one before.
+    #[test]
+    fn two_channels_take_two_octrees() {
+        let (h, g, nodes) = sample();
+        let per = h.data_bytes;
+        let mut two = nodes.clone();
+        two.extend(nodes.iter().map(|n| Node {
+            offset: if n.offset == NOT_STORED { NOT_STORED } else { n.offset + per },
+            ..*n
+        }));
+        let (oct, crc) = Header::encode_octree(&two);
+        let h2 = Header {
+            channels: 2,
+            stored_bricks: 2 * h.stored_bricks,
+            data_bytes: 2 * per,
+            octree_crc: crc,
+            ..h.clone()
+        };
+        assert_eq!(h2.meta_bytes(&g), HEADER_BYTES as u64 + 2 * g.node_count() * NODE_BYTES as u64);
+        assert_eq!(h2.decode_octree(&g, &oct).unwrap(), two);
+        let (one, crc1) = Header::encode_octree(&nodes);
+        let h1 = Header {
+            octree_crc: crc1,
+            ..h2.clone()
+        };
+        assert!(h1.decode_octree(&g, &one).is_err());
     }
 
     #[test]

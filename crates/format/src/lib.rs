@@ -25,7 +25,9 @@ mod node;
 pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
-pub use header::{Header, Layout, OctreeCheck, HEADER_BYTES, MAGIC, VERSION};
+pub use header::{
+    affine_det, Header, Layout, OctreeCheck, FLAG_LABELS, HEADER_BYTES, MAGIC, MAX_CHANNELS, OLDEST_READ_VERSION, VERSION,
+};
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};
 

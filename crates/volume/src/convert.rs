@@ -84,6 +84,10 @@ pub struct ConvertOptions {
     /// (default true). Sparse volumes store far less; without the check a full disk stops the
     /// conversion with an error and its partial output is removed.
     pub space_check: bool,
+    /// Build a label volume (docs/format.md section 6b): the pyramid by mode, the stored error
+    /// as the share of voxels whose id changed, the header's label flag. Also on whenever the
+    /// source says it holds labels ([`VolumeSource::labels`]). Integer voxel types only.
+    pub labels: bool,
 }
 
 impl Default for ConvertOptions {
@@ -95,6 +99,7 @@ impl Default for ConvertOptions {
             memory_budget: 1 << 30,
             force: false,
             space_check: true,
+            labels: false,
         }
     }
 }
@@ -133,9 +138,19 @@ pub struct ConvertReport {
     pub tile_bricks: [u64; 3],
     /// Peak resident memory of this process so far (VmHWM), when the OS tells.
     pub peak_rss: Option<u64>,
+    /// Whether the dataset is a label volume (asked for, or said by the source).
+    pub labels: bool,
+    /// The index-to-physical affine kept in the dataset (docs/format.md section 2).
+    pub affine: [[f64; 4]; 3],
 }
 
 impl ConvertReport {
+    /// True when the kept affine rotates or shears (not only scales and translates): renders
+    /// in index space (the default) show the volume axis-aligned, `--world physical` follows it.
+    pub fn affine_is_oblique(&self) -> bool {
+        (0..3).any(|r| (0..3).any(|c| r != c && self.affine[r][c] != 0.0))
+    }
+
     /// Metadata plus data bytes.
     pub fn output_bytes(&self) -> u64 {
         self.meta_bytes + self.data_bytes
@@ -481,6 +496,8 @@ struct CoarseReader<'a, T> {
     coarse: voxcast_format::LevelGeometry,
     /// Per coarse brick read so far: (node index, max and RMS of the direct error).
     errors: std::sync::Mutex<Vec<(usize, f32, f32)>>,
+    /// A label volume: the mode instead of the filter, and the label error.
+    labels: bool,
 }
 
 /// Local fine taps (2j-1, 2j, 2j+1 clamped) for coarse indices `o .. o+n`, relative to `fine_lo`.
@@ -673,6 +690,20 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
             coarse: [size[0] as usize, size[1] as usize],
             fine: [fsize[0] as usize, fsize[1] as usize],
         };
+        if self.labels {
+            mode_box(&fine, out, &shape);
+            let errs = label_errors(
+                (&fine, flo, fsize),
+                (out, origin, size),
+                self.fine_dims,
+                &self.coarse,
+                self.fine.ctx.brick - 1,
+                self.fine.ctx.geometry,
+                self.fine.level + 1,
+            );
+            self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
+            return Ok(());
+        }
         filter_box(&fine, out, &shape);
         let errs = brick_errors(
             (&fine, flo, fsize),
@@ -693,8 +724,107 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
     fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
         let (flo, fsize) = fine_box(origin, size, self.fine_dims);
         let v = self.fine.constant(flo, fsize)?;
-        (filter_constant(v).bits() == v.bits()).then_some(v)
+        // The mode of one id is that id.
+        (self.labels || filter_constant(v).bits() == v.bits()).then_some(v)
     }
+}
+
+/// Level l+1 of a label volume from a box of level l: each coarse voxel takes the id with the
+/// largest weight among the 27 fine voxels the filter of section 6 reads, weighted as the
+/// filter weighs them (1, 2, 1 per axis: 8 for the centre voxel, 1 for a corner, out of 64;
+/// a clamped tap counts again). Ties go to the smallest id. An id of the result is always one
+/// of its inputs, so no level invents a label.
+fn mode_box<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
+    let [tx, ty, tz] = shape.taps;
+    let [cx, cy] = shape.coarse;
+    let [fx, fy] = shape.fine;
+    const W: [u32; 3] = [1, 2, 1];
+    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+        || Vec::<(f64, T, u32)>::with_capacity(27),
+        |votes, (k, dst)| {
+            for (j, tpy) in ty.iter().enumerate() {
+                for (i, tpx) in tx.iter().enumerate() {
+                    votes.clear();
+                    for (a, &fz) in tz[k].iter().enumerate() {
+                        for (b, &fyy) in tpy.iter().enumerate() {
+                            let row = &fine[(fz * fy + fyy) * fx..][..fx];
+                            for (c, &fxx) in tpx.iter().enumerate() {
+                                let v = row[fxx];
+                                let w = W[a] * W[b] * W[c];
+                                let key = v.to_f64();
+                                match votes.iter_mut().find(|e| e.0 == key) {
+                                    Some(e) => e.2 += w,
+                                    None => votes.push((key, v, w)),
+                                }
+                            }
+                        }
+                    }
+                    // Largest weight; among equal weights the smallest id.
+                    let best = votes
+                        .iter()
+                        .copied()
+                        .reduce(|b, e| if e.2 > b.2 || (e.2 == b.2 && e.0 < b.0) { e } else { b })
+                        .expect("27 votes");
+                    dst[j * cx + i] = best.1;
+                }
+            }
+        },
+    );
+}
+
+/// The direct error of every label brick that starts inside a coarse box (the bricks of
+/// [`brick_errors`]): at each finer voxel `x` of the brick's region, `d(x) = 1` when the coarse
+/// level's nearest voxel (coarse index `ceil(x / 2)` per axis, what a renderer's nearest sample
+/// at the finer voxel's position reads) holds another id, else 0. Returns (node index, max d,
+/// sqrt(mean d)): the RMS of an indicator is the square root of the share of changed voxels.
+fn label_errors<T: Voxel>(
+    (fine, flo, fsize): (&[T], [u64; 3], [u64; 3]),
+    (coarse, co, csize): (&[T], [u64; 3], [u64; 3]),
+    fine_dims: [u64; 3],
+    lg: &voxcast_format::LevelGeometry,
+    c: u64,
+    g: &Geometry,
+    level: usize,
+) -> Vec<(usize, f32, f32)> {
+    let chi = [0, 1, 2].map(|a| co[a] + csize[a] - 1);
+    let bricks = |a: usize| {
+        (co[a].div_ceil(c)..lg.bricks[a]).take_while(move |&i| i * c < chi[a] || (lg.dims[a] == 1 && i == 0))
+    };
+    let mut list = Vec::new();
+    for bz in bricks(2) {
+        for by in bricks(1) {
+            for bx in bricks(0) {
+                list.push([bx, by, bz]);
+            }
+        }
+    }
+    let (cx, cy) = (csize[0] as usize, csize[1] as usize);
+    let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
+    list.par_iter()
+        .map(|&bi| {
+            let clo = [0, 1, 2].map(|a| bi[a] * c);
+            let chi_b = [0, 1, 2].map(|a| (clo[a] + c).min(lg.dims[a] - 1));
+            let fhi = [0, 1, 2].map(|a| (2 * chi_b[a]).min(fine_dims[a] - 1));
+            let (mut changed, mut n) = (0u64, 0u64);
+            for z in 2 * clo[2]..=fhi[2] {
+                let cz = (z.div_ceil(2) - co[2]) as usize;
+                for y in 2 * clo[1]..=fhi[1] {
+                    let cyy = (y.div_ceil(2) - co[1]) as usize;
+                    let frow = &fine[((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx..][..fx];
+                    let crow = &coarse[(cz * cy + cyy) * cx..][..cx];
+                    for x in 2 * clo[0]..=fhi[0] {
+                        let f = frow[(x - flo[0]) as usize];
+                        let q = crow[(x.div_ceil(2) - co[0]) as usize];
+                        changed += (f.bits() != q.bits()) as u64;
+                        n += 1;
+                    }
+                }
+            }
+            let share = if n > 0 { changed as f64 / n as f64 } else { 0.0 };
+            let dmax = if changed > 0 { 1.0 } else { 0.0 };
+            (g.node_index(level, bi) as usize, dmax, share.sqrt() as f32)
+        })
+        .collect()
 }
 
 /// The direct error of every coarse brick that starts inside a coarse box: over the brick's
@@ -1391,7 +1521,12 @@ fn build_level<T: Voxel>(
 /// finer level and its children's stored errors: the maxima add (the triangle inequality, so
 /// `err_max` bounds the true maximum), the mean squares add (RMS as if the two were
 /// uncorrelated, an estimate).
-fn set_errors(g: &Geometry, level: usize, nodes: &mut [Node], direct: &[(usize, f32, f32)]) {
+///
+/// For a label volume (`labels`) the errors are shares of voxels, so both are capped at 1:
+/// `err_rms^2` then estimates the share of the region's level-0 voxels whose id differs at this
+/// level (docs/format.md section 6b).
+fn set_errors(g: &Geometry, level: usize, nodes: &mut [Node], direct: &[(usize, f32, f32)], labels: bool) {
+    let cap = if labels { 1.0 } else { f32::MAX as f64 };
     for &(ni, dmax, drms) in direct {
         let Some((_, pos)) = g.node_position(ni as u64) else {
             continue;
@@ -1405,10 +1540,8 @@ fn set_errors(g: &Geometry, level: usize, nodes: &mut [Node], direct: &[(usize, 
         }
         let n = &mut nodes[ni];
         // Saturated at f32::MAX (only f32 data near +-f32::MAX gets there).
-        n.err_max = (dmax as f64 + cmax).min(f32::MAX as f64) as f32;
-        n.err_rms = ((drms as f64).powi(2) + c2 / k.max(1) as f64)
-            .sqrt()
-            .min(f32::MAX as f64) as f32;
+        n.err_max = (dmax as f64 + cmax).min(cap) as f32;
+        n.err_rms = ((drms as f64).powi(2) + c2 / k.max(1) as f64).sqrt().min(cap) as f32;
     }
 }
 
@@ -1461,6 +1594,25 @@ fn convert_typed<T: Voxel>(
     let origin = source.origin();
     if origin.iter().any(|o| !o.is_finite()) {
         return Err(VolumeError::Invalid(format!("source origin {origin:?} is not finite")));
+    }
+    let mut affine = source.affine().unwrap_or_else(|| Header::diagonal_affine(spacing, origin));
+    let det = voxcast_format::affine_det(&affine);
+    if affine.iter().flatten().any(|v| !v.is_finite()) || !(det.is_finite() && det != 0.0) {
+        return Err(VolumeError::Invalid(format!(
+            "source orientation {affine:?} is not an invertible finite affine"
+        )));
+    }
+    // The header keeps the origin and the affine's translation as one value (the affine's).
+    let origin = [affine[0][3], affine[1][3], affine[2][3]];
+    for (r, row) in affine.iter_mut().enumerate() {
+        row[3] = origin[r];
+    }
+    let labels = opts.labels || source.labels();
+    if labels && T::DTYPE.is_float() {
+        return Err(VolumeError::Invalid(format!(
+            "a label volume needs integer ids, but the source holds {}",
+            T::DTYPE
+        )));
     }
     let threads = opts
         .threads
@@ -1644,6 +1796,7 @@ fn convert_typed<T: Voxel>(
                 fine_dims: geometry.level(level - 1).dims,
                 coarse: *geometry.level(level),
                 errors: Default::default(),
+                labels,
             };
             let known = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false, out)?;
             let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
@@ -1651,7 +1804,7 @@ fn convert_typed<T: Voxel>(
             errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
             errors
         };
-        set_errors(&geometry, level, &mut tree.nodes, &errors);
+        set_errors(&geometry, level, &mut tree.nodes, &errors, labels);
     }
     finish_octree(&geometry, &mut tree);
 
@@ -1675,6 +1828,9 @@ fn convert_typed<T: Voxel>(
         dims,
         spacing,
         origin,
+        affine,
+        labels,
+        channels: 1,
         value_min: vmin,
         value_max: vmax,
         stored_bricks: stored,
@@ -1739,6 +1895,8 @@ fn convert_typed<T: Voxel>(
         threads,
         tile_bricks: tile0,
         peak_rss: peak_rss(),
+        labels,
+        affine,
     })
 }
 

@@ -32,6 +32,18 @@ pub trait VolumeSource: Send + Sync {
     fn origin(&self) -> [f64; 3] {
         [0.0; 3]
     }
+    /// Physical position from index position as a 3x4 affine (rows `(m_r0, m_r1, m_r2, t_r)`),
+    /// when the source states one (rotation or shear included); `None` gives the diagonal of
+    /// [`spacing`](Self::spacing) with [`origin`](Self::origin). Its translation replaces
+    /// `origin`, and `spacing` should be its column lengths.
+    fn affine(&self) -> Option<[[f64; 4]; 3]> {
+        None
+    }
+    /// True when the file says it holds labels (a segmentation): the converter then builds a
+    /// label volume (docs/format.md section 6b).
+    fn labels(&self) -> bool {
+        false
+    }
     fn sequential(&self) -> bool {
         false
     }

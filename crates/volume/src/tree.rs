@@ -149,6 +149,15 @@ impl TreeVolume {
         let mut head = vec![0u8; (meta_len as usize).min(HEADER_BYTES)];
         meta.read_exact_at(&mut head, 0).map_err(VolumeError::io(&meta_path))?;
         let (header, geometry) = Header::decode(&head).map_err(VolumeError::format(&meta_path))?;
+        if header.channels != 1 {
+            // The format holds one octree per channel (docs/format.md section 2b); reading them
+            // is not built yet.
+            return Err(VolumeError::Invalid(format!(
+                "{}: the dataset has {} channels; this build renders single-channel datasets only",
+                meta_path.display(),
+                header.channels
+            )));
+        }
         let expected = header.meta_bytes(&geometry);
         if meta_len != expected {
             return Err(VolumeError::Invalid(format!(
