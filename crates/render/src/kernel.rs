@@ -57,37 +57,48 @@ pub(crate) fn indexer_fits(ix: &BrickIndexer, edge: usize) -> bool {
         && max(ix.x()) + max(ix.y()) + max(ix.z()) < ix.voxels()
 }
 
-/// A brick ready for scalar trilinear sampling at brick-local coordinates.
+/// A brick ready for scalar trilinear sampling at brick-local coordinates (or nearest-voxel
+/// sampling, for a label volume: `nearest`).
 pub(crate) enum Sampler<'a, T> {
-    Stored { data: &'a [T], ix: &'a BrickIndexer },
+    Stored {
+        data: &'a [T],
+        ix: &'a BrickIndexer,
+        nearest: bool,
+    },
     Constant(f32),
 }
 
 impl<'a, T: Voxel> Sampler<'a, T> {
     /// `fits` must be [`indexer_fits`] of the dataset's full-brick indexer (computed once per
-    /// frame); an edge brick's indexer keeps the same invariant by construction.
+    /// frame); an edge brick's indexer keeps the same invariant by construction. `nearest`
+    /// samples the nearest voxel ([`TfTables::nearest`]).
     #[inline(always)]
-    pub fn new(brick: Brick<'a, T>, edge: usize, fits: bool) -> Self {
+    pub fn new(brick: Brick<'a, T>, edge: usize, fits: bool, nearest: bool) -> Self {
         match brick {
             Brick::Stored(data, ix) => {
                 assert!(
                     fits && ix.edge() as usize == edge && data.len() >= ix.voxels(),
                     "brick and indexer disagree"
                 );
-                Sampler::Stored { data, ix }
+                Sampler::Stored { data, ix, nearest }
             }
             Brick::Constant(v) => Sampler::Constant(v),
         }
     }
 
     /// Trilinear sample at `p`; coordinates are clamped to the brick's cells
-    /// (`voxcast_volume::sampler::sample_brick`).
+    /// (`voxcast_volume::sampler::sample_brick`). Nearest: the trilinear sample at the nearest
+    /// voxel `floor(p + 1/2)`, where every weight is 0 or 1, so the voxel's value itself (for
+    /// integers below 2^24, every id an f32 holds exactly).
     #[inline(always)]
     pub fn sample(&self, p: [f32; 3]) -> f32 {
         match *self {
             Sampler::Constant(v) => v,
             // SAFETY: `data.len() >= ix.voxels()`, checked in `new`.
-            Sampler::Stored { data, ix, .. } => unsafe { sample_brick_unchecked(data, ix, p) },
+            Sampler::Stored { data, ix, nearest } => unsafe {
+                let p = if nearest { p.map(|v| (v + 0.5).floor()) } else { p };
+                sample_brick_unchecked(data, ix, p)
+            },
         }
     }
 }
@@ -173,7 +184,7 @@ pub(crate) fn rays<T: Voxel, const N: usize, const PRE: bool>(
     tb: &[f32; N],
     mut mask: u64,
 ) -> u64 {
-    let s = Sampler::new(a.brick, a.edge, fits);
+    let s = Sampler::new(a.brick, a.edge, fits, a.tables.nearest);
     let mut samples = 0;
     while mask != 0 {
         let i = mask.trailing_zeros() as usize;
@@ -326,6 +337,8 @@ struct BrickVec<'a, V, T> {
     brick: Brick<'a, T>,
     addr: Addr,
     edge: usize,
+    /// Sample the nearest voxel (a label volume), as [`Sampler::sample`].
+    nearest: bool,
     bo: [V; 3],
     bd: [V; 3],
 }
@@ -336,15 +349,15 @@ impl<V: Lanes, T: Voxel> VecSample<V> for BrickVec<'_, V, T> {
     unsafe fn at(&self, t: V) -> V {
         let (bo, bd) = (&self.bo, &self.bd);
         match self.brick {
-            Brick::Stored(data, ix) => trilinear::<V, T>(
-                data,
-                self.addr,
-                ix,
-                self.edge,
-                t.fma(bd[0], bo[0]),
-                t.fma(bd[1], bo[1]),
-                t.fma(bd[2], bo[2]),
-            ),
+            Brick::Stored(data, ix) => {
+                let mut p = [t.fma(bd[0], bo[0]), t.fma(bd[1], bo[1]), t.fma(bd[2], bo[2])];
+                if self.nearest {
+                    // Written out: a closure would not inherit the caller's target features.
+                    let half = V::splat(0.5);
+                    p = [p[0].add(half).floor(), p[1].add(half).floor(), p[2].add(half).floor()];
+                }
+                trilinear::<V, T>(data, self.addr, ix, self.edge, p[0], p[1], p[2])
+            }
             Brick::Constant(v) => V::splat(v),
         }
     }
@@ -502,6 +515,7 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
         brick: a.brick,
         addr,
         edge: a.edge,
+        nearest: a.tables.nearest,
         // Brick-local position = bo + t * bd.
         bo: [
             ld!(pk.o[0]).sub(V::splat(a.origin[0])).mul(inv),

@@ -30,6 +30,7 @@ mod frame;
 mod gradient;
 pub mod image;
 mod kernel;
+pub mod labels;
 pub mod lanes;
 pub mod modes;
 mod packet;
@@ -48,6 +49,7 @@ pub use camera::{Camera, Projection, Ray};
 pub use clip::{Clip, MAX_CLIP_PLANES};
 pub use error::RenderError;
 pub use image::{psnr, ssim, Image};
+pub use labels::LabelTable;
 pub use lanes::Isa;
 pub use modes::Mode;
 pub use settings::{
@@ -121,6 +123,26 @@ pub fn render(
     }
 }
 
+/// The tables of a label dataset: ids from `--range`'s low end (default the smallest id) over
+/// at most [`labels::MAX_LABEL_SPAN`] consecutive ids, and the value range they cover.
+fn label_tables(settings: &RenderSettings, h: &voxcast_format::Header) -> Result<([f64; 2], TfTables), RenderError> {
+    let (lo, hi) = match settings.range {
+        Some([lo, hi]) => (lo, hi),
+        None if h.value_min <= h.value_max => (h.value_min, h.value_max),
+        None => (0.0, 0.0),
+    };
+    let (lo, hi) = (lo.floor(), hi.ceil());
+    if hi - lo >= labels::MAX_LABEL_SPAN as f64 {
+        return Err(RenderError::Invalid(format!(
+            "label ids span {lo}..={hi}, but one frame colours at most {} consecutive ids: choose them with --range LO,HI",
+            labels::MAX_LABEL_SPAN
+        )));
+    }
+    let table = settings.labels.clone().unwrap_or_default();
+    let tables = TfTables::labels(&table, lo as i64);
+    Ok(([tables.lo, tables.hi], tables))
+}
+
 fn render_typed<T: Voxel>(
     vol: &TreeVolume,
     camera: &Camera,
@@ -141,8 +163,12 @@ fn render_typed<T: Voxel>(
         settings
     };
     let h = vol.header();
-    let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
-    let tables = TfTables::new(tf, range[0], range[1], settings.preintegration);
+    let (range, tables) = if h.labels {
+        label_tables(settings, h)?
+    } else {
+        let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
+        (range, TfTables::new(tf, range[0], range[1], settings.preintegration))
+    };
     let space = Space::new(h.dims, h.spacing, settings.step);
     let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);

@@ -108,7 +108,12 @@ impl Cx<'_, '_> {
         if !node.is_constant() {
             f.touched.insert(node_index);
         }
-        let s = Sampler::new(f.vol.brick::<T>(node_index), g.brick() as usize, f.ix_fits);
+        let s = Sampler::new(
+            f.vol.brick::<T>(node_index),
+            g.brick() as usize,
+            f.ix_fits,
+            f.tables.nearest(),
+        );
         let i = self.lane;
         let inv_scale = 1.0 / (1u64 << l) as f32;
         let bo: [f32; 3] = std::array::from_fn(|ax| (pk.o[ax][i] - lo[ax]) * inv_scale);

@@ -138,6 +138,10 @@ pub struct RenderSettings {
     /// [`RenderError::Cancelled`] (tiles not yet started are skipped, so it stops within a tile).
     #[serde(skip)]
     pub cancel: Option<Cancel>,
+    /// Colours, extinctions and visible ids of a label dataset (its header's label flag);
+    /// `None`: stable colours by id, every id but 0 visible. Ignored for intensity datasets,
+    /// whose transfer function is the one given to [`crate::render`].
+    pub labels: Option<crate::LabelTable>,
 }
 
 /// A shared flag that cancels a render in flight (see [`RenderSettings::cancel`]).
@@ -196,6 +200,7 @@ impl Default for RenderSettings {
             shading: None,
             clip: Clip::default(),
             cancel: None,
+            labels: None,
         }
     }
 }

@@ -57,7 +57,7 @@ pub(crate) fn rays<T: Voxel, const N: usize>(
     let Some(shading) = f.settings.shading else {
         return 0;
     };
-    let s = Sampler::new(a.brick, a.edge, f.ix_fits);
+    let s = Sampler::new(a.brick, a.edge, f.ix_fits, a.tables.nearest());
     let axes = WorldAxes::of(f.vol);
     let tables = a.tables;
     let pre = tables.preintegrated();

@@ -76,6 +76,11 @@ fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
 /// units.
 #[inline]
 fn node_error_rate(f: &Frame, node: &voxcast_format::Node) -> f32 {
+    if f.tables.nearest() {
+        // A label brick's err_rms^2 is the share of voxels whose id changed: that share of
+        // its optics is wrong (docs/format.md section 6b).
+        return node.err_rms * node.err_rms * f.tables.max_sigma(node.range_min, node.range_max);
+    }
     let r = f.tables.change_rate(node.range_min, node.range_max) * node.err_rms * f.inv_range;
     if r.is_finite() {
         r

@@ -361,6 +361,8 @@ pub struct TfTables {
     slope_query: MaxQuery,
     max_scale: f64,
     max_bins: usize,
+    /// A label volume's tables ([`TfTables::labels`]): samples take the nearest voxel.
+    pub(crate) nearest: bool,
 }
 
 impl TfTables {
@@ -420,7 +422,37 @@ impl TfTables {
             slope_query: MaxQuery::new(slope_bins),
             max_scale: (bins - 1) as f64 / span,
             max_bins: bins - 1,
+            nearest: false,
         }
+    }
+
+    /// Point-sampled tables from their parts: `point` ([`POINT_TABLE_SIZE`] entries over
+    /// `[lo, hi]`) and the per-bin extinction maxima for skipping (one fewer); no
+    /// pre-integration, and a change rate of 0 (the caller measures error its own way).
+    pub(crate) fn from_parts(lo: f64, hi: f64, point: Vec<u64>, max_bins: Vec<f32>, nearest: bool) -> TfTables {
+        assert!(point.len() == POINT_TABLE_SIZE && max_bins.len() == POINT_TABLE_SIZE - 1);
+        let span = hi - lo;
+        let bins = max_bins.len();
+        TfTables {
+            lo,
+            hi,
+            point,
+            preint: Vec::new(),
+            point_scale: ((POINT_TABLE_SIZE - 1) as f64 / span) as f32,
+            preint_scale: 0.0,
+            offset: lo as f32,
+            preintegrated: false,
+            max_query: MaxQuery::new(max_bins),
+            slope_query: MaxQuery::new(vec![0.0; bins]),
+            max_scale: bins as f64 / span,
+            max_bins: bins,
+            nearest,
+        }
+    }
+
+    /// True for a label volume's tables: samples take the nearest voxel, never a blend of ids.
+    pub fn nearest(&self) -> bool {
+        self.nearest
     }
 
     /// Largest extinction any lookup of a value in `[a, b]` can return (0 for an empty range,
