@@ -79,6 +79,11 @@ pub struct Args {
     /// volumes store far less. A full disk then stops the conversion and removes its output.
     #[arg(long)]
     pub no_space_check: bool,
+    /// The input is a label volume (a segmentation, integer ids): coarse levels take the most
+    /// frequent id instead of filtering, and renders sample the nearest voxel. Automatic for a
+    /// NIfTI file whose intent is label (1002) and an OME-Zarr image-label.
+    #[arg(long)]
+    pub labels: bool,
     #[command(flatten)]
     pub import: ImportArgs,
 }
@@ -162,6 +167,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         memory_budget: a.memory,
         force: a.force,
         space_check: !a.no_space_check,
+        labels: a.labels,
     };
     if a.threads == Some(0) {
         bail!("--threads must be at least 1");
@@ -201,5 +207,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         r.mb_per_s(),
         r.threads
     );
+    if r.labels {
+        println!("label volume: pyramid by the most frequent id, nearest sampling");
+    }
+    if r.affine_is_oblique() {
+        let m = &r.affine;
+        println!(
+            "orientation: the affine rotates or shears the volume (rows [{}], [{}], [{}]); renders follow it with --world physical",
+            fmt_row(&m[0]),
+            fmt_row(&m[1]),
+            fmt_row(&m[2])
+        );
+    }
     Ok(())
+}
+
+fn fmt_row(r: &[f64; 4]) -> String {
+    r.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(", ")
 }

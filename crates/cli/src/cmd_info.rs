@@ -46,6 +46,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "dtype": h.dtype.name(),
             "spacing": h.spacing,
             "origin": h.origin,
+            "affine": h.affine,
+            "oblique": !h.affine_is_diagonal(),
+            "labels": h.labels,
+            "channels": h.channels,
             "brick": h.brick,
             "layout": h.layout.name(),
             "value_range": range.map(|r| [r.0, r.1]),
@@ -68,6 +72,19 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     println!("dataset    {}", a.dataset.display());
     println!("dims       {} x {} x {} {}", h.dims[0], h.dims[1], h.dims[2], h.dtype);
     println!("spacing    {} x {} x {}", h.spacing[0], h.spacing[1], h.spacing[2]);
+    println!("origin     {} , {} , {}", h.origin[0], h.origin[1], h.origin[2]);
+    let kind = if h.affine_is_diagonal() {
+        "axis-aligned"
+    } else {
+        "rotated or sheared"
+    };
+    println!("affine     index -> physical, {kind}:");
+    for row in &h.affine {
+        println!("           [{:>12.6} {:>12.6} {:>12.6} | {:>12.6}]", row[0], row[1], row[2], row[3]);
+    }
+    if h.labels {
+        println!("labels     yes (pyramid by the most frequent id, nearest sampling)");
+    }
     println!("bricks     {}^3, {} layout", h.brick, h.layout);
     match range {
         Some((lo, hi)) => println!("values     {lo} .. {hi} (data min .. max)"),

@@ -5,8 +5,8 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Budget, Camera, Clip, LodRule, Projection, RenderSettings, RenderStats, RendererKind,
-    TransferFunction, MAX_CLIP_PLANES,
+    render, render_raw, Budget, Camera, Clip, LabelTable, LodRule, Projection, RenderSettings, RenderStats,
+    RendererKind, TransferFunction, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, RawVolume, TreeVolume};
@@ -243,6 +243,14 @@ pub struct ViewArgs {
     /// Print the statistics as JSON instead of text (implies --stats).
     #[arg(long)]
     pub stats_json: bool,
+    /// Label datasets: a colour table file, one `id r g b a` per line (colour in [0,1], a the
+    /// extinction); ids it does not name get a stable colour from their id, id 0 stays clear.
+    #[arg(long, value_name = "FILE")]
+    pub label_colors: Option<PathBuf>,
+    /// Label datasets: draw only these ids, e.g. 1,4,7.
+    #[arg(long, value_name = "ID,ID,...",
+          value_parser = |s: &str| LabelTable::parse_visible(s).map_err(|e| e.to_string()))]
+    pub labels_visible: Option<std::collections::BTreeSet<i64>>,
 }
 
 impl ViewArgs {
@@ -315,6 +323,7 @@ impl ViewArgs {
             budget: self.budget,
             clip,
             cancel: None,
+            labels: self.label_table()?,
             ..RenderSettings::default()
         };
         Ok(base
@@ -323,6 +332,19 @@ impl ViewArgs {
             .mode(mode, self.iso)
             .shading(self.shading, self.gradient_opacity)
             .build(levels)?)
+    }
+
+    /// The label table of --label-colors and --labels-visible (`None` when neither is given).
+    fn label_table(&self) -> Result<Option<LabelTable>> {
+        if self.label_colors.is_none() && self.labels_visible.is_none() {
+            return Ok(None);
+        }
+        let mut t = match &self.label_colors {
+            Some(p) => LabelTable::load(p)?,
+            None => LabelTable::default(),
+        };
+        t.visible = self.labels_visible.clone();
+        Ok(Some(t))
     }
 
     /// Print the stats as the options ask.

@@ -382,6 +382,7 @@ pub struct DicomSource {
     out: DType,
     spacing: [f64; 3],
     origin: [f64; 3],
+    affine: Option<[[f64; 4]; 3]>,
 }
 
 impl VolumeSource for DicomSource {
@@ -396,6 +397,9 @@ impl VolumeSource for DicomSource {
     }
     fn origin(&self) -> [f64; 3] {
         self.origin
+    }
+    fn affine(&self) -> Option<[[f64; 4]; 3]> {
+        self.affine
     }
     fn input_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.src.size() as u64
@@ -587,6 +591,24 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     let spacing = [sx, sy, dz];
     let origin = slices[0].1.position.unwrap_or([0.0; 3]);
     limits::check_spacing(&dir, spacing, origin)?;
+    // The orientation: x along the row direction, y along the column direction (each times its
+    // pixel spacing), z the step from one slice position to the next (which keeps a gantry
+    // tilt's shear), or the normal times the slice spacing for a single slice.
+    let affine = first.orientation.and_then(|o| {
+        let z = match (slices.first().and_then(|s| s.1.position), slices.last().and_then(|s| s.1.position)) {
+            (Some(a), Some(b)) if slices.len() > 1 => std::array::from_fn(|i| (b[i] - a[i]) / (slices.len() - 1) as f64),
+            _ => {
+                let n = cross([o[0], o[1], o[2]], [o[3], o[4], o[5]]);
+                n.map(|v| v * dz)
+            }
+        };
+        let columns = [
+            Some([o[0] * sx, o[1] * sx, o[2] * sx]),
+            Some([o[3] * sy, o[4] * sy, o[5] * sy]),
+            Some(z),
+        ];
+        crate::oriented(&columns, origin, [Some(0), Some(1), Some(2)])
+    });
     let stored_range = (first.bits_stored > 0 && first.bits_stored < first.bits_allocated).then(|| {
         let b = first.bits_stored as i32;
         if first.pixel_representation == 0 {
@@ -625,5 +647,6 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         out,
         spacing,
         origin,
+        affine,
     }))
 }

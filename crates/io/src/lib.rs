@@ -27,6 +27,29 @@ pub mod zarr;
 pub mod zarr_guard;
 
 pub use element::RescaleMode;
+
+/// The 3x4 index-to-physical affine of the selected volume from the file's per-axis direction
+/// columns (physical step per voxel along each input axis) and its origin: output axis `k` takes
+/// the column of input axis `axes[k]`. `None` (the converter then keeps the diagonal of spacing
+/// and origin) when an output axis has no column or the result is not invertible.
+pub(crate) fn oriented(
+    columns: &[Option<[f64; 3]>],
+    origin: [f64; 3],
+    axes: [Option<usize>; 3],
+) -> Option<[[f64; 4]; 3]> {
+    let mut m = [[0.0; 4]; 3];
+    for (k, a) in axes.iter().enumerate() {
+        let col = (*columns.get((*a)?)?)?;
+        for r in 0..3 {
+            m[r][k] = col[r];
+        }
+    }
+    for r in 0..3 {
+        m[r][3] = origin[r];
+    }
+    let det = voxcast_format::affine_det(&m);
+    (m.iter().flatten().all(|v| v.is_finite()) && det.is_finite() && det != 0.0).then_some(m)
+}
 pub use error::ImportError;
 pub use region::{RegionSource, Strided};
 

@@ -5,6 +5,9 @@
 //! Axes 1-3 are x, y, z; axis 4 is time (`--time`), axis 5 the vector component (`--channel`);
 //! axes 6 and 7 must have size 1. `pixdim[1..3]` is the spacing (absolute value; 0 means unknown
 //! and gives 1); the origin is the sform translation if `sform_code > 0`, else the qform offset.
+//! The orientation is kept whole: the sform matrix if `sform_code > 0`, else the qform
+//! (quaternion, `pixdim`, `qfac`) if `qform_code > 0`, else none (the diagonal of the spacing).
+//! Intent code 1002 (`NIFTI_INTENT_LABEL`) marks a label volume.
 //! `scl_slope`/`scl_inter` are applied or kept as `--rescale` says (see [`crate::element`]).
 
 use crate::element::{Decode, SrcType};
@@ -38,6 +41,37 @@ pub struct NiftiHeader {
     pub scale: (f64, f64),
     /// Position of voxel (0,0,0).
     pub origin: [f64; 3],
+    /// Physical step per voxel along each of the three spatial axes (the columns of the sform,
+    /// or of the qform's rotation times `pixdim`), when the header gives a transform.
+    pub columns: Option<[[f64; 3]; 3]>,
+    /// `intent_code`.
+    pub intent: i32,
+}
+
+/// `intent_code` of a label volume (`NIFTI_INTENT_LABEL`).
+pub const INTENT_LABEL: i32 = 1002;
+
+/// The columns of the qform: the rotation of quaternion (b, c, d) times `diag(dx, dy, qfac dz)`
+/// (the NIfTI-1 standard's formula; `a` from the unit norm, and b, c, d renormalised when they
+/// leave no room for it).
+fn qform_columns(q: [f64; 3], pixdim: [f64; 3], qfac: f64) -> [[f64; 3]; 3] {
+    let [mut b, mut c, mut d] = q;
+    let mut a = 1.0 - (b * b + c * c + d * d);
+    if a < 1e-7 {
+        let n = (b * b + c * c + d * d).sqrt();
+        (b, c, d) = (b / n, c / n, d / n);
+        a = 0.0;
+    } else {
+        a = a.sqrt();
+    }
+    let r = [
+        [a * a + b * b - c * c - d * d, 2.0 * (b * c - a * d), 2.0 * (b * d + a * c)],
+        [2.0 * (b * c + a * d), a * a + c * c - b * b - d * d, 2.0 * (c * d - a * b)],
+        [2.0 * (b * d - a * c), 2.0 * (c * d + a * b), a * a + d * d - c * c - b * b],
+    ];
+    let scale = |v: f64| if v > 0.0 { v } else { 1.0 };
+    let s = [scale(pixdim[0]), scale(pixdim[1]), scale(pixdim[2]) * if qfac < 0.0 { -1.0 } else { 1.0 }];
+    std::array::from_fn(|col| std::array::from_fn(|row| r[row][col] * s[col]))
 }
 
 /// Size of the NIfTI-2 header, the larger of the two.
@@ -104,7 +138,7 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
         return Err(bad(format!("header is truncated: {} of {size} bytes", b.len())));
     }
     let r = Reader { b, e: endian };
-    let (version, single_file, ndim, dims_raw, datatype, pixdim, vox_offset, scale, origin);
+    let (version, single_file, ndim, dims_raw, datatype, pixdim, vox_offset, scale, origin, columns, intent);
     if size == 348 {
         version = 1;
         single_file = match &b[344..348] {
@@ -130,6 +164,15 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
         } else {
             [0.0; 3]
         };
+        columns = if scode > 0 {
+            Some(std::array::from_fn(|c| std::array::from_fn(|row| r.f32(280 + 16 * row + 4 * c))))
+        } else if qcode > 0 {
+            let raw = [r.f32(80), r.f32(84), r.f32(88)].map(f64::abs);
+            Some(qform_columns([r.f32(256), r.f32(260), r.f32(264)], raw, r.f32(76)))
+        } else {
+            None
+        };
+        intent = r.i16(68) as i32;
     } else {
         version = 2;
         single_file = match &b[4..12] {
@@ -155,6 +198,15 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
         } else {
             [0.0; 3]
         };
+        columns = if scode > 0 {
+            Some(std::array::from_fn(|c| std::array::from_fn(|row| r.f64(400 + 32 * row + 8 * c))))
+        } else if qcode > 0 {
+            let raw = [r.f64(112), r.f64(120), r.f64(128)].map(f64::abs);
+            Some(qform_columns([r.f64(352), r.f64(360), r.f64(368)], raw, r.f64(104)))
+        } else {
+            None
+        };
+        intent = r.i32(504);
     }
     if !(1..=7).contains(&ndim) {
         return Err(bad(format!("dim[0] = {ndim} is outside 1..7")));
@@ -208,6 +260,9 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
         vox_offset,
         scale,
         origin,
+        // A transform with a non-finite entry is dropped (the origin check above still applies).
+        columns: columns.filter(|m: &[[f64; 3]; 3]| m.iter().flatten().all(|v| v.is_finite())),
+        intent,
     })
 }
 
@@ -283,20 +338,22 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         image_path(path)?
     };
     let data_gz = if h.single_file { gz } else { is_gz(&data_path)? };
+    let affine = h.columns.and_then(|m| crate::oriented(&m.map(Some), h.origin, sel.axes));
+    let labels = h.intent == INTENT_LABEL;
     let mut layout = sel.layout;
     if data_gz {
         let f = File::open(&data_path).map_err(ImportError::io(&data_path))?;
         let r = flate2::read::MultiGzDecoder::new(BufReader::with_capacity(gunzip::READ_BUFFER, f));
         let tmp = gunzip::to_temp(&data_path, r, h.vox_offset, total, opts)?;
-        return Ok(Box::new(RegionSource::new(
-            tmp, &data_path, layout, decode, spacing, h.origin,
-        )?));
+        return Ok(Box::new(
+            RegionSource::new(tmp, &data_path, layout, decode, spacing, h.origin)?.with_orientation(affine, labels),
+        ));
     }
     layout.offset = h.vox_offset;
     let f = File::open(&data_path).map_err(ImportError::io(&data_path))?;
-    Ok(Box::new(RegionSource::new(
-        f, &data_path, layout, decode, spacing, h.origin,
-    )?))
+    Ok(Box::new(
+        RegionSource::new(f, &data_path, layout, decode, spacing, h.origin)?.with_orientation(affine, labels),
+    ))
 }
 
 #[cfg(test)]

@@ -2,7 +2,8 @@
 //! headers, raw and gzip encodings, either endianness, `spacings` or `space directions`.
 //!
 //! Axes are taken in file order (the first, fastest axis is x); `space directions` give the
-//! spacing as the length of each axis vector, orientation is not applied. A non-spatial axis
+//! spacing as the length of each axis vector, and in a 3D space the vectors are kept as the
+//! dataset's affine (with `space origin`). A non-spatial axis
 //! (`kinds` other than domain/space/time, or a `none` direction) is a channel axis chosen with
 //! `--channel`; a `time` axis is chosen with `--time`. Data files must be relative paths without
 //! `..`; `LIST` and formatted multi-file data are not supported.
@@ -38,6 +39,8 @@ pub struct NrrdHeader {
     pub spacing: Vec<Option<f64>>,
     /// `space origin`, when given.
     pub origin: Option<Vec<f64>>,
+    /// Per axis: its `space directions` vector when the space is 3D, `None` otherwise.
+    pub directions: Vec<Option<[f64; 3]>>,
     /// Axis meanings.
     pub kinds: Vec<AxisKind>,
     /// Bytes of the header including its blank line (where attached data starts).
@@ -232,6 +235,7 @@ pub fn parse_header(path: &Path, bytes: &[u8], complete: bool) -> Result<NrrdHea
         return Err(bad("negative 'line skip' or 'byte skip'".into()));
     }
     let mut spacing = vec![None; dim];
+    let mut directions = vec![None; dim];
     let mut kinds = vec![AxisKind::Space; dim];
     let mut has_dirs = false;
     if let Some(k) = get("kinds") {
@@ -263,6 +267,9 @@ pub fn parse_header(path: &Path, bytes: &[u8], complete: bool) -> Result<NrrdHea
                         return Err(bad(format!("space direction {i} has length {n}")));
                     }
                     spacing[i] = Some(n);
+                    if let [x, y, z] = v[..] {
+                        directions[i] = Some([x, y, z]);
+                    }
                     has_dirs = true;
                 }
                 None if kinds[i] == AxisKind::Space && get("kinds").is_none() => kinds[i] = AxisKind::Channel,
@@ -305,6 +312,7 @@ pub fn parse_header(path: &Path, bytes: &[u8], complete: bool) -> Result<NrrdHea
         byte_skip,
         spacing,
         origin,
+        directions,
         kinds,
         header_len: pos as u64,
     })
@@ -372,6 +380,7 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         }
     }
     limits::check_spacing(path, spacing, origin)?;
+    let affine = crate::oriented(&h.directions, origin, sel.axes);
     let decode =
         Decode::new(h.src, h.endian, None, opts.rescale, None).map_err(|e| ImportError::unsupported(path, e.0))?;
     let es = h.src.size() as u64;
@@ -404,7 +413,7 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         } else {
             start + h.byte_skip as u64
         };
-        let src = RegionSource::new(data, &data_path, layout, decode, spacing, origin)?;
+        let src = RegionSource::new(data, &data_path, layout, decode, spacing, origin)?.with_orientation(affine, false);
         return Ok(Box::new(src));
     }
     if h.byte_skip == -1 {
@@ -414,9 +423,9 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     raw.seek(SeekFrom::Start(start)).map_err(ImportError::io(&data_path))?;
     let gz = flate2::bufread::MultiGzDecoder::new(raw);
     let tmp = gunzip::to_temp(&data_path, gz, h.byte_skip as u64, total_elems, opts)?;
-    Ok(Box::new(RegionSource::new(
-        tmp, &data_path, layout, decode, spacing, origin,
-    )?))
+    Ok(Box::new(
+        RegionSource::new(tmp, &data_path, layout, decode, spacing, origin)?.with_orientation(affine, false),
+    ))
 }
 
 #[cfg(test)]

@@ -51,9 +51,19 @@ pub struct RegionSource {
     decode: Decode,
     spacing: [f64; 3],
     origin: [f64; 3],
+    affine: Option<[[f64; 4]; 3]>,
+    labels: bool,
 }
 
 impl RegionSource {
+    /// The index-to-physical affine the file states (see [`VolumeSource::affine`]) and whether
+    /// it says it holds labels.
+    pub fn with_orientation(mut self, affine: Option<[[f64; 4]; 3]>, labels: bool) -> RegionSource {
+        self.affine = affine;
+        self.labels = labels;
+        self
+    }
+
     /// Check that `file` holds every element of `layout` and wrap it. `path` names the file in
     /// messages (the user's input, also when `file` is a temporary copy).
     pub fn new(
@@ -90,6 +100,8 @@ impl RegionSource {
             decode,
             spacing,
             origin,
+            affine: None,
+            labels: false,
         })
     }
 }
@@ -106,6 +118,12 @@ impl VolumeSource for RegionSource {
     }
     fn origin(&self) -> [f64; 3] {
         self.origin
+    }
+    fn affine(&self) -> Option<[[f64; 4]; 3]> {
+        self.affine
+    }
+    fn labels(&self) -> bool {
+        self.labels
     }
     fn input_bytes(&self) -> u64 {
         self.layout.dims.iter().product::<u64>() * self.decode.src.size() as u64

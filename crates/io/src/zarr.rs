@@ -177,6 +177,8 @@ pub struct ZarrSource {
     decode: Decode,
     spacing: [f64; 3],
     origin: [f64; 3],
+    /// The group is an OME-Zarr `image-label`.
+    labels: bool,
 }
 
 impl ZarrSource {
@@ -212,6 +214,9 @@ impl VolumeSource for ZarrSource {
     }
     fn origin(&self) -> [f64; 3] {
         self.origin
+    }
+    fn labels(&self) -> bool {
+        self.labels
     }
     fn input_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.decode.src.size() as u64
@@ -466,7 +471,14 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         decode,
         spacing,
         origin,
+        labels: image_label(&root_attrs),
     }))
+}
+
+/// Whether a group's attributes mark an OME-Zarr label image (`image-label`; 0.4: top level,
+/// 0.5: under `ome`).
+fn image_label(attrs: &Value) -> bool {
+    attrs.get("image-label").is_some() || attrs.get("ome").and_then(|o| o.get("image-label")).is_some()
 }
 
 #[cfg(test)]

@@ -57,6 +57,20 @@ fn every_fixture_matches_its_raw_array() {
                 c.spacing
             ));
         }
+        // Issue 21: the orientation and the label flag, as the file's own library states them.
+        let kept = got
+            .affine()
+            .unwrap_or_else(|| voxcast_format::Header::diagonal_affine(got.spacing(), got.origin()));
+        let want = c
+            .affine
+            .unwrap_or_else(|| voxcast_format::Header::diagonal_affine(c.spacing, got.origin()));
+        let close = (0..3).all(|r| (0..4).all(|k| (kept[r][k] - want[r][k]).abs() <= 1e-5 * (1.0 + want[r][k].abs())));
+        if !close {
+            failures.push(format!("{}: affine {kept:?}, expected {want:?}", c.name));
+        }
+        if got.labels() != c.labels {
+            failures.push(format!("{}: labels {}, expected {}", c.name, got.labels(), c.labels));
+        }
         let raw = RawSource::open(&c.raw, c.dims, c.dtype, Endian::Little, 0).unwrap();
         // The whole volume, then boxes that cut rows, planes and chunks at odd places.
         let d = c.dims;

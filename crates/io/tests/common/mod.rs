@@ -27,6 +27,10 @@ pub struct Case {
     pub dims: [u64; 3],
     pub dtype: voxcast_format::DType,
     pub spacing: [f64; 3],
+    /// The index-to-physical affine the importer must keep (issue 21), when the fixture says.
+    pub affine: Option<[[f64; 4]; 3]>,
+    /// The file says it holds labels.
+    pub labels: bool,
     pub opts: ImportOptions,
 }
 
@@ -59,6 +63,10 @@ pub fn cases(dir: &Path) -> Vec<Case> {
                 dims: arr3(&c["dims"]).map(|d| d as u64),
                 dtype: c["dtype"].as_str().unwrap().parse().unwrap(),
                 spacing: arr3(&c["spacing"]),
+                affine: c["affine"]
+                    .as_array()
+                    .map(|rows| std::array::from_fn(|r| std::array::from_fn(|k| rows[r][k].as_f64().unwrap()))),
+                labels: c["labels"].as_bool().unwrap_or(false),
                 opts,
             }
         })
