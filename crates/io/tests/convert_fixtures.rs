@@ -68,9 +68,24 @@ fn converted_fixtures_equal_converted_raw() {
             failures.push(format!("{}: converting the import: {e}", c.name));
             continue;
         }
-        convert(&raw as &dyn VolumeSource, &b, &opts, &NoProgress).unwrap();
+        // A label file converts as labels; the raw copy is told so (issue 21).
+        let raw_opts = ConvertOptions {
+            labels: c.labels,
+            ..opts.clone()
+        };
+        convert(&raw as &dyn VolumeSource, &b, &raw_opts, &NoProgress).unwrap();
         let (ta, tb) = (TreeVolume::open(&a).unwrap(), TreeVolume::open(&b).unwrap());
         let (ha, hb) = (ta.header(), tb.header());
+        // The importer's affine survives into the dataset (issue 21).
+        if let Some(want) = c.affine {
+            let close = (0..3).all(|r| (0..4).all(|k| (ha.affine[r][k] - want[r][k]).abs() <= 1e-5 * (1.0 + want[r][k].abs())));
+            if !close {
+                failures.push(format!("{}: dataset affine {:?}, expected {want:?}", c.name, ha.affine));
+            }
+        }
+        if ha.labels != c.labels {
+            failures.push(format!("{}: dataset labels {}, expected {}", c.name, ha.labels, c.labels));
+        }
         if (ha.dims, ha.dtype, ha.spacing) != (hb.dims, hb.dtype, hb.spacing) {
             failures.push(format!(
                 "{}: headers differ: {:?} vs {:?}",

@@ -77,6 +77,13 @@ impl IndexClip {
             .planes
             .iter()
             .map(|p| {
+                if let Some(ob) = &space.oblique {
+                    // world = lin * index + off: n . world + d = (lin^T n) . index + n . off + d.
+                    let (lin, off) = &ob.world_from_index;
+                    let n: [f64; 3] = std::array::from_fn(|k| (0..3).map(|r| lin[r][k] * p[r]).sum());
+                    let d = p[3] + (0..3).map(|r| p[r] * off[r]).sum::<f64>();
+                    return (n.map(|v| v as f32), d as f32);
+                }
                 let n: [f64; 3] = std::array::from_fn(|a| p[a] * space.spacing[a] / space.max_extent.max(1e-300));
                 let d = p[3]
                     - (0..3)

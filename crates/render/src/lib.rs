@@ -53,7 +53,7 @@ pub use labels::LabelTable;
 pub use lanes::Isa;
 pub use modes::Mode;
 pub use settings::{
-    value_range, Cancel, Lod, LodRule, RenderSettings, RendererKind, SettingsBuilder, SUPERSAMPLE_FACTORS,
+    value_range, Cancel, Lod, LodRule, RenderSettings, RendererKind, SettingsBuilder, World, SUPERSAMPLE_FACTORS,
 };
 pub use shade::Shading;
 pub use stats::{LevelStats, RenderStats};
@@ -169,7 +169,10 @@ fn render_typed<T: Voxel>(
         let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
         (range, TfTables::new(tf, range[0], range[1], settings.preintegration))
     };
-    let space = Space::new(h.dims, h.spacing, settings.step);
+    let space = match settings.world {
+        World::Index => Space::new(h.dims, h.spacing, settings.step),
+        World::Physical => Space::physical(h.dims, &h.affine, settings.step),
+    };
     let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();

@@ -142,6 +142,31 @@ pub struct RenderSettings {
     /// `None`: stable colours by id, every id but 0 visible. Ignored for intensity datasets,
     /// whose transfer function is the one given to [`crate::render`].
     pub labels: Option<crate::LabelTable>,
+    /// Which world the camera lives in (default [`World::Index`], as before format version 3).
+    pub world: World,
+}
+
+/// The world space of a frame: where the camera's coordinates are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub enum World {
+    /// The index grid scaled by the spacing, centred, longest edge 1 (DESIGN.md section 2): the
+    /// volume is axis-aligned whatever its affine says.
+    #[default]
+    Index,
+    /// Physical coordinates through the dataset's affine (rotation and shear included),
+    /// centred on the box bounding the transformed volume and scaled so its longest edge is 1.
+    Physical,
+}
+
+impl std::str::FromStr for World {
+    type Err = String;
+    fn from_str(s: &str) -> Result<World, String> {
+        match s {
+            "index" => Ok(World::Index),
+            "physical" => Ok(World::Physical),
+            _ => Err(format!("unknown world '{s}' (index or physical)")),
+        }
+    }
 }
 
 /// A shared flag that cancels a render in flight (see [`RenderSettings::cancel`]).
@@ -201,6 +226,7 @@ impl Default for RenderSettings {
             clip: Clip::default(),
             cancel: None,
             labels: None,
+            world: World::Index,
         }
     }
 }
