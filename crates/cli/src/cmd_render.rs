@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
     render, render_raw, Budget, Camera, Clip, LabelTable, LodRule, Projection, RenderSettings, RenderStats,
-    RendererKind, TransferFunction, MAX_CLIP_PLANES,
+    RendererKind, TransferFunction, World, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, RawVolume, TreeVolume};
@@ -243,6 +243,12 @@ pub struct ViewArgs {
     /// Print the statistics as JSON instead of text (implies --stats).
     #[arg(long)]
     pub stats_json: bool,
+    /// The camera's world: index (the voxel grid scaled by the spacing, axis-aligned, the
+    /// default) or physical (through the dataset's affine: a rotated or sheared volume is drawn
+    /// rotated or sheared). Both are centred with longest edge 1.
+    #[arg(long, value_name = "WORLD", default_value = "index",
+          value_parser = |s: &str| s.parse::<World>())]
+    pub world: World,
     /// Label datasets: a colour table file, one `id r g b a` per line (colour in [0,1], a the
     /// extinction); ids it does not name get a stable colour from their id, id 0 stays clear.
     #[arg(long, value_name = "FILE")]
@@ -324,6 +330,7 @@ impl ViewArgs {
             clip,
             cancel: None,
             labels: self.label_table()?,
+            world: self.world,
             ..RenderSettings::default()
         };
         Ok(base
