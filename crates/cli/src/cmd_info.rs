@@ -80,7 +80,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     println!("affine     index -> physical, {kind}:");
     for row in &h.affine {
-        println!("           [{:>12.6} {:>12.6} {:>12.6} | {:>12.6}]", row[0], row[1], row[2], row[3]);
+        println!(
+            "           [{:>12.6} {:>12.6} {:>12.6} | {:>12.6}]",
+            row[0], row[1], row[2], row[3]
+        );
     }
     if h.labels {
         println!("labels     yes (pyramid by the most frequent id, nearest sampling)");

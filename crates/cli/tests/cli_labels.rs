@@ -42,7 +42,13 @@ fn blob(dims: [u16; 3]) -> Vec<u8> {
                     .zip(dims)
                     .map(|(&p, d)| (p as f64 - d as f64 / 2.0).powi(2))
                     .sum::<f64>();
-                v.push(if r2 < 64.0 { 9 } else if x < 5 { 3 } else { 0 });
+                v.push(if r2 < 64.0 {
+                    9
+                } else if x < 5 {
+                    3
+                } else {
+                    0
+                });
             }
         }
     }
@@ -57,18 +63,34 @@ fn label_volumes_and_orientation_through_the_cli() {
     let v = blob(dims);
     std::fs::write(d.join("seg.raw"), &v).unwrap();
     let out = ok(
-        &["convert", "seg.raw", "--dims", "24,22,20", "--dtype", "u8", "--brick", "16", "--labels", "-o", "seg"],
+        &[
+            "convert", "seg.raw", "--dims", "24,22,20", "--dtype", "u8", "--brick", "16", "--labels", "-o", "seg",
+        ],
         d,
     );
     assert!(out.contains("label volume"), "{out}");
     let info = ok(&["info", "seg"], d);
-    assert!(info.contains("labels     yes") && info.contains("axis-aligned"), "{info}");
+    assert!(
+        info.contains("labels     yes") && info.contains("axis-aligned"),
+        "{info}"
+    );
     let json: serde_json::Value = serde_json::from_str(&ok(&["info", "seg", "--json"], d)).unwrap();
     assert_eq!(json["labels"], true);
     assert_eq!(json["oblique"], false);
     std::fs::write(d.join("colors.txt"), "9 1 0 0 50\n3 0 1 0 50\n").unwrap();
     ok(
-        &["render", "seg", "-o", "a.png", "--size", "32x32", "--label-colors", "colors.txt", "--labels-visible", "9"],
+        &[
+            "render",
+            "seg",
+            "-o",
+            "a.png",
+            "--size",
+            "32x32",
+            "--label-colors",
+            "colors.txt",
+            "--labels-visible",
+            "9",
+        ],
         d,
     );
     assert!(d.join("a.png").exists());
@@ -84,12 +106,21 @@ fn label_volumes_and_orientation_through_the_cli() {
     let srow = [[c, -s, 0.0, -12.0], [s, c, 0.0, 4.0], [0.0, 0.0, 1.0, 30.0]];
     nifti(&d.join("seg.nii"), dims, &v, srow, 1002);
     let out = ok(&["convert", "seg.nii", "--brick", "16", "-o", "nii"], d);
-    assert!(out.contains("label volume") && out.contains("rotates or shears"), "{out}");
+    assert!(
+        out.contains("label volume") && out.contains("rotates or shears"),
+        "{out}"
+    );
     let json: serde_json::Value = serde_json::from_str(&ok(&["info", "nii", "--json"], d)).unwrap();
     assert_eq!(json["labels"], true);
     assert_eq!(json["oblique"], true);
     let a = &json["affine"];
-    assert!((a[0][1].as_f64().unwrap() + s as f64).abs() < 1e-6 && a[1][3] == 4.0, "{a}");
-    ok(&["render", "nii", "-o", "p.png", "--size", "32x32", "--world", "physical"], d);
+    assert!(
+        (a[0][1].as_f64().unwrap() + s as f64).abs() < 1e-6 && a[1][3] == 4.0,
+        "{a}"
+    );
+    ok(
+        &["render", "nii", "-o", "p.png", "--size", "32x32", "--world", "physical"],
+        d,
+    );
     assert!(d.join("p.png").exists());
 }

@@ -255,7 +255,10 @@ impl Header {
         };
         let channels = if v3 { le_u32(b, 124) } else { 1 };
         if !(1..=MAX_CHANNELS).contains(&channels) {
-            return Err(bad("channel_count", format!("{channels} (expected 1 to {MAX_CHANNELS})")));
+            return Err(bad(
+                "channel_count",
+                format!("{channels} (expected 1 to {MAX_CHANNELS})"),
+            ));
         }
         let geometry = Geometry::new(dims, brick)?;
         if b[19] as usize != geometry.level_count() {
@@ -703,7 +706,10 @@ mod tests {
         let mut moved = h.clone();
         moved.affine[1][3] = 2.5;
         refuse(moved);
-        refuse(Header { channels: 0, ..h.clone() });
+        refuse(Header {
+            channels: 0,
+            ..h.clone()
+        });
         refuse(Header {
             channels: MAX_CHANNELS + 1,
             ..h.clone()
@@ -718,7 +724,11 @@ mod tests {
         let per = h.data_bytes;
         let mut two = nodes.clone();
         two.extend(nodes.iter().map(|n| Node {
-            offset: if n.offset == NOT_STORED { NOT_STORED } else { n.offset + per },
+            offset: if n.offset == NOT_STORED {
+                NOT_STORED
+            } else {
+                n.offset + per
+            },
             ..*n
         }));
         let (oct, crc) = Header::encode_octree(&two);
@@ -729,7 +739,10 @@ mod tests {
             octree_crc: crc,
             ..h.clone()
         };
-        assert_eq!(h2.meta_bytes(&g), HEADER_BYTES as u64 + 2 * g.node_count() * NODE_BYTES as u64);
+        assert_eq!(
+            h2.meta_bytes(&g),
+            HEADER_BYTES as u64 + 2 * g.node_count() * NODE_BYTES as u64
+        );
         assert_eq!(h2.decode_octree(&g, &oct).unwrap(), two);
         let (one, crc1) = Header::encode_octree(&nodes);
         let h1 = Header {

@@ -26,7 +26,8 @@ pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
 pub use header::{
-    affine_det, Header, Layout, OctreeCheck, FLAG_LABELS, HEADER_BYTES, MAGIC, MAX_CHANNELS, OLDEST_READ_VERSION, VERSION,
+    affine_det, Header, Layout, OctreeCheck, FLAG_LABELS, HEADER_BYTES, MAGIC, MAX_CHANNELS, OLDEST_READ_VERSION,
+    VERSION,
 };
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};

@@ -595,8 +595,13 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     // pixel spacing), z the step from one slice position to the next (which keeps a gantry
     // tilt's shear), or the normal times the slice spacing for a single slice.
     let affine = first.orientation.and_then(|o| {
-        let z = match (slices.first().and_then(|s| s.1.position), slices.last().and_then(|s| s.1.position)) {
-            (Some(a), Some(b)) if slices.len() > 1 => std::array::from_fn(|i| (b[i] - a[i]) / (slices.len() - 1) as f64),
+        let z = match (
+            slices.first().and_then(|s| s.1.position),
+            slices.last().and_then(|s| s.1.position),
+        ) {
+            (Some(a), Some(b)) if slices.len() > 1 => {
+                std::array::from_fn(|i| (b[i] - a[i]) / (slices.len() - 1) as f64)
+            }
             _ => {
                 let n = cross([o[0], o[1], o[2]], [o[3], o[4], o[5]]);
                 n.map(|v| v * dz)

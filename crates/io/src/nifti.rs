@@ -65,12 +65,28 @@ fn qform_columns(q: [f64; 3], pixdim: [f64; 3], qfac: f64) -> [[f64; 3]; 3] {
         a = a.sqrt();
     }
     let r = [
-        [a * a + b * b - c * c - d * d, 2.0 * (b * c - a * d), 2.0 * (b * d + a * c)],
-        [2.0 * (b * c + a * d), a * a + c * c - b * b - d * d, 2.0 * (c * d - a * b)],
-        [2.0 * (b * d - a * c), 2.0 * (c * d + a * b), a * a + d * d - c * c - b * b],
+        [
+            a * a + b * b - c * c - d * d,
+            2.0 * (b * c - a * d),
+            2.0 * (b * d + a * c),
+        ],
+        [
+            2.0 * (b * c + a * d),
+            a * a + c * c - b * b - d * d,
+            2.0 * (c * d - a * b),
+        ],
+        [
+            2.0 * (b * d - a * c),
+            2.0 * (c * d + a * b),
+            a * a + d * d - c * c - b * b,
+        ],
     ];
     let scale = |v: f64| if v > 0.0 { v } else { 1.0 };
-    let s = [scale(pixdim[0]), scale(pixdim[1]), scale(pixdim[2]) * if qfac < 0.0 { -1.0 } else { 1.0 }];
+    let s = [
+        scale(pixdim[0]),
+        scale(pixdim[1]),
+        scale(pixdim[2]) * if qfac < 0.0 { -1.0 } else { 1.0 },
+    ];
     std::array::from_fn(|col| std::array::from_fn(|row| r[row][col] * s[col]))
 }
 
@@ -165,7 +181,9 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
             [0.0; 3]
         };
         columns = if scode > 0 {
-            Some(std::array::from_fn(|c| std::array::from_fn(|row| r.f32(280 + 16 * row + 4 * c))))
+            Some(std::array::from_fn(|c| {
+                std::array::from_fn(|row| r.f32(280 + 16 * row + 4 * c))
+            }))
         } else if qcode > 0 {
             let raw = [r.f32(80), r.f32(84), r.f32(88)].map(f64::abs);
             Some(qform_columns([r.f32(256), r.f32(260), r.f32(264)], raw, r.f32(76)))
@@ -199,7 +217,9 @@ pub fn parse_header(path: &Path, b: &[u8]) -> Result<NiftiHeader, ImportError> {
             [0.0; 3]
         };
         columns = if scode > 0 {
-            Some(std::array::from_fn(|c| std::array::from_fn(|row| r.f64(400 + 32 * row + 8 * c))))
+            Some(std::array::from_fn(|c| {
+                std::array::from_fn(|row| r.f64(400 + 32 * row + 8 * c))
+            }))
         } else if qcode > 0 {
             let raw = [r.f64(112), r.f64(120), r.f64(128)].map(f64::abs);
             Some(qform_columns([r.f64(352), r.f64(360), r.f64(368)], raw, r.f64(104)))
@@ -338,7 +358,9 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         image_path(path)?
     };
     let data_gz = if h.single_file { gz } else { is_gz(&data_path)? };
-    let affine = h.columns.and_then(|m| crate::oriented(&m.map(Some), h.origin, sel.axes));
+    let affine = h
+        .columns
+        .and_then(|m| crate::oriented(&m.map(Some), h.origin, sel.axes));
     let labels = h.intent == INTENT_LABEL;
     let mut layout = sel.layout;
     if data_gz {

@@ -78,13 +78,17 @@ fn converted_fixtures_equal_converted_raw() {
         let (ha, hb) = (ta.header(), tb.header());
         // The importer's affine survives into the dataset (issue 21).
         if let Some(want) = c.affine {
-            let close = (0..3).all(|r| (0..4).all(|k| (ha.affine[r][k] - want[r][k]).abs() <= 1e-5 * (1.0 + want[r][k].abs())));
+            let close =
+                (0..3).all(|r| (0..4).all(|k| (ha.affine[r][k] - want[r][k]).abs() <= 1e-5 * (1.0 + want[r][k].abs())));
             if !close {
                 failures.push(format!("{}: dataset affine {:?}, expected {want:?}", c.name, ha.affine));
             }
         }
         if ha.labels != c.labels {
-            failures.push(format!("{}: dataset labels {}, expected {}", c.name, ha.labels, c.labels));
+            failures.push(format!(
+                "{}: dataset labels {}, expected {}",
+                c.name, ha.labels, c.labels
+            ));
         }
         if (ha.dims, ha.dtype, ha.spacing) != (hb.dims, hb.dtype, hb.spacing) {
             failures.push(format!(

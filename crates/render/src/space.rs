@@ -69,7 +69,13 @@ impl Space {
         let t = [affine[0][3], affine[1][3], affine[2][3]];
         let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
         for corner in 0..8 {
-            let i: [f64; 3] = std::array::from_fn(|a| if corner >> a & 1 == 1 { (dims[a] - 1) as f64 } else { 0.0 });
+            let i: [f64; 3] = std::array::from_fn(|a| {
+                if corner >> a & 1 == 1 {
+                    (dims[a] - 1) as f64
+                } else {
+                    0.0
+                }
+            });
             let p = mat_vec(&lin, i);
             for a in 0..3 {
                 lo[a] = lo[a].min(p[a] + t[a]);

@@ -17,7 +17,11 @@ fn two_ids(dims: [u64; 3]) -> Vec<u16> {
             for x in 0..dims[0] {
                 let r2: f64 = [x, y, z].iter().zip(c).map(|(&p, c)| (p as f64 - c).powi(2)).sum();
                 let slab = (x / 3 + y / 5) % 2 == 0;
-                v.push(if r2 < (dims[0] as f64 / 3.0).powi(2) || slab { 9 } else { 1 });
+                v.push(if r2 < (dims[0] as f64 / 3.0).powi(2) || slab {
+                    9
+                } else {
+                    1
+                });
             }
         }
     }
@@ -89,19 +93,31 @@ fn no_renderer_at_any_level_shows_an_id_the_data_lacks() {
                     let (img, _) = render(&vol, &cam, &tf, &shown).unwrap();
                     let r = reference.get_or_insert_with(|| img.clone());
                     let p = voxcast_render::psnr(&img, r).unwrap_or(f64::INFINITY);
-                    assert!(p >= 45.0, "{lod:?} {renderer:?} {isa:?}: {p:.1} dB against the first path");
+                    assert!(
+                        p >= 45.0,
+                        "{lod:?} {renderer:?} {isa:?}: {p:.1} dB against the first path"
+                    );
                 }
             }
         }
         let r = reference.unwrap();
-        assert!(r.pixels.iter().filter(|&&p| p > 30).count() > 200, "{lod:?}: id 9 barely shows");
+        assert!(
+            r.pixels.iter().filter(|&&p| p > 30).count() > 200,
+            "{lod:?}: id 9 barely shows"
+        );
     }
     // The same voxels as intensities, trilinear and filtered, do show the ids in between: the
     // test above can fail.
     let plain = dataset(dir.path(), "plain", dims, &v, false);
     let middle = TransferFunction::new(
         vec![(0.0, [1.0, 1.0, 1.0])],
-        vec![(0.0, 0.0), (2.0 / 65535.0, 0.0), (3.0 / 65535.0, 200.0), (7.0 / 65535.0, 200.0), (8.0 / 65535.0, 0.0)],
+        vec![
+            (0.0, 0.0),
+            (2.0 / 65535.0, 0.0),
+            (3.0 / 65535.0, 200.0),
+            (7.0 / 65535.0, 200.0),
+            (8.0 / 65535.0, 0.0),
+        ],
         None,
     )
     .unwrap();
@@ -137,7 +153,11 @@ fn default_colours_are_stable_and_zero_is_background() {
     // The centre pixel looks down -x through 15 voxels of id 5: nearly opaque in its colour.
     let i = (16 * 32 + 16) * 3;
     for c in 0..3 {
-        assert!((a.pixels[i + c] as f64 - colour[c] * 255.0).abs() < 12.0, "{:?} vs {colour:?}", &a.pixels[i..i + 3]);
+        assert!(
+            (a.pixels[i + c] as f64 - colour[c] * 255.0).abs() < 12.0,
+            "{:?} vs {colour:?}",
+            &a.pixels[i..i + 3]
+        );
     }
     let none = RenderSettings {
         labels: Some(only(&[0])),

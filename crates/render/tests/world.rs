@@ -36,7 +36,11 @@ impl VolumeSource for Oriented {
 
 /// Smooth blobs in physical space, zero far from their centres (and so near the volume's faces).
 fn field(p: [f64; 3]) -> f64 {
-    let blobs = [([2.0, 1.0, 10.0], 6.0, 50000.0), ([-5.0, 3.0, 14.0], 4.0, 40000.0), ([3.0, -6.0, 6.0], 3.5, 60000.0)];
+    let blobs = [
+        ([2.0, 1.0, 10.0], 6.0, 50000.0),
+        ([-5.0, 3.0, 14.0], 4.0, 40000.0),
+        ([3.0, -6.0, 6.0], 3.5, 60000.0),
+    ];
     blobs
         .iter()
         .map(|(c, r, a)| {
@@ -104,7 +108,10 @@ fn a_rotated_volume_in_the_physical_world_matches_its_axis_aligned_resampling() 
     // inside the rotated grid and 0 outside it.
     let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
     for c in 0..8 {
-        let p = apply(&affine, std::array::from_fn(|k| if c >> k & 1 == 1 { (dims[k] - 1) as f64 } else { 0.0 }));
+        let p = apply(
+            &affine,
+            std::array::from_fn(|k| if c >> k & 1 == 1 { (dims[k] - 1) as f64 } else { 0.0 }),
+        );
         for k in 0..3 {
             lo[k] = lo[k].min(p[k]);
             hi[k] = hi[k].max(p[k]);
@@ -157,7 +164,10 @@ fn a_rotated_volume_in_the_physical_world_matches_its_axis_aligned_resampling() 
         // The default world ignores the rotation: far from the reference, so the check bites.
         let (plain, _) = render(&rotated, &cam, &tf, &base).unwrap();
         let q = psnr(&plain, &want).unwrap();
-        assert!(q < p - 8.0, "azimuth {az}: the index world ({q:.1} dB) should not match ({p:.1} dB)");
+        assert!(
+            q < p - 8.0,
+            "azimuth {az}: the index world ({q:.1} dB) should not match ({p:.1} dB)"
+        );
     }
     eprintln!("worst PSNR of --world physical against the axis-aligned copy: {worst:.1} dB");
 }

@@ -1595,7 +1595,9 @@ fn convert_typed<T: Voxel>(
     if origin.iter().any(|o| !o.is_finite()) {
         return Err(VolumeError::Invalid(format!("source origin {origin:?} is not finite")));
     }
-    let mut affine = source.affine().unwrap_or_else(|| Header::diagonal_affine(spacing, origin));
+    let mut affine = source
+        .affine()
+        .unwrap_or_else(|| Header::diagonal_affine(spacing, origin));
     let det = voxcast_format::affine_det(&affine);
     if affine.iter().flatten().any(|v| !v.is_finite()) || !(det.is_finite() && det != 0.0) {
         return Err(VolumeError::Invalid(format!(
