@@ -29,6 +29,11 @@ impl VolumeSource for Respaced<'_> {
     fn origin(&self) -> [f64; 3] {
         self.inner.origin()
     }
+    // The caller's spacing replaces the file's voxel size, so its orientation too (the
+    // diagonal of the new spacing); whether it holds labels stays the file's word.
+    fn labels(&self) -> bool {
+        self.inner.labels()
+    }
     fn sequential(&self) -> bool {
         self.inner.sequential()
     }
@@ -139,7 +144,8 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
 #[pyfunction]
 #[pyo3(signature = (source, out, brick=64, *, layout="morton", memory=None, threads=None, force=false,
     space_check=true, spacing=None, dtype=None, shape=None, header_bytes=0, endian="little", progress=None,
-    format=None, array=None, level=None, channel=None, time=None, rescale="apply", temp_dir=None, max_temp=None))]
+    format=None, array=None, level=None, channel=None, time=None, rescale="apply", temp_dir=None, max_temp=None,
+    labels=false))]
 #[allow(clippy::too_many_arguments)]
 pub fn convert<'py>(
     py: Python<'py>,
@@ -165,6 +171,7 @@ pub fn convert<'py>(
     rescale: &str,
     temp_dir: Option<PathBuf>,
     max_temp: Option<&Bound<'py, PyAny>>,
+    labels: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     // Before any reading: an existing dataset at `out` is kept unless force=True (the converter's
     // own refusal names the command line's --force).
@@ -211,6 +218,7 @@ pub fn convert<'py>(
         threads,
         force,
         space_check,
+        labels,
         ..ConvertOptions::default()
     };
     if threads == Some(0) {

@@ -81,6 +81,19 @@ impl Dataset {
         zyx(self.vol.header().spacing)
     }
 
+    /// True for a label volume (ids: the pyramid by mode, renders sample the nearest voxel).
+    #[getter]
+    fn labels(&self) -> bool {
+        self.vol.header().labels
+    }
+
+    /// The index -> physical affine as three rows `(m0, m1, m2, t)` in Voxcast's `(x, y, z)`
+    /// order: `physical = m . (x, y, z) + t` (docs/format.md section 2a).
+    #[getter]
+    fn affine(&self) -> [[f64; 4]; 3] {
+        self.vol.header().affine
+    }
+
     /// Number of levels in the pyramid (level 0 is the finest, `levels - 1` a single brick).
     #[getter]
     fn levels(&self) -> usize {
@@ -113,6 +126,9 @@ impl Dataset {
         d.set_item("levels", g.level_count())?;
         d.set_item("spacing", zyx(h.spacing))?;
         d.set_item("origin", zyx(h.origin))?;
+        d.set_item("affine", h.affine)?;
+        d.set_item("labels", h.labels)?;
+        d.set_item("channels", h.channels)?;
         let range = (h.value_min <= h.value_max).then_some((h.value_min, h.value_max));
         d.set_item("value_range", range)?;
         d.set_item("nodes", g.node_count())?;

@@ -43,6 +43,7 @@ def convert(
     rescale: str = "apply",
     temp_dir: Optional[PathLike] = None,
     max_temp: Optional[ByteCount] = None,
+    labels: bool = False,
 ) -> dict[str, Any]:
     """Convert a volume into a Voxcast dataset directory ``out`` and return the report.
 
@@ -56,6 +57,8 @@ def convert(
     every percent. For files, ``format`` (nrrd, nifti, tiff, zarr, dicom), ``array`` and
     ``level`` (Zarr / OME-Zarr), ``channel``, ``time``, ``rescale`` ("apply" or "keep"),
     ``temp_dir`` and ``max_temp`` are the importer options of ``voxcast convert``.
+    ``labels=True`` builds a label volume (as ``--labels``; automatic for a NIfTI label intent
+    and an OME-Zarr image-label).
     The GIL is released while converting; Ctrl-C cancels and removes the output.
     """
 
@@ -74,6 +77,12 @@ class Dataset:
     def dtype(self) -> np.dtype[Any]: ...
     @property
     def spacing(self) -> Vec3: ...
+    @property
+    def labels(self) -> bool:
+        """A label volume (ids: pyramid by mode, nearest sampling)."""
+    @property
+    def affine(self) -> Tuple[Tuple[float, float, float, float], ...]:
+        """Index -> physical, three rows ``(m0, m1, m2, t)`` in ``(x, y, z)`` order."""
     @property
     def levels(self) -> int: ...
     @property

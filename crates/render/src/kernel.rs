@@ -94,11 +94,17 @@ impl<'a, T: Voxel> Sampler<'a, T> {
     pub fn sample(&self, p: [f32; 3]) -> f32 {
         match *self {
             Sampler::Constant(v) => v,
-            // SAFETY: `data.len() >= ix.voxels()`, checked in `new`.
-            Sampler::Stored { data, ix, nearest } => unsafe {
-                let p = if nearest { p.map(|v| (v + 0.5).floor()) } else { p };
-                sample_brick_unchecked(data, ix, p)
-            },
+            Sampler::Stored { data, ix, nearest } => {
+                // Clamped to the brick's voxels: a fraction outside [0, 1] would extrapolate.
+                let top = (ix.edge() - 1) as f32;
+                let p = if nearest {
+                    p.map(|v| (v + 0.5).floor().clamp(0.0, top))
+                } else {
+                    p
+                };
+                // SAFETY: `data.len() >= ix.voxels()`, checked in `new`.
+                unsafe { sample_brick_unchecked(data, ix, p) }
+            }
         }
     }
 }
@@ -353,8 +359,13 @@ impl<V: Lanes, T: Voxel> VecSample<V> for BrickVec<'_, V, T> {
                 let mut p = [t.fma(bd[0], bo[0]), t.fma(bd[1], bo[1]), t.fma(bd[2], bo[2])];
                 if self.nearest {
                     // Written out: a closure would not inherit the caller's target features.
-                    let half = V::splat(0.5);
-                    p = [p[0].add(half).floor(), p[1].add(half).floor(), p[2].add(half).floor()];
+                    // Clamped to the brick's voxels: a fraction outside [0, 1] would extrapolate.
+                    let (half, zero, top) = (V::splat(0.5), V::splat(0.0), V::splat((self.edge - 1) as f32));
+                    p = [
+                        p[0].add(half).floor().max(zero).min(top),
+                        p[1].add(half).floor().max(zero).min(top),
+                        p[2].add(half).floor().max(zero).min(top),
+                    ];
                 }
                 trilinear::<V, T>(data, self.addr, ix, self.edge, p[0], p[1], p[2])
             }

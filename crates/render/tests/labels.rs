@@ -166,3 +166,40 @@ fn default_colours_are_stable_and_zero_is_background() {
     let (img, _) = render(&vol, &cam, &tf, &none).unwrap();
     assert!(img.pixels.iter().all(|&p| p == 0), "id 0 has no entry: transparent");
 }
+
+/// Issue 21: the fidelity estimate notices label loss. Coarse label bricks carry the share of
+/// changed ids, so a coarse frame of a ragged label volume is not reported exact, and coarser
+/// levels are estimated worse; a label volume with no change (one id) is exact at every level.
+#[test]
+fn the_fidelity_estimate_sees_changed_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let dims = [50, 44, 40];
+    let vol = dataset(dir.path(), "ragged", dims, &two_ids(dims), true);
+    let tf = TransferFunction::preset("gray").unwrap();
+    let cam = Camera::orbit(35.0, 20.0, 2.0, [0.0; 3], 35.0);
+    let at = |vol: &TreeVolume, l: usize| {
+        let s = RenderSettings {
+            width: 48,
+            height: 48,
+            threads: Some(2),
+            lod: Lod::Level(l),
+            labels: Some(only(&[9])),
+            ..Default::default()
+        };
+        render(vol, &cam, &tf, &s).unwrap().1.estimated_psnr_db
+    };
+    let (e1, e2) = (
+        at(&vol, 1).expect("level 1 is not exact"),
+        at(&vol, 2).expect("level 2"),
+    );
+    assert!(
+        e2 < e1,
+        "level 2 ({e2:.1} dB) should be estimated worse than level 1 ({e1:.1} dB)"
+    );
+    let one = dataset(dir.path(), "one", dims, &vec![9u16; 50 * 44 * 40], true);
+    assert_eq!(
+        at(&one, 1),
+        None,
+        "one id everywhere: nothing changed, the frame is exact"
+    );
+}
