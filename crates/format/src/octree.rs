@@ -126,7 +126,9 @@ struct RecordCheck<'a> {
 
 impl RecordCheck<'_> {
     fn check(&mut self, i: u64, n: &Node) -> Result<(), FormatError> {
-        let (level, brick) = self.geometry.node_position(i).unwrap_or((0, [0; 3]));
+        // Channel-major: channel c's octree is records c * node_count .. (c + 1) * node_count.
+        let per_channel = self.geometry.node_count();
+        let (level, brick) = self.geometry.node_position(i % per_channel).unwrap_or((0, [0; 3]));
         let fail = |why: String| FormatError::BadNode {
             index: i,
             level: level as u32,
@@ -180,10 +182,15 @@ impl RecordCheck<'_> {
 }
 
 impl Header {
-    /// Entries of the chunk table (none before version 3).
+    /// Node records of all channels (one octree per channel, channel after channel).
+    pub fn record_count(&self, geometry: &Geometry) -> u64 {
+        geometry.node_count().saturating_mul(self.channels as u64)
+    }
+
+    /// Entries of the chunk table (none before version 3): chunks of every channel's records.
     pub fn chunk_count(&self, geometry: &Geometry) -> u64 {
         if self.version >= 3 {
-            chunk_count(geometry.node_count())
+            chunk_count(self.record_count(geometry))
         } else {
             0
         }
@@ -192,7 +199,7 @@ impl Header {
     /// Length of the metadata file this header describes: header, records, chunk table.
     pub fn meta_bytes(&self, geometry: &Geometry) -> u64 {
         crate::HEADER_BYTES as u64
-            + geometry.node_count() * NODE_BYTES as u64
+            + self.record_count(geometry) * NODE_BYTES as u64
             + self.chunk_count(geometry) * CHUNK_ENTRY_BYTES as u64
     }
 
@@ -224,7 +231,7 @@ impl Header {
         let mut stored = 0u64;
         let mut prev = 0u64;
         for (k, c) in table.iter().enumerate() {
-            let nodes = chunk_nodes(geometry.node_count(), k as u64);
+            let nodes = chunk_nodes(self.record_count(geometry), k as u64);
             if c.first_offset < prev || !c.first_offset.is_multiple_of(crate::PAGE) || c.first_offset > self.data_bytes
             {
                 return Err(bad(format!(
@@ -259,7 +266,7 @@ impl Header {
         k: usize,
         records: &[u8],
     ) -> Result<(), FormatError> {
-        let nodes = chunk_nodes(geometry.node_count(), k as u64);
+        let nodes = chunk_nodes(self.record_count(geometry), k as u64);
         let needed = (nodes.end - nodes.start) * NODE_BYTES as u64;
         let entry = table.get(k).ok_or(FormatError::Overflow("chunk index"))?;
         if records.len() as u64 != needed {
@@ -317,7 +324,10 @@ impl Header {
     /// version 3): checksums, every address page-aligned, dense and inside the data file, ranges
     /// well formed.
     pub fn decode_octree(&self, geometry: &Geometry, b: &[u8]) -> Result<Vec<Node>, FormatError> {
-        let count = geometry.node_count();
+        let count = geometry
+            .node_count()
+            .checked_mul(self.channels as u64)
+            .ok_or(FormatError::Overflow("octree size"))?;
         let records = count
             .checked_mul(NODE_BYTES as u64)
             .ok_or(FormatError::Overflow("octree size"))?;
@@ -390,7 +400,7 @@ impl<'a> OctreeCheck<'a> {
     /// The verdict once every record was fed.
     pub fn finish(self) -> Result<(), FormatError> {
         let header = self.records.header;
-        let needed = self.records.geometry.node_count();
+        let needed = header.record_count(self.records.geometry);
         if self.index != needed {
             return Err(FormatError::Truncated {
                 what: "octree",
@@ -535,6 +545,39 @@ mod tests {
             ..h.clone()
         };
         assert!(check(&fewer, &nodes).is_err());
+    }
+
+    /// Channel-major octrees: two channels need twice the records (and their chunks), each
+    /// channel's stored bricks continue the dense sequence of the one before.
+    #[test]
+    fn two_channels_take_two_octrees() {
+        let (h, g, nodes) = big();
+        let per = h.data_bytes;
+        let mut two = nodes.clone();
+        two.extend(nodes.iter().map(|n| Node {
+            offset: if n.offset == NOT_STORED {
+                NOT_STORED
+            } else {
+                n.offset + per
+            },
+            ..*n
+        }));
+        let h2 = Header {
+            channels: 2,
+            stored_bricks: 2 * h.stored_bricks,
+            data_bytes: 2 * per,
+            ..h.clone()
+        };
+        let (h2, oct) = octree_of(&h2, &two);
+        assert_eq!(
+            h2.meta_bytes(&g),
+            (crate::HEADER_BYTES + 2 * nodes.len() * NODE_BYTES) as u64
+                + chunk_count(2 * g.node_count()) * CHUNK_ENTRY_BYTES as u64
+        );
+        assert_eq!(h2.decode_octree(&g, &oct).unwrap(), two);
+        // One channel's octree is not a two-channel dataset.
+        let (_, one) = octree_of(&h2, &nodes);
+        assert!(h2.decode_octree(&g, &one).is_err());
     }
 
     #[test]
