@@ -26,7 +26,9 @@ mod octree;
 pub use dtype::{DType, Voxel};
 pub use error::FormatError;
 pub use geometry::{Geometry, LevelGeometry, BRICK_SIZES, MAX_LEVELS};
-pub use header::{Header, Layout, HEADER_BYTES, MAGIC, OLDEST_READ, VERSION};
+pub use header::{
+    affine_det, Header, Layout, FLAG_LABELS, HEADER_BYTES, MAGIC, MAX_CHANNELS, OLDEST_READ_VERSION, VERSION,
+};
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};
 pub use octree::{

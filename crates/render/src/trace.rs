@@ -76,6 +76,11 @@ fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
 /// the error in key units.
 #[inline]
 fn node_error_rate(f: &Frame, node: &voxcast_format::Node, e: f32) -> f32 {
+    if f.tables.nearest() {
+        // A label brick's errors are shares of voxels whose id changed (err_rms^2 the share,
+        // err_max 1 when any did): that share of its optics is wrong (docs/format.md section 6b).
+        return e * e * f.tables.max_sigma(node.range_min, node.range_max);
+    }
     let r = f.tables.change_rate(node.range_min, node.range_max) * e * f.inv_range;
     if r.is_finite() {
         r
