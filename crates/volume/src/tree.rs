@@ -22,7 +22,7 @@ use voxcast_format::{
 /// Octree records validated (or verified) per read of the metadata file: 3.5 MiB, a whole
 /// number of chunks.
 const RECORDS_PER_READ: usize = 1 << 16;
-const _: () = assert!(RECORDS_PER_READ % CHUNK_NODES as usize == 0);
+const _: () = assert!(RECORDS_PER_READ.is_multiple_of(CHUNK_NODES as usize));
 
 /// What a node of a chunk that failed its check reads as: empty (no value, so every transfer
 /// function skips it), not stored, with nothing below it. The frame then reports the error.
