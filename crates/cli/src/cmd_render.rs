@@ -249,7 +249,7 @@ pub struct ViewArgs {
     #[arg(long, value_name = "WORLD", default_value = "index",
           value_parser = |s: &str| s.parse::<World>())]
     pub world: World,
-    /// Label datasets: a colour table file, one `id r g b a` per line (colour in [0,1], a the
+    /// Label datasets: a colour table file, one `id r g b a` per line (colour 0..1, a the
     /// extinction); ids it does not name get a stable colour from their id, id 0 stays clear.
     #[arg(long, value_name = "FILE")]
     pub label_colors: Option<PathBuf>,

@@ -494,7 +494,7 @@ impl TreeVolume {
 
     /// Call `each(index, node)` for every node in order, reading the records from the metadata
     /// file through a small buffer: memory stays bounded whatever the octree's size (walking
-    /// [`nodes`](Self::nodes) would page the whole mapped octree in).
+    /// [`iter_nodes`](Self::iter_nodes) would page the whole mapped octree in).
     pub fn for_each_node(&self, mut each: impl FnMut(usize, &Node)) -> Result<(), VolumeError> {
         let meta_path = self.paths.meta();
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
