@@ -139,7 +139,8 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
 /// stays within `memory` bytes plus one slab. Arrays are `(D, H, W)` with x fastest.
 /// For files, `format`, `array`, `level` (OME-Zarr), `channel`, `time`, `rescale` ("apply" or
 /// "keep"), `temp_dir` and `max_temp` are the importer options of `voxcast convert`.
-/// `space_check=False` starts even when the worst case (every brick stored) exceeds the free disk.
+/// `space_check=False` starts even when the worst case (every brick the source does not know to
+/// be constant stored) exceeds the free disk.
 /// Returns the conversion report as a dict. The GIL is released while converting.
 #[pyfunction]
 #[pyo3(signature = (source, out, brick=64, *, layout="morton", memory=None, threads=None, force=false,

@@ -75,8 +75,9 @@ pub struct Args {
     /// Replace an existing dataset at OUT.
     #[arg(long)]
     pub force: bool,
-    /// Start even when the worst case (every brick stored) exceeds the free disk space: sparse
-    /// volumes store far less. A full disk then stops the conversion and removes its output.
+    /// Start even when the worst case (every brick stored, or for a source that knows its empty
+    /// regions every brick outside them) exceeds the free disk space. A full disk then stops the
+    /// conversion and removes its output.
     #[arg(long)]
     pub no_space_check: bool,
     /// The input is a label volume (a segmentation, integer ids): coarse levels take the most

@@ -80,8 +80,9 @@ pub struct ConvertOptions {
     pub memory_budget: u64,
     /// Replace an existing dataset at the output path.
     pub force: bool,
-    /// Refuse to start when the worst case (every brick stored) exceeds the free disk space
-    /// (default true). Sparse volumes store far less; without the check a full disk stops the
+    /// Refuse to start when the worst case exceeds the free disk space (default true): every
+    /// brick stored, or, when that does not fit, every brick whose region the source cannot say
+    /// is constant ([`VolumeSource::constant_box`]). Without the check a full disk stops the
     /// conversion with an error and its partial output is removed.
     pub space_check: bool,
     /// Build a label volume (docs/format.md section 6b): the pyramid by mode, the stored error
@@ -1575,6 +1576,42 @@ fn finish_octree<T: Voxel>(g: &Geometry, tree: &mut Octree<T>) {
     }
 }
 
+/// Most octree nodes [`possibly_stored`] asks the source about before giving up.
+const MAX_SPACE_PROBES: u64 = 1 << 20;
+
+/// An upper bound on the bricks a conversion stores: the nodes whose region (the brick's level-0
+/// box, widened by the filter's reach at its level) the source cannot say is constant, found
+/// top-down (a constant region's whole subtree is constant, so it is not searched). `None` when
+/// the source is sequential (it is never asked) or the search would pass
+/// [`MAX_SPACE_PROBES`] nodes.
+fn possibly_stored(source: &dyn VolumeSource, g: &Geometry) -> Option<u64> {
+    if source.sequential() {
+        return None;
+    }
+    let d = g.level(0).dims;
+    let (mut stack, mut stored, mut probes) = (vec![(g.level_count() - 1, [0u64; 3])], 0u64, 0u64);
+    while let Some((l, b)) = stack.pop() {
+        probes += 1;
+        if probes > MAX_SPACE_PROBES {
+            return None;
+        }
+        let (lo, hi) = g.brick_box(l, b);
+        // Each level's filter reads one voxel beyond a brick: 2^l level-0 voxels at level l.
+        let reach = 1u64 << l;
+        let lo = lo.map(|v| v.saturating_sub(reach));
+        let hi = [0, 1, 2].map(|a| (hi[a] + reach).min(d[a] - 1));
+        let size = [0, 1, 2].map(|a| hi[a] - lo[a] + 1);
+        if source.constant_box(lo, size).is_some() {
+            continue;
+        }
+        stored += 1;
+        if l > 0 {
+            stack.extend(g.children(l, b).map(|c| (l - 1, c)));
+        }
+    }
+    Some(stored)
+}
+
 fn convert_typed<T: Voxel>(
     source: &dyn VolumeSource,
     out_dir: &Path,
@@ -1663,15 +1700,24 @@ fn convert_typed<T: Voxel>(
     let meta_bytes = voxcast_format::HEADER_BYTES as u64
         + geometry.node_count() * NODE_BYTES as u64
         + voxcast_format::chunk_count(geometry.node_count()) * voxcast_format::CHUNK_ENTRY_BYTES as u64;
-    let worst = geometry
-        .node_count()
-        .checked_mul(brick_bytes)
-        .and_then(|d| d.checked_add(meta_bytes))
-        .ok_or(voxcast_format::FormatError::Overflow("output size"))?;
+    let worst_of = |bricks: u64| {
+        bricks
+            .checked_mul(brick_bytes)
+            .and_then(|d| d.checked_add(meta_bytes))
+            .ok_or(voxcast_format::FormatError::Overflow("output size"))
+    };
     if let Some(free) = free_space(&parent).filter(|_| opts.space_check) {
+        // Every brick stored, or, when that does not fit, every brick whose region the source
+        // cannot say is constant (a sparse generator, a Zarr store with missing chunks).
+        let mut worst = worst_of(geometry.node_count())?;
+        if worst > free {
+            if let Some(n) = possibly_stored(source, &geometry) {
+                worst = worst_of(n)?;
+            }
+        }
         if worst > free {
             return Err(VolumeError::Invalid(format!(
-                "not enough disk space in {}: the dataset may need up to {worst} bytes (every brick stored) but only {free} are free (without the space check a sparse volume may still fit)",
+                "not enough disk space in {}: the dataset may need up to {worst} bytes (every brick the source does not know to be constant) but only {free} are free (--no-space-check skips this check)",
                 parent.display()
             )));
         }
@@ -1910,6 +1956,32 @@ fn convert_typed<T: Voxel>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The space check's bound: every brick a sparse conversion stores is among the nodes whose
+    /// region the source cannot say is constant, and those are a small part of the octree; a
+    /// source that says nothing bounds nothing.
+    #[test]
+    fn the_space_bound_covers_the_stored_bricks_of_a_sparse_source() {
+        let g = crate::generate::Generator::new(crate::generate::Kind::Sparse, [1024; 3], DType::U8, 1).unwrap();
+        let geometry = Geometry::new([1024; 3], 16).unwrap();
+        let bound = possibly_stored(&g, &geometry).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let opts = ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        let report = convert(&g, &dir.path().join("s"), &opts, &NoProgress).unwrap();
+        let stored = report.total_bricks() - report.constant_bricks();
+        assert!(stored <= bound, "{stored} stored, bound {bound}");
+        assert!(
+            bound * 20 < geometry.node_count(),
+            "bound {bound} of {} nodes",
+            geometry.node_count()
+        );
+        let dense = crate::MemorySource::from_voxels([40, 40, 40], &vec![1u8; 64000]);
+        let small = Geometry::new([40; 3], 16).unwrap();
+        assert_eq!(possibly_stored(&dense, &small), Some(small.node_count()));
+    }
     use proptest::prelude::*;
 
     /// The filter by its definition: the 27-term triple sum in f64, edges clamped, rounded once.
