@@ -32,7 +32,8 @@ pub use header::{
 pub use morton::{morton_decode, morton_encode, BrickIndexer};
 pub use node::{Node, NODE_BYTES, NOT_STORED};
 pub use octree::{
-    chunk_count, chunk_nodes, ChunkTableBuilder, OctreeCheck, OctreeChunk, CHUNK_ENTRY_BYTES, CHUNK_NODES,
+    chunk_count, chunk_nodes, meta_bytes_v3, ChunkTableBuilder, OctreeCheck, OctreeChunk, CHUNK_ENTRY_BYTES,
+    CHUNK_NODES,
 };
 
 /// Alignment of every brick in the data file, in bytes.

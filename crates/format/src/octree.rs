@@ -181,6 +181,33 @@ impl RecordCheck<'_> {
     }
 }
 
+/// That `b` is `needed` bytes long with checksum `crc`; `what` names it in the length and in the
+/// checksum error.
+fn check_bytes(b: &[u8], needed: u64, crc: u32, what: (&'static str, &'static str)) -> Result<(), FormatError> {
+    if b.len() as u64 != needed {
+        return Err(FormatError::Truncated {
+            what: what.0,
+            needed,
+            actual: b.len() as u64,
+        });
+    }
+    let computed = checksum(b);
+    if computed != crc {
+        return Err(FormatError::Checksum {
+            what: what.1,
+            stored: crc,
+            computed,
+        });
+    }
+    Ok(())
+}
+
+/// Length of a version-3 metadata file holding `records` node records: the header, the
+/// records, their chunk table.
+pub fn meta_bytes_v3(records: u64) -> u64 {
+    crate::HEADER_BYTES as u64 + records * NODE_BYTES as u64 + chunk_count(records) * CHUNK_ENTRY_BYTES as u64
+}
+
 impl Header {
     /// Node records of all channels (one octree per channel, channel after channel).
     pub fn record_count(&self, geometry: &Geometry) -> u64 {
@@ -198,31 +225,19 @@ impl Header {
 
     /// Length of the metadata file this header describes: header, records, chunk table.
     pub fn meta_bytes(&self, geometry: &Geometry) -> u64 {
-        crate::HEADER_BYTES as u64
-            + self.record_count(geometry) * NODE_BYTES as u64
-            + self.chunk_count(geometry) * CHUNK_ENTRY_BYTES as u64
+        let records = self.record_count(geometry);
+        if self.version >= 3 {
+            meta_bytes_v3(records)
+        } else {
+            crate::HEADER_BYTES as u64 + records * NODE_BYTES as u64
+        }
     }
 
     /// Decode and check the chunk table (the bytes after the records): its checksum against
     /// `octree_crc`, and that its offsets and counts agree with the header. Version 3 only.
     pub fn decode_chunk_table(&self, geometry: &Geometry, b: &[u8]) -> Result<Vec<OctreeChunk>, FormatError> {
-        let count = self.chunk_count(geometry);
-        let needed = count * CHUNK_ENTRY_BYTES as u64;
-        if (b.len() as u64) != needed {
-            return Err(FormatError::Truncated {
-                what: "octree chunk table",
-                needed,
-                actual: b.len() as u64,
-            });
-        }
-        let computed = checksum(b);
-        if computed != self.octree_crc {
-            return Err(FormatError::Checksum {
-                what: "octree chunk table",
-                stored: self.octree_crc,
-                computed,
-            });
-        }
+        let needed = self.chunk_count(geometry) * CHUNK_ENTRY_BYTES as u64;
+        check_bytes(b, needed, self.octree_crc, ("octree chunk table", "octree chunk table"))?;
         let table: Vec<OctreeChunk> = b.chunks_exact(CHUNK_ENTRY_BYTES).map(OctreeChunk::decode).collect();
         let bad = |why: String| FormatError::BadField {
             field: "octree chunk table",
@@ -269,21 +284,7 @@ impl Header {
         let nodes = chunk_nodes(self.record_count(geometry), k as u64);
         let needed = (nodes.end - nodes.start) * NODE_BYTES as u64;
         let entry = table.get(k).ok_or(FormatError::Overflow("chunk index"))?;
-        if records.len() as u64 != needed {
-            return Err(FormatError::Truncated {
-                what: "octree chunk",
-                needed,
-                actual: records.len() as u64,
-            });
-        }
-        let computed = checksum(records);
-        if computed != entry.crc {
-            return Err(FormatError::Checksum {
-                what: "octree",
-                stored: entry.crc,
-                computed,
-            });
-        }
+        check_bytes(records, needed, entry.crc, ("octree chunk", "octree"))?;
         let mut check = RecordCheck {
             header: self,
             geometry,

@@ -11,7 +11,7 @@
 use crate::image::{self, Image};
 use crate::packet::Counters;
 use crate::settings::{cancelled, Cancel};
-use crate::tiles::{run_tiles, TILE};
+use crate::tiles::{run_tiles, shade_tile, PacketBuffers, TILE};
 
 /// One part of a frame at ray resolution (`width x height` rays, supersampling included):
 /// per ray `[r, g, b, transmittance]`, colour premultiplied, background not added.
@@ -145,32 +145,15 @@ impl FrameOutput for Premultiplied {
             .map(|(ty, band)| {
                 let ty = ty as u32;
                 let mut cn = Counters::new(levels);
-                let mut pixels = Vec::with_capacity((pw * ph) as usize);
-                let mut colors = vec![[0f32; 4]; (pw * ph) as usize];
+                let mut packet = PacketBuffers::new(pw, ph);
                 for tx in 0..rw.div_ceil(TILE) {
                     // A cancelled frame skips the tiles it has not started.
                     if cancelled(cancel) {
                         break;
                     }
-                    for py in (0..TILE).step_by(ph as usize) {
-                        for px in (0..TILE).step_by(pw as usize) {
-                            pixels.clear();
-                            for j in 0..ph {
-                                for i in 0..pw {
-                                    pixels.push((tx * TILE + px + i, ty * TILE + py + j));
-                                }
-                            }
-                            if pixels[0].0 >= rw || pixels[0].1 >= rh {
-                                continue;
-                            }
-                            shade(&pixels, &mut colors, &mut cn);
-                            for (k, &(x, y)) in pixels.iter().enumerate() {
-                                if x < rw && y < rh {
-                                    band[((y - ty * TILE) * rw + x) as usize] = colors[k];
-                                }
-                            }
-                        }
-                    }
+                    shade_tile([tx, ty], [rw, rh], [pw, ph], &shade, &mut packet, &mut cn, |x, y, c| {
+                        band[((y - ty * TILE) * rw + x) as usize] = c;
+                    });
                 }
                 cn
             })

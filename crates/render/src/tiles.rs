@@ -25,6 +25,57 @@ pub(crate) fn with_pool<R: Send>(
 /// Tile edge in pixels (a multiple of every packet's width and height).
 pub(crate) const TILE: u32 = 32;
 
+/// The per-packet buffers a tile walk reuses: the packet's ray coordinates and their colours.
+pub(crate) struct PacketBuffers {
+    pixels: Vec<(u32, u32)>,
+    colors: Vec<[f32; 4]>,
+}
+
+impl PacketBuffers {
+    pub(crate) fn new(pw: u32, ph: u32) -> PacketBuffers {
+        PacketBuffers {
+            pixels: Vec::with_capacity((pw * ph) as usize),
+            colors: vec![[0f32; 4]; (pw * ph) as usize],
+        }
+    }
+}
+
+/// Run `shade` on every packet of `pw x ph` rays of tile `t` of a `r[0] x r[1]` ray image (`p`
+/// the packet's size), and hand each ray inside the image with its `[r, g, b, transmittance]`
+/// to `store`.
+pub(crate) fn shade_tile<F>(
+    t: [u32; 2],
+    r: [u32; 2],
+    p: [u32; 2],
+    shade: &F,
+    b: &mut PacketBuffers,
+    cn: &mut Counters,
+    mut store: impl FnMut(u32, u32, [f32; 4]),
+) where
+    F: Fn(&[(u32, u32)], &mut [[f32; 4]], &mut Counters),
+{
+    let ([tx, ty], [rw, rh], [pw, ph]) = (t, r, p);
+    for py in (0..TILE).step_by(ph as usize) {
+        for px in (0..TILE).step_by(pw as usize) {
+            b.pixels.clear();
+            for j in 0..ph {
+                for i in 0..pw {
+                    b.pixels.push((tx * TILE + px + i, ty * TILE + py + j));
+                }
+            }
+            if b.pixels[0].0 >= rw || b.pixels[0].1 >= rh {
+                continue;
+            }
+            shade(&b.pixels, &mut b.colors, cn);
+            for (k, &(x, y)) in b.pixels.iter().enumerate() {
+                if x < rw && y < rh {
+                    store(x, y, b.colors[k]);
+                }
+            }
+        }
+    }
+}
+
 /// Run `shade` on every packet of `pw x ph` rays of every tile, in parallel over tiles, and
 /// assemble the `w x h` image. Rays are traced at `ss` times the image's resolution per axis
 /// (`ss` divides [`TILE`]); each pixel is the mean of its `ss x ss` rays in linear colour, rounded
@@ -57,28 +108,10 @@ where
         if cancelled(cancel) {
             return (Vec::new(), cn);
         }
-        let mut pixels = Vec::with_capacity((pw * ph) as usize);
-        let mut colors = vec![[0f32; 4]; (pw * ph) as usize];
-        for py in (0..TILE).step_by(ph as usize) {
-            for px in (0..TILE).step_by(pw as usize) {
-                pixels.clear();
-                for j in 0..ph {
-                    for i in 0..pw {
-                        pixels.push((tx * TILE + px + i, ty * TILE + py + j));
-                    }
-                }
-                if pixels[0].0 >= rw || pixels[0].1 >= rh {
-                    continue;
-                }
-                shade(&pixels, &mut colors, &mut cn);
-                for (k, &(x, y)) in pixels.iter().enumerate() {
-                    if x < rw && y < rh {
-                        let c = colors[k];
-                        out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = [c[0], c[1], c[2]];
-                    }
-                }
-            }
-        }
+        let mut packet = PacketBuffers::new(pw, ph);
+        shade_tile([tx, ty], [rw, rh], [pw, ph], &shade, &mut packet, &mut cn, |x, y, c| {
+            out[((y - ty * TILE) * TILE + (x - tx * TILE)) as usize] = [c[0], c[1], c[2]];
+        });
         // Box-filter each pixel's rays, then round once.
         let inv = 1.0 / (ss * ss) as f32;
         let mut px8 = vec![0u8; (ob * ob * 3) as usize];

@@ -773,6 +773,25 @@ fn mode_box<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
     );
 }
 
+/// The bricks of a coarse level (`lg`, `c` cells a brick) whose first voxel is in the box
+/// `[co, co + csize)`; one starting on the box's last plane belongs to the next box (unless the
+/// level is one voxel thick there).
+fn bricks_starting_in(co: [u64; 3], csize: [u64; 3], lg: &voxcast_format::LevelGeometry, c: u64) -> Vec<[u64; 3]> {
+    let chi = [0, 1, 2].map(|a| co[a] + csize[a] - 1);
+    let bricks = |a: usize| {
+        (co[a].div_ceil(c)..lg.bricks[a]).take_while(move |&i| i * c < chi[a] || (lg.dims[a] == 1 && i == 0))
+    };
+    let mut list = Vec::new();
+    for bz in bricks(2) {
+        for by in bricks(1) {
+            for bx in bricks(0) {
+                list.push([bx, by, bz]);
+            }
+        }
+    }
+    list
+}
+
 /// The direct error of every label brick that starts inside a coarse box (the bricks of
 /// [`brick_errors`]): at each finer voxel `x` of the brick's region, `d(x) = 1` when the coarse
 /// level's nearest voxel (coarse index `ceil(x / 2)` per axis, what a renderer's nearest sample
@@ -787,18 +806,7 @@ fn label_errors<T: Voxel>(
     g: &Geometry,
     level: usize,
 ) -> Vec<(usize, f32, f32)> {
-    let chi = [0, 1, 2].map(|a| co[a] + csize[a] - 1);
-    let bricks = |a: usize| {
-        (co[a].div_ceil(c)..lg.bricks[a]).take_while(move |&i| i * c < chi[a] || (lg.dims[a] == 1 && i == 0))
-    };
-    let mut list = Vec::new();
-    for bz in bricks(2) {
-        for by in bricks(1) {
-            for bx in bricks(0) {
-                list.push([bx, by, bz]);
-            }
-        }
-    }
+    let list = bricks_starting_in(co, csize, lg, c);
     let (cx, cy) = (csize[0] as usize, csize[1] as usize);
     let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
     list.par_iter()
@@ -842,20 +850,7 @@ fn brick_errors<T: Voxel>(
     g: &Geometry,
     level: usize,
 ) -> Vec<(usize, f32, f32)> {
-    let chi = [0, 1, 2].map(|a| co[a] + csize[a] - 1);
-    // Bricks whose first voxel is in the box; one starting on the box's last plane belongs to
-    // the next box (unless the level is one voxel thick there).
-    let bricks = |a: usize| {
-        (co[a].div_ceil(c)..lg.bricks[a]).take_while(move |&i| i * c < chi[a] || (lg.dims[a] == 1 && i == 0))
-    };
-    let mut list = Vec::new();
-    for bz in bricks(2) {
-        for by in bricks(1) {
-            for bx in bricks(0) {
-                list.push([bx, by, bz]);
-            }
-        }
-    }
+    let list = bricks_starting_in(co, csize, lg, c);
     let (cx, cy) = (csize[0] as usize, csize[1] as usize);
     let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
     list.par_iter()
@@ -1697,9 +1692,7 @@ fn convert_typed<T: Voxel>(
         )));
     }
     let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
-    let meta_bytes = voxcast_format::HEADER_BYTES as u64
-        + geometry.node_count() * NODE_BYTES as u64
-        + voxcast_format::chunk_count(geometry.node_count()) * voxcast_format::CHUNK_ENTRY_BYTES as u64;
+    let meta_bytes = voxcast_format::meta_bytes_v3(geometry.node_count());
     let worst_of = |bricks: u64| {
         bricks
             .checked_mul(brick_bytes)
