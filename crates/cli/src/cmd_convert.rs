@@ -5,7 +5,7 @@ use crate::paths::Input;
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_size, parse_spacing, Bar};
 use anyhow::{bail, Context};
 use std::path::{Path, PathBuf};
-use voxcast_volume::convert::{cancel_on_interrupt, convert, ConvertOptions};
+use voxcast_volume::convert::{cancel_on_interrupt, convert_channels, ConvertOptions};
 use voxcast_volume::format::{DType, Layout};
 use voxcast_volume::generate::{Generator, Kind};
 use voxcast_volume::{Endian, RawSource, VolumeSource};
@@ -89,7 +89,8 @@ pub struct Args {
     pub import: ImportArgs,
 }
 
-fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
+/// The input's source; `channel` overrides `--channel`.
+fn open_source(a: &Args, channel: Option<u64>) -> anyhow::Result<Box<dyn VolumeSource>> {
     if let Some(kind) = a.generate {
         let (Some(dims), Some(dtype)) = (a.dims, a.dtype) else {
             bail!("--generate needs --dims W,H,D and --dtype");
@@ -108,7 +109,9 @@ fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
     if !input.exists() {
         bail!("{}: no such file or directory", input.display());
     }
-    match voxcast_io::open(input, &a.import.options())? {
+    let mut opts = a.import.options();
+    opts.channel = channel.or(opts.channel);
+    match voxcast_io::open(input, &opts)? {
         Some(src) => {
             if a.spacing.is_some() || a.header_bytes != 0 || a.dims.is_some() || a.dtype.is_some() {
                 bail!(
@@ -132,6 +135,24 @@ fn open_source(a: &Args) -> anyhow::Result<Box<dyn VolumeSource>> {
     }
 }
 
+/// The input's sources: one, or one per channel when a structured input has a channel axis and
+/// `--channel` chooses none (every channel is kept, each its own pyramid).
+fn open_sources(a: &Args) -> anyhow::Result<Vec<Box<dyn VolumeSource>>> {
+    let structured = a.generate.is_none() && !(a.dims.is_some() && a.dtype.is_some());
+    if let Some(input) = a.input.as_deref().filter(|p| structured && p.exists()) {
+        let opts = a.import.options();
+        let count = voxcast_io::channel_count(input, &opts)?;
+        if count > 1 {
+            let mut all = Vec::with_capacity(count as usize);
+            for c in 0..count {
+                all.push(open_source(a, Some(c))?);
+            }
+            return Ok(all);
+        }
+    }
+    Ok(vec![open_source(a, None)?])
+}
+
 /// Before any reading: `out` can become a dataset (its folder exists; nothing there, an empty
 /// folder, or a dataset with --force). The converter checks again when it starts.
 fn check_output(out: &Path, force: bool) -> anyhow::Result<()> {
@@ -152,7 +173,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             bail!("{} is already a Voxcast dataset; nothing to convert", input.display());
         }
     }
-    let source = open_source(&a)?;
+    let sources = open_sources(&a)?;
+    let source = &sources[0];
     let name = match (&a.input, a.generate) {
         (Some(p), _) => p.display().to_string(),
         (None, Some(k)) => format!("generated {k}"),
@@ -175,7 +197,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     cancel_on_interrupt();
     let bar = Bar::new("converting");
-    let result = convert(source.as_ref(), &a.output, &opts, &bar);
+    let refs: Vec<&dyn VolumeSource> = sources.iter().map(|s| s.as_ref()).collect();
+    let result = convert_channels(&refs, &a.output, &opts, &bar);
     bar.finish();
     let r = result.with_context(|| format!("converting {name}"))?;
     let d = source.dims();
@@ -208,6 +231,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         r.mb_per_s(),
         r.threads
     );
+    if r.channels > 1 {
+        println!(
+            "{} channels, each its own pyramid (one pass over the input per channel)",
+            r.channels
+        );
+    }
     if r.labels {
         println!("label volume: pyramid by the most frequent id, nearest sampling");
     }

@@ -3,7 +3,7 @@
 use crate::progress::human_bytes;
 use serde_json::json;
 use std::path::PathBuf;
-use voxcast_volume::Access;
+use voxcast_volume::{Access, TreeVolume};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -16,26 +16,43 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let tv = crate::paths::open_dataset(&a.dataset, Access::Mmap)?;
+    let channels = if tv.channel_count() > 1 {
+        TreeVolume::open_channels(&a.dataset, Access::Mmap)?
+    } else {
+        vec![tv]
+    };
+    let tv = &channels[0];
     let h = tv.header();
     let g = tv.geometry();
     let meta_bytes = h.meta_bytes(g);
     let output = meta_bytes + h.data_bytes;
-    let raw = h.raw_bytes();
-    // Counted from a stream of the records: the mapped octree is never paged in whole.
+    let raw = h.raw_bytes() * h.channels as u64;
+    // Counted from a stream of the records: the mapped octree is never paged in whole. Per
+    // channel: stored bricks and bytes, and its own value range.
     let mut counts = vec![(0u64, 0u64); g.level_count()];
-    tv.for_each_node(|i, n| {
-        if let Some((l, _)) = g.node_position(i as u64) {
-            counts[l].0 += n.is_constant() as u64;
-            counts[l].1 += n.is_homogeneous() as u64;
-        }
-    })?;
+    let mut per_channel = Vec::with_capacity(channels.len());
+    for ch in &channels {
+        let (mut stored, mut bytes) = (0u64, 0u64);
+        ch.for_each_node(|i, n| {
+            if let Some((l, _)) = g.node_position(i as u64) {
+                counts[l].0 += n.is_constant() as u64;
+                counts[l].1 += n.is_homogeneous() as u64;
+            }
+            if !n.is_constant() {
+                stored += 1;
+                bytes += (ch.brick_indexer(i).voxels() * h.dtype.size()) as u64;
+            }
+        })?;
+        let (lo, hi) = ch.value_range();
+        per_channel.push(((lo <= hi).then_some((lo, hi)), stored, bytes));
+    }
     let levels: Vec<_> = g
         .levels()
         .iter()
         .enumerate()
         .map(|(l, lg)| (l, *lg, counts[l].0, counts[l].1))
         .collect();
-    let total = g.node_count();
+    let total = g.node_count() * h.channels as u64;
     let constant: u64 = levels.iter().map(|l| l.2).sum();
     let pct = |n: u64, d: u64| 100.0 * n as f64 / d.max(1) as f64;
     let range = (h.value_min <= h.value_max).then_some((h.value_min, h.value_max));
@@ -50,12 +67,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "oblique": !h.affine_is_diagonal(),
             "labels": h.labels,
             "channels": h.channels,
+            "channel_info": per_channel.iter().enumerate().map(|(c, (r, stored, bytes))| json!({
+                "channel": c, "value_range": r.map(|r| [r.0, r.1]), "stored_bricks": stored,
+                "data_bytes": bytes,
+            })).collect::<Vec<_>>(),
             "brick": h.brick,
             "layout": h.layout.name(),
             "value_range": range.map(|r| [r.0, r.1]),
             "levels": levels.iter().map(|(l, lg, c, hom)| json!({
                 "level": l, "dims": lg.dims, "bricks": lg.bricks, "brick_count": lg.brick_count(),
-                "constant": c, "stored": lg.brick_count() - c, "subtree_homogeneous": hom,
+                "constant": c, "stored": lg.brick_count() * h.channels as u64 - c, "subtree_homogeneous": hom,
             })).collect::<Vec<_>>(),
             "bricks": total,
             "stored_bricks": h.stored_bricks,
@@ -93,6 +114,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some((lo, hi)) => println!("values     {lo} .. {hi} (data min .. max)"),
         None => println!("values     (no finite value)"),
     }
+    if h.channels > 1 {
+        println!("channels   {} (each its own pyramid)", h.channels);
+        for (c, (r, stored, bytes)) in per_channel.iter().enumerate() {
+            let r = r.map_or("(no finite value)".to_string(), |(lo, hi)| format!("{lo} .. {hi}"));
+            println!(
+                "  channel {c:<3} values {r}, {stored} stored bricks ({})",
+                human_bytes(*bytes)
+            );
+        }
+    }
     println!("levels     {}", levels.len());
     for (l, lg, c, _) in &levels {
         println!(
@@ -104,7 +135,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             lg.bricks[1],
             lg.bricks[2],
             lg.brick_count(),
-            pct(*c, lg.brick_count())
+            pct(*c, lg.brick_count() * h.channels as u64)
         );
     }
     println!(

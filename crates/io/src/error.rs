@@ -46,6 +46,15 @@ pub enum ImportError {
         /// What to change.
         msg: String,
     },
+    /// The input has several channels and none was chosen (`--channel`); `count` of them
+    /// (`voxcast_io::channel_count` answers with it).
+    #[error("{path}: the input has {count} entries along a Channel axis: choose one with --channel")]
+    Channels {
+        /// The file.
+        path: PathBuf,
+        /// Entries along the channel axis.
+        count: u64,
+    },
     /// An error of the volume layer.
     #[error(transparent)]
     Volume(#[from] VolumeError),

@@ -220,3 +220,15 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Option<Box<dyn VolumeSo
     };
     Ok(Some(src))
 }
+
+/// How many channels `path` holds under `opts`: the length of its channel axis (vector
+/// components, samples per pixel, OME `c`) when `opts.channel` chooses none, else 1. Opens the
+/// input's header only. The converter keeps every channel of an input with several
+/// (`voxcast_volume::convert_channels`), opening one source per channel with `channel` set.
+pub fn channel_count(path: &Path, opts: &ImportOptions) -> Result<u64, ImportError> {
+    match open(path, opts) {
+        Ok(_) => Ok(1),
+        Err(ImportError::Channels { count, .. }) => Ok(count),
+        Err(e) => Err(e),
+    }
+}

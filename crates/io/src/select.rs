@@ -83,6 +83,12 @@ pub fn select(path: &Path, axes: &[Axis], opts: &ImportOptions) -> Result<Select
                 base += i * strides[ax];
             }
             (None, _) => {
+                if let (Some(&ax), AxisKind::Channel) = (big.first(), kind) {
+                    return Err(ImportError::Channels {
+                        path: path.to_path_buf(),
+                        count: axes[ax].size,
+                    });
+                }
                 if let Some(&ax) = big.first() {
                     return Err(ImportError::options(
                         path,

@@ -143,6 +143,9 @@ pub struct ConvertReport {
     pub labels: bool,
     /// The index-to-physical affine kept in the dataset (docs/format.md section 2).
     pub affine: [[f64; 4]; 3],
+    /// Channels in the dataset (each its own pyramid: docs/format.md section 2b). Levels,
+    /// bytes and times above are summed over them.
+    pub channels: u32,
 }
 
 impl ConvertReport {
@@ -1943,7 +1946,235 @@ fn convert_typed<T: Voxel>(
         peak_rss: peak_rss(),
         labels,
         affine,
+        channels: 1,
     })
+}
+
+/// Spreads one channel's progress over all of them: the total is announced once, for every
+/// channel, and the bar does not restart per channel.
+struct ChannelProgress<'a> {
+    inner: &'a dyn Progress,
+    channels: u64,
+    announced: AtomicBool,
+}
+
+impl Progress for ChannelProgress<'_> {
+    fn set_total(&self, bytes: u64) {
+        if !self.announced.swap(true, Ordering::Relaxed) {
+            self.inner.set_total(bytes.saturating_mul(self.channels));
+        }
+    }
+    fn advance(&self, bytes: u64) {
+        self.inner.advance(bytes)
+    }
+    fn cancelled(&self) -> bool {
+        self.inner.cancelled()
+    }
+}
+
+/// Convert one source per channel (the same dims and voxel type: the channels of one input)
+/// into a multichannel dataset `out_dir` (docs/format.md section 2b): each channel is converted
+/// as by [`convert`], streaming with the same memory bound, one after the other into the staging
+/// directory; then the channels' data files are concatenated (each ends on a page, so channel
+/// `c + 1`'s bricks follow channel `c`'s under the density rule) and their octrees written
+/// channel after channel with the offsets moved, one chunk table over all records. The staging
+/// directory holds each channel's part and the merged files at once, so the disk needs the
+/// output twice over while it runs. One source converts exactly as [`convert`].
+pub fn convert_channels(
+    sources: &[&dyn VolumeSource],
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+) -> Result<ConvertReport, VolumeError> {
+    let start = Instant::now();
+    let Some(first) = sources.first() else {
+        return Err(VolumeError::Invalid("no channel to convert".into()));
+    };
+    if sources.len() == 1 {
+        return convert(*first, out_dir, opts, progress);
+    }
+    if sources.len() > voxcast_format::MAX_CHANNELS as usize {
+        return Err(VolumeError::Invalid(format!(
+            "{} channels, but a dataset holds at most {}",
+            sources.len(),
+            voxcast_format::MAX_CHANNELS
+        )));
+    }
+    for (c, s) in sources.iter().enumerate() {
+        if s.dims() != first.dims() || s.dtype() != first.dtype() {
+            return Err(VolumeError::Invalid(format!(
+                "channel {c} is {:?} {} but channel 0 is {:?} {}: channels share dims and voxel type",
+                s.dims(),
+                s.dtype(),
+                first.dims(),
+                first.dtype()
+            )));
+        }
+    }
+    let (parent, _name) = parent_and_name(out_dir)?;
+    if !parent.is_dir() {
+        return Err(VolumeError::Invalid(format!(
+            "output directory's parent {} does not exist",
+            parent.display()
+        )));
+    }
+    publish::recover(&parent);
+    let replace_old = if std::fs::symlink_metadata(out_dir).is_ok() && !is_empty_dir(out_dir) {
+        if !DatasetPaths::new(out_dir).exists() {
+            return Err(VolumeError::Invalid(format!(
+                "{} exists and is not a Voxcast dataset; not replacing it",
+                out_dir.display()
+            )));
+        }
+        if !opts.force {
+            return Err(VolumeError::Invalid(format!(
+                "{} already exists (use --force to replace it)",
+                out_dir.display()
+            )));
+        }
+        true
+    } else {
+        false
+    };
+    let staging = Staging::create(out_dir)?;
+    let tmp = staging.path().to_path_buf();
+    let part_opts = ConvertOptions {
+        force: false,
+        ..opts.clone()
+    };
+    let spread = ChannelProgress {
+        inner: progress,
+        channels: sources.len() as u64,
+        announced: AtomicBool::new(false),
+    };
+    let mut parts = Vec::with_capacity(sources.len());
+    for (c, s) in sources.iter().enumerate() {
+        let dir = tmp.join(format!("channel-{c}"));
+        parts.push((convert(*s, &dir, &part_opts, &spread)?, dir));
+    }
+    let merged = merge_channels(&tmp, &parts)?;
+    for (_, dir) in &parts {
+        std::fs::remove_dir_all(dir).map_err(VolumeError::io(dir))?;
+    }
+    fsync_dir(&tmp)?;
+    staging.publish(replace_old)?;
+    let mut report = parts[0].0.clone();
+    report.out_dir = out_dir.to_path_buf();
+    report.input_bytes = parts.iter().map(|(r, _)| r.input_bytes).sum();
+    report.meta_bytes = merged.0;
+    report.data_bytes = merged.1;
+    for (r, _) in &parts[1..] {
+        for (a, b) in report.levels.iter_mut().zip(&r.levels) {
+            a.bricks += b.bricks;
+            a.stored += b.stored;
+            a.constant += b.constant;
+        }
+        report.labels |= r.labels;
+    }
+    report.seconds = start.elapsed().as_secs_f64();
+    report.peak_rss = peak_rss();
+    report.channels = sources.len() as u32;
+    Ok(report)
+}
+
+/// Write `dir/data.vxd` and `dir/meta.vxm` of the channels converted into `parts`, in order.
+/// Returns the metadata and data lengths.
+fn merge_channels(dir: &Path, parts: &[(ConvertReport, PathBuf)]) -> Result<(u64, u64), VolumeError> {
+    let mut heads = Vec::with_capacity(parts.len());
+    for (_, p) in parts {
+        let meta = DatasetPaths::new(p).meta();
+        let f = File::open(&meta).map_err(VolumeError::io(&meta))?;
+        let mut b = vec![0u8; voxcast_format::HEADER_BYTES];
+        f.read_exact_at(&mut b, 0).map_err(VolumeError::io(&meta))?;
+        let (h, g) = Header::decode(&b).map_err(VolumeError::format(&meta))?;
+        if let Some((h0, _, _)) = heads.first() {
+            let h0: &Header = h0;
+            if h.labels != h0.labels || h.affine != h0.affine || h.spacing != h0.spacing {
+                return Err(VolumeError::Invalid(format!(
+                    "{}: channels differ in label flag or orientation",
+                    p.display()
+                )));
+            }
+        }
+        heads.push((h, g, f));
+    }
+    // Data: each channel's file after the one before (each a whole number of pages).
+    let data_path = dir.join(DATA_FILE);
+    let mut data = OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&data_path)
+        .map_err(VolumeError::io(&data_path))?;
+    let mut bases = Vec::with_capacity(parts.len());
+    let mut end = 0u64;
+    for ((_, p), (h, _, _)) in parts.iter().zip(&heads) {
+        let part = DatasetPaths::new(p).data();
+        let mut src = File::open(&part).map_err(VolumeError::io(&part))?;
+        let copied = std::io::copy(&mut src, &mut data).map_err(|e| write_error(&data_path, e))?;
+        if copied != h.data_bytes {
+            return Err(VolumeError::Invalid(format!(
+                "{}: {copied} bytes but its header says {}",
+                part.display(),
+                h.data_bytes
+            )));
+        }
+        bases.push(end);
+        end += copied;
+    }
+    data.sync_all().map_err(|e| write_error(&data_path, e))?;
+    drop(data);
+    // Metadata: the octrees channel after channel, offsets moved by the channel's base.
+    let (h0, g0) = (heads[0].0.clone(), heads[0].1.clone());
+    let meta_path = dir.join(META_FILE);
+    let out = OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&meta_path)
+        .map_err(VolumeError::io(&meta_path))?;
+    let mut table = voxcast_format::ChunkTableBuilder::new();
+    let mut pos = voxcast_format::HEADER_BYTES as u64;
+    let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
+    let node_count = g0.node_count();
+    let (mut vmin, mut vmax, mut stored) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
+    for (c, (h, _, f)) in heads.iter().enumerate() {
+        let path = DatasetPaths::new(&parts[c].1).meta();
+        vmin = vmin.min(h.value_min);
+        vmax = vmax.max(h.value_max);
+        stored += h.stored_bricks;
+        let mut i = 0u64;
+        while i < node_count {
+            let n = (node_count - i).min(OCTREE_CHUNK_NODES as u64) as usize;
+            let bytes = &mut buf[..n * NODE_BYTES];
+            f.read_exact_at(bytes, voxcast_format::HEADER_BYTES as u64 + i * NODE_BYTES as u64)
+                .map_err(VolumeError::io(&path))?;
+            for rec in bytes.chunks_exact_mut(NODE_BYTES) {
+                let mut node = Node::decode(rec);
+                if node.offset != NOT_STORED {
+                    node.offset += bases[c];
+                }
+                node.encode(rec);
+                table.add(&node, rec);
+            }
+            out.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
+            pos += bytes.len() as u64;
+            i += n as u64;
+        }
+    }
+    let (table, crc) = table.finish(end);
+    out.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
+    let header = Header {
+        channels: parts.len() as u32,
+        value_min: vmin,
+        value_max: vmax,
+        stored_bricks: stored,
+        data_bytes: end,
+        octree_crc: crc,
+        ..h0
+    };
+    out.write_all_at(&header.encode(&g0), 0)
+        .map_err(|e| write_error(&meta_path, e))?;
+    out.sync_all().map_err(|e| write_error(&meta_path, e))?;
+    Ok((pos + table.len() as u64, end))
 }
 
 #[cfg(test)]

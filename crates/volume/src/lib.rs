@@ -20,7 +20,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
-pub use convert::{convert, ConvertOptions, ConvertReport, NoProgress, Progress};
+pub use convert::{convert, convert_channels, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;
 pub use mapped::MappedFile;

@@ -57,16 +57,17 @@ enum Nodes {
     Owned(Vec<Node>),
 }
 
-/// Stream the octree records of `file` (after the header) in pieces of [`RECORDS_PER_READ`],
-/// in order: `each(first_index, records)`, until it returns `false`.
+/// Stream the octree records `records` of `file` (after the header; the range starts on a chunk
+/// boundary) in pieces of [`RECORDS_PER_READ`], in order: `each(first_index, records)`, until
+/// it returns `false`.
 fn for_each_records(
     file: &File,
     path: &Path,
-    count: u64,
+    records: std::ops::Range<u64>,
     mut each: impl FnMut(u64, &[u8]) -> Result<bool, VolumeError>,
 ) -> Result<(), VolumeError> {
     let mut buf = vec![0u8; RECORDS_PER_READ * NODE_BYTES];
-    let mut first = 0u64;
+    let (mut first, count) = (records.start, records.end);
     while first < count {
         let n = (count - first).min(RECORDS_PER_READ as u64) as usize;
         let bytes = &mut buf[..n * NODE_BYTES];
@@ -94,6 +95,18 @@ fn check_chunks(
         header.check_chunk(geometry, table, k0 + k, piece)?;
     }
     Ok(())
+}
+
+/// The part of `bytes` (records from `first` on) that is channel records `base .. base + count`,
+/// and the channel-local index of its first record.
+fn in_channel(first: u64, bytes: &[u8], base: u64, count: u64) -> (u64, &[u8]) {
+    let n = (bytes.len() / NODE_BYTES) as u64;
+    let (a, b) = (first.max(base), (first + n).min(base + count));
+    if a >= b {
+        return (0, &[]);
+    }
+    let r = (a - first) as usize * NODE_BYTES..(b - first) as usize * NODE_BYTES;
+    (a - base, &bytes[r])
 }
 
 /// One brick's voxels, as the samplers see them.
@@ -124,10 +137,14 @@ enum Store {
     Read(ReadStore),
 }
 
-/// An opened dataset. Cheap to share between threads (`&TreeVolume` is `Sync`).
+/// An opened dataset, one channel of it (docs/format.md section 2b): node `i` is the channel's
+/// record `channel * node_count + i`. Cheap to share between threads (`&TreeVolume` is `Sync`).
 pub struct TreeVolume {
     header: Header,
     geometry: Geometry,
+    /// The channel read, and its first record.
+    channel: u32,
+    base: usize,
     nodes: Nodes,
     /// The octree's chunk table (empty for version 2).
     chunk_table: Vec<OctreeChunk>,
@@ -178,8 +195,27 @@ impl TreeVolume {
         Self::open_with(dir, Access::Mmap)
     }
 
-    /// [`open`](Self::open) with a choice of how bricks are read.
+    /// [`open`](Self::open) with a choice of how bricks are read. A multichannel dataset opens as
+    /// its channel 0 ([`channel_count`](Self::channel_count) says how many it holds; see
+    /// [`open_channels`](Self::open_channels)).
     pub fn open_with(dir: impl AsRef<Path>, access: Access) -> Result<TreeVolume, VolumeError> {
+        Self::open_channel(dir, access, 0)
+    }
+
+    /// Every channel of a dataset, in order (one for a single-channel dataset).
+    pub fn open_channels(dir: impl AsRef<Path>, access: Access) -> Result<Vec<TreeVolume>, VolumeError> {
+        let first = Self::open_channel(dir.as_ref(), access, 0)?;
+        let count = first.channel_count();
+        let mut all = vec![first];
+        for c in 1..count {
+            all.push(Self::open_channel(dir.as_ref(), access, c)?);
+        }
+        Ok(all)
+    }
+
+    /// Channel `channel` of a dataset (docs/format.md section 2b). Each channel opened maps the
+    /// files again (address space only) and checks its own chunks of the octree.
+    pub fn open_channel(dir: impl AsRef<Path>, access: Access, channel: u32) -> Result<TreeVolume, VolumeError> {
         let paths = DatasetPaths::new(dir);
         let meta_path = paths.meta();
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
@@ -187,13 +223,12 @@ impl TreeVolume {
         let mut head = vec![0u8; (meta_len as usize).min(HEADER_BYTES)];
         meta.read_exact_at(&mut head, 0).map_err(VolumeError::io(&meta_path))?;
         let (header, geometry) = Header::decode(&head).map_err(VolumeError::format(&meta_path))?;
-        if header.channels != 1 {
-            // The format holds one octree per channel (docs/format.md section 2b); reading them
-            // is not built yet.
+        if channel >= header.channels {
             return Err(VolumeError::Invalid(format!(
-                "{}: the dataset has {} channels; this build renders single-channel datasets only",
+                "{}: channel {channel} does not exist: the dataset has {} (0 to {})",
                 meta_path.display(),
-                header.channels
+                header.channels,
+                header.channels - 1
             )));
         }
         let expected = header.meta_bytes(&geometry);
@@ -204,7 +239,12 @@ impl TreeVolume {
             )));
         }
         let node_count = geometry.node_count();
-        let records_end = HEADER_BYTES as u64 + node_count * NODE_BYTES as u64;
+        let record_count = header.record_count(&geometry);
+        let base = channel as u64 * node_count;
+        // This channel's records, widened to whole chunks (the unit of the checks).
+        let span = base / CHUNK_NODES * CHUNK_NODES
+            ..((base + node_count).div_ceil(CHUNK_NODES) * CHUNK_NODES).min(record_count);
+        let records_end = HEADER_BYTES as u64 + record_count * NODE_BYTES as u64;
         // Version 3: the chunk table, checked now; the chunks are checked as they are used.
         let table = {
             let mut t = vec![0u8; (expected - records_end) as usize];
@@ -224,14 +264,21 @@ impl TreeVolume {
         if checked_at_open {
             // Every record through a small buffer; kept only where they cannot be read in place.
             let mut v2 = OctreeCheck::new(&header, &geometry);
-            for_each_records(&meta, &meta_path, node_count, |first, bytes| {
+            // Version 2 has one channel and one checksum over every record.
+            let span = if header.version >= 3 {
+                span.clone()
+            } else {
+                0..record_count
+            };
+            for_each_records(&meta, &meta_path, span, |first, bytes| {
                 if header.version >= 3 {
                     check_chunks(&header, &geometry, &table, first, bytes).map_err(VolumeError::format(&meta_path))?;
                 } else {
                     v2.feed(bytes);
                 }
                 if !in_place {
-                    owned.extend(bytes.chunks_exact(NODE_BYTES).map(Node::decode));
+                    let mine = in_channel(first, bytes, base, node_count).1;
+                    owned.extend(mine.chunks_exact(NODE_BYTES).map(Node::decode));
                 }
                 Ok(true)
             })?;
@@ -250,7 +297,7 @@ impl TreeVolume {
             }
             map.advise_random();
             let first = if checked_at_open { GOOD } else { UNCHECKED };
-            let chunks = voxcast_format::chunk_count(node_count) as usize;
+            let chunks = voxcast_format::chunk_count(record_count) as usize;
             Nodes::Mapped {
                 map,
                 state: (0..chunks).map(|_| AtomicU8::new(first)).collect(),
@@ -279,6 +326,8 @@ impl TreeVolume {
         Ok(TreeVolume {
             header,
             geometry,
+            channel,
+            base: base as usize,
             nodes,
             chunk_table: table,
             data,
@@ -291,6 +340,24 @@ impl TreeVolume {
     pub fn header(&self) -> &Header {
         &self.header
     }
+    /// The channel this volume reads (0 for a single-channel dataset).
+    pub fn channel(&self) -> u32 {
+        self.channel
+    }
+    /// Channels in the dataset (docs/format.md section 2b).
+    pub fn channel_count(&self) -> u32 {
+        self.header.channels
+    }
+    /// This channel's smallest and largest finite level-0 value: the header's range for a
+    /// single-channel dataset, the top node's for a channel of several (`(+inf, -inf)` when
+    /// there is none).
+    pub fn value_range(&self) -> (f64, f64) {
+        if self.header.channels == 1 {
+            return (self.header.value_min, self.header.value_max);
+        }
+        let top = self.node(self.node_count() - 1);
+        (top.range_min, top.range_max)
+    }
     pub fn geometry(&self) -> &Geometry {
         &self.geometry
     }
@@ -298,6 +365,17 @@ impl TreeVolume {
     #[inline]
     pub fn node_count(&self) -> usize {
         self.geometry.node_count() as usize
+    }
+
+    /// Node records of every channel.
+    fn record_count(&self) -> usize {
+        self.header.record_count(&self.geometry) as usize
+    }
+
+    /// This channel's records, widened to whole chunks.
+    fn span(&self) -> std::ops::Range<u64> {
+        let (base, n, c) = (self.base as u64, self.geometry.node_count(), CHUNK_NODES);
+        base / c * c..((base + n).div_ceil(c) * c).min(self.record_count() as u64)
     }
 
     /// Node `i`, level-major (docs/format.md section 3). Read in place from the mapped
@@ -309,13 +387,15 @@ impl TreeVolume {
         match &self.nodes {
             Nodes::Owned(v) => &v[i],
             Nodes::Mapped { map, state, .. } => {
-                let k = i / CHUNK_NODES as usize;
+                assert!(i < self.node_count(), "node {i} out of range");
+                let r = self.base + i;
+                let k = r / CHUNK_NODES as usize;
                 if state[k].load(Ordering::Acquire) != GOOD && !self.check_chunk(k) {
                     return &FAILED_NODE;
                 }
-                // `open` checked the map's length and the records' alignment.
-                let records = &map.bytes()[HEADER_BYTES..HEADER_BYTES + self.node_count() * NODE_BYTES];
-                &bytemuck::cast_slice::<u8, Node>(records)[i]
+                // `open` checked the map's length (every channel's records) and their alignment.
+                let records = &map.bytes()[HEADER_BYTES..HEADER_BYTES + self.record_count() * NODE_BYTES];
+                &bytemuck::cast_slice::<u8, Node>(records)[r]
             }
         }
     }
@@ -331,7 +411,7 @@ impl TreeVolume {
             FAILED => return false,
             _ => {}
         }
-        let r = voxcast_format::chunk_nodes(self.geometry.node_count(), k as u64);
+        let r = voxcast_format::chunk_nodes(self.record_count() as u64, k as u64);
         let bytes =
             &map.bytes()[HEADER_BYTES + r.start as usize * NODE_BYTES..HEADER_BYTES + r.end as usize * NODE_BYTES];
         // Two threads may check the same chunk at once; both reach the same verdict.
@@ -351,7 +431,7 @@ impl TreeVolume {
     /// Chunks of the octree checked so far, and all of them (a scan or a version-2 dataset
     /// checks every chunk; a frame only those of the nodes it visits).
     pub fn checked_chunks(&self) -> (usize, usize) {
-        let total = voxcast_format::chunk_count(self.geometry.node_count()) as usize;
+        let total = voxcast_format::chunk_count(self.record_count() as u64) as usize;
         match &self.nodes {
             Nodes::Mapped { state, .. } => (
                 state.iter().filter(|s| s.load(Ordering::Relaxed) != UNCHECKED).count(),
@@ -498,10 +578,12 @@ impl TreeVolume {
     pub fn for_each_node(&self, mut each: impl FnMut(usize, &Node)) -> Result<(), VolumeError> {
         let meta_path = self.paths.meta();
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
-        for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+        let (base, n) = (self.base as u64, self.geometry.node_count());
+        for_each_records(&meta, &meta_path, self.span(), |first, bytes| {
             self.check_records(first, bytes)?;
-            for (k, rec) in bytes.chunks_exact(NODE_BYTES).enumerate() {
-                each(first as usize + k, &Node::decode(rec));
+            let (local, mine) = in_channel(first, bytes, base, n);
+            for (k, rec) in mine.chunks_exact(NODE_BYTES).enumerate() {
+                each(local as usize + k, &Node::decode(rec));
             }
             Ok(true)
         })
@@ -517,8 +599,8 @@ impl TreeVolume {
             .map_err(VolumeError::format(&self.paths.meta()))
     }
 
-    /// Check every stored brick's checksum, in parallel. Returns the bytes checked, or the first
-    /// bad brick (lowest node index).
+    /// Check every stored brick's checksum, of every channel, in parallel. Returns the bytes
+    /// checked, or the first bad brick (lowest record index: `channel * node_count + node`).
     ///
     /// Memory stays bounded whatever the dataset's size: the octree records are streamed from the
     /// metadata file and each brick is read with `pread` into a per-thread buffer (a mapped
@@ -529,7 +611,8 @@ impl TreeVolume {
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
         let data = File::open(&data_path).map_err(VolumeError::io(&data_path))?;
         let mut bad = None;
-        for_each_records(&meta, &meta_path, self.geometry.node_count(), |first, bytes| {
+        let node_count = self.geometry.node_count();
+        for_each_records(&meta, &meta_path, 0..self.record_count() as u64, |first, bytes| {
             self.check_records(first, bytes)?;
             let nodes: Vec<Node> = bytes.chunks_exact(NODE_BYTES).map(Node::decode).collect();
             let found = nodes
@@ -538,7 +621,8 @@ impl TreeVolume {
                 .filter(|(_, n)| !n.is_constant())
                 .map_init(Vec::new, |buf, (k, n)| {
                     let i = first as usize + k;
-                    buf.resize(self.stored_bytes(i) as usize, 0);
+                    let len = self.brick_indexer(i % node_count as usize).voxels() * self.header.dtype.size();
+                    buf.resize(len, 0);
                     data.read_exact_at(buf, n.offset).map_err(VolumeError::io(&data_path))?;
                     let computed = checksum(buf);
                     progress(buf.len() as u64);
@@ -555,7 +639,10 @@ impl TreeVolume {
         match bad {
             None => Ok(self.header.data_bytes),
             Some((i, n, computed)) => {
-                let (level, brick) = self.geometry.node_position(i as u64).unwrap_or((0, [0; 3]));
+                let (level, brick) = self
+                    .geometry
+                    .node_position(i as u64 % node_count)
+                    .unwrap_or((0, [0; 3]));
                 Err(VolumeError::BrickChecksum {
                     path: data_path,
                     node: i as u64,
