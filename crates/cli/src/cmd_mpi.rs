@@ -40,10 +40,13 @@ pub fn render(a: Args) -> Result<()> {
                 paths::not_a_dataset(&a.input, &what, true)
             );
         }
-        let tf = TransferFunction::load(&a.view.tf)?;
+        let tf = TransferFunction::load(a.view.tf_spec())?;
         let access = if a.view.no_mmap { Access::Read } else { Access::Mmap };
         let opened = TreeVolume::open_with(&a.input, access)
             .map_err(|e| format!("cannot open dataset {}: {e}", a.input.display()));
+        if a.view.channels.is_some() || opened.as_ref().is_ok_and(|v| v.channel_count() > 1) {
+            bail!("--mpi renders single-channel datasets; render several channels (--channels) without --mpi");
+        }
         let levels = opened.as_ref().map_or(1, |v| v.geometry().level_count());
         let settings = a.view.settings(levels)?;
         if matches!(settings.mode, Mode::Mip | Mode::MinIp) {

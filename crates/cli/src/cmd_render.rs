@@ -5,8 +5,8 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    render, render_raw, Budget, Camera, Clip, LabelTable, LodRule, Projection, RenderSettings, RenderStats,
-    RendererKind, TransferFunction, World, MAX_CLIP_PLANES,
+    channels::default_tf, render, render_channels, render_raw, Budget, Camera, Clip, LabelTable, Layer, LodRule,
+    Projection, RenderSettings, RenderStats, RendererKind, TransferFunction, World, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, RawVolume, TreeVolume};
@@ -146,9 +146,14 @@ pub struct ViewArgs {
     #[arg(long)]
     pub orthographic: bool,
     /// Transfer function: a preset (gray, bone, hot, cool-warm, em), a thesis-format text file,
-    /// or a ParaView colour-map JSON file.
-    #[arg(long, value_name = "FILE|PRESET", default_value = "bone")]
-    pub tf: String,
+    /// or a ParaView colour-map JSON file (default bone). With several channels, one per
+    /// channel, comma-separated (default: a green, magenta, cyan, yellow, ... ramp each).
+    #[arg(long, value_name = "FILE|PRESET")]
+    pub tf: Option<String>,
+    /// Channels of a multichannel dataset to composite in one pass, e.g. 0,2 (default: all of
+    /// them). One channel renders exactly as a single-channel dataset.
+    #[arg(long, value_name = "C,C,...", value_delimiter = ',')]
+    pub channels: Option<Vec<u32>>,
     /// Values mapped to TF keys 0 and 1 (default: the type's range; data min..max for floats).
     #[arg(long, value_name = "LO,HI", value_parser = parse_pair, allow_hyphen_values = true)]
     pub range: Option<[f64; 2]>,
@@ -260,6 +265,11 @@ pub struct ViewArgs {
 }
 
 impl ViewArgs {
+    /// The one transfer function asked for (`--tf`, default bone).
+    pub fn tf_spec(&self) -> &str {
+        self.tf.as_deref().unwrap_or("bone")
+    }
+
     /// The camera these options describe.
     pub fn camera(&self) -> Camera {
         let mut c = Camera::orbit(
@@ -400,6 +410,14 @@ pub fn print_stats(s: &RenderStats) {
         s.bricks_touched,
         human_bytes(s.bytes_touched)
     );
+    for c in &s.channels {
+        println!(
+            "  channel {:<3}   {} bricks, {}",
+            c.channel,
+            c.bricks,
+            human_bytes(c.bytes)
+        );
+    }
     match s.budget_bytes {
         None => println!("budget          none"),
         Some(b) if s.budget_limited => println!(
@@ -471,11 +489,71 @@ pub struct Args {
 /// ([`paths::check_output_png`]) and `dir` classified as a dataset by the caller.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
-    let vol = TreeVolume::open_with(dir, access).with_context(|| format!("cannot open dataset {}", dir.display()))?;
-    let tf = TransferFunction::load(&view.tf)?;
-    let settings = view.settings(vol.geometry().level_count())?;
-    let (img, stats) = render(&vol, &view.camera(), &tf, &settings)?;
-    if let Some(e) = vol.read_error() {
+    let open = |c: u32| {
+        TreeVolume::open_channel(dir, access, c).with_context(|| format!("cannot open dataset {}", dir.display()))
+    };
+    let first = open(0)?;
+    let count = first.channel_count();
+    let chosen: Vec<u32> = match &view.channels {
+        Some(list) => list.clone(),
+        None => (0..count).collect(),
+    };
+    if chosen.is_empty() {
+        bail!("--channels lists no channel");
+    }
+    for (k, &c) in chosen.iter().enumerate() {
+        if c >= count {
+            bail!(
+                "channel {c} does not exist: {} has {count} channel{} (0 to {})",
+                dir.display(),
+                if count == 1 { "" } else { "s" },
+                count - 1
+            );
+        }
+        if chosen[..k].contains(&c) {
+            bail!("channel {c} is listed twice in --channels");
+        }
+    }
+    let settings = view.settings(first.geometry().level_count())?;
+    if chosen.len() == 1 {
+        if view.tf.as_deref().is_some_and(|t| t.contains(',')) && view.channels.is_some() {
+            bail!("--tf gives several transfer functions but --channels one channel");
+        }
+        let vol = if chosen[0] == 0 { first } else { open(chosen[0])? };
+        let tf = TransferFunction::load(view.tf_spec())?;
+        let (img, stats) = render(&vol, &view.camera(), &tf, &settings)?;
+        if let Some(e) = vol.read_error() {
+            bail!("{e}; no image written");
+        }
+        paths::write_png(&img, out)?;
+        return Ok(stats);
+    }
+    let tfs: Vec<TransferFunction> = match &view.tf {
+        Some(list) => {
+            let specs: Vec<&str> = list.split(',').map(str::trim).collect();
+            if specs.len() != chosen.len() {
+                bail!(
+                    "--tf gives {} transfer function{} for {} channels: give one per channel, comma-separated",
+                    specs.len(),
+                    if specs.len() == 1 { "" } else { "s" },
+                    chosen.len()
+                );
+            }
+            specs
+                .iter()
+                .map(|s| TransferFunction::load(s))
+                .collect::<Result<_, _>>()?
+        }
+        None => (0..chosen.len()).map(default_tf).collect(),
+    };
+    let vols: Vec<TreeVolume> = chosen.iter().map(|&c| open(c)).collect::<Result<_>>()?;
+    let layers: Vec<Layer<'_>> = vols
+        .iter()
+        .zip(&tfs)
+        .map(|(vol, tf)| Layer { vol, tf, range: None })
+        .collect();
+    let (img, stats) = render_channels(&layers, &view.camera(), &settings)?;
+    if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
         bail!("{e}; no image written");
     }
     paths::write_png(&img, out)?;
@@ -526,7 +604,7 @@ pub fn run(a: Args) -> Result<()> {
                 );
             };
             let vol = RawVolume::open(&a.input, dims, dtype, a.header_bytes)?;
-            let tf = TransferFunction::load(&a.view.tf)?;
+            let tf = TransferFunction::load(a.view.tf_spec())?;
             let (img, stats) = render_raw(
                 &vol,
                 a.spacing.unwrap_or([1.0; 3]),

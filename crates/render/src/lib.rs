@@ -23,6 +23,7 @@
 
 pub mod budget;
 pub mod camera;
+pub mod channels;
 pub mod clip;
 mod error;
 pub mod fidelity;
@@ -47,6 +48,7 @@ pub mod transfer;
 
 pub use budget::Budget;
 pub use camera::{Camera, Projection, Ray};
+pub use channels::{render_channels, Layer};
 pub use clip::{Clip, MAX_CLIP_PLANES};
 pub use error::RenderError;
 pub use image::{psnr, ssim, Image};
@@ -58,7 +60,7 @@ pub use settings::{
     value_range, Cancel, Lod, LodRule, RenderSettings, RendererKind, SettingsBuilder, World, SUPERSAMPLE_FACTORS,
 };
 pub use shade::Shading;
-pub use stats::{LevelStats, RenderStats};
+pub use stats::{ChannelStats, LevelStats, RenderStats};
 pub use transfer::{TfTables, TransferFunction, PRESETS};
 
 use budget::BudgetState;
@@ -213,7 +215,8 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     let (range, tables) = if h.labels {
         label_tables(settings, h)?
     } else {
-        let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
+        // A channel's own range (the header's for a single-channel dataset).
+        let range = value_range(settings, tf, h.dtype, vol.value_range());
         (range, TfTables::new(tf, range[0], range[1], settings.preintegration))
     };
     let space = match settings.world {

@@ -20,6 +20,17 @@ pub struct LevelStats {
     pub samples: u64,
 }
 
+/// What a frame read of one channel (several-channel frames: [`crate::render_channels`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ChannelStats {
+    /// The dataset's channel.
+    pub channel: u32,
+    /// Distinct stored bricks of it read.
+    pub bricks: u64,
+    /// Their bytes.
+    pub bytes: u64,
+}
+
 /// What a frame did; serialisable so the CLI's `--stats` and Python share one source.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RenderStats {
@@ -86,6 +97,9 @@ pub struct RenderStats {
     pub threads: usize,
     /// The value range mapped to TF keys 0..1.
     pub range: [f64; 2],
+    /// Per channel, for a frame of several channels (empty for one): the bricks and bytes
+    /// counted in `bricks_touched` and `bytes_touched`, split by channel.
+    pub channels: Vec<ChannelStats>,
 }
 
 impl RenderStats {
@@ -153,5 +167,6 @@ pub(crate) fn finish_stats(
         isa,
         threads,
         range,
+        channels: Vec::new(),
     }
 }

@@ -59,7 +59,7 @@ fn wanted_level(f: &Frame, trans: f32) -> usize {
 /// `trans` integrates the node's brick; `err` is the lane's estimated pixel error there (see
 /// [`node_error`]).
 #[inline]
-fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
+pub(crate) fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
     match (f.settings.lod, f.settings.lod_rule) {
         (Lod::Quality(_), LodRule::Opacity) | (Lod::Lossless | Lod::Level(_), _) => wanted_level(f, trans) >= l,
         (Lod::Quality(_), LodRule::Footprint) => f.footprint.level(t).floor() >= l as f32,
@@ -75,7 +75,7 @@ fn stays(f: &Frame, l: usize, trans: f32, t: f32, err: f32) -> bool {
 /// error) can cause through the TF over the node's value range: the TF's change rate there times
 /// the error in key units.
 #[inline]
-fn node_error_rate(f: &Frame, node: &voxcast_format::Node, e: f32) -> f32 {
+pub(crate) fn node_error_rate(f: &Frame, node: &voxcast_format::Node, e: f32) -> f32 {
     if f.tables.nearest() {
         // A label brick's errors are shares of voxels whose id changed (err_rms^2 the share,
         // err_max 1 when any did): that share of its optics is wrong (docs/format.md section 6b).
@@ -92,7 +92,7 @@ fn node_error_rate(f: &Frame, node: &voxcast_format::Node, e: f32) -> f32 {
 /// The relative error of a coarse node's optical properties: the extinction (and emitted
 /// colour) change its stored error can cause, against the largest extinction there (at most 1).
 #[inline]
-fn relative_error(rate: f32, sigma_max: f32) -> f32 {
+pub(crate) fn relative_error(rate: f32, sigma_max: f32) -> f32 {
     if sigma_max > 0.0 {
         (rate / sigma_max).min(1.0)
     } else {
@@ -104,7 +104,7 @@ fn relative_error(rate: f32, sigma_max: f32) -> f32 {
 /// transmittance `trans`: the opacity it can spend there (at the node's largest extinction)
 /// times the node's relative error.
 #[inline]
-fn node_error(rel: f32, sigma_max: f32, trans: f32, len: f32) -> f32 {
+pub(crate) fn node_error(rel: f32, sigma_max: f32, trans: f32, len: f32) -> f32 {
     trans * (1.0 - exp_neg(sigma_max * len.max(0.0))) * rel
 }
 
