@@ -117,6 +117,7 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
     d.set_item("threads", r.threads)?;
     d.set_item("tile_bricks", zyx(r.tile_bricks))?;
     d.set_item("peak_rss", r.peak_rss)?;
+    d.set_item("channels", r.channels)?;
     let levels = PyList::empty(py);
     for (i, l) in r.levels.iter().enumerate() {
         let ld = PyDict::new(py);
@@ -141,6 +142,9 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
 /// "keep"), `temp_dir` and `max_temp` are the importer options of `voxcast convert`.
 /// `space_check=False` starts even when the worst case (every brick the source does not know to
 /// be constant stored) exceeds the free disk.
+/// Several channels (docs/format.md section 2b): a file with a channel axis (NIfTI dim 5, TIFF
+/// samples, OME `c`) keeps every channel unless `channel=` picks one, and a list or tuple of
+/// arrays of one shape converts each array as a channel.
 /// Returns the conversion report as a dict. The GIL is released while converting.
 #[pyfunction]
 #[pyo3(signature = (source, out, brick=64, *, layout="morton", memory=None, threads=None, force=false,
@@ -241,10 +245,22 @@ pub fn convert<'py>(
     let errors = ErrorSlot::default();
     let prog = PyProgress::new(progress, &errors);
 
-    // Resolve the source: a file, a memmap's file, or slices of an array-like.
-    let boxed: Box<dyn VolumeSource + '_>;
+    // Resolve the sources (one per channel): a file, a memmap's file, or slices of array-likes.
+    let mut boxes: Vec<Box<dyn VolumeSource + '_>> = Vec::new();
     if let Some(path) = as_path(py, source)? {
-        boxed = path_source(py, &path, shape, dtype, header_bytes, endian, &import)?;
+        if shape.is_none() && dtype.is_none() && import.channel.is_none() {
+            let count = py.detach(|| voxcast_io::channel_count(&path, &import)).map_err(vx)?;
+            for c in (0..count).filter(|_| count > 1) {
+                let one = voxcast_io::ImportOptions {
+                    channel: Some(c),
+                    ..import.clone()
+                };
+                boxes.push(path_source(py, &path, None, None, header_bytes, endian, &one)?);
+            }
+        }
+        if boxes.is_empty() {
+            boxes.push(path_source(py, &path, shape, dtype, header_bytes, endian, &import)?);
+        }
     } else {
         if import_given {
             return Err(PyTypeError::new_err(
@@ -256,6 +272,55 @@ pub fn convert<'py>(
                 "shape= and header_bytes= are for raw files; an array has its own shape",
             ));
         }
+        // A list or tuple of arrays: one channel each (nested lists of numbers are one array).
+        let items: Vec<Bound<'py, PyAny>> = match source.cast::<PyList>().map(|l| l.iter().collect::<Vec<_>>()) {
+            Ok(v) => v,
+            Err(_) => match source.cast::<pyo3::types::PyTuple>() {
+                Ok(t) => t.iter().collect(),
+                Err(_) => Vec::new(),
+            },
+        };
+        let channels_given = !items.is_empty()
+            && items
+                .iter()
+                .all(|a| a.hasattr("shape").unwrap_or(false) && a.hasattr("dtype").unwrap_or(false));
+        let items = if channels_given { items } else { vec![source.clone()] };
+        for item in &items {
+            boxes.push(array_source(py, item, dtype, spacing, &errors)?);
+        }
+    }
+    let respaced: Vec<Respaced<'_>>;
+    let srcs: Vec<&dyn VolumeSource> = match spacing {
+        Some(sp) if boxes.iter().any(|b| b.spacing() != sp) => {
+            respaced = boxes
+                .iter()
+                .map(|b| Respaced {
+                    inner: &**b,
+                    spacing: sp,
+                })
+                .collect();
+            respaced.iter().map(|r| r as &dyn VolumeSource).collect()
+        }
+        _ => boxes.iter().map(|b| &**b as &dyn VolumeSource).collect(),
+    };
+
+    let result = py.detach(|| voxcast_volume::convert_channels(&srcs, &out, &opts, &prog));
+    if let Some(e) = errors.take() {
+        return Err(e);
+    }
+    let report = result.map_err(volume)?;
+    report_dict(py, &report)
+}
+
+/// One array-like as a source (a memmap read from its file, anything else slab by slab).
+fn array_source<'py, 'e>(
+    py: Python<'py>,
+    source: &Bound<'py, PyAny>,
+    dtype: Option<&Bound<'py, PyAny>>,
+    spacing: Option<[f64; 3]>,
+    errors: &'e ErrorSlot,
+) -> PyResult<Box<dyn VolumeSource + 'e>> {
+    {
         let np = py.import("numpy")?;
         let arr = if source.hasattr("shape")? && source.hasattr("dtype")? && source.hasattr("__getitem__")? {
             source.clone()
@@ -289,29 +354,11 @@ pub fn convert<'py>(
             })?,
         };
         let sp = spacing.unwrap_or([1.0; 3]);
-        boxed = match memmap_source(py, &arr, dims, vt, exact)? {
+        Ok(match memmap_source(py, &arr, dims, vt, exact)? {
             Some(raw) => Box::new(raw.with_spacing(sp)),
-            None => Box::new(ArraySource::new(arr.unbind(), dims, vt, sp, &errors)),
-        };
+            None => Box::new(ArraySource::new(arr.unbind(), dims, vt, sp, errors)),
+        })
     }
-    let respaced;
-    let src: &dyn VolumeSource = match spacing {
-        Some(sp) if boxed.spacing() != sp => {
-            respaced = Respaced {
-                inner: &*boxed,
-                spacing: sp,
-            };
-            &respaced
-        }
-        _ => &*boxed,
-    };
-
-    let result = py.detach(|| voxcast_volume::convert(src, &out, &opts, &prog));
-    if let Some(e) = errors.take() {
-        return Err(e);
-    }
-    let report = result.map_err(volume)?;
-    report_dict(py, &report)
 }
 
 fn path_source(

@@ -18,9 +18,15 @@ use voxcast_volume::TreeVolume;
 /// `dims` is Voxcast's `(W, H, D)`. Points given to `sample` are `(x, y, z)` in level-0 index
 /// space: voxel `(x, y, z)` sits at the integer point, so `ds.sample([[x, y, z]])` at integers
 /// equals `array[z, y, x]` of the array that was converted.
+///
+/// A multichannel dataset (`channels > 1`) opens every channel; `sample` and the properties read
+/// channel 0 unless told, `render` composites the channels it is given (all by default).
 #[pyclass(frozen, module = "voxcast")]
 pub struct Dataset {
+    /// Channel 0.
     pub(crate) vol: Arc<TreeVolume>,
+    /// Every channel, channel 0 first.
+    pub(crate) all: Vec<Arc<TreeVolume>>,
     path: PathBuf,
 }
 
@@ -36,9 +42,15 @@ pub fn open(py: Python<'_>, path: PathBuf, mmap: bool) -> PyResult<Dataset> {
     } else {
         voxcast_volume::Access::Read
     };
-    let vol = py.detach(|| TreeVolume::open_with(&path, access)).map_err(volume)?;
+    let all: Vec<Arc<TreeVolume>> = py
+        .detach(|| TreeVolume::open_channels(&path, access))
+        .map_err(volume)?
+        .into_iter()
+        .map(Arc::new)
+        .collect();
     Ok(Dataset {
-        vol: Arc::new(vol),
+        vol: all[0].clone(),
+        all,
         path,
     })
 }
@@ -94,6 +106,25 @@ impl Dataset {
         self.vol.header().affine
     }
 
+    /// Number of channels (each its own pyramid; docs/format.md section 2b).
+    #[getter]
+    fn channels(&self) -> usize {
+        self.all.len()
+    }
+
+    /// Each channel's own `(min, max)` of its level-0 values (`None` when it has no finite
+    /// value), channel 0 first.
+    #[getter]
+    fn channel_ranges(&self) -> Vec<Option<(f64, f64)>> {
+        self.all
+            .iter()
+            .map(|v| {
+                let (lo, hi) = v.value_range();
+                (lo <= hi).then_some((lo, hi))
+            })
+            .collect()
+    }
+
     /// Number of levels in the pyramid (level 0 is the finest, `levels - 1` a single brick).
     #[getter]
     fn levels(&self) -> usize {
@@ -129,6 +160,7 @@ impl Dataset {
         d.set_item("affine", h.affine)?;
         d.set_item("labels", h.labels)?;
         d.set_item("channels", h.channels)?;
+        d.set_item("channel_ranges", self.channel_ranges())?;
         let range = (h.value_min <= h.value_max).then_some((h.value_min, h.value_max));
         d.set_item("value_range", range)?;
         d.set_item("nodes", g.node_count())?;
@@ -152,8 +184,22 @@ impl Dataset {
     /// Trilinear samples at `points`, an `(..., 3)` array of level-0 index-space `(x, y, z)`
     /// coordinates, read from the bricks of `level` (0 = full resolution). Points outside the
     /// volume are clamped to it. Returns float32 of shape `points.shape[:-1]`.
-    #[pyo3(signature = (points, level=0))]
-    fn sample<'py>(&self, py: Python<'py>, points: &Bound<'py, PyAny>, level: usize) -> PyResult<Bound<'py, PyAny>> {
+    /// `channel` picks the channel of a multichannel dataset (default 0).
+    #[pyo3(signature = (points, level=0, channel=0))]
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        points: &Bound<'py, PyAny>,
+        level: usize,
+        channel: usize,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let Some(vol) = self.all.get(channel) else {
+            return Err(PyValueError::new_err(format!(
+                "channel {channel} does not exist: this dataset has {} (0 to {})",
+                self.all.len(),
+                self.all.len() - 1
+            )));
+        };
         let top = self.vol.top_level();
         if level > top {
             return Err(PyValueError::new_err(format!(
@@ -178,7 +224,7 @@ impl Dataset {
         if let Some(bad) = pts.iter().position(|v| !v.is_finite()) {
             return Err(PyValueError::new_err(format!("point {} is not finite", bad / 3)));
         }
-        let vol = &*self.vol;
+        let vol = &**vol;
         let out = py.detach(|| match vol.header().dtype {
             DType::U8 => sample_all::<u8>(vol, level, &pts),
             DType::I8 => sample_all::<i8>(vol, level, &pts),

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
 use voxcast_render::{Camera as RCamera, Clip, Image, Isa, Projection, RenderSettings, TransferFunction as RTf};
+use voxcast_volume::TreeVolume;
 
 /// An `(x, y, z)` tuple from Python.
 type Point3 = (f64, f64, f64);
@@ -395,7 +396,7 @@ impl Dataset {
         step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
         range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None,
         budget=None, mode="dvr", iso=None, shading=false, gradient_opacity=false, crop=None, clip_planes=None,
-        lod_rule="both", lod_bias=0.0, supersample=1))]
+        lod_rule="both", lod_bias=0.0, supersample=1, channels=None, tfs=None))]
     #[allow(clippy::too_many_arguments)]
     fn render<'py>(
         &self,
@@ -428,7 +429,49 @@ impl Dataset {
         lod_rule: &str,
         lod_bias: f32,
         supersample: u32,
+        channels: Option<Vec<usize>>,
+        tfs: Option<Vec<Bound<'py, PyAny>>>,
     ) -> PyResult<Bound<'py, PyAny>> {
+        // Which channels, and one TF each (docs/rendering.md, "Several channels").
+        let count = self.all.len();
+        let chosen: Vec<usize> = channels.unwrap_or_else(|| (0..count).collect());
+        if chosen.is_empty() {
+            return Err(PyValueError::new_err("channels lists no channel"));
+        }
+        for (k, &c) in chosen.iter().enumerate() {
+            if c >= count {
+                return Err(PyValueError::new_err(format!(
+                    "channel {c} does not exist: this dataset has {count} (0 to {})",
+                    count - 1
+                )));
+            }
+            if chosen[..k].contains(&c) {
+                return Err(PyValueError::new_err(format!("channel {c} is listed twice")));
+            }
+        }
+        if tf.is_some() && tfs.is_some() {
+            return Err(PyValueError::new_err(
+                "give tf= (one channel) or tfs=[...] (one per channel), not both",
+            ));
+        }
+        if chosen.len() > 1 && tf.is_some() {
+            return Err(PyValueError::new_err(format!(
+                "{} channels: give one transfer function per channel with tfs=[...]",
+                chosen.len()
+            )));
+        }
+        let layer_tfs: Option<Vec<RTf>> = match &tfs {
+            Some(list) if list.len() != chosen.len() => {
+                return Err(PyValueError::new_err(format!(
+                    "tfs has {} transfer functions for {} channels",
+                    list.len(),
+                    chosen.len()
+                )))
+            }
+            Some(list) => Some(list.iter().map(|t| tf_arg(py, t)).collect::<PyResult<_>>()?),
+            None if chosen.len() > 1 => Some((0..chosen.len()).map(voxcast_render::channels::default_tf).collect()),
+            None => None,
+        };
         let budget = match budget {
             None => voxcast_render::Budget::Auto,
             Some(b) => {
@@ -463,9 +506,10 @@ impl Dataset {
                     .inner
             }
         };
-        let tf = match tf {
-            Some(t) => tf_arg(py, t)?,
-            None => RTf::preset(DEFAULT_TF).ok_or_else(|| vx("the default preset is missing"))?,
+        let tf = match (tf, &layer_tfs) {
+            (Some(t), _) => tf_arg(py, t)?,
+            (None, Some(list)) => list[0].clone(),
+            (None, None) => RTf::preset(DEFAULT_TF).ok_or_else(|| vx("the default preset is missing"))?,
         };
         let invalid = |e: voxcast_render::RenderError| match e {
             voxcast_render::RenderError::Invalid(m) => PyValueError::new_err(m),
@@ -506,13 +550,28 @@ impl Dataset {
         .shading(shading, gradient_opacity)
         .build(self.vol.geometry().level_count())
         .map_err(invalid)?;
-        let vol = &*self.vol;
+        let vol = &*self.all[chosen[0]];
+        let vols: Vec<&TreeVolume> = chosen.iter().map(|&c| &*self.all[c]).collect();
+        let layers: Vec<voxcast_render::Layer<'_>> = match &layer_tfs {
+            Some(list) if chosen.len() > 1 => vols
+                .iter()
+                .zip(list)
+                .map(|(vol, tf)| voxcast_render::Layer { vol, tf, range: None })
+                .collect(),
+            _ => Vec::new(),
+        };
         let cancel = settings.cancel.clone().expect("set above");
         // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
         // and raises the render's cancel flag when one arrives.
         let (result, interrupt) = py.detach(|| {
             std::thread::scope(|scope| {
-                let job = scope.spawn(|| voxcast_render::render(vol, &cam, &tf, &settings));
+                let job = scope.spawn(|| {
+                    if layers.is_empty() {
+                        voxcast_render::render(vol, &cam, &tf, &settings)
+                    } else {
+                        voxcast_render::render_channels(&layers, &cam, &settings)
+                    }
+                });
                 let mut interrupt = None;
                 while !job.is_finished() {
                     std::thread::sleep(std::time::Duration::from_millis(20));
@@ -532,7 +591,7 @@ impl Dataset {
         let result = result.map_err(|_| VoxcastError::new_err("the render thread panicked"))?;
         let (img, stats) = result.map_err(invalid)?;
         // A brick that failed its checksum was drawn as zeros: raise instead of returning it.
-        if let Some(e) = vol.read_error() {
+        if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
             return Err(VoxcastError::new_err(format!("{e}; no image returned")));
         }
         let (h, w) = (img.height as usize, img.width as usize);

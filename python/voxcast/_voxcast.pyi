@@ -58,7 +58,8 @@ def convert(
     ``level`` (Zarr / OME-Zarr), ``channel``, ``time``, ``rescale`` ("apply" or "keep"),
     ``temp_dir`` and ``max_temp`` are the importer options of ``voxcast convert``.
     ``labels=True`` builds a label volume (as ``--labels``; automatic for a NIfTI label intent
-    and an OME-Zarr image-label).
+    and an OME-Zarr image-label). A file with a channel axis keeps every channel unless
+    ``channel`` picks one; a list or tuple of arrays of one shape converts each as a channel.
     The GIL is released while converting; Ctrl-C cancels and removes the output.
     """
 
@@ -84,6 +85,12 @@ class Dataset:
     def affine(self) -> Tuple[Tuple[float, float, float, float], ...]:
         """Index -> physical, three rows ``(m0, m1, m2, t)`` in ``(x, y, z)`` order."""
     @property
+    def channels(self) -> int:
+        """Channels in the dataset (each its own pyramid)."""
+    @property
+    def channel_ranges(self) -> list[Optional[Tuple[float, float]]]:
+        """Each channel's own level-0 ``(min, max)``."""
+    @property
     def levels(self) -> int: ...
     @property
     def brick(self) -> int: ...
@@ -91,9 +98,9 @@ class Dataset:
     def path(self) -> Path: ...
     def info(self) -> dict[str, Any]:
         """Header and octree facts as a dict (shapes in ``(z, y, x)`` order)."""
-    def sample(self, points: npt.ArrayLike, level: int = 0) -> npt.NDArray[np.float32]:
-        """Trilinear samples at ``(..., 3)`` points ``(x, y, z)`` from ``level``'s bricks;
-        points outside the volume are clamped to it. Shape ``points.shape[:-1]``."""
+    def sample(self, points: npt.ArrayLike, level: int = 0, channel: int = 0) -> npt.NDArray[np.float32]:
+        """Trilinear samples at ``(..., 3)`` points ``(x, y, z)`` from ``level``'s bricks of
+        ``channel``; points outside the volume are clamped to it. Shape ``points.shape[:-1]``."""
     def render(
         self,
         camera: Optional[Camera] = None,
@@ -116,6 +123,17 @@ class Dataset:
         prefetch: bool = True,
         isa: Optional[str] = None,
         budget: Union[int, str, None] = None,  # bytes, "512M", "none"; None: "auto"
+        mode: str = "dvr",
+        iso: Optional[float] = None,
+        shading: bool = False,
+        gradient_opacity: bool = False,
+        crop: Optional[Tuple[Vec3, Vec3]] = None,
+        clip_planes: Optional[list[Tuple[float, float, float, float]]] = None,
+        lod_rule: str = "both",
+        lod_bias: float = 0.0,
+        supersample: int = 1,
+        channels: Optional[list[int]] = None,  # None: every channel
+        tfs: Optional[list[Union[TransferFunction, str, "os.PathLike[str]"]]] = None,  # one per channel
     ) -> Image:
         """Render to an (h, w, 3) uint8 :class:`Image` (``size=(w, h)``) with ``.stats``.
         Give at most one of ``quality`` (per-ray LOD, larger is finer, default 1),
