@@ -39,4 +39,11 @@ mkdir -p "$work"
 trap 'rm -rf "$work"' EXIT
 # The demo dataset (a 192^3 u16 CT-like volume).
 "$bin" demo --dataset "$work/ct-192" -o "$work/demo.png" >/dev/null
-node "$e2e/e2e.mjs" "$bin" "$work/ct-192" "$e2e/viewer.png"
+# A two-channel dataset (issue 21): a CT and an EM volume as the channels of one NRRD file
+# (the channel axis slowest), converted with every channel kept.
+"$bin" generate ct -o "$work/a.raw" --dims 64,64,64 --dtype u16 >/dev/null
+"$bin" generate em -o "$work/b.raw" --dims 64,64,64 --dtype u16 >/dev/null
+cat "$work/a.raw" "$work/b.raw" >"$work/two.raw" && rm "$work/a.raw" "$work/b.raw"
+printf 'NRRD0004\ntype: uint16\ndimension: 4\nsizes: 64 64 64 2\nkinds: domain domain domain list\nendian: little\nencoding: raw\ndata file: two.raw\n' >"$work/two.nhdr"
+"$bin" convert "$work/two.nhdr" -o "$work/two-channels" >/dev/null
+node "$e2e/e2e.mjs" "$bin" "$work/ct-192" "$e2e/viewer.png" "$work/two-channels"

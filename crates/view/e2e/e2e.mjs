@@ -1,16 +1,18 @@
 // End-to-end test of `voxcast view` in real headless Chromium.
 //
-// usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png
+// usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png [MULTICHANNEL_DATASET_DIR]
 //
 // Starts the viewer on a free port, opens the printed URL, drags (orbit), checks the image
 // changed and refined to a final PNG frame, edits the transfer function on its canvas, checks
 // the image changed again, and saves a screenshot. Prints the frame rate while dragging and the
-// time to refine. Ends with the line "N passed, N failed".
+// time to refine. With a multichannel dataset it then opens that one too and checks the channel
+// list: hiding a channel and recolouring one change the image. Ends with the line "N passed, N
+// failed".
 import { spawn } from "node:child_process";
 import { existsSync } from "node:fs";
 import { chromium } from "playwright-core";
 
-const [binary, dataset, screenshot] = process.argv.slice(2);
+const [binary, dataset, screenshot, multichannel] = process.argv.slice(2);
 if (!binary || !dataset || !screenshot) {
   console.error("usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png");
   process.exit(2);
@@ -29,21 +31,27 @@ function check(name, ok, detail = "") {
   console.log(`${ok ? "ok  " : "FAIL"} ${name}${detail ? ` (${detail})` : ""}`);
 }
 
-// Start the viewer and read its URL.
-const server = spawn(binary, ["view", dataset, "--no-browser"], { stdio: ["ignore", "pipe", "inherit"] });
-const url = await new Promise((resolve, reject) => {
-  let out = "";
-  const timer = setTimeout(() => reject(new Error(`no URL from voxcast view: ${out}`)), 60000);
-  server.stdout.on("data", (d) => {
-    out += d;
-    const m = out.match(/http:\/\/\S+\?token=[0-9a-f]+/);
-    if (m) {
-      clearTimeout(timer);
-      resolve(m[0]);
-    }
+// Start the viewer on `dir` and read its URL.
+function startViewer(dir) {
+  const server = spawn(binary, ["view", dir, "--no-browser"], { stdio: ["ignore", "pipe", "inherit"] });
+  const url = new Promise((resolve, reject) => {
+    let out = "";
+    const timer = setTimeout(() => reject(new Error(`no URL from voxcast view: ${out}`)), 60000);
+    server.stdout.on("data", (d) => {
+      out += d;
+      const m = out.match(/http:\/\/\S+\?token=[0-9a-f]+/);
+      if (m) {
+        clearTimeout(timer);
+        resolve(m[0]);
+      }
+    });
+    server.on("exit", (code) => reject(new Error(`voxcast view exited with ${code}: ${out}`)));
   });
-  server.on("exit", (code) => reject(new Error(`voxcast view exited with ${code}: ${out}`)));
-});
+  return { server, url };
+}
+const first = startViewer(dataset);
+const server = first.server;
+const url = await first.url;
 check("voxcast view prints a URL with a token of at least 128 bits", /token=[0-9a-f]{32,}/.test(url), url.replace(/token=.*/, "token=..."));
 
 const browser = await chromium.launch({ executablePath: browserPath, args: ["--no-sandbox"] });
@@ -62,7 +70,7 @@ try {
   check("the token is dropped from the address bar", !page.url().includes("token="), page.url());
   const frames = () => page.evaluate(() => window.voxcast.frames);
   // Wait until the final frame of the newest request sent is on screen.
-  const waitFinal = () =>
+  const waitFinalOn = (page) =>
     page.waitForFunction(
       () => {
         const v = window.voxcast;
@@ -71,8 +79,9 @@ try {
       null,
       { timeout: 60000 },
     );
+  const waitFinal = () => waitFinalOn(page);
   // A digest of the canvas pixels (sum and a rolling hash over a sparse grid).
-  const digest = () =>
+  const digestOn = (page) =>
     page.evaluate(() => {
       const c = document.getElementById("image");
       const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
@@ -84,6 +93,7 @@ try {
       }
       return { h, lit };
     });
+  const digest = () => digestOn(page);
 
   await waitFinal();
   const first = await digest();
@@ -155,6 +165,50 @@ try {
   await page.screenshot({ path: screenshot });
   console.log(`screenshot: ${screenshot}`);
   console.log(`measured: drag ${fps.toFixed(1)} fps, refine ${refine.toFixed(2)} s`);
+
+  // Issue 21: a multichannel dataset's channel list drives the frame.
+  if (multichannel) {
+    const mc = startViewer(multichannel);
+    try {
+      const mpage = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+      const merrors = [];
+      mpage.on("pageerror", (e) => merrors.push(String(e)));
+      mpage.on("console", (m) => m.type() === "error" && merrors.push(m.text()));
+      await mpage.goto(await mc.url);
+      await waitFinalOn(mpage);
+      const rows = await mpage.locator("#channels .channel").count();
+      check("the channel list shows every channel", rows === 2, `${rows} rows`);
+      const both = await digestOn(mpage);
+      check("both channels are drawn", both.lit > 100, `${both.lit} lit samples`);
+      await mpage.locator('#channels .channel[data-channel="1"] input.visible').uncheck();
+      await mpage.waitForTimeout(200);
+      await waitFinalOn(mpage);
+      const one = await digestOn(mpage);
+      check("hiding a channel changes the image", one.h !== both.h);
+      const sent = await mpage.evaluate(() => window.voxcast.channels.map((c) => c.visible));
+      check("the hidden channel is sent as hidden", sent[0] === true && sent[1] === false, JSON.stringify(sent));
+      const color = mpage.locator('#channels .channel[data-channel="0"] input.color');
+      await color.evaluate((el) => {
+        el.value = "#ff4000";
+        el.dispatchEvent(new Event("input"));
+        el.dispatchEvent(new Event("change"));
+      });
+      await mpage.waitForTimeout(200);
+      await waitFinalOn(mpage);
+      const recoloured = await digestOn(mpage);
+      check("recolouring a channel changes the image", recoloured.h !== one.h);
+      await mpage.locator('#channels .channel[data-channel="1"] input.edit').check();
+      const active = await mpage.evaluate(() => window.voxcast.active);
+      check("the editor switches to the chosen channel", active === 1, `active ${active}`);
+      check("no errors in the multichannel page", merrors.length === 0, merrors.join("; "));
+      const shot = screenshot.replace(/\.png$/, "") + "-channels.png";
+      await mpage.screenshot({ path: shot });
+      console.log(`screenshot: ${shot}`);
+      await mpage.close();
+    } finally {
+      mc.server.kill("SIGINT");
+    }
+  }
 } catch (e) {
   check("the end-to-end run completed", false, String(e));
 } finally {

@@ -35,6 +35,7 @@ fn request(seq: u64, interactive: bool, size: u32, azimuth: f64) -> String {
         },
         settings: Controls::default(),
         tf: TfPoints::from_tf(&TransferFunction::preset("bone").unwrap()),
+        channels: Vec::new(),
     }))
     .unwrap()
 }

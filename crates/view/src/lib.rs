@@ -114,7 +114,7 @@ impl Viewer {
         // Opening reads and checks the whole octree: not on a runtime thread.
         let volume = {
             let dir = dir.clone();
-            tokio::task::spawn_blocking(move || TreeVolume::open_with(&dir, access))
+            tokio::task::spawn_blocking(move || TreeVolume::open_channels(&dir, access))
                 .await
                 .map_err(|e| ViewError::Config(format!("opening the dataset failed: {e}")))??
         };
@@ -123,11 +123,24 @@ impl Viewer {
             .ok()
             .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
             .unwrap_or_else(|| "dataset".into());
-        Viewer::with_volume(volume, name, config).await
+        Viewer::with_channels(volume, name, config).await
     }
 
     /// Serve an already opened volume under a display name.
-    pub async fn with_volume(volume: TreeVolume, name: String, mut config: ViewerConfig) -> Result<Viewer, ViewError> {
+    pub async fn with_volume(volume: TreeVolume, name: String, config: ViewerConfig) -> Result<Viewer, ViewError> {
+        Viewer::with_channels(vec![volume], name, config).await
+    }
+
+    /// Serve the channels of one dataset, in order ([`TreeVolume::open_channels`]), under a
+    /// display name.
+    pub async fn with_channels(
+        volumes: Vec<TreeVolume>,
+        name: String,
+        mut config: ViewerConfig,
+    ) -> Result<Viewer, ViewError> {
+        if volumes.is_empty() {
+            return Err(ViewError::Config("no channel to show".into()));
+        }
         if config.max_sessions == 0 {
             return Err(ViewError::Config("max_sessions must be at least 1".into()));
         }
@@ -140,7 +153,7 @@ impl Viewer {
         let addr = listener.local_addr().map_err(ViewError::Serve)?;
         // The histogram reads a level of the data: off the runtime's threads too.
         let port = addr.port();
-        let state = tokio::task::spawn_blocking(move || server::AppState::new(volume, name, config, token, port))
+        let state = tokio::task::spawn_blocking(move || server::AppState::new(volumes, name, config, token, port))
             .await
             .map_err(|e| ViewError::Config(format!("preparing the dataset failed: {e}")))?;
         Ok(Viewer {

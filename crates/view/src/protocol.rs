@@ -277,8 +277,25 @@ pub struct RenderRequest {
     /// Renderer controls.
     #[serde(default)]
     pub settings: Controls,
-    /// The transfer function.
+    /// The transfer function (of the one channel shown when `channels` is empty).
     pub tf: TfPoints,
+    /// A multichannel dataset's channels as the page shows them (empty: channel 0 with `tf`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub channels: Vec<ChannelControls>,
+}
+
+/// One channel of a multichannel dataset as the page shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChannelControls {
+    /// The channel's index in the dataset.
+    pub index: u32,
+    /// Whether it is drawn.
+    pub visible: bool,
+    /// Its transfer function (its colour is the TF's colour curve).
+    pub tf: TfPoints,
+    /// Values mapped to its TF keys 0..1 (`None`: its own default).
+    #[serde(default)]
+    pub range: Option<[f64; 2]>,
 }
 
 /// Every message the page may send.
@@ -298,14 +315,84 @@ pub struct Job {
     pub interactive: bool,
     /// Camera.
     pub camera: Camera,
-    /// Transfer function.
+    /// Transfer function (of the one channel drawn when `layers` is empty).
     pub tf: TransferFunction,
     /// Full-quality settings (full width and height).
     pub settings: voxcast_render::RenderSettings,
+    /// The visible channels of a multichannel dataset, composited in one pass; empty: channel 0
+    /// with `tf` and `settings.range`. One visible channel is a single-channel frame
+    /// (`tf` and `settings.range` are then its own).
+    pub layers: Vec<JobLayer>,
 }
 
-/// Parse and validate one client text message against a dataset with `levels` levels.
-pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
+/// One visible channel of a [`Job`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobLayer {
+    /// The channel's index in the dataset.
+    pub channel: u32,
+    /// Its transfer function.
+    pub tf: TransferFunction,
+    /// Its value range (`None`: its default).
+    pub range: Option<[f64; 2]>,
+}
+
+fn check_range(rg: Option<[f64; 2]>) -> Result<(), ViewError> {
+    match rg {
+        Some(rg) if !(rg[0].is_finite() && rg[1].is_finite() && rg[0] < rg[1]) => {
+            Err(ViewError::Protocol("range must be finite with lo < hi".into()))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// The visible channels of a request against a dataset of `channel_count` channels.
+fn layers(r: &RenderRequest, channel_count: u32) -> Result<Vec<JobLayer>, ViewError> {
+    if r.channels.is_empty() {
+        return Ok(Vec::new());
+    }
+    if r.channels.len() > channel_count as usize {
+        return Err(ViewError::Protocol(format!(
+            "{} channels sent; the dataset has {channel_count}",
+            r.channels.len()
+        )));
+    }
+    let mut seen = vec![false; channel_count as usize];
+    let mut out = Vec::new();
+    for c in &r.channels {
+        let Some(s) = seen.get_mut(c.index as usize) else {
+            return Err(ViewError::Protocol(format!(
+                "channel {} does not exist (the dataset has {channel_count})",
+                c.index
+            )));
+        };
+        if std::mem::replace(s, true) {
+            return Err(ViewError::Protocol(format!("channel {} is sent twice", c.index)));
+        }
+        check_range(c.range)?;
+        let tf = c.tf.to_tf()?;
+        if c.visible {
+            out.push(JobLayer {
+                channel: c.index,
+                tf,
+                range: c.range,
+            });
+        }
+    }
+    if out.is_empty() {
+        return Err(ViewError::Protocol("no channel is visible".into()));
+    }
+    if out.len() > voxcast_render::channels::MAX_VISIBLE_CHANNELS {
+        return Err(ViewError::Protocol(format!(
+            "at most {} channels visible at once",
+            voxcast_render::channels::MAX_VISIBLE_CHANNELS
+        )));
+    }
+    Ok(out)
+}
+
+/// Parse and validate one client text message against a dataset with `levels` levels and
+/// `channel_count` channels.
+pub fn parse_message(text: &str, levels: usize, channel_count: u32) -> Result<Job, ViewError> {
     if text.len() > MAX_MESSAGE_BYTES {
         return Err(ViewError::Protocol(format!("message over {MAX_MESSAGE_BYTES} bytes")));
     }
@@ -343,11 +430,8 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         .renderer
         .parse()
         .map_err(|e: voxcast_render::RenderError| ViewError::Protocol(e.to_string()))?;
-    if let Some(rg) = c.range {
-        if !(rg[0].is_finite() && rg[1].is_finite() && rg[0] < rg[1]) {
-            return Err(ViewError::Protocol("range must be finite with lo < hi".into()));
-        }
-    }
+    check_range(c.range)?;
+    let mut layers = layers(&r, channel_count)?;
     let budget = match c.budget_mib {
         None => voxcast_render::Budget::Auto,
         Some(m) if m.is_finite() && (0.0..=1e9).contains(&m) => voxcast_render::Budget::Bytes((m * 1048576.0) as u64),
@@ -364,7 +448,14 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         planes: c.clip_planes.clone(),
     };
     clip.check().map_err(|e| ViewError::Protocol(e.to_string()))?;
-    let tf = r.tf.to_tf()?;
+    let mut tf = r.tf.to_tf()?;
+    let mut range = c.range;
+    // One visible channel renders as a single-channel frame, on the vector kernels.
+    if layers.len() == 1 {
+        let one = layers.remove(0);
+        (tf, range) = (one.tf.clone(), one.range);
+        layers.push(one);
+    }
     let settings = voxcast_render::RenderSettings {
         width: r.width,
         height: r.height,
@@ -374,7 +465,7 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         preintegration: c.preintegration,
         background: c.background,
         threads: (c.threads > 0).then_some(c.threads),
-        range: c.range,
+        range,
         level_step: c.level_step,
         budget,
         clip,
@@ -393,6 +484,7 @@ pub fn parse_message(text: &str, levels: usize) -> Result<Job, ViewError> {
         camera: r.view.camera(),
         tf,
         settings,
+        layers,
     })
 }
 
@@ -410,6 +502,7 @@ mod tests {
             view: View::default(),
             settings: Controls::default(),
             tf: TfPoints::from_tf(&TransferFunction::preset("bone").unwrap()),
+            channels: Vec::new(),
         }
     }
 
@@ -423,7 +516,7 @@ mod tests {
         r.settings.lod = LodChoice::Level { level: 2 };
         r.settings.renderer = "packlet".into();
         r.settings.threads = 2;
-        let job = parse_message(&text(&r), 4).unwrap();
+        let job = parse_message(&text(&r), 4, 1).unwrap();
         assert_eq!(job.seq, 7);
         assert!(job.interactive);
         assert_eq!((job.settings.width, job.settings.height), (320, 240));
@@ -446,7 +539,7 @@ mod tests {
         r.settings.gradient_opacity = true;
         r.settings.crop = Some([[1.0, 2.0, 3.0], [20.0, 21.0, 22.0]]);
         r.settings.clip_planes = vec![[0.0, 0.0, 1.0, -0.1]];
-        let job = parse_message(&text(&r), 4).unwrap();
+        let job = parse_message(&text(&r), 4, 1).unwrap();
         assert_eq!(job.settings.mode, Mode::Iso(1200.0));
         assert!(job.settings.shading.is_some_and(|s| s.gradient_opacity));
         assert_eq!(job.settings.clip.crop, r.settings.crop);
@@ -457,7 +550,7 @@ mod tests {
         for key in ["mode", "iso", "shading", "gradient_opacity", "crop", "clip_planes"] {
             assert!(settings.remove(key).is_some(), "{key}");
         }
-        assert_eq!(parse_message(&old.to_string(), 4).unwrap().settings.mode, Mode::Dvr);
+        assert_eq!(parse_message(&old.to_string(), 4, 1).unwrap().settings.mode, Mode::Dvr);
     }
 
     #[test]
@@ -491,11 +584,67 @@ mod tests {
         for (i, edit) in cases.iter().enumerate() {
             let mut r = request();
             edit(&mut r);
-            assert!(parse_message(&text(&r), 4).is_err(), "case {i} was accepted");
+            assert!(parse_message(&text(&r), 4, 1).is_err(), "case {i} was accepted");
         }
-        assert!(parse_message("not json", 4).is_err());
-        assert!(parse_message(r#"{"type":"delete","path":"/etc/passwd"}"#, 4).is_err());
-        assert!(parse_message(&" ".repeat(MAX_MESSAGE_BYTES + 1), 4).is_err());
+        assert!(parse_message("not json", 4, 1).is_err());
+        assert!(parse_message(r#"{"type":"delete","path":"/etc/passwd"}"#, 4, 1).is_err());
+        assert!(parse_message(&" ".repeat(MAX_MESSAGE_BYTES + 1), 4, 1).is_err());
+    }
+
+    fn channel(index: u32, visible: bool, preset: &str) -> ChannelControls {
+        ChannelControls {
+            index,
+            visible,
+            tf: TfPoints::from_tf(&TransferFunction::preset(preset).unwrap()),
+            range: Some([10.0, 900.0 + index as f64]),
+        }
+    }
+
+    #[test]
+    fn visible_channels_become_layers_and_one_visible_channel_is_a_plain_frame() {
+        let mut r = request();
+        r.channels = vec![
+            channel(0, true, "hot"),
+            channel(1, false, "gray"),
+            channel(2, true, "em"),
+        ];
+        let job = parse_message(&text(&r), 4, 3).unwrap();
+        let shown: Vec<u32> = job.layers.iter().map(|l| l.channel).collect();
+        assert_eq!(shown, [0, 2]);
+        assert_eq!(job.layers[1].tf, TransferFunction::preset("em").unwrap());
+        assert_eq!(job.layers[1].range, Some([10.0, 902.0]));
+        // One visible channel: its TF and range drive the single-channel renderer.
+        r.channels = vec![channel(0, false, "hot"), channel(1, true, "gray")];
+        let job = parse_message(&text(&r), 4, 3).unwrap();
+        assert_eq!(job.layers.len(), 1);
+        assert_eq!(job.layers[0].channel, 1);
+        assert_eq!(job.tf, TransferFunction::preset("gray").unwrap());
+        assert_eq!(job.settings.range, Some([10.0, 901.0]));
+        // A page that sends no channels renders channel 0 with its one TF, as before.
+        assert!(parse_message(&text(&request()), 4, 3).unwrap().layers.is_empty());
+    }
+
+    #[test]
+    fn bad_channel_lists_are_refused() {
+        let cases: Vec<Vec<ChannelControls>> = vec![
+            vec![channel(3, true, "hot")],
+            vec![channel(0, true, "hot"), channel(0, true, "gray")],
+            vec![channel(0, false, "hot"), channel(1, false, "gray")],
+            vec![ChannelControls {
+                range: Some([5.0, 1.0]),
+                ..channel(0, true, "hot")
+            }],
+            vec![channel(0, true, "hot"); 4],
+        ];
+        for (i, list) in cases.into_iter().enumerate() {
+            let mut r = request();
+            r.channels = list;
+            assert!(parse_message(&text(&r), 4, 3).is_err(), "case {i} was accepted");
+        }
+        let mut r = request();
+        r.channels = vec![channel(0, true, "hot")];
+        r.channels[0].tf.colors.clear();
+        assert!(parse_message(&text(&r), 4, 3).is_err());
     }
 
     #[test]

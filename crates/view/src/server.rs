@@ -76,12 +76,31 @@ pub struct Info {
     pub cores: usize,
     /// The renderer's instruction set.
     pub isa: String,
+    /// A multichannel dataset's channels (empty for one channel: the fields above describe it).
+    pub channels: Vec<ChannelInfo>,
+}
+
+/// One channel of a multichannel dataset, for the page's channel list.
+#[derive(Debug, Clone, Serialize)]
+pub struct ChannelInfo {
+    /// Index in the dataset.
+    pub index: u32,
+    /// The channel's finite level-0 value range.
+    pub value_min: f64,
+    /// The channel's finite level-0 value range.
+    pub value_max: f64,
+    /// The value range its TF keys map to by default.
+    pub default_range: [f64; 2],
+    /// Histogram over `default_range`.
+    pub histogram: Histogram,
+    /// Its default transfer function (a ramp of the channel's default colour).
+    pub tf: TfPoints,
 }
 
 /// Shared server state.
 pub struct AppState {
-    /// The dataset.
-    pub volume: Arc<TreeVolume>,
+    /// The dataset: every channel, in order (one for a single-channel dataset).
+    pub volumes: Arc<Vec<TreeVolume>>,
     /// Configuration.
     pub config: ViewerConfig,
     /// The token.
@@ -97,8 +116,10 @@ pub struct AppState {
 }
 
 impl AppState {
-    /// Build the state: computes the histogram (a bounded read of one level).
-    pub fn new(volume: TreeVolume, name: String, config: ViewerConfig, token: Token, port: u16) -> AppState {
+    /// Build the state: computes the histograms (a bounded read of one level per channel).
+    /// `volumes` are the channels of one dataset in order, at least one.
+    pub fn new(volumes: Vec<TreeVolume>, name: String, config: ViewerConfig, token: Token, port: u16) -> AppState {
+        let volume = &volumes[0];
         let h = volume.header();
         let default_tf = TransferFunction::preset("gray").expect("built-in preset");
         let range = value_range(
@@ -107,7 +128,7 @@ impl AppState {
             h.dtype,
             (h.value_min, h.value_max),
         );
-        let level = histogram_level(&volume, MAX_HISTOGRAM_VOXELS);
+        let level = histogram_level(volume, MAX_HISTOGRAM_VOXELS);
         let info = Info {
             name,
             dims: h.dims,
@@ -120,16 +141,21 @@ impl AppState {
             default_range: range,
             stored_bricks: h.stored_bricks,
             data_bytes: h.data_bytes,
-            histogram: histogram(&volume, level, range[0], range[1], 256),
+            histogram: histogram(volume, level, range[0], range[1], 256),
             presets: PRESETS
                 .iter()
                 .filter_map(|p| Some((p.to_string(), TfPoints::from_tf(&TransferFunction::preset(p)?))))
                 .collect(),
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             isa: voxcast_render::Isa::detect().name().to_string(),
+            channels: if volumes.len() > 1 {
+                volumes.iter().map(channel_info).collect()
+            } else {
+                Vec::new()
+            },
         };
         AppState {
-            volume: Arc::new(volume),
+            volumes: Arc::new(volumes),
             config,
             token,
             port,
@@ -137,6 +163,22 @@ impl AppState {
             sessions: AtomicUsize::new(0),
             scheduler: Arc::new(Scheduler::default()),
         }
+    }
+}
+
+fn channel_info(vol: &TreeVolume) -> ChannelInfo {
+    let c = vol.channel();
+    let tf = voxcast_render::channels::default_tf(c as usize);
+    let (lo, hi) = vol.value_range();
+    let range = value_range(&RenderSettings::default(), &tf, vol.header().dtype, (lo, hi));
+    let level = histogram_level(vol, MAX_HISTOGRAM_VOXELS);
+    ChannelInfo {
+        index: c,
+        value_min: lo,
+        value_max: hi,
+        default_range: range,
+        histogram: histogram(vol, level, range[0], range[1], 256),
+        tf: TfPoints::from_tf(&tf),
     }
 }
 
@@ -388,7 +430,7 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
     let (tx, mut rx) = tokio::sync::watch::channel::<Option<Arc<Outgoing>>>(None);
     // The worker owns the slot: the session counts against the cap until its last pass ends.
     let worker = {
-        let (vol, mb, sc) = (st.volume.clone(), mailbox.clone(), st.scheduler.clone());
+        let (vol, mb, sc) = (st.volumes.clone(), mailbox.clone(), st.scheduler.clone());
         std::thread::Builder::new()
             .name("voxcast-view-session".into())
             .spawn(move || run_worker(vol, mb, tx, sc, slot))
@@ -397,7 +439,8 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
         let _ = send(&mut socket, Message::Text(error_json("cannot start a render worker"))).await;
         return;
     }
-    let levels = st.volume.geometry().level_count();
+    let levels = st.volumes[0].geometry().level_count();
+    let channel_count = st.volumes.len() as u32;
     let mut ping = tokio::time::interval(PING_INTERVAL);
     let mut last_heard = tokio::time::Instant::now();
     loop {
@@ -405,7 +448,7 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
             msg = socket.recv() => {
                 last_heard = tokio::time::Instant::now();
                 match msg {
-                    Some(Ok(Message::Text(text))) => match parse_message(text.as_str(), levels) {
+                    Some(Ok(Message::Text(text))) => match parse_message(text.as_str(), levels, channel_count) {
                         Ok(job) => mailbox.post(job),
                         Err(e) => {
                             if !send(&mut socket, Message::Text(error_json(&e.to_string()))).await {

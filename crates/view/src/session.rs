@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
-use voxcast_render::{render, Budget, Cancel, Lod, RenderError, RenderSettings, RenderStats};
+use voxcast_render::{render, render_channels, Budget, Cancel, Layer, Lod, RenderError, RenderSettings, RenderStats};
 use voxcast_volume::TreeVolume;
 
 /// Target time of one interactive frame (render and encode), for at least 10 frames a second
@@ -341,7 +341,7 @@ impl SessionPool {
 /// shared `scheduler` and renders on the session's own pool. `slot` (what counts the session
 /// against the server's cap) is dropped when the worker ends, not when the socket closes.
 pub fn run_worker<S: Send>(
-    vol: Arc<TreeVolume>,
+    vols: Arc<Vec<TreeVolume>>,
     mailbox: Arc<Mailbox>,
     frames: watch::Sender<Option<Arc<Outgoing>>>,
     scheduler: Arc<Scheduler>,
@@ -386,7 +386,7 @@ pub fn run_worker<S: Send>(
             let mut pooled = job.clone();
             pooled.settings.threads = None;
             // A newer request cancels the render in flight: nothing is sent for it.
-            let Some(out) = threads.install(|| render_pass(&vol, &pooled, pass, &mut pacer, Some(cancel))) else {
+            let Some(out) = threads.install(|| render_pass(&vols, &pooled, pass, &mut pacer, Some(cancel))) else {
                 break;
             };
             drop(_turn);
@@ -415,9 +415,39 @@ fn next_budget(stats: &RenderStats) -> Option<u64> {
     (stats.budget_limited && used < cap && next > used).then_some(next)
 }
 
+/// Render one pass of `job` over the dataset's channels `vols`: channel 0 or the one visible
+/// channel through [`render`], several visible channels in one pass through [`render_channels`].
+fn render_job(
+    vols: &[TreeVolume],
+    job: &Job,
+    settings: &RenderSettings,
+) -> Result<(voxcast_render::Image, RenderStats), RenderError> {
+    let channel = |c: u32| {
+        vols.get(c as usize)
+            .ok_or_else(|| RenderError::Invalid(format!("channel {c} does not exist")))
+    };
+    match job.layers.as_slice() {
+        [] => render(channel(0)?, &job.camera, &job.tf, settings),
+        [one] => render(channel(one.channel)?, &job.camera, &job.tf, settings),
+        many => {
+            let layers = many
+                .iter()
+                .map(|l| {
+                    Ok(Layer {
+                        vol: channel(l.channel)?,
+                        tf: &l.tf,
+                        range: l.range,
+                    })
+                })
+                .collect::<Result<Vec<_>, RenderError>>()?;
+            render_channels(&layers, &job.camera, settings)
+        }
+    }
+}
+
 /// Render and encode one pass; `None` when `cancel` stopped it.
 pub fn render_pass(
-    vol: &TreeVolume,
+    vols: &[TreeVolume],
     job: &Job,
     pass: Pass,
     pacer: &mut Pacer,
@@ -426,13 +456,13 @@ pub fn render_pass(
     let mut settings = pass_settings(&job.settings, pass);
     settings.cancel = cancel;
     let t0 = Instant::now();
-    let (img, stats) = match render(vol, &job.camera, &job.tf, &settings) {
+    let (img, stats) = match render_job(vols, job, &settings) {
         Ok(r) => r,
         Err(RenderError::Cancelled) => return None,
         Err(e) => return Some(Outgoing::Error(e.to_string())),
     };
     // A brick that failed its checksum (or could not be read) was drawn as zeros: no frame.
-    if let Some(e) = vol.read_error() {
+    if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
         return Some(Outgoing::Error(format!("{e}; the frame is not shown")));
     }
     let t1 = Instant::now();
@@ -485,6 +515,7 @@ mod tests {
                 height: h,
                 ..Default::default()
             },
+            layers: Vec::new(),
         }
     }
 
@@ -532,7 +563,7 @@ mod tests {
         let mut pacer = Pacer::default();
         let mut budgets = vec![];
         let last = loop {
-            let out = render_pass(&vol, &j, pass, &mut pacer, None).unwrap();
+            let out = render_pass(std::slice::from_ref(&vol), &j, pass, &mut pacer, None).unwrap();
             let Outgoing::Frame {
                 meta,
                 bytes,
@@ -730,7 +761,7 @@ mod tests {
     #[test]
     fn a_budget_of_zero_ends_in_a_final_frame() {
         let dir = tempfile::tempdir().unwrap();
-        let vol = Arc::new(small_dataset(dir.path()));
+        let vol = Arc::new(vec![small_dataset(dir.path())]);
         let mailbox = Arc::new(Mailbox::default());
         let (tx, mut rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
         let worker = {
@@ -768,7 +799,7 @@ mod tests {
     #[test]
     fn a_session_counts_until_its_worker_ends() {
         let dir = tempfile::tempdir().unwrap();
-        let vol = Arc::new(small_dataset(dir.path()));
+        let vol = Arc::new(vec![small_dataset(dir.path())]);
         let mailbox = Arc::new(Mailbox::default());
         let (tx, _rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
         let count = Arc::new(AtomicU64::new(1));

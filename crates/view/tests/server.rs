@@ -37,13 +37,37 @@ fn dataset() -> PathBuf {
     .clone()
 }
 
+/// The 48^3 CT and a 48^3 EM volume as the two channels of one dataset, made once.
+fn two_channel_dataset() -> PathBuf {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("two");
+        let ct = Generator::new(Kind::Ct, [48, 48, 48], DType::U16, 3).unwrap();
+        let em = Generator::new(Kind::Em, [48, 48, 48], DType::U16, 5).unwrap();
+        let opts = voxcast_volume::ConvertOptions {
+            brick: 16,
+            ..Default::default()
+        };
+        voxcast_volume::convert::convert_channels(&[&ct, &em], &out, &opts, &voxcast_volume::NoProgress).unwrap();
+        (dir, out)
+    })
+    .1
+    .clone()
+}
+
 /// Start a server on a free loopback port; returns its address and a shutdown handle.
 async fn start(config: ViewerConfig) -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
+    start_on(dataset(), config).await
+}
+
+/// [`start`] on the dataset at `path`.
+async fn start_on(path: PathBuf, config: ViewerConfig) -> (SocketAddr, tokio::sync::oneshot::Sender<()>) {
     let config = ViewerConfig {
         token: Some(Token::from_string(TOKEN).unwrap()),
         ..config
     };
-    let viewer = Viewer::start(dataset(), config).await.unwrap();
+    let viewer = Viewer::start(path, config).await.unwrap();
     let addr = viewer.local_addr();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(viewer.serve(async {
@@ -102,6 +126,7 @@ fn request(seq: u64, interactive: bool, w: u32, h: u32) -> String {
         view: View::default(),
         settings: Controls::default(),
         tf: TfPoints::from_tf(&TransferFunction::preset("bone").unwrap()),
+        channels: Vec::new(),
     });
     serde_json::to_string(&msg).unwrap()
 }
@@ -319,6 +344,97 @@ async fn frames_answer_requests_jpeg_while_moving_png_when_final() {
     assert_eq!(&bytes[..2], &[0xFF, 0xD8]);
     let w = meta["width"].as_u64().unwrap();
     assert!((1..=96).contains(&w));
+}
+
+/// The final frame answering `seq`, skipping previews.
+async fn final_frame(s: &mut Ws, seq: u64) -> (serde_json::Value, Vec<u8>) {
+    loop {
+        let (meta, bytes) = next_frame(s).await;
+        if meta["seq"] == seq && meta["final"] == true {
+            return (meta, bytes);
+        }
+    }
+}
+
+/// Issue 21: a multichannel dataset lists its channels, and the page's channel controls reach
+/// the renderer: the viewer's final frame equals `render_channels` (two visible channels) or
+/// `render` of the one visible channel, pixel for pixel.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn channels_are_listed_and_composited_as_the_renderer_does() {
+    use voxcast_view::protocol::{parse_message, ChannelControls};
+    let path = two_channel_dataset();
+    let (addr, _stop) = start_on(path.clone(), ViewerConfig::default()).await;
+    let info = http(addr, "GET", "/api/info", &[host(addr), cookie(addr)], b"");
+    assert_eq!(info.status, 200);
+    let info: serde_json::Value = serde_json::from_slice(&info.body).unwrap();
+    let channels = info["channels"].as_array().unwrap();
+    assert_eq!(channels.len(), 2);
+    for (i, c) in channels.iter().enumerate() {
+        assert_eq!(c["index"], i);
+        assert_eq!(c["histogram"]["counts"].as_array().unwrap().len(), 256);
+        assert!(c["value_min"].as_f64().unwrap() <= c["value_max"].as_f64().unwrap());
+    }
+    let vols = voxcast_volume::TreeVolume::open_channels(&path, voxcast_volume::Access::Mmap).unwrap();
+    let mut s = ws(addr, "/ws", &[cookie(addr), origin(addr)]).await.unwrap();
+    let layer = |index: u32, visible: bool, preset: &str| ChannelControls {
+        index,
+        visible,
+        tf: TfPoints::from_tf(&TransferFunction::preset(preset).unwrap()),
+        range: None,
+    };
+    let cases = [
+        vec![layer(0, true, "bone"), layer(1, true, "em")],
+        vec![layer(0, false, "bone"), layer(1, true, "em")],
+    ];
+    let mut images = Vec::new();
+    for (k, channels) in cases.into_iter().enumerate() {
+        let seq = 10 + k as u64;
+        let ClientMessage::Render(mut r) = serde_json::from_str(&request(seq, false, 64, 48)).unwrap();
+        r.channels = channels;
+        let text = serde_json::to_string(&ClientMessage::Render(r)).unwrap();
+        s.send(Message::text(text.clone())).await.unwrap();
+        let (meta, bytes) = final_frame(&mut s, seq).await;
+        let got = image::load_from_memory(&bytes).unwrap().to_rgb8();
+        // The same job straight through the renderer.
+        let job = parse_message(&text, vols[0].geometry().level_count(), 2).unwrap();
+        let want = if job.layers.len() > 1 {
+            let layers: Vec<voxcast_render::Layer<'_>> = job
+                .layers
+                .iter()
+                .map(|l| voxcast_render::Layer {
+                    vol: &vols[l.channel as usize],
+                    tf: &l.tf,
+                    range: l.range,
+                })
+                .collect();
+            voxcast_render::render_channels(&layers, &job.camera, &job.settings)
+                .unwrap()
+                .0
+        } else {
+            let c = job.layers[0].channel as usize;
+            voxcast_render::render(&vols[c], &job.camera, &job.tf, &job.settings)
+                .unwrap()
+                .0
+        };
+        assert_eq!(got.as_raw(), &want.pixels, "case {k}: {meta}");
+        assert!(got.pixels().any(|p| p.0 != [0, 0, 0]), "case {k} is empty");
+        images.push(want.pixels);
+    }
+    assert_ne!(images[0], images[1], "hiding channel 0 changed nothing");
+    // Every channel hidden: one clear error, and the session goes on.
+    let ClientMessage::Render(mut r) = serde_json::from_str(&request(20, false, 64, 48)).unwrap();
+    r.channels = vec![layer(0, false, "bone"), layer(1, false, "em")];
+    s.send(Message::text(serde_json::to_string(&ClientMessage::Render(r)).unwrap()))
+        .await
+        .unwrap();
+    let m = tokio::time::timeout(Duration::from_secs(30), s.next())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert!(m.to_text().unwrap().contains("no channel is visible"), "{m:?}");
+    s.send(Message::text(request(21, false, 32, 32))).await.unwrap();
+    final_frame(&mut s, 21).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

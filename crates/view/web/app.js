@@ -8,8 +8,11 @@ const DEFAULT_VIEW = { azimuth: 30, elevation: 20, distance: 2.2, target: [0, 0,
 const state = {
   info: null,
   view: structuredClone(DEFAULT_VIEW),
-  tf: null, // { colors: [[k,r,g,b]], sigma: [[k,s]], range? }
+  tf: null, // { colors: [[k,r,g,b]], sigma: [[k,s]], range? } (the edited channel's)
   range: null,
+  // A multichannel dataset's channels: [{ index, visible, tf, range, histogram }]; null for one.
+  channels: null,
+  active: 0, // the channel the TF editor edits
   seq: 0,
   sentAt: 0,
   lastSeqSent: 0,
@@ -101,7 +104,7 @@ function controls() {
     preintegration: $("preint").checked,
     level_step: $("levelstep").checked,
     background: [0, 0, 0],
-    range: state.range,
+    range: state.channels ? null : state.range, // channels send their own
     ...modeControls(),
   };
 }
@@ -160,6 +163,14 @@ function requestFrame(interactive) {
       view: state.view,
       settings: controls(),
       tf: { colors: state.tf.colors, sigma: state.tf.sigma },
+      ...(state.channels && {
+        channels: state.channels.map((c) => ({
+          index: c.index,
+          visible: c.visible,
+          tf: { colors: c.tf.colors, sigma: c.tf.sigma },
+          range: c.range,
+        })),
+      }),
     }),
   );
 }
@@ -393,7 +404,101 @@ function fillInfo(info) {
     setTf(structuredClone(info.presets[preset.value]));
     settled();
   });
-  setTf(structuredClone(info.presets[preset.value]));
+  if (info.channels && info.channels.length > 1) {
+    // Each channel starts with its own colour ramp, all shown; the editor edits channel 0.
+    state.channels = info.channels.map((c) => ({
+      index: c.index,
+      visible: true,
+      tf: { colors: c.tf.colors, sigma: c.tf.sigma },
+      range: null,
+      histogram: c.histogram,
+      defaultRange: c.default_range,
+    }));
+    $("channels-section").classList.remove("hidden");
+    selectChannel(0);
+  } else {
+    setTf(structuredClone(info.presets[preset.value]));
+  }
+}
+
+// ---------- channels ----------
+
+const hex = (rgb) => `#${rgb.map((v) => Math.round(v * 255).toString(16).padStart(2, "0")).join("")}`;
+const rgbOf = (h) => [0, 1, 2].map((j) => parseInt(h.slice(1 + 2 * j, 3 + 2 * j), 16) / 255);
+
+// Make channel `i` the one the transfer-function editor edits.
+function selectChannel(i) {
+  state.active = i;
+  const c = state.channels[i];
+  state.tf = c.tf;
+  state.range = c.range;
+  const max = Math.max(...c.tf.sigma.map((p) => p[1]), 1e-6);
+  $("sigma-scale").value = String(+(max * 1.1).toPrecision(3));
+  fillChannels();
+  drawTf();
+}
+
+function fillChannels() {
+  const box = $("channels");
+  box.replaceChildren();
+  state.channels.forEach((c, i) => {
+    const row = document.createElement("div");
+    row.className = "channel";
+    row.dataset.channel = String(c.index);
+    const shown = document.createElement("label");
+    const vis = document.createElement("input");
+    vis.type = "checkbox";
+    vis.checked = c.visible;
+    vis.className = "visible";
+    vis.title = "shown";
+    vis.addEventListener("change", () => {
+      // At least one channel stays shown.
+      if (!vis.checked && !state.channels.some((o) => o !== c && o.visible)) {
+        vis.checked = true;
+        return;
+      }
+      c.visible = vis.checked;
+      settled();
+    });
+    shown.append(vis, document.createTextNode(`${c.index}`));
+    const edit = document.createElement("input");
+    edit.type = "radio";
+    edit.name = "edit-channel";
+    edit.className = "edit";
+    edit.title = "edit its transfer function";
+    edit.checked = i === state.active;
+    edit.addEventListener("change", () => selectChannel(i));
+    const color = document.createElement("input");
+    color.type = "color";
+    color.className = "color";
+    color.title = "colour";
+    color.value = hex(c.tf.colors[c.tf.colors.length - 1].slice(1));
+    color.addEventListener("input", () => {
+      const rgb = rgbOf(color.value);
+      for (const p of c.tf.colors) p.splice(1, 3, ...rgb);
+      if (i === state.active) drawTf();
+      changed();
+    });
+    color.addEventListener("change", settled);
+    const range = document.createElement("input");
+    range.type = "text";
+    range.className = "range";
+    range.spellcheck = false;
+    range.placeholder = c.defaultRange.map((v) => +v.toPrecision(6)).join(",");
+    range.value = c.range ? c.range.join(",") : "";
+    range.title = "values mapped to TF keys 0..1 (lo,hi; empty: default)";
+    range.addEventListener("change", () => {
+      const v = numbers(range.value, 2);
+      const ok = v === null || (v !== undefined && v[0] < v[1]);
+      range.classList.toggle("bad", !ok);
+      if (!ok) return;
+      c.range = v;
+      if (i === state.active) state.range = v;
+      settled();
+    });
+    row.append(shown, edit, color, range);
+    box.append(row);
+  });
 }
 
 // ---------- transfer-function editor ----------
@@ -403,6 +508,12 @@ const tfEditor = { drag: null, colorIndex: -1 };
 function setTf(tf) {
   state.tf = { colors: tf.colors, sigma: tf.sigma };
   state.range = tf.range || null;
+  if (state.channels) {
+    const c = state.channels[state.active];
+    c.tf = state.tf;
+    if (tf.range) c.range = tf.range;
+    fillChannels();
+  }
   const max = Math.max(...tf.sigma.map((p) => p[1]), 1e-6);
   $("sigma-scale").value = String(+(max * 1.1).toPrecision(3));
   drawTf();
@@ -435,7 +546,11 @@ function drawTf() {
   const H = cv.height;
   g.clearRect(0, 0, W, H);
   // Histogram (log counts), tinted by the colour map.
-  const hist = state.info ? state.info.histogram.counts : [];
+  const hist = state.channels
+    ? state.channels[state.active].histogram.counts
+    : state.info
+      ? state.info.histogram.counts
+      : [];
   const hmax = Math.log1p(Math.max(1, ...hist));
   for (let i = 0; i < hist.length; i++) {
     const x0 = (i / hist.length) * W;
