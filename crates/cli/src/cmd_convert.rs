@@ -85,6 +85,16 @@ pub struct Args {
     /// NIfTI file whose intent is label (1002) and an OME-Zarr image-label.
     #[arg(long)]
     pub labels: bool,
+    /// Convert in parallel over MPI (run under mpirun or srun): each rank builds its share of
+    /// every level, rank 0 writes the metadata and publishes; the dataset is byte for byte the
+    /// one a single process makes. Every rank reads the input and writes OUT on a shared file
+    /// system. Needs a build with --features mpi; see docs/mpi.md.
+    #[arg(long)]
+    pub mpi: bool,
+    /// With --mpi: the longest a rank waits for another at one step (a whole level of the
+    /// slowest rank included), in seconds; past it the job fails.
+    #[arg(long, value_name = "SECONDS", default_value_t = 600.0, requires = "mpi")]
+    pub mpi_timeout: f64,
     #[command(flatten)]
     pub import: ImportArgs,
 }
@@ -145,20 +155,35 @@ fn check_output(out: &Path, force: bool) -> anyhow::Result<()> {
     }
 }
 
-pub fn run(a: Args) -> anyhow::Result<()> {
-    check_output(&a.output, a.force)?;
+/// The checks before reading (the output's only where `output` is true: the writer's) and the
+/// opened input.
+pub fn checked_source(a: &Args, output: bool) -> anyhow::Result<Box<dyn VolumeSource>> {
+    if output {
+        check_output(&a.output, a.force)?;
+    }
     if let Some(input) = &a.input {
         if matches!(crate::paths::classify(input), Input::Dataset) {
             bail!("{} is already a Voxcast dataset; nothing to convert", input.display());
         }
     }
-    let source = open_source(&a)?;
-    let name = match (&a.input, a.generate) {
+    if a.threads == Some(0) {
+        bail!("--threads must be at least 1");
+    }
+    open_source(a)
+}
+
+/// How the input is named in the report and errors.
+pub fn input_name(a: &Args) -> String {
+    match (&a.input, a.generate) {
         (Some(p), _) => p.display().to_string(),
         (None, Some(k)) => format!("generated {k}"),
         (None, None) => String::new(),
-    };
-    let opts = ConvertOptions {
+    }
+}
+
+/// The converter's options from the arguments.
+pub fn options(a: &Args) -> ConvertOptions {
+    ConvertOptions {
         brick: a.brick,
         layout: match a.layout {
             LayoutArg::Morton => Layout::Morton,
@@ -169,15 +194,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         force: a.force,
         space_check: !a.no_space_check,
         labels: a.labels,
-    };
-    if a.threads == Some(0) {
-        bail!("--threads must be at least 1");
     }
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    if a.mpi {
+        return crate::cmd_mpi::convert(a);
+    }
+    let source = checked_source(&a, true)?;
+    let name = input_name(&a);
+    let opts = options(&a);
     cancel_on_interrupt();
     let bar = Bar::new("converting");
     let result = convert(source.as_ref(), &a.output, &opts, &bar);
     bar.finish();
     let r = result.with_context(|| format!("converting {name}"))?;
+    print_report(&a, &name, source.as_ref(), &r);
+    Ok(())
+}
+
+/// The report of a finished conversion, on stdout.
+pub fn print_report(a: &Args, name: &str, source: &dyn VolumeSource, r: &voxcast_volume::ConvertReport) {
     let d = source.dims();
     println!(
         "{} -> {}: {}x{}x{} {} in {} levels, {} bricks of {}^3",
@@ -220,7 +257,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             fmt_row(&m[2])
         );
     }
-    Ok(())
 }
 
 fn fmt_row(r: &[f64; 4]) -> String {

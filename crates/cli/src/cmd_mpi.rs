@@ -1,14 +1,83 @@
-//! `voxcast render --mpi`: one frame rendered by every rank of an MPI job (see docs/mpi.md).
-//! Only rank 0 prints: the stats, or the one error line of the whole job.
+//! `voxcast render --mpi`: one frame rendered by every rank of an MPI job, and `voxcast convert
+//! --mpi`: one dataset converted by every rank (see docs/mpi.md). Only rank 0 prints: the
+//! stats or the report, or the one error line of the whole job.
 
 use crate::cmd_render::Args;
 use anyhow::Result;
 
 #[cfg(not(feature = "mpi"))]
+const NO_MPI: &str = "this voxcast was built without MPI: build it with `cargo build --release --features mpi` (needs an MPI library such as Debian's libopenmpi-dev, and libclang-dev)";
+
+#[cfg(not(feature = "mpi"))]
 pub fn render(_a: Args) -> Result<()> {
-    anyhow::bail!(
-        "this voxcast was built without MPI: build it with `cargo build --release --features mpi` (needs an MPI library such as Debian's libopenmpi-dev, and libclang-dev)"
-    )
+    anyhow::bail!(NO_MPI)
+}
+
+#[cfg(not(feature = "mpi"))]
+pub fn convert(_a: crate::cmd_convert::Args) -> Result<()> {
+    anyhow::bail!(NO_MPI)
+}
+
+/// An error's cause chain in one line, as main prints it.
+#[cfg(feature = "mpi")]
+fn one_line(e: &anyhow::Error) -> String {
+    let mut msg = String::new();
+    for cause in e.chain().map(|c| c.to_string()) {
+        if msg.is_empty() {
+            msg = cause;
+        } else if !msg.ends_with(&cause) {
+            msg = format!("{msg}: {cause}");
+        }
+    }
+    msg
+}
+
+#[cfg(feature = "mpi")]
+pub fn convert(a: crate::cmd_convert::Args) -> Result<()> {
+    use crate::cmd_convert::{checked_source, input_name, options, print_report};
+    use anyhow::bail;
+    use std::time::Duration;
+    use voxcast_mpi::mpi_transport::MpiTransport;
+    use voxcast_mpi::Transport;
+    use voxcast_volume::NoProgress;
+
+    if !(a.mpi_timeout.is_finite() && a.mpi_timeout > 0.0) {
+        bail!("--mpi-timeout {} must be a positive number of seconds", a.mpi_timeout);
+    }
+    let Some(t) = MpiTransport::init(Duration::from_secs_f64(a.mpi_timeout)) else {
+        bail!("MPI is already initialized in this process");
+    };
+    t.converting();
+    let rank = t.rank();
+    // Every rank opens the input; rank 0 also checks the output. A failure goes to every rank
+    // at the first step, and rank 0 prints it.
+    let source = checked_source(&a, rank == 0).map_err(|e| one_line(&e));
+    let name = input_name(&a);
+    let result = voxcast_mpi::convert(
+        &t,
+        source.as_deref().map_err(|e| e.clone()),
+        &a.output,
+        &options(&a),
+        &NoProgress,
+    );
+    match (result, &source) {
+        (Ok(r), Ok(src)) => {
+            if rank == 0 {
+                print_report(&a, &name, src.as_ref(), &r);
+                println!("ranks {}", t.size());
+            }
+            Ok(())
+        }
+        (Err(e), _) => {
+            let line = match e {
+                // This rank's own input: the line says so without the rank number.
+                voxcast_volume::VolumeError::Invalid(m) if source.as_ref().is_err_and(|s| *s == m) => m,
+                e => format!("converting {name}: {e}"),
+            };
+            t.end_job_with(Some(&line))
+        }
+        (Ok(_), Err(_)) => unreachable!("a rank without its input cannot succeed"),
+    }
 }
 
 #[cfg(feature = "mpi")]
@@ -80,16 +149,7 @@ pub fn render(a: Args) -> Result<()> {
             if let Some(MpiError::CalledOff) = e.downcast_ref::<MpiError>() {
                 t.end_job_with(None);
             }
-            // One line: the cause chain, as main prints it.
-            let mut msg = String::new();
-            for cause in e.chain().map(|c| c.to_string()) {
-                if msg.is_empty() {
-                    msg = cause;
-                } else if !msg.ends_with(&cause) {
-                    msg = format!("{msg}: {cause}");
-                }
-            }
-            t.end_job_with(Some(&msg))
+            t.end_job_with(Some(&one_line(&e)))
         }
     }
 }

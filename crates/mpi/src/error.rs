@@ -10,6 +10,7 @@ fn step_name(t: i32) -> String {
         tag::STATUS => "status check".into(),
         tag::VERDICT => "rank 0's verdict".into(),
         tag::GATHER => "gather at rank 0".into(),
+        tag::CONVERT => "conversion step".into(),
         r if r >= tag::ROUND => format!("compositing round {}", r - tag::ROUND + 1),
         other => format!("step {other}"),
     }

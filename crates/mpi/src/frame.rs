@@ -133,7 +133,7 @@ fn bytes_to_f64s(rank: usize, b: &[u8]) -> Result<(Vec<f64>, &[u8]), MpiError> {
 /// The fault tests' hook, between a rank's part and the compositing: with
 /// `VOXCAST_MPI_FAULT=die:R` rank R kills itself (SIGKILL, as an out-of-memory kill would), with
 /// `hang:R` it stops answering (sleeps for a day). Unset, nothing happens.
-fn fault_hook(rank: usize) {
+pub(crate) fn fault_hook(rank: usize) {
     let Ok(f) = std::env::var("VOXCAST_MPI_FAULT") else {
         return;
     };

@@ -10,6 +10,7 @@
 //! `docs/mpi.md`.
 
 pub mod composite;
+pub mod convert;
 pub mod decompose;
 mod error;
 pub mod frame;
@@ -17,6 +18,7 @@ pub mod frame;
 pub mod mpi_transport;
 pub mod transport;
 
+pub use convert::convert;
 pub use decompose::Decomposition;
 pub use error::MpiError;
 pub use frame::{render, MpiStats};

@@ -19,15 +19,26 @@ use std::time::{Duration, Instant};
 /// Set once rank 0 has printed its error line: a later termination signal prints no second one.
 static REPORTED: AtomicBool = AtomicBool::new(false);
 
+/// Set when the job is a conversion (the launcher's line then says nothing was published).
+static CONVERTING: AtomicBool = AtomicBool::new(false);
+
 /// The line rank 0 writes when the launcher ends the job (a rank died or was killed).
 const ENDED_LINE: &[u8] =
     b"voxcast: error: the MPI job was ended by its launcher (a rank died, was killed or aborted); no image written\n";
+/// [`ENDED_LINE`] of a conversion.
+const ENDED_CONVERT_LINE: &[u8] =
+    b"voxcast: error: the MPI job was ended by its launcher (a rank died, was killed or aborted); nothing published\n";
 
 extern "C" fn on_terminate(_sig: libc::c_int) {
     if !REPORTED.swap(true, Ordering::SeqCst) {
+        let line = if CONVERTING.load(Ordering::SeqCst) {
+            ENDED_CONVERT_LINE
+        } else {
+            ENDED_LINE
+        };
         // SAFETY: write(2) on stderr with a static buffer and _exit(2) are async-signal-safe.
         unsafe {
-            libc::write(2, ENDED_LINE.as_ptr().cast(), ENDED_LINE.len());
+            libc::write(2, line.as_ptr().cast(), line.len());
         }
     }
     // SAFETY: _exit is async-signal-safe and ends the process without running destructors.
@@ -59,6 +70,12 @@ impl MpiTransport {
             timeout,
             _universe: universe,
         })
+    }
+
+    /// This job converts a dataset: a launcher's end of it is reported as "nothing published"
+    /// (the staging directory it leaves is removed by the next conversion into that folder).
+    pub fn converting(&self) {
+        CONVERTING.store(true, Ordering::SeqCst);
     }
 
     /// End the job over `err`: rank 0 prints the line and aborts every rank; another rank

@@ -18,6 +18,8 @@ pub mod tag {
     pub const VERDICT: i32 = 3;
     /// Each rank's final image region and stats, to rank 0.
     pub const GATHER: i32 = 4;
+    /// The steps of a parallel conversion (each an exchange among all ranks).
+    pub const CONVERT: i32 = 5;
     /// Compositing round `r` uses `ROUND + r`.
     pub const ROUND: i32 = 16;
 }

@@ -217,13 +217,156 @@ pub fn convert(
     progress: &dyn Progress,
 ) -> Result<ConvertReport, VolumeError> {
     match source.dtype() {
-        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress),
-        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress),
-        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress),
-        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress),
-        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress),
-        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress),
+        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress, None),
+        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress, None),
+        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress, None),
+        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress, None),
+        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress, None),
+        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress, None),
     }
+}
+
+/// The ranks of a parallel conversion ([`convert_group`]), as the converter needs them: one
+/// collective step, every rank's message to every rank. The MPI front end implements it over
+/// its transport (crate `voxcast-mpi`); its steps wait for a peer at most a timeout.
+pub trait Group {
+    /// This rank (rank 0 writes the metadata and publishes).
+    fn rank(&self) -> usize;
+    /// Ranks in the conversion.
+    fn size(&self) -> usize;
+    /// Send `mine` to every rank and return every rank's message in rank order, this rank's
+    /// included. Fails when a peer did not answer in time (then no rank publishes).
+    fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, VolumeError>;
+}
+
+/// Convert `source` into `out_dir` with every rank of `group`, each rank with its own copy of
+/// the same input (`Err`: this rank could not open it, with the reason). Each level's bricks
+/// are split into runs of whole brick z-layers, one run per rank in rank order; each rank
+/// builds its run into a part file, then the ranks exchange what they wrote, so every brick's
+/// offset is what [`convert`] gives it, and each copies its part to its place in the one data
+/// file. Rank 0 writes the metadata and publishes; the dataset is byte for byte the one
+/// [`convert`] makes of the same input and options, whatever the rank and thread counts
+/// (docs/mpi.md). A rank that fails makes every rank return an error at the next step
+/// ([`VolumeError::Rank`] naming the first one that failed) and nothing is published.
+pub fn convert_group(
+    source: Result<&dyn VolumeSource, String>,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+    group: &dyn Group,
+) -> Result<ConvertReport, VolumeError> {
+    let source = match source {
+        Ok(s) => s,
+        Err(m) => return collect(group, Err(VolumeError::Invalid(m))).map(|_| unreachable!("this rank's error")),
+    };
+    let g = Some(group);
+    match source.dtype() {
+        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress, g),
+        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress, g),
+        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress, g),
+        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress, g),
+        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress, g),
+        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress, g),
+    }
+}
+
+/// One collective step: this rank's result to every rank. Returns every rank's payload, or
+/// this rank's error, or the first other rank's (every rank sees the same messages, so every
+/// rank stops at the same step).
+fn collect(group: &dyn Group, mine: Result<Vec<u8>, VolumeError>) -> Result<Vec<Vec<u8>>, VolumeError> {
+    let (msg, own_error) = match mine {
+        Ok(b) => ([&[0u8][..], &b].concat(), None),
+        Err(e) => ([&[1u8][..], e.to_string().as_bytes()].concat(), Some(e)),
+    };
+    let all = group.all_gather(msg)?;
+    if let Some(e) = own_error {
+        return Err(e);
+    }
+    all.into_iter()
+        .enumerate()
+        .map(|(rank, m)| match m.split_first() {
+            Some((0, rest)) => Ok(rest.to_vec()),
+            Some((1, rest)) => Err(VolumeError::Rank {
+                rank,
+                message: String::from_utf8_lossy(rest).into_owned(),
+            }),
+            _ => Err(VolumeError::Invalid(format!("malformed message from rank {rank}"))),
+        })
+        .collect()
+}
+
+/// The brick z-layers `[from, to)` of a level with `layers` of them that rank `rank` of `ranks`
+/// builds: equal runs in rank order (so the ranks' nodes follow each other in node order).
+fn rank_layers(layers: u64, rank: usize, ranks: usize) -> (u64, u64) {
+    let at = |r: usize| (layers as u128 * r as u128 / ranks as u128) as u64;
+    (at(rank), at(rank + 1))
+}
+
+/// The global node indices of brick z-layers `[from, to)` of a level.
+fn layer_nodes(lg: &voxcast_format::LevelGeometry, (from, to): (u64, u64)) -> std::ops::Range<usize> {
+    let per_layer = lg.bricks[0] * lg.bricks[1];
+    (lg.first_node + from * per_layer) as usize..(lg.first_node + to * per_layer) as usize
+}
+
+/// A rank's message after a level: the bytes its part holds (page-rounded), then its nodes and
+/// their constant values.
+fn encode_part<T: Voxel>(written: u64, nodes: &[Node], consts: &[T]) -> Vec<u8> {
+    let vs = T::DTYPE.size();
+    let mut out = vec![0u8; 8 + nodes.len() * (NODE_BYTES + vs)];
+    out[..8].copy_from_slice(&written.to_le_bytes());
+    let (recs, values) = out[8..].split_at_mut(nodes.len() * NODE_BYTES);
+    for (n, rec) in nodes.iter().zip(recs.chunks_exact_mut(NODE_BYTES)) {
+        n.encode(rec);
+    }
+    for (v, b) in consts.iter().zip(values.chunks_exact_mut(vs)) {
+        v.write_le(b);
+    }
+    out
+}
+
+/// Read a rank's [`encode_part`] into its nodes, moving its stored bricks by `base` (where its
+/// part begins in the data file). Returns the bytes its part holds; `None` when malformed.
+fn decode_part<T: Voxel>(m: &[u8], nodes: &mut [Node], consts: &mut [T], base: u64) -> Option<u64> {
+    let vs = T::DTYPE.size();
+    if m.len() != 8 + nodes.len() * (NODE_BYTES + vs) {
+        return None;
+    }
+    let written = u64::from_le_bytes(m[..8].try_into().ok()?);
+    let (recs, values) = m[8..].split_at(nodes.len() * NODE_BYTES);
+    for (n, rec) in nodes.iter_mut().zip(recs.chunks_exact(NODE_BYTES)) {
+        *n = Node::decode(rec);
+        if n.offset != NOT_STORED {
+            n.offset = n.offset.checked_add(base)?;
+        }
+    }
+    for (v, b) in consts.iter_mut().zip(values.chunks_exact(vs)) {
+        *v = T::from_le_slice(b);
+    }
+    Some(written)
+}
+
+/// Copy a rank's part file (its bricks at offsets from 0, `written` bytes with the last page's
+/// padding, which the file need not hold) to `at` in the data file, and make it durable.
+fn copy_part(
+    part: &File,
+    part_path: &Path,
+    data: &File,
+    data_path: &Path,
+    at: u64,
+    written: u64,
+) -> Result<(), VolumeError> {
+    let len = part.metadata().map_err(VolumeError::io(part_path))?.len().min(written);
+    let mut buf = vec![0u8; (len as usize).min(8 << 20)];
+    let mut pos = 0u64;
+    while pos < len {
+        let n = ((len - pos) as usize).min(buf.len());
+        part.read_exact_at(&mut buf[..n], pos)
+            .map_err(VolumeError::io(part_path))?;
+        data.write_all_at(&buf[..n], at + pos)
+            .map_err(|e| write_error(data_path, e))?;
+        pos += n as u64;
+    }
+    data.sync_data().map_err(|e| write_error(data_path, e))
 }
 
 fn fsync_dir(path: &Path) -> Result<(), VolumeError> {
@@ -277,10 +420,13 @@ struct BrickResult<T> {
 struct Ctx<'a> {
     geometry: &'a Geometry,
     /// The indexer of every brick shape, and each node's shape (see `tree::brick_shapes`).
-    indexers: Vec<BrickIndexer>,
-    shapes: Vec<u16>,
+    indexers: &'a [BrickIndexer],
+    shapes: &'a [u16],
     brick: u64,
+    /// Where this level's bricks are written (a rank's part file in a parallel conversion).
     data: &'a File,
+    /// The data file the finer levels are read back from.
+    read: &'a File,
     data_path: &'a Path,
     /// Where the next stored brick goes: bricks are written in node order, each at the
     /// page-rounded end of the one before, so the file does not depend on threads or tiles.
@@ -454,7 +600,7 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                     scratch.clear();
                     scratch.resize(ix.voxels(), T::default());
                     self.ctx
-                        .data
+                        .read
                         .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
                         .map_err(VolumeError::io(self.ctx.data_path))?;
                     if cfg!(target_endian = "big") {
@@ -1313,6 +1459,7 @@ fn build_level<T: Voxel>(
     reader: &dyn BoxReader<T>,
     tb: [u64; 3],
     carry_planes: bool,
+    layers: (u64, u64),
     out: (&mut [Node], &mut [T]),
 ) -> Result<Vec<usize>, VolumeError> {
     let g = ctx.geometry;
@@ -1327,11 +1474,12 @@ fn build_level<T: Voxel>(
         out_consts[r.node - first] = r.value;
     };
     let mut tiles = Vec::new();
-    for z in (0..lg.bricks[2]).step_by(tb[2] as usize) {
+    for z in (layers.0..layers.1).step_by(tb[2] as usize) {
         for y in (0..lg.bricks[1]).step_by(tb[1] as usize) {
             for x in (0..lg.bricks[0]).step_by(tb[0] as usize) {
                 let b0 = [x, y, z];
-                let b1 = [0, 1, 2].map(|a| (b0[a] + tb[a]).min(lg.bricks[a]));
+                let end = [lg.bricks[0], lg.bricks[1], layers.1];
+                let b1 = [0, 1, 2].map(|a| (b0[a] + tb[a]).min(end[a]));
                 tiles.push(Tile { b0, b1 });
             }
         }
@@ -1607,13 +1755,43 @@ fn possibly_stored(source: &dyn VolumeSource, g: &Geometry) -> Option<u64> {
     Some(stored)
 }
 
-fn convert_typed<T: Voxel>(
+/// What every conversion settles before writing: the geometry and placement kept in the header,
+/// the worker count, and (on the writer, `check_output`) that the output may be written.
+struct Prepared {
+    dims: [u64; 3],
+    geometry: Geometry,
+    spacing: [f64; 3],
+    origin: [f64; 3],
+    affine: [[f64; 4]; 3],
+    labels: bool,
+    threads: usize,
+    replace_old: bool,
+    brick_bytes: u64,
+    meta_bytes: u64,
+}
+
+impl Prepared {
+    /// What the ranks of a parallel conversion must agree on (their inputs must be the same
+    /// volume), as text.
+    fn fingerprint<T: Voxel>(&self, opts: &ConvertOptions) -> String {
+        format!(
+            "{:?} {} voxels, labels {}, affine {:?}, {}^3 {:?} bricks",
+            self.dims,
+            T::DTYPE,
+            self.labels,
+            self.affine,
+            opts.brick,
+            opts.layout
+        )
+    }
+}
+
+fn prepare<T: Voxel>(
     source: &dyn VolumeSource,
     out_dir: &Path,
     opts: &ConvertOptions,
-    progress: &dyn Progress,
-) -> Result<ConvertReport, VolumeError> {
-    let start = Instant::now();
+    check_output: bool,
+) -> Result<Prepared, VolumeError> {
     if !BRICK_SIZES.contains(&opts.brick) {
         return Err(voxcast_format::FormatError::BadBrickSize(opts.brick).into());
     }
@@ -1652,6 +1830,24 @@ fn convert_typed<T: Voxel>(
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
         .max(1);
+    let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
+    let meta_bytes = voxcast_format::meta_bytes_v3(geometry.node_count());
+    let mut prepared = Prepared {
+        dims,
+        geometry,
+        spacing,
+        origin,
+        affine,
+        labels,
+        threads,
+        replace_old: false,
+        brick_bytes,
+        meta_bytes,
+    };
+    if !check_output {
+        return Ok(prepared);
+    }
+    let geometry = &prepared.geometry;
 
     // Output location: refuse to clobber, check space, clean stale temporaries.
     let (parent, _name) = parent_and_name(out_dir)?;
@@ -1691,8 +1887,6 @@ fn convert_typed<T: Voxel>(
             std::io::Error::last_os_error()
         )));
     }
-    let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
-    let meta_bytes = voxcast_format::meta_bytes_v3(geometry.node_count());
     let worst_of = |bricks: u64| {
         bricks
             .checked_mul(brick_bytes)
@@ -1704,7 +1898,7 @@ fn convert_typed<T: Voxel>(
         // cannot say is constant (a sparse generator, a Zarr store with missing chunks).
         let mut worst = worst_of(geometry.node_count())?;
         if worst > free {
-            if let Some(n) = possibly_stored(source, &geometry) {
+            if let Some(n) = possibly_stored(source, geometry) {
                 worst = worst_of(n)?;
             }
         }
@@ -1715,35 +1909,222 @@ fn convert_typed<T: Voxel>(
             )));
         }
     }
+    prepared.replace_old = replace_old;
+    Ok(prepared)
+}
 
-    let staging = Staging::create(out_dir)?;
-    let tmp_path = staging.path().to_path_buf();
+/// Plan the tile of `level`, build the level's bricks in `layers` (brick z-layers) into `tree`
+/// and set their errors. Returns the level-0 tile.
+fn run_level<T: Voxel>(
+    ctx: &Ctx<'_>,
+    pool: &rayon::ThreadPool,
+    level: usize,
+    layers: (u64, u64),
+    source: &dyn VolumeSource,
+    tree: &mut Octree<T>,
+    labels: bool,
+) -> Result<[u64; 3], VolumeError> {
+    let geometry = ctx.geometry;
+    let whole_slabs = level == 0 && source.sequential();
+    // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
+    let mut plan = None;
+    let mut t = ctx.threads as u64;
+    while plan.is_none() && t >= 1 {
+        plan = plan_tile(ctx, level, t, whole_slabs);
+        if plan.is_none() {
+            t /= 2;
+        }
+    }
+    let Some(tb) = plan else {
+        let lg = geometry.level(level);
+        let need = tile_cost(
+            level,
+            if whole_slabs {
+                [lg.bricks[0], lg.bricks[1], 1]
+            } else {
+                [1, 1, 1]
+            },
+            lg.dims,
+            ctx.brick,
+            T::DTYPE.size() as u64,
+            1,
+        );
+        return Err(VolumeError::Invalid(format!(
+            "memory budget of {} bytes is too small: level {level} needs at least {need}{}",
+            ctx.budget,
+            if whole_slabs {
+                " (this input can only be read in whole slabs)"
+            } else {
+                ""
+            }
+        )));
+    };
+    if layers.0 >= layers.1 {
+        // A rank with no layers at this level (more ranks than layers).
+        return Ok(tb);
+    }
+    let run_threads = (t as usize).max(1);
+    let local_pool;
+    let pool_ref = if run_threads < ctx.threads {
+        local_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(run_threads)
+            .build()
+            .map_err(|e| VolumeError::Invalid(format!("cannot start worker threads: {e}")))?;
+        &local_pool
+    } else {
+        pool
+    };
+    // This level's nodes are written while the finer ones are read.
+    let lg = *geometry.level(level);
+    let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
+    let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
+    let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
+    let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
+    let errors = if level == 0 {
+        build_level::<T>(ctx, pool_ref, 0, &SourceReader { source }, tb, true, layers, out)?;
+        Vec::new()
+    } else {
+        let reader = CoarseReader {
+            fine: LevelReader {
+                ctx,
+                level: level - 1,
+                nodes: finer_nodes,
+                consts: finer_consts,
+            },
+            fine_dims: geometry.level(level - 1).dims,
+            coarse: *geometry.level(level),
+            errors: Default::default(),
+            labels,
+        };
+        let known = build_level::<T>(ctx, pool_ref, level, &reader, tb, false, layers, out)?;
+        let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
+        // A brick known constant from below has direct error 0 (what `read` measures there).
+        errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
+        errors
+    };
+    set_errors(geometry, level, &mut tree.nodes, &errors, labels);
+    Ok(tb)
+}
+
+fn convert_typed<T: Voxel>(
+    source: &dyn VolumeSource,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+    group: Option<&dyn Group>,
+) -> Result<ConvertReport, VolumeError> {
+    let start = Instant::now();
+    let (rank, ranks) = group.map_or((0, 1), |g| (g.rank(), g.size()));
+    let prepared = prepare::<T>(source, out_dir, opts, rank == 0);
+    // The writer (rank 0) makes the staging directory and the data file.
+    let made = prepared.and_then(|p| {
+        if rank != 0 {
+            return Ok((p, None));
+        }
+        let staging = Staging::create(out_dir)?;
+        let data_path = staging.path().join(DATA_FILE);
+        let data = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&data_path)
+            .map_err(VolumeError::io(&data_path))?;
+        Ok((p, Some((staging, data))))
+    });
+    let (prepared, staging, data, tmp_path, part) = match group {
+        None => {
+            let (p, made) = made?;
+            let (staging, data) = made.expect("the single writer is rank 0");
+            let tmp = staging.path().to_path_buf();
+            (p, Some(staging), data, tmp, None)
+        }
+        Some(g) => {
+            // Step 1: rank 0 says where the staging directory is; every rank says what its input
+            // is, and all must be the same volume.
+            let msg = made.as_ref().map(|(p, s)| {
+                let fp = p.fingerprint::<T>(opts);
+                let path = s
+                    .as_ref()
+                    .map(|(st, _)| st.path().as_os_str().to_string_lossy().into_owned());
+                format!("{}\n{fp}", path.unwrap_or_default()).into_bytes()
+            });
+            let msg = match msg {
+                Ok(m) => Ok(m),
+                Err(_) => Err(made
+                    .as_ref()
+                    .err()
+                    .map(|e| VolumeError::Invalid(e.to_string()))
+                    .expect("an error")),
+            };
+            let all = collect(g, msg)?;
+            let (p, made) = made?;
+            let text = |q: usize| String::from_utf8_lossy(&all[q]).into_owned();
+            let zero = text(0);
+            let (path, fp0) = zero.split_once('\n').unwrap_or(("", ""));
+            for q in 1..all.len() {
+                let t = text(q);
+                let fp = t.split_once('\n').map_or("", |x| x.1);
+                if fp != fp0 {
+                    return Err(VolumeError::Invalid(format!(
+                        "rank {q}'s input is not rank 0's: {fp} against {fp0}"
+                    )));
+                }
+            }
+            let tmp = PathBuf::from(path);
+            let (staging, data) = match made {
+                Some((s, d)) => (Some(s), Ok(d)),
+                None => {
+                    let p = tmp.join(DATA_FILE);
+                    (
+                        None,
+                        OpenOptions::new()
+                            .read(true)
+                            .write(true)
+                            .open(&p)
+                            .map_err(VolumeError::io(&p)),
+                    )
+                }
+            };
+            // Each rank writes a level's bricks into its own part file first: their place in the
+            // data file is known only once every rank has said how much it wrote.
+            let part_path = tmp.join(format!(".part-{rank}"));
+            let opened = data.and_then(|d| {
+                let part = OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .create_new(true)
+                    .open(&part_path)
+                    .map_err(VolumeError::io(&part_path))?;
+                Ok((d, part))
+            });
+            match opened {
+                Ok((d, part)) => (p, staging, d, tmp, Some((part, part_path))),
+                Err(e) => {
+                    // The others learn it at their next step (level 0's exchange).
+                    return collect(g, Err(e)).map(|_| unreachable!("collect returns this rank's error"));
+                }
+            }
+        }
+    };
+    let Prepared {
+        dims,
+        geometry,
+        spacing,
+        origin,
+        affine,
+        labels,
+        threads,
+        replace_old,
+        brick_bytes,
+        meta_bytes,
+    } = prepared;
     let data_path = tmp_path.join(DATA_FILE);
-    let data = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create_new(true)
-        .open(&data_path)
-        .map_err(VolumeError::io(&data_path))?;
 
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| VolumeError::Invalid(format!("cannot start {threads} worker threads: {e}")))?;
     let (indexers, shapes) = crate::tree::brick_shapes(opts.layout, &geometry);
-    let ctx = Ctx {
-        geometry: &geometry,
-        indexers,
-        shapes,
-        brick: opts.brick,
-        data: &data,
-        data_path: &data_path,
-        next_offset: AtomicU64::new(0),
-        brick_bytes,
-        progress,
-        threads,
-        budget: opts.memory_budget,
-    };
     let total: u64 = geometry
         .levels()
         .iter()
@@ -1770,93 +2151,140 @@ fn convert_typed<T: Voxel>(
     };
 
     let mut tile0 = [1, 1, 1];
+    // Where the next level starts in the data file.
+    let mut offset = 0u64;
     for level in 0..geometry.level_count() {
-        let whole_slabs = level == 0 && source.sequential();
-        // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
-        let mut plan = None;
-        let mut t = ctx.threads as u64;
-        while plan.is_none() && t >= 1 {
-            plan = plan_tile(&ctx, level, t, whole_slabs);
-            if plan.is_none() {
-                t /= 2;
-            }
-        }
-        let Some(tb) = plan else {
-            let lg = geometry.level(level);
-            let need = tile_cost(
-                level,
-                if whole_slabs {
-                    [lg.bricks[0], lg.bricks[1], 1]
-                } else {
-                    [1, 1, 1]
-                },
-                lg.dims,
-                opts.brick,
-                T::DTYPE.size() as u64,
-                1,
-            );
-            return Err(VolumeError::Invalid(format!(
-                "memory budget of {} bytes is too small: level {level} needs at least {need}{}",
-                opts.memory_budget,
-                if whole_slabs {
-                    " (this input can only be read in whole slabs)"
-                } else {
-                    ""
-                }
-            )));
-        };
-        if level == 0 {
-            tile0 = tb;
-        }
-        let run_threads = (t as usize).max(1);
-        let local_pool;
-        let pool_ref = if run_threads < ctx.threads {
-            local_pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(run_threads)
-                .build()
-                .map_err(|e| VolumeError::Invalid(format!("cannot start worker threads: {e}")))?;
-            &local_pool
-        } else {
-            &pool
-        };
-        // This level's nodes are written while the finer ones are read.
         let lg = *geometry.level(level);
-        let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
-        let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
-        let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
-        let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
-        let errors = if level == 0 {
-            build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true, out)?;
-            Vec::new()
-        } else {
-            let reader = CoarseReader {
-                fine: LevelReader {
-                    ctx: &ctx,
-                    level: level - 1,
-                    nodes: finer_nodes,
-                    consts: finer_consts,
-                },
-                fine_dims: geometry.level(level - 1).dims,
-                coarse: *geometry.level(level),
-                errors: Default::default(),
-                labels,
+        let layers = rank_layers(lg.bricks[2], rank, ranks);
+        // A rank reads the finer level through a handle opened after every rank wrote it (so a
+        // network file system shows it the others' writes).
+        let reopened =
+            (part.is_some() && level > 0).then(|| File::open(&data_path).map_err(VolumeError::io(&data_path)));
+        let body = (|| -> Result<u64, VolumeError> {
+            let read = match &reopened {
+                Some(Ok(f)) => f,
+                Some(Err(e)) => return Err(VolumeError::Invalid(e.to_string())),
+                None => &data,
             };
-            let known = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false, out)?;
-            let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
-            // A brick known constant from below has direct error 0 (what `read` measures there).
-            errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
-            errors
+            let write = match &part {
+                Some((f, p)) => {
+                    f.set_len(0).map_err(|e| write_error(p, e))?;
+                    f
+                }
+                None => &data,
+            };
+            let ctx = Ctx {
+                geometry: &geometry,
+                indexers: &indexers,
+                shapes: &shapes,
+                brick: opts.brick,
+                data: write,
+                read,
+                data_path: part.as_ref().map_or(&data_path, |(_, p)| p),
+                // A rank's part file starts at 0; its place in the data file comes later.
+                next_offset: AtomicU64::new(if part.is_some() { 0 } else { offset }),
+                brick_bytes,
+                progress,
+                threads,
+                budget: opts.memory_budget,
+            };
+            let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels)?;
+            if level == 0 {
+                tile0 = tb;
+            }
+            Ok(ctx.next_offset.load(Ordering::Relaxed))
+        })();
+        let (Some(g), Some((part_file, part_path))) = (group, &part) else {
+            offset = body?;
+            continue;
         };
-        set_errors(&geometry, level, &mut tree.nodes, &errors, labels);
+        // Step 2 of each level: every rank's bytes written and its nodes, to every rank.
+        let range = layer_nodes(&lg, layers);
+        let msg = body.map(|written| encode_part(written, &tree.nodes[range.clone()], &tree.consts[range]));
+        let all = collect(g, msg)?;
+        let mut base = offset;
+        let mut mine = (0, 0);
+        for (q, m) in all.iter().enumerate() {
+            let range = layer_nodes(&lg, rank_layers(lg.bricks[2], q, ranks));
+            let written = decode_part(m, &mut tree.nodes[range.clone()], &mut tree.consts[range], base)
+                .ok_or_else(|| VolumeError::Invalid(format!("malformed message from rank {q}")))?;
+            if q == rank {
+                mine = (base, written);
+            }
+            base = base
+                .checked_add(written)
+                .ok_or(voxcast_format::FormatError::Overflow("data size"))?;
+        }
+        // Step 3: this rank's bricks copied to their place, durable, before anyone reads them.
+        let copied = copy_part(part_file, part_path, &data, &data_path, mine.0, mine.1);
+        collect(g, copied.map(|()| Vec::new()))?;
+        offset = base;
     }
-    finish_octree(&geometry, &mut tree);
+    if let (Some(g), Some((part_file, part_path))) = (group, part) {
+        drop(part_file);
+        let removed = std::fs::remove_file(&part_path).map_err(VolumeError::io(&part_path));
+        // The last step: every rank is done; rank 0 writes the metadata and publishes.
+        collect(g, removed.map(|()| Vec::new()))?;
+    }
+    let data_bytes = offset;
+    if let Some(staging) = staging {
+        finish_octree(&geometry, &mut tree);
+        write_metadata::<T>(
+            &data,
+            &data_path,
+            &tmp_path,
+            &geometry,
+            &tree,
+            opts,
+            (dims, spacing, origin, affine, labels, data_bytes),
+        )?;
+        drop(data);
+        // Publish: exchange with the old dataset (or rename into place), fsync the parent.
+        staging.publish(replace_old)?;
+    }
 
-    // Data first, durable; then metadata; then the directory.
+    let levels = geometry
+        .levels()
+        .iter()
+        .map(|lg| {
+            let nodes = &tree.nodes[lg.first_node as usize..(lg.first_node + lg.brick_count()) as usize];
+            let constant = nodes.iter().filter(|n| n.offset == NOT_STORED).count() as u64;
+            LevelReport {
+                dims: lg.dims,
+                bricks: lg.brick_count(),
+                stored: lg.brick_count() - constant,
+                constant,
+            }
+        })
+        .collect();
+    Ok(ConvertReport {
+        out_dir: out_dir.to_path_buf(),
+        input_bytes: source.input_bytes(),
+        meta_bytes,
+        data_bytes,
+        levels,
+        seconds: start.elapsed().as_secs_f64(),
+        threads,
+        tile_bricks: tile0,
+        peak_rss: peak_rss(),
+        labels,
+        affine,
+    })
+}
+
+/// Data first, durable; then the metadata; then the staging directory.
+fn write_metadata<T: Voxel>(
+    data: &File,
+    data_path: &Path,
+    tmp_path: &Path,
+    geometry: &Geometry,
+    tree: &Octree<T>,
+    opts: &ConvertOptions,
+    (dims, spacing, origin, affine, labels, data_bytes): ([u64; 3], [f64; 3], [f64; 3], [[f64; 4]; 3], bool, u64),
+) -> Result<(), VolumeError> {
     // The last brick's page is completed with zeros: the file is exactly `data_bytes` long.
-    let data_bytes = ctx.next_offset.load(Ordering::Relaxed);
-    data.set_len(data_bytes).map_err(|e| write_error(&data_path, e))?;
-    data.sync_all().map_err(|e| write_error(&data_path, e))?;
-    drop(data);
+    data.set_len(data_bytes).map_err(|e| write_error(data_path, e))?;
+    data.sync_all().map_err(|e| write_error(data_path, e))?;
     let l0 = geometry.level(0);
     let (mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY);
     for n in &tree.nodes[..l0.brick_count() as usize] {
@@ -1908,42 +2336,11 @@ fn convert_typed<T: Voxel>(
             octree_crc: crc,
             ..header
         };
-        f.write_all_at(&header.encode(&geometry), 0)
+        f.write_all_at(&header.encode(geometry), 0)
             .map_err(|e| write_error(&meta_path, e))?;
         f.sync_all().map_err(|e| write_error(&meta_path, e))?;
     }
-    fsync_dir(&tmp_path)?;
-
-    // Publish: exchange with the old dataset (or rename into place), fsync the parent.
-    staging.publish(replace_old)?;
-
-    let levels = geometry
-        .levels()
-        .iter()
-        .map(|lg| {
-            let nodes = &tree.nodes[lg.first_node as usize..(lg.first_node + lg.brick_count()) as usize];
-            let constant = nodes.iter().filter(|n| n.offset == NOT_STORED).count() as u64;
-            LevelReport {
-                dims: lg.dims,
-                bricks: lg.brick_count(),
-                stored: lg.brick_count() - constant,
-                constant,
-            }
-        })
-        .collect();
-    Ok(ConvertReport {
-        out_dir: out_dir.to_path_buf(),
-        input_bytes: source.input_bytes(),
-        meta_bytes,
-        data_bytes,
-        levels,
-        seconds: start.elapsed().as_secs_f64(),
-        threads,
-        tile_bricks: tile0,
-        peak_rss: peak_rss(),
-        labels,
-        affine,
-    })
+    fsync_dir(tmp_path)
 }
 
 #[cfg(test)]

@@ -35,6 +35,9 @@ pub enum VolumeError {
     Format0(#[from] FormatError),
     #[error("cancelled")]
     Cancelled,
+    /// Another rank of a parallel conversion failed and said why (see `convert::Group`).
+    #[error("rank {rank}: {message}")]
+    Rank { rank: usize, message: String },
 }
 
 impl VolumeError {
