@@ -1,6 +1,7 @@
-//! `voxcast render --mpi` under `mpirun --oversubscribe` (issue 18): 1 to 4 ranks against the
-//! single-process render, and the faults (a rank killed mid-frame, a rank that hangs, a rank
-//! that cannot open the data). Built only with `--features mpi`; without `mpirun` on the PATH
+//! `voxcast render --mpi` and `voxcast convert --mpi` under `mpirun --oversubscribe` (issue 18):
+//! 1 to 4 ranks against the single-process render and conversion, and the faults (a rank killed
+//! mid-frame or mid-conversion, a rank that hangs, a rank that cannot open the data or read the
+//! input). Built only with `--features mpi`; without `mpirun` on the PATH
 //! every test says "skipped", and fails under CI=true.
 #![cfg(feature = "mpi")]
 
@@ -196,4 +197,179 @@ fn a_rank_that_dies_hangs_or_cannot_open_the_data_fails_the_job_in_bounded_time(
     );
     assert!(start.elapsed() < Duration::from_secs(30));
     assert!(!d.join("par.png").exists());
+}
+
+/// Every file of two dataset directories, byte for byte.
+fn same_files(a: &Path, b: &Path) {
+    let names = |d: &Path| {
+        let mut v: Vec<_> = std::fs::read_dir(d).unwrap().map(|e| e.unwrap().file_name()).collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names(a), names(b), "{} against {}", a.display(), b.display());
+    for n in names(a) {
+        let (x, y) = (std::fs::read(a.join(&n)).unwrap(), std::fs::read(b.join(&n)).unwrap());
+        assert!(
+            x == y,
+            "{}: {n:?} differs ({} and {} bytes)",
+            b.display(),
+            x.len(),
+            y.len()
+        );
+    }
+}
+
+#[test]
+fn convert_on_one_to_four_ranks_writes_the_single_process_dataset() {
+    if !have_mpirun() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &["generate", "em", "--dims", "45,38,70", "--dtype", "u16", "-o", "em.raw"],
+        d,
+    );
+    let inputs: [&[&str]; 2] = [
+        &[
+            "--generate",
+            "ct",
+            "--dims",
+            "80,72,64",
+            "--dtype",
+            "u16",
+            "--brick",
+            "16",
+        ],
+        &["em.raw", "--dims", "45,38,70", "--dtype", "u16", "--brick", "16"],
+    ];
+    for (i, input) in inputs.iter().enumerate() {
+        let one = format!("one{i}.vxc");
+        ok(&[&["convert"], *input, &["-o", &one]].concat(), d);
+        for n in 1..=4 {
+            let par = format!("par{i}-{n}.vxc");
+            let out = mpirun(
+                n,
+                &[
+                    &["convert"],
+                    *input,
+                    &["--threads", "1", "--mpi", "--mpi-timeout", "60", "-o", &par],
+                ]
+                .concat(),
+                d,
+                &[],
+            );
+            assert!(
+                out.status.success(),
+                "{input:?} on {n} ranks: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(stdout.contains(&format!("ranks {n}")), "{stdout}");
+            same_files(&d.join(&one), &d.join(&par));
+        }
+    }
+}
+
+#[test]
+fn a_conversion_rank_that_dies_or_cannot_read_the_input_publishes_nothing() {
+    if !have_mpirun() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(
+        &["generate", "ct", "--dims", "60,50,40", "--dtype", "u8", "-o", "ct.raw"],
+        d,
+    );
+    std::fs::write(d.join("short.raw"), vec![0u8; 1000]).unwrap();
+    // An old dataset at the name, which every failed job must leave as it was.
+    ok(
+        &[
+            "convert",
+            "ct.raw",
+            "--dims",
+            "60,50,30",
+            "--dtype",
+            "u8",
+            "--header-bytes",
+            "30000",
+            "-o",
+            "out.vxc",
+        ],
+        d,
+    );
+    let snapshot = || -> Vec<Vec<u8>> {
+        ["meta.vxm", "data.vxd"]
+            .iter()
+            .map(|f| std::fs::read(d.join("out.vxc").join(f)).unwrap())
+            .collect()
+    };
+    let before = snapshot();
+    let args = |input: &'static str| {
+        [
+            "convert",
+            input,
+            "--dims",
+            "60,50,40",
+            "--dtype",
+            "u8",
+            "--brick",
+            "16",
+            "--threads",
+            "1",
+            "--force",
+            "--mpi",
+            "--mpi-timeout",
+            "5",
+            "-o",
+            "out.vxc",
+        ]
+    };
+    let one_line = |out: &Output, expect: &[&str], took: Duration| {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "the job succeeded");
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("voxcast: error:")).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        for e in expect {
+            assert!(lines[0].contains(e), "'{}' does not mention {e}", lines[0]);
+        }
+        assert!(took < Duration::from_secs(30), "took {took:?}");
+        assert!(snapshot() == before, "the old dataset changed");
+    };
+    // Killed after building its part of level 0: the launcher ends the job.
+    let start = Instant::now();
+    let out = mpirun(3, &args("ct.raw"), d, &[("VOXCAST_MPI_FAULT", "die:1")]);
+    one_line(&out, &["ended by its launcher", "nothing published"], start.elapsed());
+    // Rank 2 cannot read its input (MPMD: it gets a file too short for the dimensions).
+    let start = Instant::now();
+    let out = Command::new("mpirun")
+        .args([
+            "--oversubscribe",
+            "--allow-run-as-root",
+            "-np",
+            "2",
+            env!("CARGO_BIN_EXE_voxcast"),
+        ])
+        .args(args("ct.raw"))
+        .args([":", "-np", "1", env!("CARGO_BIN_EXE_voxcast")])
+        .args(args("short.raw"))
+        .env("OMPI_MCA_btl", "self,vader")
+        .current_dir(d)
+        .output()
+        .unwrap();
+    one_line(&out, &["rank 2", "input is 1000 bytes"], start.elapsed());
+    // What the killed job left (its staging directory) is cleaned by the next conversion there.
+    ok(
+        &[
+            "convert", "ct.raw", "--dims", "60,50,40", "--dtype", "u8", "-o", "next.vxc",
+        ],
+        d,
+    );
+    let left: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
 }
