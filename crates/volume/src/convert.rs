@@ -34,6 +34,12 @@
 //! final name and the parent fsynced: see [`publish`] for the replacement and
 //! for how what a killed writer left behind is cleaned up. Any error, or a cancellation, removes
 //! the staging directory.
+//!
+//! # Several processes
+//! [`convert_group`] makes the same dataset with the ranks of a [`Group`] (an MPI job): each
+//! level's brick z-layers are split into one run per rank, the ranks exchange what they wrote so
+//! every brick lands at the offset [`convert`] gives it, and rank 0 writes the metadata and
+//! publishes (docs/mpi.md).
 
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
@@ -1447,7 +1453,8 @@ fn brick_box(g: &Geometry, level: usize, bi: [u64; 3]) -> ([u64; 3], [u64; 3]) {
     (g.brick_origin(bi), g.brick_valid(level, bi))
 }
 
-/// Build every brick of `level`, reading its voxels through `reader` tile by tile, on `pool`,
+/// Build every brick of `level` in the brick z-layers `layers.0 .. layers.1`, reading its voxels
+/// through `reader` tile by tile, on `pool`,
 /// into `out` (the level's nodes and constant values, indexed from the level's first node).
 /// A tile or brick the reader knows to be constant is made without reading its voxels; the
 /// result is the same bytes. Returns the nodes made that way (their direct error is 0).
