@@ -2236,15 +2236,25 @@ fn convert_typed<T: Voxel>(
     let data_bytes = offset;
     if let Some(staging) = staging {
         finish_octree(&geometry, &mut tree);
-        write_metadata::<T>(
-            &data,
-            &data_path,
-            &tmp_path,
-            &geometry,
-            &tree,
-            opts,
-            (dims, spacing, origin, affine, labels, data_bytes),
-        )?;
+        let header = Header {
+            version: voxcast_format::VERSION,
+            dtype: T::DTYPE,
+            layout: opts.layout,
+            brick: opts.brick,
+            dims,
+            spacing,
+            origin,
+            affine,
+            labels,
+            channels: 1,
+            // Set by `write_metadata`.
+            value_min: 0.0,
+            value_max: 0.0,
+            stored_bricks: 0,
+            data_bytes,
+            octree_crc: 0,
+        };
+        write_metadata::<T>(&data, &data_path, &tmp_path, &geometry, &tree, header)?;
         drop(data);
         // Publish: exchange with the old dataset (or rename into place), fsync the parent.
         staging.publish(replace_old)?;
@@ -2279,16 +2289,17 @@ fn convert_typed<T: Voxel>(
     })
 }
 
-/// Data first, durable; then the metadata; then the staging directory.
+/// Data first, durable; then the metadata (`header` with the value range, stored count and
+/// checksum from `tree`); then the staging directory.
 fn write_metadata<T: Voxel>(
     data: &File,
     data_path: &Path,
     tmp_path: &Path,
     geometry: &Geometry,
     tree: &Octree<T>,
-    opts: &ConvertOptions,
-    (dims, spacing, origin, affine, labels, data_bytes): ([u64; 3], [f64; 3], [f64; 3], [[f64; 4]; 3], bool, u64),
+    header: Header,
 ) -> Result<(), VolumeError> {
+    let data_bytes = header.data_bytes;
     // The last brick's page is completed with zeros: the file is exactly `data_bytes` long.
     data.set_len(data_bytes).map_err(|e| write_error(data_path, e))?;
     data.sync_all().map_err(|e| write_error(data_path, e))?;
@@ -2300,21 +2311,10 @@ fn write_metadata<T: Voxel>(
     }
     let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
     let header = Header {
-        version: voxcast_format::VERSION,
-        dtype: T::DTYPE,
-        layout: opts.layout,
-        brick: opts.brick,
-        dims,
-        spacing,
-        origin,
-        affine,
-        labels,
-        channels: 1,
         value_min: vmin,
         value_max: vmax,
         stored_bricks: stored,
-        data_bytes,
-        octree_crc: 0,
+        ..header
     };
     let meta_path = tmp_path.join(META_FILE);
     {
