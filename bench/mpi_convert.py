@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Strong scaling of `voxcast convert --mpi` (issue 18, docs/mpi.md): one process against 1 and
-2 ranks of one thread, for generated volumes, side by side per round.
+2 ranks of one thread (and one process of two threads), for generated volumes, side by side per
+round.
 
 Every run is checked byte for byte against the first single-process dataset of its volume, then
 deleted. Each run records the wall time (the whole command: launch, MPI start-up, conversion,
@@ -62,15 +63,16 @@ def main():
     vx = os.path.abspath(a.voxcast)
     configs = {}
     for kind in a.kinds.split(","):
-        src = ["--generate", kind, "--dims", a.dims, "--dtype", "u16", "--brick", "64", "--threads", "1"]
-        # ranks 0: the plain single-process command, the baseline.
-        for n in [0, 1, 2]:
+        # ranks 0: the plain single-process command, the baseline; with 2 threads, what two
+        # cores give one process on this machine at this load.
+        for n, threads in [(0, 1), (1, 1), (2, 1), (0, 2)]:
+            src = ["--generate", kind, "--dims", a.dims, "--dtype", "u16", "--brick", "64", "--threads", str(threads)]
             # Each process under /usr/bin/time, writing its CPU time to rank-R.
             timed = "exec /usr/bin/time -o rank-${OMPI_COMM_WORLD_RANK:-0} -f '%e %U %S' \"$@\""
             cmd = ["bash", "-c", timed, "x", vx, "convert"] + src + ["-o", "out.vxc"]
             if n:
                 cmd = ["mpirun", "--oversubscribe", "-np", str(n)] + cmd + ["--mpi"]
-            configs[f"{kind} ranks={n or 'none'} threads=1"] = (kind, cmd)
+            configs[f"{kind} ranks={n or 'none'} threads={threads}"] = (kind, cmd)
     with tempfile.TemporaryDirectory(dir=os.environ.get("TMPDIR")) as d:
         runs = {k: [] for k in configs}
         for r in range(a.rounds):

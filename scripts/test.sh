@@ -50,7 +50,7 @@ if ! command -v strace >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/
 fi
 cargo test --workspace
 
-step "MPI: the mpi feature's lints and render --mpi under mpirun (docs/mpi.md)"
+step "MPI: the mpi feature's lints, render --mpi and convert --mpi under mpirun (docs/mpi.md)"
 # Debian's OpenMPI and libclang (the MPI bindings' build runs bindgen). Elsewhere install an MPI
 # library with its mpicc wrapper (OpenMPI, MPICH) and libclang, or run this step's commands by hand.
 if ! command -v mpicc >/dev/null || ! ls /usr/lib/llvm-*/lib/libclang.so >/dev/null 2>&1; then
