@@ -86,47 +86,14 @@ fn one_to_four_ranks_write_the_single_process_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // (kind, dims, type, brick, layout, labels, slab reads, memory budget)
+    #[rustfmt::skip]
     let cases = [
-        (
-            Kind::Ct,
-            [80, 72, 64],
-            DType::U16,
-            16,
-            Layout::Morton,
-            false,
-            false,
-            1 << 30,
-        ),
-        (
-            Kind::Em,
-            [37, 50, 70],
-            DType::F32,
-            16,
-            Layout::Linear,
-            false,
-            true,
-            1 << 30,
-        ),
-        (
-            Kind::Ct,
-            [60, 40, 90],
-            DType::U8,
-            16,
-            Layout::Morton,
-            true,
-            false,
-            1 << 30,
-        ),
-        (
-            Kind::Ml,
-            [50, 50, 50],
-            DType::I16,
-            16,
-            Layout::Morton,
-            false,
-            false,
-            1 << 19,
-        ),
+        (Kind::Ct, [80, 72, 64], DType::U16, 16, Layout::Morton, false, false, 1 << 30),
+        (Kind::Em, [37, 50, 70], DType::F32, 16, Layout::Linear, false, true, 1 << 30),
+        (Kind::Ct, [60, 40, 90], DType::U8, 16, Layout::Morton, true, false, 1 << 30),
+        (Kind::Ml, [50, 50, 50], DType::I16, 16, Layout::Morton, false, false, 1 << 19),
+        // Mostly known-constant bricks: the split weighs the layers unevenly.
+        (Kind::Sparse, [160, 96, 128], DType::U16, 16, Layout::Morton, false, false, 1 << 30),
     ];
     for (i, &(kind, dims, dtype, brick, layout, labels, slabs, memory_budget)) in cases.iter().enumerate() {
         let opts = ConvertOptions {

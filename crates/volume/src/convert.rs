@@ -301,11 +301,63 @@ fn collect(group: &dyn Group, mine: Result<Vec<u8>, VolumeError>) -> Result<Vec<
         .collect()
 }
 
-/// The brick z-layers `[from, to)` of a level with `layers` of them that rank `rank` of `ranks`
-/// builds: equal runs in rank order (so the ranks' nodes follow each other in node order).
-fn rank_layers(layers: u64, rank: usize, ranks: usize) -> (u64, u64) {
-    let at = |r: usize| (layers as u128 * r as u128 / ranks as u128) as u64;
-    (at(rank), at(rank + 1))
+/// The brick z-layers `[from, to)` each of `ranks` ranks builds at one level, from the work
+/// each layer holds (`weights`, one per layer): contiguous runs in rank order (so the ranks' nodes
+/// follow each other in node order), each cut at the layer boundary nearest its share of the
+/// total. Every rank computes the same split from the same weights.
+fn split_layers(weights: &[f64], ranks: usize) -> Vec<(u64, u64)> {
+    let total: f64 = weights.iter().sum();
+    let mut bounds = vec![0u64; ranks + 1];
+    bounds[ranks] = weights.len() as u64;
+    let (mut acc, mut i) = (0.0, 0usize);
+    for (r, b) in bounds.iter_mut().enumerate().take(ranks).skip(1) {
+        let target = total * r as f64 / ranks as f64;
+        // Take the next layer while most of it lies below this rank's boundary.
+        while i < weights.len() && acc + weights[i] / 2.0 < target {
+            acc += weights[i];
+            i += 1;
+        }
+        *b = i as u64;
+    }
+    bounds.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
+/// Most bricks of a level weighed one by one for [`split_layers`]; a larger level is split by
+/// equal layers.
+const MAX_WEIGHED_BRICKS: u64 = 1 << 20;
+
+/// Weight of a brick whose work is small (known constant): a layer of them still counts a
+/// little, so empty regions split by size.
+const LIGHT: f64 = 0.001;
+
+/// The work in each brick z-layer of `level`: 1 per brick that must be read and checked,
+/// [`LIGHT`] per brick known constant without reading (level 0: the source says so; a coarser
+/// level: no child is stored). Known to every rank alike (the source is the same volume, and
+/// the finer level's nodes have been exchanged).
+fn layer_weights(g: &Geometry, level: usize, source: &dyn VolumeSource, nodes: &[Node]) -> Vec<f64> {
+    let lg = g.level(level);
+    let mut w = vec![0.0; lg.bricks[2] as usize];
+    let weigh = lg.brick_count() <= MAX_WEIGHED_BRICKS && (level > 0 || !source.sequential());
+    for (z, wz) in w.iter_mut().enumerate() {
+        if !weigh {
+            *wz = 1.0;
+            continue;
+        }
+        for y in 0..lg.bricks[1] {
+            for x in 0..lg.bricks[0] {
+                let b = [x, y, z as u64];
+                let light = if level == 0 {
+                    let (o, e) = brick_box(g, 0, b);
+                    source.constant_box(o, e).is_some()
+                } else {
+                    g.children(level, b)
+                        .all(|c| nodes[g.node_index(level - 1, c) as usize].offset == NOT_STORED)
+                };
+                *wz += if light { LIGHT } else { 1.0 };
+            }
+        }
+    }
+    w
 }
 
 /// The global node indices of brick z-layers `[from, to)` of a level.
@@ -2162,7 +2214,12 @@ fn convert_typed<T: Voxel>(
     let mut offset = 0u64;
     for level in 0..geometry.level_count() {
         let lg = *geometry.level(level);
-        let layers = rank_layers(lg.bricks[2], rank, ranks);
+        let splits = if ranks > 1 {
+            split_layers(&layer_weights(&geometry, level, source, &tree.nodes), ranks)
+        } else {
+            vec![(0, lg.bricks[2])]
+        };
+        let layers = splits[rank];
         // A rank reads the finer level through a handle opened after every rank wrote it (so a
         // network file system shows it the others' writes).
         let reopened =
@@ -2212,7 +2269,7 @@ fn convert_typed<T: Voxel>(
         let mut base = offset;
         let mut mine = (0, 0);
         for (q, m) in all.iter().enumerate() {
-            let range = layer_nodes(&lg, rank_layers(lg.bricks[2], q, ranks));
+            let range = layer_nodes(&lg, splits[q]);
             let written = decode_part(m, &mut tree.nodes[range.clone()], &mut tree.consts[range], base)
                 .ok_or_else(|| VolumeError::Invalid(format!("malformed message from rank {q}")))?;
             if q == rank {
@@ -2380,6 +2437,39 @@ mod tests {
         assert_eq!(possibly_stored(&dense, &small), Some(small.node_count()));
     }
     use proptest::prelude::*;
+
+    /// The ranks' runs of layers partition the level in order, and each run's work is its share
+    /// of the total to within one layer.
+    #[test]
+    fn layers_split_in_order_by_their_work() {
+        let cases: [&[f64]; 5] = [
+            &[1.0; 9],
+            &[0.001, 0.001, 5.0, 5.0, 0.001, 0.001, 0.001, 5.0, 5.0, 0.001],
+            &[1.0, 2.0],
+            &[3.0],
+            &[0.001; 4],
+        ];
+        for w in cases {
+            for ranks in 1..=5 {
+                let s = split_layers(w, ranks);
+                assert_eq!(s.len(), ranks);
+                assert_eq!(s[0].0, 0);
+                assert_eq!(s[ranks - 1].1, w.len() as u64);
+                assert!(s.windows(2).all(|p| p[0].1 == p[1].0 && p[0].0 <= p[0].1), "{s:?}");
+                let total: f64 = w.iter().sum();
+                let heaviest = w.iter().cloned().fold(0.0, f64::max);
+                for &(a, b) in &s {
+                    let work: f64 = w[a as usize..b as usize].iter().sum();
+                    assert!(work <= total / ranks as f64 + heaviest, "{w:?} on {ranks}: {s:?}");
+                }
+            }
+        }
+        // Two heavy pairs of layers in a light level: one pair each.
+        assert_eq!(
+            split_layers(&[0.001, 0.001, 5.0, 5.0, 0.001, 0.001, 0.001, 5.0, 5.0, 0.001], 2),
+            vec![(0, 5), (5, 10)]
+        );
+    }
 
     /// The filter by its definition: the 27-term triple sum in f64, edges clamped, rounded once.
     fn brute<T: Voxel>(fine: &[T], fd: [u64; 3], origin: [u64; 3], size: [u64; 3]) -> Vec<T> {
