@@ -330,30 +330,33 @@ const MAX_WEIGHED_BRICKS: u64 = 1 << 20;
 /// little, so empty regions split by size.
 const LIGHT: f64 = 0.001;
 
-/// The work in each brick z-layer of `level`: 1 per brick that must be read and checked,
-/// [`LIGHT`] per brick known constant without reading (level 0: the source says so; a coarser
-/// level: no child is stored). Known to every rank alike (the source is the same volume, and
-/// the finer level's nodes have been exchanged).
+/// The work in each brick z-layer of `level`: per brick its share of a full brick's voxels (edge
+/// bricks hold fewer), times [`LIGHT`] when it is known constant without reading (level 0: the
+/// source says so; a coarser level: no child is stored). Known to every rank alike (the source
+/// is the same volume, and the finer level's nodes have been exchanged).
 fn layer_weights(g: &Geometry, level: usize, source: &dyn VolumeSource, nodes: &[Node]) -> Vec<f64> {
     let lg = g.level(level);
     let mut w = vec![0.0; lg.bricks[2] as usize];
     let weigh = lg.brick_count() <= MAX_WEIGHED_BRICKS && (level > 0 || !source.sequential());
+    let full = g.brick_voxels() as f64;
     for (z, wz) in w.iter_mut().enumerate() {
         if !weigh {
-            *wz = 1.0;
+            // Only the thickness of the layer.
+            *wz = brick_box(g, level, [0, 0, z as u64]).1[2] as f64;
             continue;
         }
         for y in 0..lg.bricks[1] {
             for x in 0..lg.bricks[0] {
                 let b = [x, y, z as u64];
+                let (o, e) = brick_box(g, level, b);
                 let light = if level == 0 {
-                    let (o, e) = brick_box(g, 0, b);
                     source.constant_box(o, e).is_some()
                 } else {
                     g.children(level, b)
                         .all(|c| nodes[g.node_index(level - 1, c) as usize].offset == NOT_STORED)
                 };
-                *wz += if light { LIGHT } else { 1.0 };
+                let share = (e[0] * e[1] * e[2]) as f64 / full;
+                *wz += if light { LIGHT * share } else { share };
             }
         }
     }
