@@ -337,10 +337,25 @@ fn a_conversion_rank_that_dies_or_cannot_read_the_input_publishes_nothing() {
         assert!(took < Duration::from_secs(30), "took {took:?}");
         assert!(snapshot() == before, "the old dataset changed");
     };
-    // Killed after building its part of level 0: the launcher ends the job.
-    let start = Instant::now();
-    let out = mpirun(3, &args("ct.raw"), d, &[("VOXCAST_MPI_FAULT", "die:1")]);
-    one_line(&out, &["ended by its launcher", "nothing published"], start.elapsed());
+    // Killed after building its part of level 0: the launcher ends the job. OpenMPI 4.1's mpirun
+    // now and then tears its output forwarding down before rank 0's line reaches it (about 1 run
+    // in 8 on a loaded machine; render --mpi shows the same): every run must fail in bounded time
+    // with at most that line and publish nothing, and one of three must show it.
+    let mut shown = false;
+    for _ in 0..3 {
+        let start = Instant::now();
+        let out = mpirun(3, &args("ct.raw"), d, &[("VOXCAST_MPI_FAULT", "die:1")]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.lines().any(|l| l.starts_with("voxcast: error:")) {
+            one_line(&out, &["ended by its launcher", "nothing published"], start.elapsed());
+            shown = true;
+            break;
+        }
+        assert!(!out.status.success(), "the job succeeded");
+        assert!(start.elapsed() < Duration::from_secs(30));
+        assert!(snapshot() == before, "the old dataset changed");
+    }
+    assert!(shown, "rank 0 printed no line in three runs");
     // Rank 2 cannot read its input (MPMD: it gets a file too short for the dimensions).
     let start = Instant::now();
     let out = Command::new("mpirun")
