@@ -34,6 +34,12 @@
 //! final name and the parent fsynced: see [`publish`] for the replacement and
 //! for how what a killed writer left behind is cleaned up. Any error, or a cancellation, removes
 //! the staging directory.
+//!
+//! # Several processes
+//! [`convert_group`] makes the same dataset with the ranks of a [`Group`] (an MPI job): each
+//! level's brick z-layers are split into one run per rank, the ranks exchange what they wrote so
+//! every brick lands at the offset [`convert`] gives it, and rank 0 writes the metadata and
+//! publishes (docs/mpi.md).
 
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
@@ -220,13 +226,211 @@ pub fn convert(
     progress: &dyn Progress,
 ) -> Result<ConvertReport, VolumeError> {
     match source.dtype() {
-        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress),
-        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress),
-        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress),
-        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress),
-        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress),
-        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress),
+        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress, None),
+        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress, None),
+        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress, None),
+        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress, None),
+        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress, None),
+        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress, None),
     }
+}
+
+/// The ranks of a parallel conversion ([`convert_group`]), as the converter needs them: one
+/// collective step, every rank's message to every rank. The MPI front end implements it over
+/// its transport (crate `voxcast-mpi`); its steps wait for a peer at most a timeout.
+pub trait Group {
+    /// This rank (rank 0 writes the metadata and publishes).
+    fn rank(&self) -> usize;
+    /// Ranks in the conversion.
+    fn size(&self) -> usize;
+    /// Send `mine` to every rank and return every rank's message in rank order, this rank's
+    /// included. Fails when a peer did not answer in time (then no rank publishes).
+    fn all_gather(&self, mine: Vec<u8>) -> Result<Vec<Vec<u8>>, VolumeError>;
+}
+
+/// Convert `source` into `out_dir` with every rank of `group`, each rank with its own copy of
+/// the same input (`Err`: this rank could not open it, with the reason). Each level's bricks
+/// are split into runs of whole brick z-layers, one run per rank in rank order; each rank
+/// builds its run into a part file, then the ranks exchange what they wrote, so every brick's
+/// offset is what [`convert`] gives it, and each copies its part to its place in the one data
+/// file. Rank 0 writes the metadata and publishes; the dataset is byte for byte the one
+/// [`convert`] makes of the same input and options, whatever the rank and thread counts
+/// (docs/mpi.md). A rank that fails makes every rank return an error at the next step
+/// ([`VolumeError::Rank`] naming the first one that failed) and nothing is published.
+pub fn convert_group(
+    source: Result<&dyn VolumeSource, String>,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+    group: &dyn Group,
+) -> Result<ConvertReport, VolumeError> {
+    let source = match source {
+        Ok(s) => s,
+        Err(m) => return collect(group, Err(VolumeError::Invalid(m))).map(|_| unreachable!("this rank's error")),
+    };
+    let g = Some(group);
+    match source.dtype() {
+        DType::U8 => convert_typed::<u8>(source, out_dir, opts, progress, g),
+        DType::I8 => convert_typed::<i8>(source, out_dir, opts, progress, g),
+        DType::U16 => convert_typed::<u16>(source, out_dir, opts, progress, g),
+        DType::I16 => convert_typed::<i16>(source, out_dir, opts, progress, g),
+        DType::U32 => convert_typed::<u32>(source, out_dir, opts, progress, g),
+        DType::F32 => convert_typed::<f32>(source, out_dir, opts, progress, g),
+    }
+}
+
+/// One collective step: this rank's result to every rank. Returns every rank's payload, or
+/// this rank's error, or the first other rank's (every rank sees the same messages, so every
+/// rank stops at the same step).
+fn collect(group: &dyn Group, mine: Result<Vec<u8>, VolumeError>) -> Result<Vec<Vec<u8>>, VolumeError> {
+    let (msg, own_error) = match mine {
+        Ok(b) => ([&[0u8][..], &b].concat(), None),
+        Err(e) => ([&[1u8][..], e.to_string().as_bytes()].concat(), Some(e)),
+    };
+    let all = group.all_gather(msg)?;
+    if let Some(e) = own_error {
+        return Err(e);
+    }
+    all.into_iter()
+        .enumerate()
+        .map(|(rank, m)| match m.split_first() {
+            Some((0, rest)) => Ok(rest.to_vec()),
+            Some((1, rest)) => Err(VolumeError::Rank {
+                rank,
+                message: String::from_utf8_lossy(rest).into_owned(),
+            }),
+            _ => Err(VolumeError::Invalid(format!("malformed message from rank {rank}"))),
+        })
+        .collect()
+}
+
+/// The brick z-layers `[from, to)` each of `ranks` ranks builds at one level, from the work
+/// each layer holds (`weights`, one per layer): contiguous runs in rank order (so the ranks' nodes
+/// follow each other in node order), each cut at the layer boundary nearest its share of the
+/// total. Every rank computes the same split from the same weights.
+fn split_layers(weights: &[f64], ranks: usize) -> Vec<(u64, u64)> {
+    let total: f64 = weights.iter().sum();
+    let mut bounds = vec![0u64; ranks + 1];
+    bounds[ranks] = weights.len() as u64;
+    let (mut acc, mut i) = (0.0, 0usize);
+    for (r, b) in bounds.iter_mut().enumerate().take(ranks).skip(1) {
+        let target = total * r as f64 / ranks as f64;
+        // Take the next layer while most of it lies below this rank's boundary.
+        while i < weights.len() && acc + weights[i] / 2.0 < target {
+            acc += weights[i];
+            i += 1;
+        }
+        *b = i as u64;
+    }
+    bounds.windows(2).map(|w| (w[0], w[1])).collect()
+}
+
+/// Most bricks of a level weighed one by one for [`split_layers`]; a larger level is split by
+/// equal layers.
+const MAX_WEIGHED_BRICKS: u64 = 1 << 20;
+
+/// Weight of a brick whose work is small (known constant): a layer of them still counts a
+/// little, so empty regions split by size.
+const LIGHT: f64 = 0.001;
+
+/// The work in each brick z-layer of `level`: per brick its share of a full brick's voxels (edge
+/// bricks hold fewer), times [`LIGHT`] when it is known constant without reading (level 0: the
+/// source says so; a coarser level: no child is stored). Known to every rank alike (the source
+/// is the same volume, and the finer level's nodes have been exchanged).
+fn layer_weights(g: &Geometry, level: usize, source: &dyn VolumeSource, nodes: &[Node]) -> Vec<f64> {
+    let lg = g.level(level);
+    let mut w = vec![0.0; lg.bricks[2] as usize];
+    let weigh = lg.brick_count() <= MAX_WEIGHED_BRICKS && (level > 0 || !source.sequential());
+    let full = g.brick_voxels() as f64;
+    for (z, wz) in w.iter_mut().enumerate() {
+        if !weigh {
+            // Only the thickness of the layer.
+            *wz = brick_box(g, level, [0, 0, z as u64]).1[2] as f64;
+            continue;
+        }
+        for y in 0..lg.bricks[1] {
+            for x in 0..lg.bricks[0] {
+                let b = [x, y, z as u64];
+                let (o, e) = brick_box(g, level, b);
+                let light = if level == 0 {
+                    source.constant_box(o, e).is_some()
+                } else {
+                    g.children(level, b)
+                        .all(|c| nodes[g.node_index(level - 1, c) as usize].offset == NOT_STORED)
+                };
+                let share = (e[0] * e[1] * e[2]) as f64 / full;
+                *wz += if light { LIGHT * share } else { share };
+            }
+        }
+    }
+    w
+}
+
+/// The global node indices of brick z-layers `[from, to)` of a level.
+fn layer_nodes(lg: &voxcast_format::LevelGeometry, (from, to): (u64, u64)) -> std::ops::Range<usize> {
+    let per_layer = lg.bricks[0] * lg.bricks[1];
+    (lg.first_node + from * per_layer) as usize..(lg.first_node + to * per_layer) as usize
+}
+
+/// A rank's message after a level: the bytes its part holds (page-rounded), then its nodes and
+/// their constant values.
+fn encode_part<T: Voxel>(written: u64, nodes: &[Node], consts: &[T]) -> Vec<u8> {
+    let vs = T::DTYPE.size();
+    let mut out = vec![0u8; 8 + nodes.len() * (NODE_BYTES + vs)];
+    out[..8].copy_from_slice(&written.to_le_bytes());
+    let (recs, values) = out[8..].split_at_mut(nodes.len() * NODE_BYTES);
+    for (n, rec) in nodes.iter().zip(recs.chunks_exact_mut(NODE_BYTES)) {
+        n.encode(rec);
+    }
+    for (v, b) in consts.iter().zip(values.chunks_exact_mut(vs)) {
+        v.write_le(b);
+    }
+    out
+}
+
+/// Read a rank's [`encode_part`] into its nodes, moving its stored bricks by `base` (where its
+/// part begins in the data file). Returns the bytes its part holds; `None` when malformed.
+fn decode_part<T: Voxel>(m: &[u8], nodes: &mut [Node], consts: &mut [T], base: u64) -> Option<u64> {
+    let vs = T::DTYPE.size();
+    if m.len() != 8 + nodes.len() * (NODE_BYTES + vs) {
+        return None;
+    }
+    let written = u64::from_le_bytes(m[..8].try_into().ok()?);
+    let (recs, values) = m[8..].split_at(nodes.len() * NODE_BYTES);
+    for (n, rec) in nodes.iter_mut().zip(recs.chunks_exact(NODE_BYTES)) {
+        *n = Node::decode(rec);
+        if n.offset != NOT_STORED {
+            n.offset = n.offset.checked_add(base)?;
+        }
+    }
+    for (v, b) in consts.iter_mut().zip(values.chunks_exact(vs)) {
+        *v = T::from_le_slice(b);
+    }
+    Some(written)
+}
+
+/// Copy a rank's part file (its bricks at offsets from 0, `written` bytes with the last page's
+/// padding, which the file need not hold) to `at` in the data file, and make it durable.
+fn copy_part(
+    part: &File,
+    part_path: &Path,
+    data: &File,
+    data_path: &Path,
+    at: u64,
+    written: u64,
+) -> Result<(), VolumeError> {
+    let len = part.metadata().map_err(VolumeError::io(part_path))?.len().min(written);
+    let mut buf = vec![0u8; (len as usize).min(8 << 20)];
+    let mut pos = 0u64;
+    while pos < len {
+        let n = ((len - pos) as usize).min(buf.len());
+        part.read_exact_at(&mut buf[..n], pos)
+            .map_err(VolumeError::io(part_path))?;
+        data.write_all_at(&buf[..n], at + pos)
+            .map_err(|e| write_error(data_path, e))?;
+        pos += n as u64;
+    }
+    data.sync_data().map_err(|e| write_error(data_path, e))
 }
 
 fn fsync_dir(path: &Path) -> Result<(), VolumeError> {
@@ -280,10 +484,13 @@ struct BrickResult<T> {
 struct Ctx<'a> {
     geometry: &'a Geometry,
     /// The indexer of every brick shape, and each node's shape (see `tree::brick_shapes`).
-    indexers: Vec<BrickIndexer>,
-    shapes: Vec<u16>,
+    indexers: &'a [BrickIndexer],
+    shapes: &'a [u16],
     brick: u64,
+    /// Where this level's bricks are written (a rank's part file in a parallel conversion).
     data: &'a File,
+    /// The data file the finer levels are read back from.
+    read: &'a File,
     data_path: &'a Path,
     /// Where the next stored brick goes: bricks are written in node order, each at the
     /// page-rounded end of the one before, so the file does not depend on threads or tiles.
@@ -457,7 +664,7 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                     scratch.clear();
                     scratch.resize(ix.voxels(), T::default());
                     self.ctx
-                        .data
+                        .read
                         .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
                         .map_err(VolumeError::io(self.ctx.data_path))?;
                     if cfg!(target_endian = "big") {
@@ -1304,7 +1511,8 @@ fn brick_box(g: &Geometry, level: usize, bi: [u64; 3]) -> ([u64; 3], [u64; 3]) {
     (g.brick_origin(bi), g.brick_valid(level, bi))
 }
 
-/// Build every brick of `level`, reading its voxels through `reader` tile by tile, on `pool`,
+/// Build every brick of `level` in the brick z-layers `layers.0 .. layers.1`, reading its voxels
+/// through `reader` tile by tile, on `pool`,
 /// into `out` (the level's nodes and constant values, indexed from the level's first node).
 /// A tile or brick the reader knows to be constant is made without reading its voxels; the
 /// result is the same bytes. Returns the nodes made that way (their direct error is 0).
@@ -1316,6 +1524,7 @@ fn build_level<T: Voxel>(
     reader: &dyn BoxReader<T>,
     tb: [u64; 3],
     carry_planes: bool,
+    layers: (u64, u64),
     out: (&mut [Node], &mut [T]),
 ) -> Result<Vec<usize>, VolumeError> {
     let g = ctx.geometry;
@@ -1330,11 +1539,12 @@ fn build_level<T: Voxel>(
         out_consts[r.node - first] = r.value;
     };
     let mut tiles = Vec::new();
-    for z in (0..lg.bricks[2]).step_by(tb[2] as usize) {
+    for z in (layers.0..layers.1).step_by(tb[2] as usize) {
         for y in (0..lg.bricks[1]).step_by(tb[1] as usize) {
             for x in (0..lg.bricks[0]).step_by(tb[0] as usize) {
                 let b0 = [x, y, z];
-                let b1 = [0, 1, 2].map(|a| (b0[a] + tb[a]).min(lg.bricks[a]));
+                let end = [lg.bricks[0], lg.bricks[1], layers.1];
+                let b1 = [0, 1, 2].map(|a| (b0[a] + tb[a]).min(end[a]));
                 tiles.push(Tile { b0, b1 });
             }
         }
@@ -1610,13 +1820,43 @@ fn possibly_stored(source: &dyn VolumeSource, g: &Geometry) -> Option<u64> {
     Some(stored)
 }
 
-fn convert_typed<T: Voxel>(
+/// What every conversion settles before writing: the geometry and placement kept in the header,
+/// the worker count, and (on the writer, `check_output`) that the output may be written.
+struct Prepared {
+    dims: [u64; 3],
+    geometry: Geometry,
+    spacing: [f64; 3],
+    origin: [f64; 3],
+    affine: [[f64; 4]; 3],
+    labels: bool,
+    threads: usize,
+    replace_old: bool,
+    brick_bytes: u64,
+    meta_bytes: u64,
+}
+
+impl Prepared {
+    /// What the ranks of a parallel conversion must agree on (their inputs must be the same
+    /// volume), as text.
+    fn fingerprint<T: Voxel>(&self, opts: &ConvertOptions) -> String {
+        format!(
+            "{:?} {} voxels, labels {}, affine {:?}, {}^3 {:?} bricks",
+            self.dims,
+            T::DTYPE,
+            self.labels,
+            self.affine,
+            opts.brick,
+            opts.layout
+        )
+    }
+}
+
+fn prepare<T: Voxel>(
     source: &dyn VolumeSource,
     out_dir: &Path,
     opts: &ConvertOptions,
-    progress: &dyn Progress,
-) -> Result<ConvertReport, VolumeError> {
-    let start = Instant::now();
+    check_output: bool,
+) -> Result<Prepared, VolumeError> {
     if !BRICK_SIZES.contains(&opts.brick) {
         return Err(voxcast_format::FormatError::BadBrickSize(opts.brick).into());
     }
@@ -1655,6 +1895,24 @@ fn convert_typed<T: Voxel>(
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
         .max(1);
+    let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
+    let meta_bytes = voxcast_format::meta_bytes_v3(geometry.node_count());
+    let mut prepared = Prepared {
+        dims,
+        geometry,
+        spacing,
+        origin,
+        affine,
+        labels,
+        threads,
+        replace_old: false,
+        brick_bytes,
+        meta_bytes,
+    };
+    if !check_output {
+        return Ok(prepared);
+    }
+    let geometry = &prepared.geometry;
 
     // Output location: refuse to clobber, check space, clean stale temporaries.
     let (parent, _name) = parent_and_name(out_dir)?;
@@ -1694,8 +1952,6 @@ fn convert_typed<T: Voxel>(
             std::io::Error::last_os_error()
         )));
     }
-    let brick_bytes = geometry.brick_voxels() * T::DTYPE.size() as u64;
-    let meta_bytes = voxcast_format::meta_bytes_v3(geometry.node_count());
     let worst_of = |bricks: u64| {
         bricks
             .checked_mul(brick_bytes)
@@ -1707,7 +1963,7 @@ fn convert_typed<T: Voxel>(
         // cannot say is constant (a sparse generator, a Zarr store with missing chunks).
         let mut worst = worst_of(geometry.node_count())?;
         if worst > free {
-            if let Some(n) = possibly_stored(source, &geometry) {
+            if let Some(n) = possibly_stored(source, geometry) {
                 worst = worst_of(n)?;
             }
         }
@@ -1718,35 +1974,222 @@ fn convert_typed<T: Voxel>(
             )));
         }
     }
+    prepared.replace_old = replace_old;
+    Ok(prepared)
+}
 
-    let staging = Staging::create(out_dir)?;
-    let tmp_path = staging.path().to_path_buf();
+/// Plan the tile of `level`, build the level's bricks in `layers` (brick z-layers) into `tree`
+/// and set their errors. Returns the level-0 tile.
+fn run_level<T: Voxel>(
+    ctx: &Ctx<'_>,
+    pool: &rayon::ThreadPool,
+    level: usize,
+    layers: (u64, u64),
+    source: &dyn VolumeSource,
+    tree: &mut Octree<T>,
+    labels: bool,
+) -> Result<[u64; 3], VolumeError> {
+    let geometry = ctx.geometry;
+    let whole_slabs = level == 0 && source.sequential();
+    // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
+    let mut plan = None;
+    let mut t = ctx.threads as u64;
+    while plan.is_none() && t >= 1 {
+        plan = plan_tile(ctx, level, t, whole_slabs);
+        if plan.is_none() {
+            t /= 2;
+        }
+    }
+    let Some(tb) = plan else {
+        let lg = geometry.level(level);
+        let need = tile_cost(
+            level,
+            if whole_slabs {
+                [lg.bricks[0], lg.bricks[1], 1]
+            } else {
+                [1, 1, 1]
+            },
+            lg.dims,
+            ctx.brick,
+            T::DTYPE.size() as u64,
+            1,
+        );
+        return Err(VolumeError::Invalid(format!(
+            "memory budget of {} bytes is too small: level {level} needs at least {need}{}",
+            ctx.budget,
+            if whole_slabs {
+                " (this input can only be read in whole slabs)"
+            } else {
+                ""
+            }
+        )));
+    };
+    if layers.0 >= layers.1 {
+        // A rank with no layers at this level (more ranks than layers).
+        return Ok(tb);
+    }
+    let run_threads = (t as usize).max(1);
+    let local_pool;
+    let pool_ref = if run_threads < ctx.threads {
+        local_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(run_threads)
+            .build()
+            .map_err(|e| VolumeError::Invalid(format!("cannot start worker threads: {e}")))?;
+        &local_pool
+    } else {
+        pool
+    };
+    // This level's nodes are written while the finer ones are read.
+    let lg = *geometry.level(level);
+    let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
+    let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
+    let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
+    let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
+    let errors = if level == 0 {
+        build_level::<T>(ctx, pool_ref, 0, &SourceReader { source }, tb, true, layers, out)?;
+        Vec::new()
+    } else {
+        let reader = CoarseReader {
+            fine: LevelReader {
+                ctx,
+                level: level - 1,
+                nodes: finer_nodes,
+                consts: finer_consts,
+            },
+            fine_dims: geometry.level(level - 1).dims,
+            coarse: *geometry.level(level),
+            errors: Default::default(),
+            labels,
+        };
+        let known = build_level::<T>(ctx, pool_ref, level, &reader, tb, false, layers, out)?;
+        let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
+        // A brick known constant from below has direct error 0 (what `read` measures there).
+        errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
+        errors
+    };
+    set_errors(geometry, level, &mut tree.nodes, &errors, labels);
+    Ok(tb)
+}
+
+fn convert_typed<T: Voxel>(
+    source: &dyn VolumeSource,
+    out_dir: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+    group: Option<&dyn Group>,
+) -> Result<ConvertReport, VolumeError> {
+    let start = Instant::now();
+    let (rank, ranks) = group.map_or((0, 1), |g| (g.rank(), g.size()));
+    let prepared = prepare::<T>(source, out_dir, opts, rank == 0);
+    // The writer (rank 0) makes the staging directory and the data file.
+    let made = prepared.and_then(|p| {
+        if rank != 0 {
+            return Ok((p, None));
+        }
+        let staging = Staging::create(out_dir)?;
+        let data_path = staging.path().join(DATA_FILE);
+        let data = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&data_path)
+            .map_err(VolumeError::io(&data_path))?;
+        Ok((p, Some((staging, data))))
+    });
+    let (prepared, staging, data, tmp_path, part) = match group {
+        None => {
+            let (p, made) = made?;
+            let (staging, data) = made.expect("the single writer is rank 0");
+            let tmp = staging.path().to_path_buf();
+            (p, Some(staging), data, tmp, None)
+        }
+        Some(g) => {
+            // Step 1: rank 0 says where the staging directory is; every rank says what its input
+            // is, and all must be the same volume.
+            let msg = made.as_ref().map(|(p, s)| {
+                let fp = p.fingerprint::<T>(opts);
+                let path = s
+                    .as_ref()
+                    .map(|(st, _)| st.path().as_os_str().to_string_lossy().into_owned());
+                format!("{}\n{fp}", path.unwrap_or_default()).into_bytes()
+            });
+            let msg = match msg {
+                Ok(m) => Ok(m),
+                Err(_) => Err(made
+                    .as_ref()
+                    .err()
+                    .map(|e| VolumeError::Invalid(e.to_string()))
+                    .expect("an error")),
+            };
+            let all = collect(g, msg)?;
+            let (p, made) = made?;
+            let text = |q: usize| String::from_utf8_lossy(&all[q]).into_owned();
+            let zero = text(0);
+            let (path, fp0) = zero.split_once('\n').unwrap_or(("", ""));
+            for q in 1..all.len() {
+                let t = text(q);
+                let fp = t.split_once('\n').map_or("", |x| x.1);
+                if fp != fp0 {
+                    return Err(VolumeError::Invalid(format!(
+                        "rank {q}'s input is not rank 0's: {fp} against {fp0}"
+                    )));
+                }
+            }
+            let tmp = PathBuf::from(path);
+            let (staging, data) = match made {
+                Some((s, d)) => (Some(s), Ok(d)),
+                None => {
+                    let p = tmp.join(DATA_FILE);
+                    (
+                        None,
+                        OpenOptions::new()
+                            .read(true)
+                            .write(true)
+                            .open(&p)
+                            .map_err(VolumeError::io(&p)),
+                    )
+                }
+            };
+            // Each rank writes a level's bricks into its own part file first: their place in the
+            // data file is known only once every rank has said how much it wrote.
+            let part_path = tmp.join(format!(".part-{rank}"));
+            let opened = data.and_then(|d| {
+                let part = OpenOptions::new()
+                    .read(true)
+                    .write(true)
+                    .create_new(true)
+                    .open(&part_path)
+                    .map_err(VolumeError::io(&part_path))?;
+                Ok((d, part))
+            });
+            match opened {
+                Ok((d, part)) => (p, staging, d, tmp, Some((part, part_path))),
+                Err(e) => {
+                    // The others learn it at their next step (level 0's exchange).
+                    return collect(g, Err(e)).map(|_| unreachable!("collect returns this rank's error"));
+                }
+            }
+        }
+    };
+    let Prepared {
+        dims,
+        geometry,
+        spacing,
+        origin,
+        affine,
+        labels,
+        threads,
+        replace_old,
+        brick_bytes,
+        meta_bytes,
+    } = prepared;
     let data_path = tmp_path.join(DATA_FILE);
-    let data = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create_new(true)
-        .open(&data_path)
-        .map_err(VolumeError::io(&data_path))?;
 
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| VolumeError::Invalid(format!("cannot start {threads} worker threads: {e}")))?;
     let (indexers, shapes) = crate::tree::brick_shapes(opts.layout, &geometry);
-    let ctx = Ctx {
-        geometry: &geometry,
-        indexers,
-        shapes,
-        brick: opts.brick,
-        data: &data,
-        data_path: &data_path,
-        next_offset: AtomicU64::new(0),
-        brick_bytes,
-        progress,
-        threads,
-        budget: opts.memory_budget,
-    };
     let total: u64 = geometry
         .levels()
         .iter()
@@ -1773,152 +2216,112 @@ fn convert_typed<T: Voxel>(
     };
 
     let mut tile0 = [1, 1, 1];
+    // Where the next level starts in the data file.
+    let mut offset = 0u64;
     for level in 0..geometry.level_count() {
-        let whole_slabs = level == 0 && source.sequential();
-        // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
-        let mut plan = None;
-        let mut t = ctx.threads as u64;
-        while plan.is_none() && t >= 1 {
-            plan = plan_tile(&ctx, level, t, whole_slabs);
-            if plan.is_none() {
-                t /= 2;
-            }
-        }
-        let Some(tb) = plan else {
-            let lg = geometry.level(level);
-            let need = tile_cost(
-                level,
-                if whole_slabs {
-                    [lg.bricks[0], lg.bricks[1], 1]
-                } else {
-                    [1, 1, 1]
-                },
-                lg.dims,
-                opts.brick,
-                T::DTYPE.size() as u64,
-                1,
-            );
-            return Err(VolumeError::Invalid(format!(
-                "memory budget of {} bytes is too small: level {level} needs at least {need}{}",
-                opts.memory_budget,
-                if whole_slabs {
-                    " (this input can only be read in whole slabs)"
-                } else {
-                    ""
-                }
-            )));
-        };
-        if level == 0 {
-            tile0 = tb;
-        }
-        let run_threads = (t as usize).max(1);
-        let local_pool;
-        let pool_ref = if run_threads < ctx.threads {
-            local_pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(run_threads)
-                .build()
-                .map_err(|e| VolumeError::Invalid(format!("cannot start worker threads: {e}")))?;
-            &local_pool
-        } else {
-            &pool
-        };
-        // This level's nodes are written while the finer ones are read.
         let lg = *geometry.level(level);
-        let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
-        let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
-        let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
-        let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
-        let errors = if level == 0 {
-            build_level::<T>(&ctx, pool_ref, 0, &SourceReader { source }, tb, true, out)?;
-            Vec::new()
+        let splits = if ranks > 1 {
+            split_layers(&layer_weights(&geometry, level, source, &tree.nodes), ranks)
         } else {
-            let reader = CoarseReader {
-                fine: LevelReader {
-                    ctx: &ctx,
-                    level: level - 1,
-                    nodes: finer_nodes,
-                    consts: finer_consts,
-                },
-                fine_dims: geometry.level(level - 1).dims,
-                coarse: *geometry.level(level),
-                errors: Default::default(),
-                labels,
+            vec![(0, lg.bricks[2])]
+        };
+        let layers = splits[rank];
+        // A rank reads the finer level through a handle opened after every rank wrote it (so a
+        // network file system shows it the others' writes).
+        let reopened =
+            (part.is_some() && level > 0).then(|| File::open(&data_path).map_err(VolumeError::io(&data_path)));
+        let body = (|| -> Result<u64, VolumeError> {
+            let read = match &reopened {
+                Some(Ok(f)) => f,
+                Some(Err(e)) => return Err(VolumeError::Invalid(e.to_string())),
+                None => &data,
             };
-            let known = build_level::<T>(&ctx, pool_ref, level, &reader, tb, false, out)?;
-            let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
-            // A brick known constant from below has direct error 0 (what `read` measures there).
-            errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
-            errors
-        };
-        set_errors(&geometry, level, &mut tree.nodes, &errors, labels);
-    }
-    finish_octree(&geometry, &mut tree);
-
-    // Data first, durable; then metadata; then the directory.
-    // The last brick's page is completed with zeros: the file is exactly `data_bytes` long.
-    let data_bytes = ctx.next_offset.load(Ordering::Relaxed);
-    data.set_len(data_bytes).map_err(|e| write_error(&data_path, e))?;
-    data.sync_all().map_err(|e| write_error(&data_path, e))?;
-    drop(data);
-    let l0 = geometry.level(0);
-    let (mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY);
-    for n in &tree.nodes[..l0.brick_count() as usize] {
-        vmin = vmin.min(n.range_min);
-        vmax = vmax.max(n.range_max);
-    }
-    let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
-    let header = Header {
-        version: voxcast_format::VERSION,
-        dtype: T::DTYPE,
-        layout: opts.layout,
-        brick: opts.brick,
-        dims,
-        spacing,
-        origin,
-        affine,
-        labels,
-        channels: 1,
-        value_min: vmin,
-        value_max: vmax,
-        stored_bricks: stored,
-        data_bytes,
-        octree_crc: 0,
-    };
-    let meta_path = tmp_path.join(META_FILE);
-    {
-        let f = OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&meta_path)
-            .map_err(VolumeError::io(&meta_path))?;
-        // The octree in pieces (its bytes would double the octree's memory), its chunk table,
-        // then the header with the table's checksum.
-        let mut table = voxcast_format::ChunkTableBuilder::new();
-        let mut pos = voxcast_format::HEADER_BYTES as u64;
-        let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
-        for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
-            let bytes = &mut buf[..nodes.len() * NODE_BYTES];
-            for (n, rec) in nodes.iter().zip(bytes.chunks_exact_mut(NODE_BYTES)) {
-                n.encode(rec);
-                table.add(n, rec);
+            let write = match &part {
+                Some((f, p)) => {
+                    f.set_len(0).map_err(|e| write_error(p, e))?;
+                    f
+                }
+                None => &data,
+            };
+            let ctx = Ctx {
+                geometry: &geometry,
+                indexers: &indexers,
+                shapes: &shapes,
+                brick: opts.brick,
+                data: write,
+                read,
+                data_path: part.as_ref().map_or(&data_path, |(_, p)| p),
+                // A rank's part file starts at 0; its place in the data file comes later.
+                next_offset: AtomicU64::new(if part.is_some() { 0 } else { offset }),
+                brick_bytes,
+                progress,
+                threads,
+                budget: opts.memory_budget,
+            };
+            let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels)?;
+            if level == 0 {
+                tile0 = tb;
             }
-            f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
-            pos += bytes.len() as u64;
-        }
-        let (table, crc) = table.finish(data_bytes);
-        f.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
-        let header = Header {
-            octree_crc: crc,
-            ..header
+            Ok(ctx.next_offset.load(Ordering::Relaxed))
+        })();
+        let (Some(g), Some((part_file, part_path))) = (group, &part) else {
+            offset = body?;
+            continue;
         };
-        f.write_all_at(&header.encode(&geometry), 0)
-            .map_err(|e| write_error(&meta_path, e))?;
-        f.sync_all().map_err(|e| write_error(&meta_path, e))?;
+        // Step 2 of each level: every rank's bytes written and its nodes, to every rank.
+        let range = layer_nodes(&lg, layers);
+        let msg = body.map(|written| encode_part(written, &tree.nodes[range.clone()], &tree.consts[range]));
+        let all = collect(g, msg)?;
+        let mut base = offset;
+        let mut mine = (0, 0);
+        for (q, m) in all.iter().enumerate() {
+            let range = layer_nodes(&lg, splits[q]);
+            let written = decode_part(m, &mut tree.nodes[range.clone()], &mut tree.consts[range], base)
+                .ok_or_else(|| VolumeError::Invalid(format!("malformed message from rank {q}")))?;
+            if q == rank {
+                mine = (base, written);
+            }
+            base = base
+                .checked_add(written)
+                .ok_or(voxcast_format::FormatError::Overflow("data size"))?;
+        }
+        // Step 3: this rank's bricks copied to their place, durable, before anyone reads them.
+        let copied = copy_part(part_file, part_path, &data, &data_path, mine.0, mine.1);
+        collect(g, copied.map(|()| Vec::new()))?;
+        offset = base;
     }
-    fsync_dir(&tmp_path)?;
-
-    // Publish: exchange with the old dataset (or rename into place), fsync the parent.
-    staging.publish(replace_old)?;
+    if let (Some(g), Some((part_file, part_path))) = (group, part) {
+        drop(part_file);
+        let removed = std::fs::remove_file(&part_path).map_err(VolumeError::io(&part_path));
+        // The last step: every rank is done; rank 0 writes the metadata and publishes.
+        collect(g, removed.map(|()| Vec::new()))?;
+    }
+    let data_bytes = offset;
+    if let Some(staging) = staging {
+        finish_octree(&geometry, &mut tree);
+        let header = Header {
+            version: voxcast_format::VERSION,
+            dtype: T::DTYPE,
+            layout: opts.layout,
+            brick: opts.brick,
+            dims,
+            spacing,
+            origin,
+            affine,
+            labels,
+            channels: 1,
+            // Set by `write_metadata`.
+            value_min: 0.0,
+            value_max: 0.0,
+            stored_bricks: 0,
+            data_bytes,
+            octree_crc: 0,
+        };
+        write_metadata::<T>(&data, &data_path, &tmp_path, &geometry, &tree, header)?;
+        drop(data);
+        // Publish: exchange with the old dataset (or rename into place), fsync the parent.
+        staging.publish(replace_old)?;
+    }
 
     let levels = geometry
         .levels()
@@ -2177,6 +2580,67 @@ fn merge_channels(dir: &Path, parts: &[(ConvertReport, PathBuf)]) -> Result<(u64
     Ok((pos + table.len() as u64, end))
 }
 
+/// Data first, durable; then the metadata (`header` with the value range, stored count and
+/// checksum from `tree`); then the staging directory.
+fn write_metadata<T: Voxel>(
+    data: &File,
+    data_path: &Path,
+    tmp_path: &Path,
+    geometry: &Geometry,
+    tree: &Octree<T>,
+    header: Header,
+) -> Result<(), VolumeError> {
+    let data_bytes = header.data_bytes;
+    // The last brick's page is completed with zeros: the file is exactly `data_bytes` long.
+    data.set_len(data_bytes).map_err(|e| write_error(data_path, e))?;
+    data.sync_all().map_err(|e| write_error(data_path, e))?;
+    let l0 = geometry.level(0);
+    let (mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY);
+    for n in &tree.nodes[..l0.brick_count() as usize] {
+        vmin = vmin.min(n.range_min);
+        vmax = vmax.max(n.range_max);
+    }
+    let stored = tree.nodes.iter().filter(|n| n.offset != NOT_STORED).count() as u64;
+    let header = Header {
+        value_min: vmin,
+        value_max: vmax,
+        stored_bricks: stored,
+        ..header
+    };
+    let meta_path = tmp_path.join(META_FILE);
+    {
+        let f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&meta_path)
+            .map_err(VolumeError::io(&meta_path))?;
+        // The octree in pieces (its bytes would double the octree's memory), its chunk table,
+        // then the header with the table's checksum.
+        let mut table = voxcast_format::ChunkTableBuilder::new();
+        let mut pos = voxcast_format::HEADER_BYTES as u64;
+        let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
+        for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
+            let bytes = &mut buf[..nodes.len() * NODE_BYTES];
+            for (n, rec) in nodes.iter().zip(bytes.chunks_exact_mut(NODE_BYTES)) {
+                n.encode(rec);
+                table.add(n, rec);
+            }
+            f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
+            pos += bytes.len() as u64;
+        }
+        let (table, crc) = table.finish(data_bytes);
+        f.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
+        let header = Header {
+            octree_crc: crc,
+            ..header
+        };
+        f.write_all_at(&header.encode(geometry), 0)
+            .map_err(|e| write_error(&meta_path, e))?;
+        f.sync_all().map_err(|e| write_error(&meta_path, e))?;
+    }
+    fsync_dir(tmp_path)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -2207,6 +2671,39 @@ mod tests {
         assert_eq!(possibly_stored(&dense, &small), Some(small.node_count()));
     }
     use proptest::prelude::*;
+
+    /// The ranks' runs of layers partition the level in order, and each run's work is its share
+    /// of the total to within one layer.
+    #[test]
+    fn layers_split_in_order_by_their_work() {
+        let cases: [&[f64]; 5] = [
+            &[1.0; 9],
+            &[0.001, 0.001, 5.0, 5.0, 0.001, 0.001, 0.001, 5.0, 5.0, 0.001],
+            &[1.0, 2.0],
+            &[3.0],
+            &[0.001; 4],
+        ];
+        for w in cases {
+            for ranks in 1..=5 {
+                let s = split_layers(w, ranks);
+                assert_eq!(s.len(), ranks);
+                assert_eq!(s[0].0, 0);
+                assert_eq!(s[ranks - 1].1, w.len() as u64);
+                assert!(s.windows(2).all(|p| p[0].1 == p[1].0 && p[0].0 <= p[0].1), "{s:?}");
+                let total: f64 = w.iter().sum();
+                let heaviest = w.iter().cloned().fold(0.0, f64::max);
+                for &(a, b) in &s {
+                    let work: f64 = w[a as usize..b as usize].iter().sum();
+                    assert!(work <= total / ranks as f64 + heaviest, "{w:?} on {ranks}: {s:?}");
+                }
+            }
+        }
+        // Two heavy pairs of layers in a light level: one pair each.
+        assert_eq!(
+            split_layers(&[0.001, 0.001, 5.0, 5.0, 0.001, 0.001, 0.001, 5.0, 5.0, 0.001], 2),
+            vec![(0, 5), (5, 10)]
+        );
+    }
 
     /// The filter by its definition: the 27-term triple sum in f64, edges clamped, rounded once.
     fn brute<T: Voxel>(fine: &[T], fd: [u64; 3], origin: [u64; 3], size: [u64; 3]) -> Vec<T> {
