@@ -194,6 +194,7 @@ fn check_args(a: &Args, output: bool) -> anyhow::Result<()> {
 
 /// The checks before reading and the opened input, one source (an input with a channel axis
 /// needs `--channel`): what `convert --mpi` converts.
+#[cfg_attr(not(feature = "mpi"), allow(dead_code))]
 pub fn checked_source(a: &Args, output: bool) -> anyhow::Result<Box<dyn VolumeSource>> {
     check_args(a, output)?;
     open_source(a, None)
