@@ -113,7 +113,8 @@ pub fn meta(data: &[u8]) {
 pub fn protocol(data: &[u8]) {
     if let Ok(text) = std::str::from_utf8(data) {
         let levels = 1 + data.first().map_or(0, |b| (*b % 8) as usize);
-        let _ = voxcast_view::protocol::parse_message(text, levels);
+        let channels = 1 + data.get(1).map_or(0, |b| (*b % 4) as u32);
+        let _ = voxcast_view::protocol::parse_message(text, levels, channels);
     }
 }
 
