@@ -1,8 +1,9 @@
 //! Fairness measurement (issue 22 item 6): N clients against one viewer, each dragging (a moving
 //! request every 50 ms for 2 s, each waited for) then standing still (a still request waited for
 //! until its final frame), for a given time. Prints the median and p95 latency of moving and final
-//! frames, first for one client alone (for SECONDS / 3, the reference the goals are stated
-//! against), then for all of them, side by side in one run, with the load average.
+//! frames and the width moving frames were rendered at, first for one client alone (for SECONDS
+//! / 3, the reference the goals are stated against), then for all of them, side by side in one
+//! run, with the load average.
 //! `cargo run --release -p voxcast-view --example load -- CLIENTS SECONDS [SIZE] [--staggered]`
 //! [--dataset PATH] (`--staggered`: client k starts its first drag k/CLIENTS of a drag later, so
 //! the clients do not all stop dragging at the same moment; by default they start together;
@@ -42,8 +43,8 @@ fn request(seq: u64, interactive: bool, size: u32, azimuth: f64) -> String {
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio::net::TcpStream>;
 
-/// Wait for the frame answering `seq` (final when `want_final`); its latency.
-async fn wait(s: &mut Ws, seq: u64, want_final: bool, t0: Instant) -> Option<f64> {
+/// Wait for the frame answering `seq` (final when `want_final`); its latency and width.
+async fn wait(s: &mut Ws, seq: u64, want_final: bool, t0: Instant) -> Option<(f64, u64)> {
     loop {
         let m = tokio::time::timeout(Duration::from_secs(120), s.next())
             .await
@@ -52,7 +53,7 @@ async fn wait(s: &mut Ws, seq: u64, want_final: bool, t0: Instant) -> Option<f64
         if let Message::Text(t) = m {
             let v: serde_json::Value = serde_json::from_str(t.as_str()).ok()?;
             if v["type"] == "frame" && v["seq"] == seq && (!want_final || v["final"] == true) {
-                return Some(t0.elapsed().as_secs_f64());
+                return Some((t0.elapsed().as_secs_f64(), v["width"].as_u64().unwrap_or(0)));
             }
         }
     }
@@ -124,7 +125,7 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
                 .insert("Origin", format!("http://{addr}").parse().unwrap());
             let stream = tokio::net::TcpStream::connect(addr).await.unwrap();
             let (mut s, _) = tokio_tungstenite::client_async(req, stream).await.unwrap();
-            let (mut moving, mut finals) = (Vec::new(), Vec::new());
+            let (mut moving, mut finals, mut widths) = (Vec::new(), Vec::new(), Vec::new());
             let mut seq = 0u64;
             let mut az = 10.0 * c as f64;
             if staggered {
@@ -139,8 +140,9 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
                     s.send(Message::Text(request(seq, true, size, az).into()))
                         .await
                         .unwrap();
-                    if let Some(l) = wait(&mut s, seq, false, t0).await {
+                    if let Some((l, w)) = wait(&mut s, seq, false, t0).await {
                         moving.push(l);
+                        widths.push(w as f64);
                     }
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
@@ -149,18 +151,19 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
                 s.send(Message::Text(request(seq, false, size, az).into()))
                     .await
                     .unwrap();
-                if let Some(l) = wait(&mut s, seq, true, t0).await {
+                if let Some((l, _)) = wait(&mut s, seq, true, t0).await {
                     finals.push((l, (t0 - start).as_secs_f64()));
                 }
             }
-            (moving, finals)
+            (moving, finals, widths)
         }));
     }
-    let (mut moving, mut timed) = (Vec::new(), Vec::new());
+    let (mut moving, mut timed, mut widths) = (Vec::new(), Vec::new(), Vec::new());
     for t in tasks {
-        let (m, f) = t.await.unwrap();
+        let (m, f, w) = t.await.unwrap();
         moving.extend(m);
         timed.extend(f);
+        widths.extend(w);
     }
     let mut finals: Vec<f64> = timed.iter().map(|(l, _)| *l).collect();
     // The slowest finals and when they were asked for (a burst shows as equal times).
@@ -182,4 +185,10 @@ async fn run(addr: std::net::SocketAddr, clients: usize, seconds: f64, size: u32
         pct(&mut finals, 1.0) * 1e3,
     );
     println!("  slowest finals: {}", slowest.join(", "));
+    // What the moving latency costs in resolution: the width moving frames were rendered at.
+    println!(
+        "  moving frame width: median {:.0} px, 5th percentile {:.0} px (of {size})",
+        pct(&mut widths, 0.5),
+        pct(&mut widths, 0.05)
+    );
 }

@@ -26,7 +26,7 @@ pub const INTERACTIVE_BUDGET: Duration = Duration::from_millis(40);
 /// Latency a moving frame should keep when sessions contend for the moving slot: each session's
 /// interactive budget shrinks to this divided by the sessions dragging at once, so a round of
 /// all of them fits (at a lower resolution) instead of each waiting for the others' full budget.
-pub const MOVING_LATENCY: Duration = Duration::from_millis(160);
+pub const MOVING_LATENCY: Duration = Duration::from_millis(140);
 /// Smallest resolution scale used while moving.
 pub const MIN_SCALE: f64 = 0.08;
 /// A still view gets a preview first when the full frame is estimated to take longer than this.
