@@ -2528,14 +2528,8 @@ fn merge_channels(dir: &Path, parts: &[(ConvertReport, PathBuf)]) -> Result<(u64
     drop(data);
     // Metadata: the octrees channel after channel, offsets moved by the channel's base.
     let (h0, g0) = (heads[0].0.clone(), heads[0].1.clone());
-    let meta_path = dir.join(META_FILE);
-    let out = OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&meta_path)
-        .map_err(VolumeError::io(&meta_path))?;
-    let mut table = voxcast_format::ChunkTableBuilder::new();
-    let mut pos = voxcast_format::HEADER_BYTES as u64;
+    let mut meta = MetaWriter::create(dir.join(META_FILE))?;
+    let mut nodes = Vec::with_capacity(OCTREE_CHUNK_NODES);
     let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
     let node_count = g0.node_count();
     let (mut vmin, mut vmax, mut stored) = (f64::INFINITY, f64::NEG_INFINITY, 0u64);
@@ -2550,34 +2544,87 @@ fn merge_channels(dir: &Path, parts: &[(ConvertReport, PathBuf)]) -> Result<(u64
             let bytes = &mut buf[..n * NODE_BYTES];
             f.read_exact_at(bytes, voxcast_format::HEADER_BYTES as u64 + i * NODE_BYTES as u64)
                 .map_err(VolumeError::io(&path))?;
-            for rec in bytes.chunks_exact_mut(NODE_BYTES) {
+            nodes.clear();
+            nodes.extend(bytes.chunks_exact(NODE_BYTES).map(|rec| {
                 let mut node = Node::decode(rec);
                 if node.offset != NOT_STORED {
                     node.offset += bases[c];
                 }
-                node.encode(rec);
-                table.add(&node, rec);
-            }
-            out.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
-            pos += bytes.len() as u64;
+                node
+            }));
+            meta.push(&nodes)?;
             i += n as u64;
         }
     }
-    let (table, crc) = table.finish(end);
-    out.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
     let header = Header {
         channels: parts.len() as u32,
         value_min: vmin,
         value_max: vmax,
         stored_bricks: stored,
         data_bytes: end,
-        octree_crc: crc,
         ..h0
     };
-    out.write_all_at(&header.encode(&g0), 0)
-        .map_err(|e| write_error(&meta_path, e))?;
-    out.sync_all().map_err(|e| write_error(&meta_path, e))?;
-    Ok((pos + table.len() as u64, end))
+    let meta_len = meta.finish(header, &g0)?;
+    Ok((meta_len, end))
+}
+
+/// A `meta.vxm` written front to back (docs/format.md sections 2 and 3a): the node records in
+/// record order, piece by piece, then the chunk table, then the header with the table's
+/// checksum. Shared by the single-channel writer and the channel merge.
+struct MetaWriter {
+    file: File,
+    path: PathBuf,
+    table: voxcast_format::ChunkTableBuilder,
+    pos: u64,
+    buf: Vec<u8>,
+}
+
+impl MetaWriter {
+    fn create(path: PathBuf) -> Result<MetaWriter, VolumeError> {
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(VolumeError::io(&path))?;
+        Ok(MetaWriter {
+            file,
+            path,
+            table: voxcast_format::ChunkTableBuilder::new(),
+            pos: voxcast_format::HEADER_BYTES as u64,
+            buf: Vec::new(),
+        })
+    }
+
+    /// Append the next records.
+    fn push(&mut self, nodes: &[Node]) -> Result<(), VolumeError> {
+        self.buf.resize(nodes.len() * NODE_BYTES, 0);
+        for (n, rec) in nodes.iter().zip(self.buf.chunks_exact_mut(NODE_BYTES)) {
+            n.encode(rec);
+            self.table.add(n, rec);
+        }
+        self.file
+            .write_all_at(&self.buf, self.pos)
+            .map_err(|e| write_error(&self.path, e))?;
+        self.pos += self.buf.len() as u64;
+        Ok(())
+    }
+
+    /// Write the chunk table and `header` (its `octree_crc` set here), durably; the file's length.
+    fn finish(self, header: Header, geometry: &Geometry) -> Result<u64, VolumeError> {
+        let (table, crc) = self.table.finish(header.data_bytes);
+        self.file
+            .write_all_at(&table, self.pos)
+            .map_err(|e| write_error(&self.path, e))?;
+        let header = Header {
+            octree_crc: crc,
+            ..header
+        };
+        self.file
+            .write_all_at(&header.encode(geometry), 0)
+            .map_err(|e| write_error(&self.path, e))?;
+        self.file.sync_all().map_err(|e| write_error(&self.path, e))?;
+        Ok(self.pos + table.len() as u64)
+    }
 }
 
 /// Data first, durable; then the metadata (`header` with the value range, stored count and
@@ -2607,37 +2654,12 @@ fn write_metadata<T: Voxel>(
         stored_bricks: stored,
         ..header
     };
-    let meta_path = tmp_path.join(META_FILE);
-    {
-        let f = OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&meta_path)
-            .map_err(VolumeError::io(&meta_path))?;
-        // The octree in pieces (its bytes would double the octree's memory), its chunk table,
-        // then the header with the table's checksum.
-        let mut table = voxcast_format::ChunkTableBuilder::new();
-        let mut pos = voxcast_format::HEADER_BYTES as u64;
-        let mut buf = vec![0u8; OCTREE_CHUNK_NODES * NODE_BYTES];
-        for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
-            let bytes = &mut buf[..nodes.len() * NODE_BYTES];
-            for (n, rec) in nodes.iter().zip(bytes.chunks_exact_mut(NODE_BYTES)) {
-                n.encode(rec);
-                table.add(n, rec);
-            }
-            f.write_all_at(bytes, pos).map_err(|e| write_error(&meta_path, e))?;
-            pos += bytes.len() as u64;
-        }
-        let (table, crc) = table.finish(data_bytes);
-        f.write_all_at(&table, pos).map_err(|e| write_error(&meta_path, e))?;
-        let header = Header {
-            octree_crc: crc,
-            ..header
-        };
-        f.write_all_at(&header.encode(geometry), 0)
-            .map_err(|e| write_error(&meta_path, e))?;
-        f.sync_all().map_err(|e| write_error(&meta_path, e))?;
+    let mut meta = MetaWriter::create(tmp_path.join(META_FILE))?;
+    // The octree in pieces (its bytes would double the octree's memory).
+    for nodes in tree.nodes.chunks(OCTREE_CHUNK_NODES) {
+        meta.push(nodes)?;
     }
+    meta.finish(header, geometry)?;
     fsync_dir(tmp_path)
 }
 
