@@ -9,6 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyString};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
 use voxcast_render::{Camera as RCamera, Clip, Image, Isa, Projection, RenderSettings, TransferFunction as RTf};
 use voxcast_volume::TreeVolume;
@@ -392,11 +393,17 @@ impl Dataset {
     /// `lod_rule` picks how LOD frames choose levels (`"both"`: pixel footprint and opacity,
     /// `"opacity"`, `"footprint"`), `lod_bias` shifts the footprint level, `supersample=K`
     /// traces K x K rays per pixel (1, 2, 4 or 8). The GIL is released while rendering.
+    ///
+    /// `overlays=[ds, ...]` draws other single-channel datasets of the same grid in the same pass
+    /// (a segmentation over its scan): a label dataset with `label_colors` (`{id: (r, g, b, a)}`)
+    /// and `labels_visible` (ids), which apply to every label layer, an intensity one with the
+    /// next of `overlay_tfs` (default the channel colour ramps).
     #[pyo3(signature = (camera=None, tf=None, size=(512, 512), *, quality=None, lossless=false, level=None,
         step=0.5, termination=0.01, renderer="simd", preintegration=true, background=(0.0, 0.0, 0.0),
         range=None, threads=None, skip_empty=true, homogeneous=true, level_step=true, prefetch=true, isa=None,
         budget=None, mode="dvr", iso=None, shading=false, gradient_opacity=false, crop=None, clip_planes=None,
-        lod_rule="both", lod_bias=0.0, supersample=1, channels=None, tfs=None))]
+        lod_rule="both", lod_bias=0.0, supersample=1, channels=None, tfs=None, overlays=None, overlay_tfs=None,
+        label_colors=None, labels_visible=None))]
     #[allow(clippy::too_many_arguments)]
     fn render<'py>(
         &self,
@@ -431,6 +438,10 @@ impl Dataset {
         supersample: u32,
         channels: Option<Vec<usize>>,
         tfs: Option<Vec<Bound<'py, PyAny>>>,
+        overlays: Option<Vec<Bound<'py, Dataset>>>,
+        overlay_tfs: Option<Vec<Bound<'py, PyAny>>>,
+        label_colors: Option<std::collections::BTreeMap<i64, (f64, f64, f64, f64)>>,
+        labels_visible: Option<Vec<i64>>,
     ) -> PyResult<Bound<'py, PyAny>> {
         // Which channels, and one TF each (docs/rendering.md, "Several channels").
         let count = self.all.len();
@@ -471,6 +482,49 @@ impl Dataset {
             Some(list) => Some(list.iter().map(|t| tf_arg(py, t)).collect::<PyResult<_>>()?),
             None if chosen.len() > 1 => Some((0..chosen.len()).map(voxcast_render::channels::default_tf).collect()),
             None => None,
+        };
+        // Overlays: single-channel datasets, each a layer after the channels.
+        let overlays: Vec<Arc<TreeVolume>> = overlays
+            .unwrap_or_default()
+            .iter()
+            .map(|d| {
+                let d = d.get();
+                if d.all.len() > 1 {
+                    return Err(PyValueError::new_err(format!(
+                        "overlays takes single-channel datasets; one has {} channels",
+                        d.all.len()
+                    )));
+                }
+                Ok(d.vol.clone())
+            })
+            .collect::<PyResult<_>>()?;
+        let intensity = overlays.iter().filter(|o| !o.header().labels).count();
+        let overlay_tfs: Vec<RTf> = match &overlay_tfs {
+            Some(list) if list.len() != intensity => {
+                return Err(PyValueError::new_err(format!(
+                    "overlay_tfs has {} transfer functions for {intensity} intensity overlays",
+                    list.len()
+                )))
+            }
+            Some(list) => list.iter().map(|t| tf_arg(py, t)).collect::<PyResult<_>>()?,
+            None => (0..intensity)
+                .map(|k| voxcast_render::channels::default_tf(chosen.len() + k))
+                .collect(),
+        };
+        let label_table = if label_colors.is_none() && labels_visible.is_none() {
+            None
+        } else {
+            let mut t = voxcast_render::LabelTable::default();
+            for (id, (r, g, b, a)) in label_colors.unwrap_or_default() {
+                if [r, g, b].iter().any(|c| !(0.0..=1.0).contains(c)) || !(a.is_finite() && a >= 0.0) {
+                    return Err(PyValueError::new_err(format!(
+                        "label_colors[{id}]: colour must be in [0, 1] and a finite and >= 0"
+                    )));
+                }
+                t.entries.insert(id, [r, g, b, a]);
+            }
+            t.visible = labels_visible.map(|v| v.into_iter().collect());
+            Some(t)
         };
         let budget = match budget {
             None => voxcast_render::Budget::Auto,
@@ -550,16 +604,34 @@ impl Dataset {
         .shading(shading, gradient_opacity)
         .build(self.vol.geometry().level_count())
         .map_err(invalid)?;
+        let settings = RenderSettings {
+            labels: label_table.or(settings.labels),
+            ..settings
+        };
         let vol = &*self.all[chosen[0]];
         let vols: Vec<&TreeVolume> = chosen.iter().map(|&c| &*self.all[c]).collect();
-        let layers: Vec<voxcast_render::Layer<'_>> = match &layer_tfs {
+        let mut layers: Vec<voxcast_render::Layer<'_>> = match &layer_tfs {
             Some(list) if chosen.len() > 1 => vols
                 .iter()
                 .zip(list)
-                .map(|(vol, tf)| voxcast_render::Layer { vol, tf, range: None })
+                .map(|(vol, tf)| voxcast_render::Layer::new(vol, tf))
                 .collect(),
+            _ if !overlays.is_empty() => vec![voxcast_render::Layer::new(vol, &tf)],
             _ => Vec::new(),
         };
+        let mut next_tf = overlay_tfs.iter();
+        for (k, o) in overlays.iter().enumerate() {
+            // A label layer's colours come from the label table; its `tf` is not read.
+            let otf = if o.header().labels {
+                &tf
+            } else {
+                next_tf.next().expect("one per intensity overlay")
+            };
+            layers.push(voxcast_render::Layer {
+                dataset: k as u32 + 1,
+                ..voxcast_render::Layer::new(o, otf)
+            });
+        }
         let cancel = settings.cancel.clone().expect("set above");
         // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
         // and raises the render's cancel flag when one arrives.
@@ -591,7 +663,12 @@ impl Dataset {
         let result = result.map_err(|_| VoxcastError::new_err("the render thread panicked"))?;
         let (img, stats) = result.map_err(invalid)?;
         // A brick that failed its checksum was drawn as zeros: raise instead of returning it.
-        if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
+        if let Some(e) = vols
+            .iter()
+            .copied()
+            .chain(overlays.iter().map(|o| &**o))
+            .find_map(|v| v.read_error())
+        {
             return Err(VoxcastError::new_err(format!("{e}; no image returned")));
         }
         let (h, w) = (img.height as usize, img.width as usize);

@@ -56,3 +56,34 @@ def test_render_composites_channels_in_one_pass(two):
         ds.render(channels=[0, 1], tf=gray)
     with pytest.raises(ValueError, match="does not exist"):
         ds.render(channels=[3])
+
+
+def test_a_label_overlay_draws_over_its_scan(tmp_path):
+    """Issue 21 item 2: a segmentation (u8, converted with labels=True) over a u16 scan, as
+    another layer of one pass; hidden ids change nothing, and a colour table recolours them."""
+    z, y, x = np.ogrid[0:36, 0:34, 0:32]
+    r2 = (x - 16.0) ** 2 + (y - 17.0) ** 2 + (z - 18.0) ** 2
+    scan = np.where(r2 < 144, 30000 + 200 * x, 0).astype(np.uint16)
+    seg = np.where(r2 < 25, 3, 0).astype(np.uint8)
+    voxcast.convert(scan, tmp_path / "scan", brick=16)
+    voxcast.convert(seg, tmp_path / "seg", brick=16, labels=True)
+    ds, labels = voxcast.open(tmp_path / "scan"), voxcast.open(tmp_path / "seg")
+    kw = dict(size=(40, 32), renderer="scalar", tf="gray")
+    alone = ds.render(overlays=[labels], labels_visible=[7], **kw)
+    over = ds.render(overlays=[labels], label_colors={3: (1.0, 0.0, 0.0, 60.0)}, **kw)
+    blue = ds.render(overlays=[labels], label_colors={3: (0.0, 0.0, 1.0, 60.0)}, **kw)
+    assert alone.stats["channels"][1]["bricks"] == 0
+    assert over.stats["channels"][1]["dataset"] == 1 and over.stats["channels"][1]["bricks"] > 0
+    assert not np.array_equal(over, alone) and not np.array_equal(over, blue)
+    assert int(over[..., 0].sum()) > int(blue[..., 0].sum())
+    with pytest.raises(ValueError, match="share the grid"):
+        ds.render(overlays=[_small(tmp_path)], size=(8, 8))
+    with pytest.raises(ValueError, match="overlay_tfs has 1"):
+        ds.render(overlays=[labels], overlay_tfs=["hot"], size=(8, 8))
+    with pytest.raises(ValueError, match="label_colors"):
+        ds.render(overlays=[labels], label_colors={3: (2.0, 0.0, 0.0, 1.0)}, size=(8, 8))
+
+
+def _small(tmp_path):
+    voxcast.convert(np.ones((8, 8, 8), np.uint8), tmp_path / "small", brick=16)
+    return voxcast.open(tmp_path / "small")

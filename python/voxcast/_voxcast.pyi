@@ -134,6 +134,10 @@ class Dataset:
         supersample: int = 1,
         channels: Optional[list[int]] = None,  # None: every channel
         tfs: Optional[list[Union[TransferFunction, str, "os.PathLike[str]"]]] = None,  # one per channel
+        overlays: Optional[list["Dataset"]] = None,  # single-channel datasets on the same grid
+        overlay_tfs: Optional[list[Union[TransferFunction, str, "os.PathLike[str]"]]] = None,  # one per intensity overlay
+        label_colors: Optional[dict[int, Tuple[float, float, float, float]]] = None,  # id -> (r, g, b, a)
+        labels_visible: Optional[list[int]] = None,
     ) -> Image:
         """Render to an (h, w, 3) uint8 :class:`Image` (``size=(w, h)``) with ``.stats``.
         Give at most one of ``quality`` (per-ray LOD, larger is finer, default 1),

@@ -46,4 +46,10 @@ trap 'rm -rf "$work"' EXIT
 cat "$work/a.raw" "$work/b.raw" >"$work/two.raw" && rm "$work/a.raw" "$work/b.raw"
 printf 'NRRD0004\ntype: uint16\ndimension: 4\nsizes: 64 64 64 2\nkinds: domain domain domain list\nendian: little\nencoding: raw\ndata file: two.raw\n' >"$work/two.nhdr"
 "$bin" convert "$work/two.nhdr" -o "$work/two-channels" >/dev/null
-node "$e2e/e2e.mjs" "$bin" "$work/ct-192" "$e2e/viewer.png" "$work/two-channels"
+# A label overlay on the demo's grid (issue 21 item 2): an 8-bit CT-like volume converted as labels.
+read -r dims brick < <("$bin" info "$work/ct-192" --json |
+  python3 -c 'import json,sys; i = json.load(sys.stdin); print(",".join(map(str, i["dims"])), i["brick"])')
+"$bin" generate ct -o "$work/seg.raw" --dims "$dims" --dtype u8 --seed 4 >/dev/null
+"$bin" convert "$work/seg.raw" --dims "$dims" --dtype u8 --brick "$brick" --labels -o "$work/seg" >/dev/null
+rm "$work/seg.raw"
+node "$e2e/e2e.mjs" "$bin" "$work/ct-192" "$e2e/viewer.png" "$work/two-channels" "$work/seg"

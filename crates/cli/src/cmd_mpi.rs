@@ -113,6 +113,9 @@ pub fn render(a: Args) -> Result<()> {
         let access = if a.view.no_mmap { Access::Read } else { Access::Mmap };
         let opened = TreeVolume::open_with(&a.input, access)
             .map_err(|e| format!("cannot open dataset {}: {e}", a.input.display()));
+        if !a.view.overlay.is_empty() {
+            bail!("--mpi renders one dataset; render --overlay without --mpi");
+        }
         if a.view.channels.is_some() || opened.as_ref().is_ok_and(|v| v.channel_count() > 1) {
             bail!("--mpi renders single-channel datasets; render several channels (--channels) without --mpi");
         }

@@ -154,6 +154,15 @@ pub struct ViewArgs {
     /// them). One channel renders exactly as a single-channel dataset.
     #[arg(long, value_name = "C,C,...", value_delimiter = ',')]
     pub channels: Option<Vec<u32>>,
+    /// Another dataset on the same grid (same dims and brick size) drawn in the same pass, after
+    /// the channels, e.g. a segmentation over its image. A label dataset draws with
+    /// --label-colors and --labels-visible; an intensity one with --overlay-tf. Repeatable.
+    #[arg(long, value_name = "DATASET")]
+    pub overlay: Vec<PathBuf>,
+    /// Transfer functions of the intensity overlays, one per --overlay that is not a label
+    /// dataset, comma-separated (default: the channel ramps after the main dataset's).
+    #[arg(long, value_name = "FILE|PRESET,...")]
+    pub overlay_tf: Option<String>,
     /// Values mapped to TF keys 0 and 1 (default: the type's range; data min..max for floats).
     #[arg(long, value_name = "LO,HI", value_parser = parse_pair, allow_hyphen_values = true)]
     pub range: Option<[f64; 2]>,
@@ -411,12 +420,12 @@ pub fn print_stats(s: &RenderStats) {
         human_bytes(s.bytes_touched)
     );
     for c in &s.channels {
-        println!(
-            "  channel {:<3}   {} bricks, {}",
-            c.channel,
-            c.bricks,
-            human_bytes(c.bytes)
-        );
+        let what = if c.dataset == 0 {
+            format!("channel {:<3}", c.channel)
+        } else {
+            format!("overlay {:<3}", c.dataset)
+        };
+        println!("  {what}   {} bricks, {}", c.bricks, human_bytes(c.bytes));
     }
     match s.budget_bytes {
         None => println!("budget          none"),
@@ -515,7 +524,11 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
         }
     }
     let settings = view.settings(first.geometry().level_count())?;
-    if chosen.len() == 1 {
+    let overlays = open_overlays(&view.overlay, access)?;
+    if view.overlay_tf.is_some() && overlays.iter().all(|o| o.header().labels) {
+        bail!("--overlay-tf is for intensity overlays, and no --overlay names one");
+    }
+    if chosen.len() == 1 && overlays.is_empty() {
         if view.tf.as_deref().is_some_and(|t| t.contains(',')) && view.channels.is_some() {
             bail!("--tf gives several transfer functions but --channels one channel");
         }
@@ -544,20 +557,78 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
                 .map(|s| TransferFunction::load(s))
                 .collect::<Result<_, _>>()?
         }
+        // One channel under overlays keeps its single-channel default (bone).
+        None if chosen.len() == 1 => vec![TransferFunction::load(view.tf_spec())?],
         None => (0..chosen.len()).map(default_tf).collect(),
     };
-    let vols: Vec<TreeVolume> = chosen.iter().map(|&c| open(c)).collect::<Result<_>>()?;
-    let layers: Vec<Layer<'_>> = vols
+    let opened: Vec<Option<TreeVolume>> = chosen
         .iter()
-        .zip(&tfs)
-        .map(|(vol, tf)| Layer { vol, tf, range: None })
-        .collect();
+        .map(|&c| if c == 0 { Ok(None) } else { open(c).map(Some) })
+        .collect::<Result<_>>()?;
+    let vols: Vec<&TreeVolume> = opened.iter().map(|v| v.as_ref().unwrap_or(&first)).collect();
+    // Intensity overlays take --overlay-tf's entries in order, else the ramps after the channels'.
+    let intensity = overlays.iter().filter(|o| !o.header().labels).count();
+    let overlay_tfs: Vec<TransferFunction> = match &view.overlay_tf {
+        Some(list) => {
+            let specs: Vec<&str> = list.split(',').map(str::trim).collect();
+            if specs.len() != intensity {
+                bail!(
+                    "--overlay-tf gives {} transfer function{} for {intensity} intensity overlay{}",
+                    specs.len(),
+                    if specs.len() == 1 { "" } else { "s" },
+                    if intensity == 1 { "" } else { "s" }
+                );
+            }
+            specs
+                .iter()
+                .map(|s| TransferFunction::load(s))
+                .collect::<Result<_, _>>()?
+        }
+        None => (0..intensity).map(|k| default_tf(chosen.len() + k)).collect(),
+    };
+    let label_tf = default_tf(0);
+    let mut layers: Vec<Layer<'_>> = vols.iter().zip(&tfs).map(|(vol, tf)| Layer::new(vol, tf)).collect();
+    let mut next_tf = overlay_tfs.iter();
+    for (k, o) in overlays.iter().enumerate() {
+        let tf = if o.header().labels {
+            &label_tf
+        } else {
+            next_tf.next().expect("one per intensity overlay")
+        };
+        layers.push(Layer {
+            dataset: k as u32 + 1,
+            ..Layer::new(o, tf)
+        });
+    }
     let (img, stats) = render_channels(&layers, &view.camera(), &settings)?;
-    if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
+    if let Some(e) = vols.iter().copied().chain(&overlays).find_map(|v| v.read_error()) {
         bail!("{e}; no image written");
     }
     paths::write_png(&img, out)?;
     Ok(stats)
+}
+
+/// The datasets of `--overlay`: each a single-channel dataset (its channel 0).
+fn open_overlays(paths: &[PathBuf], access: Access) -> Result<Vec<TreeVolume>> {
+    paths
+        .iter()
+        .map(|p| {
+            let what = paths::classify(p);
+            if !matches!(what, Input::Dataset) {
+                bail!("--overlay: {}", paths::not_a_dataset(p, &what, false));
+            }
+            let vol =
+                TreeVolume::open_with(p, access).with_context(|| format!("cannot open overlay {}", p.display()))?;
+            if vol.channel_count() > 1 {
+                bail!(
+                    "--overlay takes single-channel datasets; {} has {} channels",
+                    p.display(),
+                    vol.channel_count()
+                );
+            }
+            Ok(vol)
+        })
+        .collect()
 }
 
 pub fn run(a: Args) -> Result<()> {

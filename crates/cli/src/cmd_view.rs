@@ -25,6 +25,10 @@ pub struct Args {
     /// Read bricks with plain reads instead of a memory map (network filesystems, untrusted files).
     #[arg(long)]
     pub no_mmap: bool,
+    /// Another dataset on the same grid shown as one more layer of the channel list, e.g. a
+    /// segmentation (label dataset) over its scan. Repeatable.
+    #[arg(long, value_name = "DATASET")]
+    pub overlay: Vec<PathBuf>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -36,10 +40,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         } else {
             voxcast_volume::Access::Mmap
         },
+        overlays: args.overlay.clone(),
         ..Default::default()
     };
     // One line for a path that is not a dataset, before the server starts.
     drop(crate::paths::open_dataset(&args.dataset, voxcast_volume::Access::Mmap)?);
+    for o in &args.overlay {
+        let what = crate::paths::classify(o);
+        if !matches!(what, crate::paths::Input::Dataset) {
+            anyhow::bail!("--overlay: {}", crate::paths::not_a_dataset(o, &what, false));
+        }
+    }
     let dataset = args.dataset.clone();
     Viewer::run_blocking(&args.dataset, config, |viewer| {
         let url = viewer.url();

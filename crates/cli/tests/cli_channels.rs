@@ -137,3 +137,112 @@ fn vector_components_become_channels_and_render_together() {
         assert!(!d.join("bad.png").exists());
     }
 }
+
+/// Issue 21 item 2 end to end: a segmentation converted with `--labels` draws over its scan with
+/// `--overlay`, coloured by `--label-colors` and filtered by `--labels-visible`; an overlay of
+/// another grid, a multichannel overlay and a miscounted `--overlay-tf` each give one line.
+#[test]
+fn a_label_overlay_draws_over_its_scan() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let dims = [24usize, 22, 20];
+    let mut scan = Vec::new();
+    let mut seg = Vec::new();
+    for z in 0..dims[2] as i32 {
+        for y in 0..dims[1] as i32 {
+            for x in 0..dims[0] as i32 {
+                let r2 = (x - 12).pow(2) + (y - 11).pow(2) + (z - 10).pow(2);
+                scan.extend_from_slice(&(if r2 < 81 { 30000u16 + 300 * x as u16 } else { 0 }).to_le_bytes());
+                seg.push(if r2 < 16 { 4u8 } else { 0 });
+            }
+        }
+    }
+    std::fs::write(d.join("scan.raw"), &scan).unwrap();
+    std::fs::write(d.join("seg.raw"), &seg).unwrap();
+    let grid = ["--dims", "24,22,20", "--brick", "16"];
+    ok(
+        &[&["convert", "scan.raw", "--dtype", "u16", "-o", "scan"][..], &grid[..]].concat(),
+        d,
+    );
+    ok(
+        &[
+            &["convert", "seg.raw", "--dtype", "u8", "--labels", "-o", "seg"][..],
+            &grid[..],
+        ]
+        .concat(),
+        d,
+    );
+    std::fs::write(d.join("colors.txt"), "4 1 0 0 50\n").unwrap();
+    let r = ["--size", "40x32", "--tf", "gray"];
+    ok(&[&["render", "scan", "-o", "alone.png"][..], &r[..]].concat(), d);
+    let s = ok(
+        &[
+            &[
+                "render",
+                "scan",
+                "--overlay",
+                "seg",
+                "--label-colors",
+                "colors.txt",
+                "-o",
+                "over.png",
+                "--stats-json",
+            ][..],
+            &r[..],
+        ]
+        .concat(),
+        d,
+    );
+    let stats: serde_json::Value = serde_json::from_str(&s).unwrap();
+    assert_eq!(stats["channels"][1]["dataset"], 1);
+    assert!(stats["channels"][1]["bricks"].as_u64().unwrap() > 0);
+    ok(
+        &[
+            &[
+                "render",
+                "scan",
+                "--overlay",
+                "seg",
+                "--labels-visible",
+                "7",
+                "-o",
+                "hidden.png",
+            ][..],
+            &r[..],
+        ]
+        .concat(),
+        d,
+    );
+    let png = |n: &str| std::fs::read(d.join(n)).unwrap();
+    assert_ne!(png("over.png"), png("alone.png"), "the overlay shows");
+    assert_ne!(png("over.png"), png("hidden.png"), "--labels-visible hides id 4");
+
+    // Bad overlays: one line, nonzero exit, no image.
+    std::fs::write(d.join("half.raw"), &scan[..scan.len() / 2]).unwrap();
+    ok(
+        &[
+            "convert", "half.raw", "--dtype", "u16", "--dims", "24,22,10", "-o", "half",
+        ],
+        d,
+    );
+    for (args, says) in [
+        (&["--overlay", "half"][..], "share the grid"),
+        (&["--overlay", "scan.raw"][..], "--overlay:"),
+        (
+            &["--overlay", "seg", "--overlay-tf", "hot"][..],
+            "no --overlay names one",
+        ),
+        (
+            &["--overlay", "scan", "--overlay-tf", "hot,gray"][..],
+            "2 transfer functions for 1",
+        ),
+        (&["--overlay", "seg", "--mode", "mip"][..], "DVR only"),
+        (&["--overlay", "seg", "--budget", "10M"][..], "does not bind"),
+    ] {
+        let bad = voxcast(&[&["render", "scan", "-o", "bad.png"][..], args].concat(), d);
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(!bad.status.success() && err.contains(says), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(!d.join("bad.png").exists());
+    }
+}

@@ -17,13 +17,21 @@
 //!   maximum (as one slab of world length 1, like one channel's MIP), clamped to 1, with
 //!   transmittance the product of the channels'.
 //!
+//! A layer may also come from another dataset of the same grid (dims and brick size; voxel type,
+//! layout and the label flag may differ): an **overlay**, typically a label volume (a
+//! segmentation) over an intensity image. A label layer samples the nearest voxel, looks its id
+//! up in its label table (docs/rendering.md, "Label volumes") and composites like any channel.
+//! Pre-integration applies to the layers that have it: in a step where some do and a label layer
+//! absorbs too, the label's entry is taken at the step's far end over the step's length.
+//!
 //! This path runs one ray at a time (scalar), over tiles in parallel; one channel renders through
 //! [`crate::render`] and its vector kernels as before. Not here (refused with a message):
-//! shading, label datasets, MinIP and isosurfaces; the brick budget and the prefetch pass do not
-//! steer it (the page cache still holds what it reads).
+//! shading, MinIP and isosurfaces, label layers in MIP, and a byte budget (`Budget::Bytes`); the
+//! prefetch pass does not steer it (the page cache still holds what it reads).
 
 use crate::frame::{Footprint, Frame};
 use crate::kernel::{indexer_fits, Sampler};
+use crate::labels::LabelTable;
 use crate::lanes::Isa;
 use crate::packet::{composite, grid, Counters, NodeSet, Packet};
 use crate::settings::{cancelled, value_range, Lod, Mode, RenderSettings, RendererKind, World};
@@ -34,20 +42,41 @@ use crate::trace::{node_error, node_error_rate, relative_error, stays};
 use crate::transfer::{TfTables, TransferFunction};
 use crate::{clip, partial::FrameOutput, Camera, Image, RenderError, RenderStats, LOD_ERROR_ALLOWANCE};
 use std::time::Instant;
-use voxcast_format::{DType, Voxel};
+use voxcast_format::{DType, Header};
 use voxcast_volume::TreeVolume;
 
 /// Most channels one frame composites.
 pub const MAX_VISIBLE_CHANNELS: usize = 16;
 
-/// One visible channel of a frame: its volume (a channel of the dataset), transfer function
-/// and, optionally, the value range its TF keys map to (default as for one channel:
-/// `RenderSettings::range`, then the TF's own, the type's range, the channel's data range).
+/// One visible layer of a frame: its volume (a channel of the dataset, or of an overlay dataset
+/// on the same grid), transfer function and, optionally, the value range its TF keys map to
+/// (default as for one channel: `RenderSettings::range`, then the TF's own, the type's range,
+/// the channel's data range).
+///
+/// A label volume's layer ignores `tf`: its colours come from `labels` (default
+/// `RenderSettings::labels`, then stable colours by id), and `range` picks the ids it colours
+/// (default its own ids; `RenderSettings::range` is the intensity layers' and is not used).
 #[derive(Clone, Copy)]
 pub struct Layer<'a> {
     pub vol: &'a TreeVolume,
     pub tf: &'a TransferFunction,
     pub range: Option<[f64; 2]>,
+    pub labels: Option<&'a LabelTable>,
+    /// Which dataset of the frame it comes from (0 the main one, 1.. overlays), for the stats.
+    pub dataset: u32,
+}
+
+impl<'a> Layer<'a> {
+    /// A layer of the frame's main dataset with its transfer function and default range.
+    pub fn new(vol: &'a TreeVolume, tf: &'a TransferFunction) -> Layer<'a> {
+        Layer {
+            vol,
+            tf,
+            range: None,
+            labels: None,
+            dataset: 0,
+        }
+    }
 }
 
 /// The default colour of channel `c` when no transfer function is given: green, magenta, cyan,
@@ -76,7 +105,8 @@ pub fn default_tf(c: usize) -> TransferFunction {
     .expect("constant points are valid")
 }
 
-/// Render the channels `layers` of one dataset in one pass (see the module docs).
+/// Render the channels `layers` (of one dataset, or of datasets on the same grid) in one pass
+/// (see the module docs).
 pub fn render_channels(
     layers: &[Layer<'_>],
     camera: &Camera,
@@ -93,12 +123,7 @@ pub fn render_channels(
     }
     let h0 = first.vol.header();
     for l in layers {
-        let h = l.vol.header();
-        if h.dims != h0.dims || h.brick != h0.brick || h.dtype != h0.dtype || h.layout != h0.layout {
-            return Err(RenderError::Invalid(
-                "the channels of one frame must be channels of one dataset (same dims, bricks and type)".into(),
-            ));
-        }
+        check_same_grid(h0, l.vol.header(), settings.world == World::Physical)?;
     }
     settings.validate_for(first.vol.geometry().level_count())?;
     if !matches!(settings.mode, Mode::Dvr | Mode::Mip) {
@@ -111,18 +136,80 @@ pub fn render_channels(
             "shading is not available with several channels yet".into(),
         ));
     }
-    if h0.labels {
+    if matches!(settings.budget, crate::Budget::Bytes(_)) {
         return Err(RenderError::Invalid(
-            "a label dataset renders one channel at a time (--channels with one entry)".into(),
+            "a brick budget does not bind a frame of several layers yet: leave the budget at auto or none".into(),
         ));
     }
-    match h0.dtype {
-        DType::U8 => run::<u8>(layers, camera, settings),
-        DType::I8 => run::<i8>(layers, camera, settings),
-        DType::U16 => run::<u16>(layers, camera, settings),
-        DType::I16 => run::<i16>(layers, camera, settings),
-        DType::U32 => run::<u32>(layers, camera, settings),
-        DType::F32 => run::<f32>(layers, camera, settings),
+    if settings.mode == Mode::Mip && layers.iter().any(|l| l.vol.header().labels) {
+        return Err(RenderError::Invalid(
+            "a label layer composites in DVR only (a maximum of ids means nothing)".into(),
+        ));
+    }
+    run(layers, camera, settings)
+}
+
+/// Whether a layer of header `h` can join a frame whose first layer has header `h0`: the same
+/// dims and brick size (they share the octree's node numbering) and, since an overlay comes
+/// from another file, the same spacing (and with `physical` the same affine) to a relative 1e-4
+/// of the writer's rounding. Voxel type, layout and the label flag may differ.
+pub fn check_same_grid(h0: &Header, h: &Header, physical: bool) -> Result<(), RenderError> {
+    if h.dims != h0.dims || h.brick != h0.brick {
+        return Err(RenderError::Invalid(format!(
+            "the layers of one frame must share the grid: {}x{}x{} voxels in bricks of {} against {}x{}x{} in bricks of {}",
+            h.dims[0], h.dims[1], h.dims[2], h.brick, h0.dims[0], h0.dims[1], h0.dims[2], h0.brick
+        )));
+    }
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * a.abs().max(b.abs()) || (a - b).abs() < 1e-9;
+    if !(0..3).all(|a| close(h.spacing[a], h0.spacing[a])) {
+        return Err(RenderError::Invalid(format!(
+            "the layers of one frame must share the voxel spacing: {:?} against {:?}",
+            h.spacing, h0.spacing
+        )));
+    }
+    if physical && !(0..3).all(|r| (0..4).all(|c| close(h.affine[r][c], h0.affine[r][c]))) {
+        return Err(RenderError::Invalid(
+            "the layers of one frame must share the orientation (affine) for --world physical".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// A brick of any voxel type, ready for scalar sampling: the layers of one frame may differ in
+/// type (an 8-bit segmentation over a 16-bit image).
+enum AnySampler<'a> {
+    U8(Sampler<'a, u8>),
+    I8(Sampler<'a, i8>),
+    U16(Sampler<'a, u16>),
+    I16(Sampler<'a, i16>),
+    U32(Sampler<'a, u32>),
+    F32(Sampler<'a, f32>),
+}
+
+impl<'a> AnySampler<'a> {
+    /// Node `ni`'s brick of `f`'s volume (nearest sampling for a label volume).
+    fn new(f: &Frame<'a>, ni: usize, edge: usize) -> AnySampler<'a> {
+        let (vol, fits, near) = (f.vol, f.ix_fits, f.tables.nearest());
+        match vol.header().dtype {
+            DType::U8 => AnySampler::U8(Sampler::new(vol.brick(ni), edge, fits, near)),
+            DType::I8 => AnySampler::I8(Sampler::new(vol.brick(ni), edge, fits, near)),
+            DType::U16 => AnySampler::U16(Sampler::new(vol.brick(ni), edge, fits, near)),
+            DType::I16 => AnySampler::I16(Sampler::new(vol.brick(ni), edge, fits, near)),
+            DType::U32 => AnySampler::U32(Sampler::new(vol.brick(ni), edge, fits, near)),
+            DType::F32 => AnySampler::F32(Sampler::new(vol.brick(ni), edge, fits, near)),
+        }
+    }
+
+    #[inline(always)]
+    fn sample(&self, p: [f32; 3]) -> f32 {
+        match self {
+            AnySampler::U8(s) => s.sample(p),
+            AnySampler::I8(s) => s.sample(p),
+            AnySampler::U16(s) => s.sample(p),
+            AnySampler::I16(s) => s.sample(p),
+            AnySampler::U32(s) => s.sample(p),
+            AnySampler::F32(s) => s.sample(p),
+        }
     }
 }
 
@@ -135,26 +222,33 @@ struct Mc<'a> {
 /// The channels of a node: bit `c` set for each channel still visible.
 type Visible = u32;
 
-fn run<T: Voxel>(
-    layers: &[Layer<'_>],
-    camera: &Camera,
-    settings: &RenderSettings,
-) -> Result<(Image, RenderStats), RenderError> {
+fn run(layers: &[Layer<'_>], camera: &Camera, settings: &RenderSettings) -> Result<(Image, RenderStats), RenderError> {
     let start = Instant::now();
     let vol0 = layers[0].vol;
     let h = vol0.header();
-    let ranges: Vec<[f64; 2]> = layers
-        .iter()
-        .map(|l| {
-            l.range
-                .unwrap_or_else(|| value_range(settings, l.tf, h.dtype, l.vol.value_range()))
-        })
-        .collect();
-    let tables: Vec<TfTables> = layers
-        .iter()
-        .zip(&ranges)
-        .map(|(l, r)| TfTables::new(l.tf, r[0], r[1], settings.preintegration))
-        .collect();
+    // Per layer: the value range its keys map to and its tables (a label layer's from its table).
+    let mut ranges = Vec::with_capacity(layers.len());
+    let mut tables = Vec::with_capacity(layers.len());
+    for l in layers {
+        let lh = l.vol.header();
+        if lh.labels {
+            let own = if lh.value_min <= lh.value_max {
+                [lh.value_min, lh.value_max]
+            } else {
+                [0.0, 0.0]
+            };
+            let table = l.labels.or(settings.labels.as_ref()).cloned().unwrap_or_default();
+            let (range, t) = crate::label_tables(l.range.unwrap_or(own), &table)?;
+            ranges.push(range);
+            tables.push(t);
+        } else {
+            let range = l
+                .range
+                .unwrap_or_else(|| value_range(settings, l.tf, lh.dtype, l.vol.value_range()));
+            tables.push(TfTables::new(l.tf, range[0], range[1], settings.preintegration));
+            ranges.push(range);
+        }
+    }
     let space = match settings.world {
         World::Index => Space::new(h.dims, h.spacing, settings.step),
         World::Physical => Space::physical(h.dims, &h.affine, settings.step),
@@ -167,7 +261,6 @@ fn run<T: Voxel>(
     let ss = settings.supersample;
     let (rw, rh) = (w * ss, hgt * ss);
     let footprint = Footprint::new(camera, &space, rh, settings.lod_bias);
-    let ix_fits = indexer_fits(vol0.indexer(), vol0.geometry().brick() as usize);
     let frames: Vec<Frame<'_>> = (0..layers.len())
         .map(|c| Frame {
             vol: layers[c].vol,
@@ -186,7 +279,7 @@ fn run<T: Voxel>(
                 Lod::Quality(q) => LOD_ERROR_ALLOWANCE / q,
                 _ => 0.0,
             },
-            ix_fits,
+            ix_fits: indexer_fits(layers[c].vol.indexer(), vol0.geometry().brick() as usize),
             budget: None,
             inv_range: (1.0 / (ranges[c][1] - ranges[c][0])) as f32,
         })
@@ -209,10 +302,10 @@ fn run<T: Voxel>(
                     let sign = pk.sign(0);
                     let top = vol0.top_level();
                     if settings.mode == Mode::Dvr {
-                        mc.dvr::<T>(&mut pk, top, [0; 3], all, sign, cn);
+                        mc.dvr(&mut pk, top, [0; 3], all, sign, cn);
                     } else {
                         let mut max = [None; MAX_VISIBLE_CHANNELS];
-                        mc.mip::<T>(&pk, top, [0; 3], all, sign, &mut max, cn);
+                        mc.mip(&pk, top, [0; 3], all, sign, &mut max, cn);
                         mc.finish_mip(&mut pk, &max);
                     }
                 }
@@ -253,6 +346,7 @@ fn run<T: Voxel>(
         }
         per_channel.push(ChannelStats {
             channel: l.vol.channel(),
+            dataset: l.dataset,
             bricks,
             bytes,
         });
@@ -294,7 +388,7 @@ impl Mc<'_> {
 
     /// DVR through node (level `l`, brick `b`) for the channels `vis`, front to back.
     #[allow(clippy::too_many_arguments)]
-    fn dvr<T: Voxel>(&self, pk: &mut Packet<1>, l: usize, b: [u64; 3], vis: Visible, sign: u8, cn: &mut Counters) {
+    fn dvr(&self, pk: &mut Packet<1>, l: usize, b: [u64; 3], vis: Visible, sign: u8, cn: &mut Counters) {
         let f0 = &self.frames[0];
         let g = f0.vol.geometry();
         let ni = g.node_index(l, b) as usize;
@@ -341,7 +435,7 @@ impl Mc<'_> {
         if !here {
             for c in 0..8u8 {
                 if let Some(child) = g.child(l, b, c ^ sign) {
-                    self.dvr::<T>(pk, l - 1, child, vis, sign, cn);
+                    self.dvr(pk, l - 1, child, vis, sign, cn);
                 }
             }
             return;
@@ -351,11 +445,17 @@ impl Mc<'_> {
             cn.homogeneous += 1;
             self.constant_step(pk, ni, vis, ta, tb);
         } else {
-            let n = self.march::<T>(pk, ni, l, lo, vis, ta, tb);
+            let n = self.march(pk, ni, l, lo, vis, ta, tb);
             cn.samples += n;
             cn.level_samples[l] += n;
         }
         cn.level_opacity[l] += (before - pk.trans[0]) as f64;
+    }
+
+    /// Whether a step over the channels of `vis` integrates segments (some of them have
+    /// pre-integration tables) or takes point samples (none has).
+    fn preintegrated(&self, vis: Visible) -> bool {
+        self.each(vis).any(|c| self.frames[c].tables.preintegrated())
     }
 
     /// The channels of `vis`, in order.
@@ -372,7 +472,7 @@ impl Mc<'_> {
             let v = f.vol.node(ni).brick_min as f32;
             mix.add(f.tables.step(v, v));
         }
-        let len = if f0.tables.preintegrated() {
+        let len = if self.preintegrated(vis) {
             tb - ta
         } else {
             grid(pk.t0[0], f0.dt, ta, tb).1 * f0.dt
@@ -387,27 +487,18 @@ impl Mc<'_> {
     /// Step the ray through node `ni`'s bricks (one per channel of `vis`) on the sample grid,
     /// as the scalar kernel does for one channel. Returns the samples taken (over channels).
     #[allow(clippy::too_many_arguments)]
-    fn march<T: Voxel>(
-        &self,
-        pk: &mut Packet<1>,
-        ni: usize,
-        l: usize,
-        origin: [f32; 3],
-        vis: Visible,
-        ta: f32,
-        tb: f32,
-    ) -> u64 {
+    fn march(&self, pk: &mut Packet<1>, ni: usize, l: usize, origin: [f32; 3], vis: Visible, ta: f32, tb: f32) -> u64 {
         let f0 = &self.frames[0];
         let edge = f0.vol.geometry().brick() as usize;
         let chans: Vec<usize> = self.each(vis).collect();
-        let samplers: Vec<Sampler<'_, T>> = chans
+        let samplers: Vec<AnySampler<'_>> = chans
             .iter()
             .map(|&c| {
                 let f = &self.frames[c];
                 if !f.vol.node(ni).is_constant() {
                     f.touched.insert(ni);
                 }
-                Sampler::new(f.vol.brick::<T>(ni), edge, f.ix_fits, false)
+                AnySampler::new(f, ni, edge)
             })
             .collect();
         let h = if f0.settings.level_step {
@@ -425,8 +516,9 @@ impl Mc<'_> {
         let mut trans = pk.trans[0];
         let k = chans.len() as u64;
         let mut samples = 0u64;
-        if f0.tables.preintegrated() {
-            // The segment starts at the brick entry; the last one ends at the exit.
+        if self.preintegrated(vis) {
+            // The segment starts at the brick entry; the last one ends at the exit. A layer
+            // without pre-integration (a label layer) takes its entry at the segment's end.
             let mut prev = ta;
             let q = local(ta);
             let mut sf = [0f32; MAX_VISIBLE_CHANNELS];
@@ -441,7 +533,12 @@ impl Mc<'_> {
                 let mut mix = Mix::default();
                 for (j, s) in samplers.iter().enumerate() {
                     let v = s.sample(q);
-                    mix.add(self.frames[chans[j]].tables.preint(sf[j], v));
+                    let t = &self.frames[chans[j]].tables;
+                    mix.add(if t.preintegrated() {
+                        t.preint(sf[j], v)
+                    } else {
+                        t.point(v)
+                    });
                     sf[j] = v;
                 }
                 samples += k;
@@ -476,7 +573,7 @@ impl Mc<'_> {
 
     /// MIP through node (level `l`, brick `b`): each channel of `vis` raises its own maximum.
     #[allow(clippy::too_many_arguments)]
-    fn mip<T: Voxel>(
+    fn mip(
         &self,
         pk: &Packet<1>,
         l: usize,
@@ -520,7 +617,7 @@ impl Mc<'_> {
         if l > level {
             for c in 0..8u8 {
                 if let Some(child) = g.child(l, b, c ^ sign) {
-                    self.mip::<T>(pk, l - 1, child, vis, sign, max, cn);
+                    self.mip(pk, l - 1, child, vis, sign, max, cn);
                 }
             }
             return;
@@ -541,7 +638,7 @@ impl Mc<'_> {
             if !f.vol.node(ni).is_constant() {
                 f.touched.insert(ni);
             }
-            let s = Sampler::new(f.vol.brick::<T>(ni), edge, f.ix_fits, false);
+            let s = AnySampler::new(f, ni, edge);
             // The grid points inside (as one channel's MIP); NaN samples never win.
             for k in 0..count as u64 {
                 let v = s.sample(local(first + k as f32 * h));

@@ -128,23 +128,18 @@ pub fn render(
     }
 }
 
-/// The tables of a label dataset: ids from `--range`'s low end (default the smallest id) over
-/// at most [`labels::MAX_LABEL_SPAN`] consecutive ids, and the value range they cover.
-fn label_tables(settings: &RenderSettings, h: &voxcast_format::Header) -> Result<([f64; 2], TfTables), RenderError> {
-    let (lo, hi) = match settings.range {
-        Some([lo, hi]) => (lo, hi),
-        None if h.value_min <= h.value_max => (h.value_min, h.value_max),
-        None => (0.0, 0.0),
-    };
-    let (lo, hi) = (lo.floor(), hi.ceil());
+/// The tables of a label dataset colouring the ids of `range` (`[lo, hi]`, widened to whole
+/// ids; at most [`labels::MAX_LABEL_SPAN`] consecutive ids) with `table`, and the value range
+/// they cover.
+pub(crate) fn label_tables(range: [f64; 2], table: &LabelTable) -> Result<([f64; 2], TfTables), RenderError> {
+    let (lo, hi) = (range[0].floor(), range[1].ceil());
     if hi - lo >= labels::MAX_LABEL_SPAN as f64 {
         return Err(RenderError::Invalid(format!(
             "label ids span {lo}..={hi}, but one frame colours at most {} consecutive ids: choose them with --range LO,HI",
             labels::MAX_LABEL_SPAN
         )));
     }
-    let table = settings.labels.clone().unwrap_or_default();
-    let tables = TfTables::labels(&table, lo as i64);
+    let tables = TfTables::labels(table, lo as i64);
     Ok(([tables.lo, tables.hi], tables))
 }
 
@@ -213,7 +208,13 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     };
     let h = vol.header();
     let (range, tables) = if h.labels {
-        label_tables(settings, h)?
+        // Ids from `--range`'s low end (default the smallest id).
+        let range = match settings.range {
+            Some(r) => r,
+            None if h.value_min <= h.value_max => [h.value_min, h.value_max],
+            None => [0.0, 0.0],
+        };
+        label_tables(range, &settings.labels.clone().unwrap_or_default())?
     } else {
         // A channel's own range (the header's for a single-channel dataset).
         let range = value_range(settings, tf, h.dtype, vol.value_range());

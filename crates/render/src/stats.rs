@@ -25,6 +25,8 @@ pub struct LevelStats {
 pub struct ChannelStats {
     /// The dataset's channel.
     pub channel: u32,
+    /// Which dataset of the frame: 0 the main one, 1.. its overlays (in order).
+    pub dataset: u32,
     /// Distinct stored bricks of it read.
     pub bricks: u64,
     /// Their bytes.

@@ -49,7 +49,7 @@ fn settings(w: u32, h: u32) -> RenderSettings {
 }
 
 fn layer<'a>(vol: &'a TreeVolume, tf: &'a TransferFunction) -> Layer<'a> {
-    Layer { vol, tf, range: None }
+    Layer::new(vol, tf)
 }
 
 /// Two smooth, different u16 channels with empty space around them.

@@ -1,18 +1,19 @@
 // End-to-end test of `voxcast view` in real headless Chromium.
 //
-// usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png [MULTICHANNEL_DATASET_DIR]
+// usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png [MULTICHANNEL_DATASET_DIR [LABEL_OVERLAY_DIR]]
 //
 // Starts the viewer on a free port, opens the printed URL, drags (orbit), checks the image
 // changed and refined to a final PNG frame, edits the transfer function on its canvas, checks
 // the image changed again, and saves a screenshot. Prints the frame rate while dragging and the
 // time to refine. With a multichannel dataset it then opens that one too and checks the channel
-// list: hiding a channel and recolouring one change the image. Ends with the line "N passed, N
-// failed".
+// list: hiding a channel and recolouring one change the image. With a label dataset on the first
+// dataset's grid it opens the first with `--overlay` and checks the overlay's row: named, marked as
+// labels, and hiding it changes the image. Ends with the line "N passed, N failed".
 import { spawn } from "node:child_process";
 import { existsSync } from "node:fs";
 import { chromium } from "playwright-core";
 
-const [binary, dataset, screenshot, multichannel] = process.argv.slice(2);
+const [binary, dataset, screenshot, multichannel, overlay] = process.argv.slice(2);
 if (!binary || !dataset || !screenshot) {
   console.error("usage: node e2e.mjs VOXCAST_BINARY DATASET_DIR SCREENSHOT.png");
   process.exit(2);
@@ -32,8 +33,8 @@ function check(name, ok, detail = "") {
 }
 
 // Start the viewer on `dir` and read its URL.
-function startViewer(dir) {
-  const server = spawn(binary, ["view", dir, "--no-browser"], { stdio: ["ignore", "pipe", "inherit"] });
+function startViewer(dir, extra = []) {
+  const server = spawn(binary, ["view", dir, "--no-browser", ...extra], { stdio: ["ignore", "pipe", "inherit"] });
   const url = new Promise((resolve, reject) => {
     let out = "";
     const timer = setTimeout(() => reject(new Error(`no URL from voxcast view: ${out}`)), 60000);
@@ -207,6 +208,35 @@ try {
       await mpage.close();
     } finally {
       mc.server.kill("SIGINT");
+    }
+  }
+
+  // Issue 21 item 2: a label overlay is one more row, and it draws.
+  if (overlay) {
+    const ov = startViewer(dataset, ["--overlay", overlay]);
+    try {
+      const opage = await browser.newPage({ viewport: { width: 1280, height: 800 } });
+      const oerrors = [];
+      opage.on("pageerror", (e) => oerrors.push(String(e)));
+      opage.on("console", (m) => m.type() === "error" && oerrors.push(m.text()));
+      await opage.goto(await ov.url);
+      await waitFinalOn(opage);
+      const rows = await opage.locator("#channels .channel").count();
+      check("an overlay adds a row to the channel list", rows === 2, `${rows} rows`);
+      const row = opage.locator('#channels .channel[data-channel="1"]');
+      const text = await row.textContent();
+      const colors = await row.locator("input.color").count();
+      check("the overlay's row is named and marked as labels, with nothing to edit", /labels/.test(text) && colors === 0, text);
+      const shown = await digestOn(opage);
+      await row.locator("input.visible").uncheck();
+      await opage.waitForTimeout(200);
+      await waitFinalOn(opage);
+      const hidden = await digestOn(opage);
+      check("hiding the label overlay changes the image", hidden.h !== shown.h);
+      check("no errors in the overlay page", oerrors.length === 0, oerrors.join("; "));
+      await opage.close();
+    } finally {
+      ov.server.kill("SIGINT");
     }
   }
 } catch (e) {

@@ -30,7 +30,7 @@ pub mod session;
 use security::{HostPolicy, Token};
 use std::future::Future;
 use std::net::{Ipv4Addr, SocketAddr};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 use thiserror::Error;
@@ -83,6 +83,9 @@ pub struct ViewerConfig {
     /// Most HTTP connections at once (`None`: from the open-file limit, see
     /// [`server::max_connections`]).
     pub max_connections: Option<usize>,
+    /// Datasets on the same grid shown as extra layers after the channels (`--overlay`),
+    /// typically a segmentation over its scan; each single-channel.
+    pub overlays: Vec<PathBuf>,
 }
 
 impl Default for ViewerConfig {
@@ -95,8 +98,28 @@ impl Default for ViewerConfig {
             access: Access::Mmap,
             header_timeout: Duration::from_secs(10),
             max_connections: None,
+            overlays: Vec::new(),
         }
     }
+}
+
+/// Open each overlay (a single-channel dataset on the grid of `h0`), or say in one line why not.
+fn open_overlays(paths: &[PathBuf], access: Access, h0: &voxcast_format::Header) -> Result<Vec<TreeVolume>, ViewError> {
+    paths
+        .iter()
+        .map(|p| {
+            let bad = |why: String| ViewError::Config(format!("overlay {}: {why}", p.display()));
+            let vol = TreeVolume::open_with(p, access).map_err(|e| bad(e.to_string()))?;
+            if vol.channel_count() > 1 {
+                return Err(bad(format!(
+                    "has {} channels; an overlay is a single-channel dataset",
+                    vol.channel_count()
+                )));
+            }
+            voxcast_render::channels::check_same_grid(h0, vol.header(), false).map_err(|e| bad(e.to_string()))?;
+            Ok(vol)
+        })
+        .collect()
 }
 
 /// A bound viewer, ready to [`serve`](Viewer::serve).
@@ -132,14 +155,22 @@ impl Viewer {
     }
 
     /// Serve the channels of one dataset, in order ([`TreeVolume::open_channels`]), under a
-    /// display name.
+    /// display name, with the config's overlays after them.
     pub async fn with_channels(
-        volumes: Vec<TreeVolume>,
+        mut volumes: Vec<TreeVolume>,
         name: String,
         mut config: ViewerConfig,
     ) -> Result<Viewer, ViewError> {
         if volumes.is_empty() {
             return Err(ViewError::Config("no channel to show".into()));
+        }
+        if !config.overlays.is_empty() {
+            let (paths, access) = (config.overlays.clone(), config.access);
+            let h0 = volumes[0].header().clone();
+            let overlays = tokio::task::spawn_blocking(move || open_overlays(&paths, access, &h0))
+                .await
+                .map_err(|e| ViewError::Config(format!("opening the overlays failed: {e}")))??;
+            volumes.extend(overlays);
         }
         if config.max_sessions == 0 {
             return Err(ViewError::Config("max_sessions must be at least 1".into()));

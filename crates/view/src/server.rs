@@ -80,11 +80,16 @@ pub struct Info {
     pub channels: Vec<ChannelInfo>,
 }
 
-/// One channel of a multichannel dataset, for the page's channel list.
+/// One layer of the page's channel list: a channel of the dataset, or an overlay.
 #[derive(Debug, Clone, Serialize)]
 pub struct ChannelInfo {
-    /// Index in the dataset.
+    /// Its place in the list (the protocol's channel number): the dataset's channels first, then
+    /// the overlays.
     pub index: u32,
+    /// What the list shows: `channel C`, or the overlay's folder name.
+    pub name: String,
+    /// A label volume: coloured by id (stable colours), its TF not used.
+    pub labels: bool,
     /// The channel's finite level-0 value range.
     pub value_min: f64,
     /// The channel's finite level-0 value range.
@@ -149,7 +154,27 @@ impl AppState {
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             isa: voxcast_render::Isa::detect().name().to_string(),
             channels: if volumes.len() > 1 {
-                volumes.iter().map(channel_info).collect()
+                let overlays = &config.overlays;
+                let main = volumes.len() - overlays.len();
+                volumes
+                    .iter()
+                    .enumerate()
+                    .map(|(k, v)| {
+                        let name = match k.checked_sub(main) {
+                            None => format!("channel {k}"),
+                            Some(o) => overlays[o]
+                                .file_name()
+                                .map_or_else(|| format!("overlay {}", o + 1), |n| n.to_string_lossy().into_owned()),
+                        };
+                        // One channel under overlays keeps the single-channel default TF.
+                        let tf = if main == 1 && k == 0 {
+                            TransferFunction::preset("bone").expect("built-in preset")
+                        } else {
+                            voxcast_render::channels::default_tf(k)
+                        };
+                        channel_info(v, k as u32, name, tf)
+                    })
+                    .collect()
             } else {
                 Vec::new()
             },
@@ -166,14 +191,14 @@ impl AppState {
     }
 }
 
-fn channel_info(vol: &TreeVolume) -> ChannelInfo {
-    let c = vol.channel();
-    let tf = voxcast_render::channels::default_tf(c as usize);
+fn channel_info(vol: &TreeVolume, index: u32, name: String, tf: TransferFunction) -> ChannelInfo {
     let (lo, hi) = vol.value_range();
     let range = value_range(&RenderSettings::default(), &tf, vol.header().dtype, (lo, hi));
     let level = histogram_level(vol, MAX_HISTOGRAM_VOXELS);
     ChannelInfo {
-        index: c,
+        index,
+        name,
+        labels: vol.header().labels,
         value_min: lo,
         value_max: hi,
         default_range: range,

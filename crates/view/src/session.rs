@@ -434,9 +434,8 @@ fn render_job(
                 .iter()
                 .map(|l| {
                     Ok(Layer {
-                        vol: channel(l.channel)?,
-                        tf: &l.tf,
                         range: l.range,
+                        ..Layer::new(channel(l.channel)?, &l.tf)
                     })
                 })
                 .collect::<Result<Vec<_>, RenderError>>()?;

@@ -402,9 +402,8 @@ async fn channels_are_listed_and_composited_as_the_renderer_does() {
                 .layers
                 .iter()
                 .map(|l| voxcast_render::Layer {
-                    vol: &vols[l.channel as usize],
-                    tf: &l.tf,
                     range: l.range,
+                    ..voxcast_render::Layer::new(&vols[l.channel as usize], &l.tf)
                 })
                 .collect();
             voxcast_render::render_channels(&layers, &job.camera, &job.settings)
@@ -435,6 +434,90 @@ async fn channels_are_listed_and_composited_as_the_renderer_does() {
     assert!(m.to_text().unwrap().contains("no channel is visible"), "{m:?}");
     s.send(Message::text(request(21, false, 32, 32))).await.unwrap();
     final_frame(&mut s, 21).await;
+}
+
+/// Issue 21 item 2: `--overlay` adds a label dataset as one more layer of the list (named, marked
+/// as labels), and the viewer's frame equals `render_channels` of the scan and the labels; an
+/// overlay of another grid is refused before the server starts, in one line.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_label_overlay_is_a_layer_of_the_list() {
+    use voxcast_view::protocol::{parse_message, ChannelControls};
+    let dir = tempfile::tempdir().unwrap();
+    let seg = dir.path().join("seg");
+    let ids = Generator::new(Kind::Ct, [48, 48, 48], DType::U8, 9).unwrap();
+    let opts = voxcast_volume::ConvertOptions {
+        brick: 16,
+        labels: true,
+        ..Default::default()
+    };
+    voxcast_volume::convert(&ids, &seg, &opts, &voxcast_volume::NoProgress).unwrap();
+    let config = ViewerConfig {
+        overlays: vec![seg.clone()],
+        ..Default::default()
+    };
+    let (addr, _stop) = start_on(dataset(), config).await;
+    let info = http(addr, "GET", "/api/info", &[host(addr), cookie(addr)], b"");
+    let info: serde_json::Value = serde_json::from_slice(&info.body).unwrap();
+    let list = info["channels"].as_array().unwrap();
+    assert_eq!(list.len(), 2, "{info}");
+    assert_eq!(
+        (list[0]["name"].as_str(), list[0]["labels"].as_bool()),
+        (Some("channel 0"), Some(false))
+    );
+    assert_eq!(
+        (list[1]["name"].as_str(), list[1]["labels"].as_bool()),
+        (Some("seg"), Some(true))
+    );
+
+    let scan = voxcast_volume::TreeVolume::open(dataset()).unwrap();
+    let labels = voxcast_volume::TreeVolume::open(&seg).unwrap();
+    let mut s = ws(addr, "/ws", &[cookie(addr), origin(addr)]).await.unwrap();
+    let ClientMessage::Render(mut r) = serde_json::from_str(&request(30, false, 64, 48)).unwrap();
+    let bone = TfPoints::from_tf(&TransferFunction::preset("bone").unwrap());
+    r.channels = (0..2)
+        .map(|index| ChannelControls {
+            index,
+            visible: true,
+            tf: bone.clone(),
+            range: None,
+        })
+        .collect();
+    let text = serde_json::to_string(&ClientMessage::Render(r)).unwrap();
+    s.send(Message::text(text.clone())).await.unwrap();
+    let (meta, bytes) = final_frame(&mut s, 30).await;
+    let got = image::load_from_memory(&bytes).unwrap().to_rgb8();
+    let job = parse_message(&text, scan.geometry().level_count(), 2).unwrap();
+    let tf = &job.layers[0].tf;
+    let want = voxcast_render::render_channels(
+        &[
+            voxcast_render::Layer::new(&scan, tf),
+            voxcast_render::Layer::new(&labels, tf),
+        ],
+        &job.camera,
+        &job.settings,
+    )
+    .unwrap()
+    .0;
+    assert_eq!(got.as_raw(), &want.pixels, "{meta}");
+    let alone = voxcast_render::render_channels(&[voxcast_render::Layer::new(&scan, tf)], &job.camera, &job.settings)
+        .unwrap()
+        .0;
+    assert_ne!(alone.pixels, want.pixels, "the labels show");
+
+    // An overlay of another grid: one line, no server.
+    let other = dir.path().join("other");
+    let small = Generator::new(Kind::Ct, [32, 32, 32], DType::U8, 1).unwrap();
+    voxcast_volume::convert(&small, &other, &opts, &voxcast_volume::NoProgress).unwrap();
+    let config = ViewerConfig {
+        overlays: vec![other],
+        ..Default::default()
+    };
+    let err = Viewer::start(dataset(), config)
+        .await
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(err.contains("share the grid") && !err.contains('\n'), "{err}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

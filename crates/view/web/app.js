@@ -10,7 +10,8 @@ const state = {
   view: structuredClone(DEFAULT_VIEW),
   tf: null, // { colors: [[k,r,g,b]], sigma: [[k,s]], range? } (the edited channel's)
   range: null,
-  // A multichannel dataset's channels: [{ index, visible, tf, range, histogram }]; null for one.
+  // A multichannel dataset's channels and overlays: [{ index, name, labels, visible, tf, range,
+  // histogram }]; null for one channel.
   channels: null,
   active: 0, // the channel the TF editor edits
   seq: 0,
@@ -408,6 +409,8 @@ function fillInfo(info) {
     // Each channel starts with its own colour ramp, all shown; the editor edits channel 0.
     state.channels = info.channels.map((c) => ({
       index: c.index,
+      name: c.name,
+      labels: c.labels,
       visible: true,
       tf: { colors: c.tf.colors, sigma: c.tf.sigma },
       range: null,
@@ -415,7 +418,8 @@ function fillInfo(info) {
       defaultRange: c.default_range,
     }));
     $("channels-section").classList.remove("hidden");
-    selectChannel(0);
+    // The editor edits the first layer with a TF (label layers are coloured by id).
+    selectChannel(Math.max(0, state.channels.findIndex((c) => !c.labels)));
   } else {
     setTf(structuredClone(info.presets[preset.value]));
   }
@@ -460,7 +464,16 @@ function fillChannels() {
       c.visible = vis.checked;
       settled();
     });
-    shown.append(vis, document.createTextNode(`${c.index}`));
+    shown.append(vis, document.createTextNode(c.name || `${c.index}`));
+    if (c.labels) {
+      // A label layer: stable colours by id; nothing to edit but whether it shows.
+      const note = document.createElement("span");
+      note.className = "labels-note";
+      note.textContent = "labels";
+      row.append(shown, note);
+      box.append(row);
+      return;
+    }
     const edit = document.createElement("input");
     edit.type = "radio";
     edit.name = "edit-channel";
