@@ -488,6 +488,73 @@ impl Mc<'_> {
     /// as the scalar kernel does for one channel. Returns the samples taken (over channels).
     #[allow(clippy::too_many_arguments)]
     fn march(&self, pk: &mut Packet<1>, ni: usize, l: usize, origin: [f32; 3], vis: Visible, ta: f32, tb: f32) -> u64 {
+        // The same arithmetic compiled for the host's instruction set, as the scalar kernel is
+        // (`kernel::rays_avx2`): floor and round become single instructions. No FMA contraction
+        // happens (Rust never fuses on its own), so the bits are the portable build's.
+        #[cfg(target_arch = "x86_64")]
+        match self.frames[0].isa {
+            // SAFETY: a frame's `isa` is `Isa::detect()` or capped at it, so the CPU supports
+            // every feature the function enables.
+            Isa::Avx512 => return unsafe { self.march_avx512(pk, ni, l, origin, vis, ta, tb) },
+            // SAFETY: as above.
+            Isa::Avx2 => return unsafe { self.march_avx2(pk, ni, l, origin, vis, ta, tb) },
+            Isa::Portable => {}
+        }
+        self.march_body(pk, ni, l, origin, vis, ta, tb)
+    }
+
+    /// [`Self::march_body`] for AVX-512 hosts.
+    ///
+    /// # Safety
+    /// The CPU must support the enabled features.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,bmi1,bmi2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn march_avx512(
+        &self,
+        pk: &mut Packet<1>,
+        ni: usize,
+        l: usize,
+        origin: [f32; 3],
+        vis: Visible,
+        ta: f32,
+        tb: f32,
+    ) -> u64 {
+        self.march_body(pk, ni, l, origin, vis, ta, tb)
+    }
+
+    /// [`Self::march_body`] for AVX2 hosts.
+    ///
+    /// # Safety
+    /// The CPU must support the enabled features.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn march_avx2(
+        &self,
+        pk: &mut Packet<1>,
+        ni: usize,
+        l: usize,
+        origin: [f32; 3],
+        vis: Visible,
+        ta: f32,
+        tb: f32,
+    ) -> u64 {
+        self.march_body(pk, ni, l, origin, vis, ta, tb)
+    }
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn march_body(
+        &self,
+        pk: &mut Packet<1>,
+        ni: usize,
+        l: usize,
+        origin: [f32; 3],
+        vis: Visible,
+        ta: f32,
+        tb: f32,
+    ) -> u64 {
         let f0 = &self.frames[0];
         let edge = f0.vol.geometry().brick() as usize;
         let chans: Vec<usize> = self.each(vis).collect();
