@@ -29,18 +29,18 @@
 //! shading, MinIP and isosurfaces, label layers in MIP, and a byte budget (`Budget::Bytes`); the
 //! prefetch pass does not steer it (the page cache still holds what it reads).
 
-use crate::frame::{Footprint, Frame};
-use crate::kernel::{indexer_fits, Sampler};
+use crate::frame::Frame;
+use crate::kernel::Sampler;
 use crate::labels::LabelTable;
 use crate::lanes::Isa;
 use crate::packet::{composite, grid, Counters, NodeSet, Packet};
 use crate::settings::{cancelled, value_range, Lod, Mode, RenderSettings, RendererKind, World};
 use crate::space::Space;
-use crate::stats::{finish_stats, ChannelStats, LevelStats};
+use crate::stats::{count_touched, finish_stats, level_stats, ChannelStats};
 use crate::tiles::with_pool;
 use crate::trace::{node_error, node_error_rate, relative_error, stays};
 use crate::transfer::{TfTables, TransferFunction};
-use crate::{clip, partial::FrameOutput, Camera, Image, RenderError, RenderStats, LOD_ERROR_ALLOWANCE};
+use crate::{clip, partial::FrameOutput, Camera, Image, RenderError, RenderStats};
 use std::time::Instant;
 use voxcast_format::{DType, Header};
 use voxcast_volume::TreeVolume;
@@ -260,28 +260,19 @@ fn run(layers: &[Layer<'_>], camera: &Camera, settings: &RenderSettings) -> Resu
     let (w, hgt) = (settings.width, settings.height);
     let ss = settings.supersample;
     let (rw, rh) = (w * ss, hgt * ss);
-    let footprint = Footprint::new(camera, &space, rh, settings.lod_bias);
     let frames: Vec<Frame<'_>> = (0..layers.len())
-        .map(|c| Frame {
-            vol: layers[c].vol,
-            tables: &tables[c],
-            settings,
-            isa,
-            dt: space.dt,
-            touched: &touched[c],
-            top: vol0.top_level(),
-            lod_scale: match settings.lod {
-                Lod::Quality(q) => 1.0 / q,
-                _ => 0.0,
-            },
-            footprint,
-            lod_tau: match settings.lod {
-                Lod::Quality(q) => LOD_ERROR_ALLOWANCE / q,
-                _ => 0.0,
-            },
-            ix_fits: indexer_fits(layers[c].vol.indexer(), vol0.geometry().brick() as usize),
-            budget: None,
-            inv_range: (1.0 / (ranges[c][1] - ranges[c][0])) as f32,
+        .map(|c| {
+            Frame::new(
+                layers[c].vol,
+                &tables[c],
+                ranges[c],
+                settings,
+                isa,
+                &space,
+                camera,
+                rh,
+                &touched[c],
+            )
         })
         .collect();
     let mc = Mc { frames: &frames };
@@ -324,26 +315,10 @@ fn run(layers: &[Layer<'_>], camera: &Camera, settings: &RenderSettings) -> Resu
     if cancelled(&settings.cancel) {
         return Err(RenderError::Cancelled);
     }
-    let mut per_level: Vec<LevelStats> = (0..levels)
-        .map(|level| LevelStats {
-            level,
-            bricks: 0,
-            bytes: 0,
-            samples: cn.level_samples[level],
-        })
-        .collect();
+    let mut per_level = level_stats(&cn, levels);
     let mut per_channel = Vec::with_capacity(layers.len());
     for (l, set) in layers.iter().zip(&touched) {
-        let (mut bricks, mut bytes) = (0u64, 0u64);
-        for i in set.iter() {
-            if let Some((lv, _)) = l.vol.geometry().node_position(i as u64) {
-                let b = l.vol.stored_bytes(i);
-                per_level[lv].bricks += 1;
-                per_level[lv].bytes += b;
-                bricks += 1;
-                bytes += b;
-            }
-        }
+        let (bricks, bytes) = count_touched(&mut per_level, l.vol, set);
         per_channel.push(ChannelStats {
             channel: l.vol.channel(),
             dataset: l.dataset,

@@ -5,7 +5,7 @@ use crate::budget::BudgetState;
 use crate::camera::{Camera, Projection};
 use crate::lanes::Isa;
 use crate::packet::NodeSet;
-use crate::settings::RenderSettings;
+use crate::settings::{Lod, RenderSettings};
 use crate::space::Space;
 use crate::transfer::TfTables;
 use voxcast_volume::TreeVolume;
@@ -31,6 +31,43 @@ pub(crate) struct Frame<'a> {
     pub budget: Option<&'a BudgetState>,
     /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
     pub inv_range: f32,
+}
+
+impl<'a> Frame<'a> {
+    /// A frame of `vol` with `tables` (whose keys map `range`), unbudgeted: what a single-channel
+    /// frame and each layer of a several-layer frame share. `rays_high` is the traced height.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        vol: &'a TreeVolume,
+        tables: &'a TfTables,
+        range: [f64; 2],
+        settings: &'a RenderSettings,
+        isa: Isa,
+        space: &Space,
+        camera: &Camera,
+        rays_high: u32,
+        touched: &'a NodeSet,
+    ) -> Frame<'a> {
+        let (lod_scale, lod_tau) = match settings.lod {
+            Lod::Quality(q) => (1.0 / q, crate::LOD_ERROR_ALLOWANCE / q),
+            _ => (0.0, 0.0),
+        };
+        Frame {
+            vol,
+            tables,
+            settings,
+            isa,
+            dt: space.dt,
+            touched,
+            top: vol.top_level(),
+            lod_scale,
+            footprint: Footprint::new(camera, space, rays_high, settings.lod_bias),
+            lod_tau,
+            ix_fits: crate::kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
+            budget: None,
+            inv_range: (1.0 / (range[1] - range[0])) as f32,
+        }
+    }
 }
 
 /// The level whose voxel matches a pixel's footprint: at ray distance `t` (world units) a pixel

@@ -237,27 +237,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     // Rays are traced at the supersampled resolution.
     let ss = settings.supersample;
     let (rw, rh) = (w * ss, hgt * ss);
-    let unbudgeted = Frame {
-        vol,
-        tables: &tables,
-        settings,
-        isa,
-        dt: space.dt,
-        touched: &touched,
-        top: vol.top_level(),
-        lod_scale: match settings.lod {
-            Lod::Quality(q) => 1.0 / q,
-            _ => 0.0,
-        },
-        footprint: frame::Footprint::new(camera, &space, rh, settings.lod_bias),
-        lod_tau: match settings.lod {
-            Lod::Quality(q) => LOD_ERROR_ALLOWANCE / q,
-            _ => 0.0,
-        },
-        ix_fits: kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
-        budget: None,
-        inv_range: (1.0 / (range[1] - range[0])) as f32,
-    };
+    let unbudgeted = Frame::new(vol, &tables, range, settings, isa, &space, camera, rh, &touched);
     let cam_frame = camera.frame();
     let empty = space.max_extent <= 0.0;
     // `stride` > 1 traces one probe ray per stride x stride rays (the budget plan).
@@ -437,20 +417,8 @@ fn render_typed<T: Voxel, O: FrameOutput>(
         return Err(RenderError::Cancelled);
     }
     // Per-level brick and byte counts from the set of touched nodes.
-    let mut per_level: Vec<LevelStats> = (0..levels)
-        .map(|level| LevelStats {
-            level,
-            bricks: 0,
-            bytes: 0,
-            samples: cn.level_samples[level],
-        })
-        .collect();
-    for i in touched.iter() {
-        if let Some((l, _)) = vol.geometry().node_position(i as u64) {
-            per_level[l].bricks += 1;
-            per_level[l].bytes += vol.stored_bytes(i);
-        }
-    }
+    let mut per_level = stats::level_stats(&cn, levels);
+    stats::count_touched(&mut per_level, vol, &touched);
     let prefetched_bricks = prefetched.len() as u64;
     let plan_only: Vec<usize> = probed.iter().filter(|&i| !touched.contains(i)).collect();
     let mut stats = finish_stats(

@@ -2,10 +2,11 @@
 
 use crate::fidelity;
 use crate::lanes::Isa;
-use crate::packet::Counters;
+use crate::packet::{Counters, NodeSet};
 use crate::settings::RendererKind;
 use serde::Serialize;
 use std::time::Instant;
+use voxcast_volume::TreeVolume;
 
 /// Bricks touched at one level.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -109,6 +110,34 @@ impl RenderStats {
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).unwrap_or_default()
     }
+}
+
+/// Per-level stats of a frame with `levels` levels: the samples its counters took at each, no
+/// bricks yet (see [`count_touched`]).
+pub(crate) fn level_stats(cn: &Counters, levels: usize) -> Vec<LevelStats> {
+    (0..levels)
+        .map(|level| LevelStats {
+            level,
+            bricks: 0,
+            bytes: 0,
+            samples: cn.level_samples[level],
+        })
+        .collect()
+}
+
+/// Add the stored bricks of `vol` in `touched` to `per_level`; returns their count and bytes.
+pub(crate) fn count_touched(per_level: &mut [LevelStats], vol: &TreeVolume, touched: &NodeSet) -> (u64, u64) {
+    let (mut bricks, mut bytes) = (0u64, 0u64);
+    for i in touched.iter() {
+        if let Some((l, _)) = vol.geometry().node_position(i as u64) {
+            let b = vol.stored_bytes(i);
+            per_level[l].bricks += 1;
+            per_level[l].bytes += b;
+            bricks += 1;
+            bytes += b;
+        }
+    }
+    (bricks, bytes)
 }
 
 /// The stats of a frame that started at `start`.
