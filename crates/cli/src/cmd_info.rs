@@ -7,7 +7,7 @@ use voxcast_volume::{Access, TreeVolume};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The dataset directory.
+    /// The dataset directory, or an OME-Zarr image (read in place).
     pub dataset: PathBuf,
     /// Print JSON instead of text.
     #[arg(long)]
@@ -15,6 +15,9 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if crate::paths::is_store(&a.dataset, &crate::paths::classify(&a.dataset)) {
+        return run_store(&a);
+    }
     let tv = crate::paths::open_dataset(&a.dataset, Access::Mmap)?;
     let channels = if tv.channel_count() > 1 {
         TreeVolume::open_channels(&a.dataset, Access::Mmap)?
@@ -151,5 +154,106 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         pct(output, raw),
         human_bytes(raw)
     );
+    Ok(())
+}
+
+/// `info` of an OME-Zarr image read in place: what render reads from the store and what it
+/// computes.
+fn run_store(a: &Args) -> anyhow::Result<()> {
+    use voxcast_io::in_place::LevelOrigin;
+    let store = crate::paths::open_store(&a.dataset)?;
+    let (h, g) = (store.volume.header(), store.volume.geometry());
+    let voxel = h.dtype.size() as u64;
+    // A computed level's top brick filters everything below it, down to the coarsest store
+    // level under it: the bytes a first frame at that level reads.
+    let coarsest_read = |l: usize| -> u64 {
+        (0..l)
+            .rev()
+            .find(|&k| matches!(store.levels[k], LevelOrigin::Store { .. }))
+            .map_or(0, |k| g.level(k).dims.iter().product::<u64>() * voxel)
+    };
+    let level_json = |l: usize| match &store.levels[l] {
+        LevelOrigin::Store { path, shape, shift } => {
+            json!({"from": "store", "path": path, "shape": shape, "shift_voxels": shift})
+        }
+        LevelOrigin::Computed => json!({"from": "computed", "top_brick_reads_bytes": coarsest_read(l)}),
+    };
+    if a.json {
+        let v = json!({
+            "path": a.dataset.display().to_string(),
+            "in_place": true,
+            "dims": h.dims,
+            "dtype": h.dtype.name(),
+            "spacing": h.spacing,
+            "origin": h.origin,
+            "labels": h.labels,
+            "brick": h.brick,
+            "value_range": (h.value_min <= h.value_max).then_some([h.value_min, h.value_max]),
+            "levels": g.levels().iter().enumerate().map(|(l, lg)| {
+                let mut o = level_json(l);
+                o["level"] = json!(l);
+                o["dims"] = json!(lg.dims);
+                o["bricks"] = json!(lg.brick_count());
+                o
+            }).collect::<Vec<_>>(),
+            "unused_datasets": store.unused,
+            "store_bytes": store.levels.iter().enumerate().filter(|(_, o)| matches!(o, LevelOrigin::Store { .. }))
+                .map(|(l, _)| g.level(l).dims.iter().product::<u64>() * voxel).sum::<u64>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "store      {} (OME-Zarr, read in place: not converted)",
+        a.dataset.display()
+    );
+    println!("dims       {} x {} x {} {}", h.dims[0], h.dims[1], h.dims[2], h.dtype);
+    println!("spacing    {} x {} x {}", h.spacing[0], h.spacing[1], h.spacing[2]);
+    println!("origin     {} , {} , {}", h.origin[0], h.origin[1], h.origin[2]);
+    if h.labels {
+        println!("labels     yes (pyramid by the most frequent id, nearest sampling)");
+    }
+    println!("bricks     {}^3 (filled from the store's chunks on first use)", h.brick);
+    if h.dtype.is_float() {
+        match (h.value_min <= h.value_max).then_some((h.value_min, h.value_max)) {
+            Some((lo, hi)) => {
+                println!("values     {lo} .. {hi} (estimated from the coarsest store level; --range sets it)")
+            }
+            None => println!("values     unknown (give render --range LO,HI)"),
+        }
+    }
+    println!("levels     {}", g.level_count());
+    for (l, lg) in g.levels().iter().enumerate() {
+        let from = match &store.levels[l] {
+            LevelOrigin::Store { path, shape, shift } => {
+                let mut s = format!("store '{path}'");
+                if *shape != lg.dims {
+                    s += &format!(
+                        " ({} x {} x {}; far layers repeat its last)",
+                        shape[0], shape[1], shape[2]
+                    );
+                }
+                if *shift != 0.0 {
+                    s += &format!(", pixel-centred: placed {shift} voxels off");
+                }
+                s
+            }
+            LevelOrigin::Computed => format!(
+                "computed from level {} (its top brick reads {})",
+                l - 1,
+                human_bytes(coarsest_read(l))
+            ),
+        };
+        println!(
+            "  level {l:<2} {:>6} x {:>6} x {:>6} voxels, {:>8} bricks, {from}",
+            lg.dims[0],
+            lg.dims[1],
+            lg.dims[2],
+            lg.brick_count()
+        );
+    }
+    for u in &store.unused {
+        println!("  not used: {u}");
+    }
     Ok(())
 }

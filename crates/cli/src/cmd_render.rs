@@ -2,7 +2,7 @@
 
 use crate::paths::{self, Input};
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
     channels::default_tf, render, render_channels, render_raw, Budget, Camera, Clip, LabelTable, Layer, LodRule,
@@ -489,9 +489,7 @@ pub struct Args {
 /// ([`paths::check_output_png`]) and `dir` classified as a dataset by the caller.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
-    let open = |c: u32| {
-        TreeVolume::open_channel(dir, access, c).with_context(|| format!("cannot open dataset {}", dir.display()))
-    };
+    let open = |c: u32| paths::open_volume(dir, access, c);
     let first = open(0)?;
     let count = first.channel_count();
     let chosen: Vec<u32> = match &view.channels {
@@ -524,6 +522,13 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
         let (img, stats) = render(&vol, &view.camera(), &tf, &settings)?;
         if let Some(e) = vol.read_error() {
             bail!("{e}; no image written");
+        }
+        if vol.is_in_place() && (view.stats || view.stats_json) {
+            eprintln!(
+                "store read in place: {} bytes of voxels read, {} bytes of bricks filled",
+                vol.source_read_bytes(),
+                vol.resident_bytes()
+            );
         }
         paths::write_png(&img, out)?;
         return Ok(stats);
@@ -570,12 +575,13 @@ pub fn run(a: Args) -> Result<()> {
     let integrator = match (a.integrator, &what) {
         (Some(i), _) => i,
         (None, Input::Dataset) => IntegratorArg::Tree,
+        (None, w) if paths::is_store(&a.input, w) => IntegratorArg::Tree,
         (None, Input::Raw) => IntegratorArg::Raw,
         (None, other) => bail!("{}", paths::not_a_dataset(&a.input, other, true)),
     };
     let stats = match integrator {
         IntegratorArg::Tree => {
-            if !matches!(what, Input::Dataset) {
+            if !matches!(what, Input::Dataset) && !paths::is_store(&a.input, &what) {
                 bail!("{}", paths::not_a_dataset(&a.input, &what, true));
             }
             render_dataset(&a.input, &a.view, &a.output)?

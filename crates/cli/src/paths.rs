@@ -110,6 +110,37 @@ pub fn open_dataset(path: &Path, access: Access) -> Result<TreeVolume> {
     }
 }
 
+/// Brick edge of an OME-Zarr image read in place (the thesis's choice for large data; a store
+/// has no brick size of its own, and `render` has no option for it).
+pub const IN_PLACE_BRICK: u64 = 64;
+
+/// Whether `path`, classified as `what`, is an OME-Zarr multiscale image that `render` and
+/// `info` read in place (docs/in-place.md).
+pub fn is_store(path: &Path, what: &Input) -> bool {
+    matches!(what, Input::Importable(Format::Zarr, true)) && voxcast_io::in_place::is_multiscale(path)
+}
+
+/// Open the OME-Zarr image at `path` in place.
+pub fn open_store(path: &Path) -> Result<voxcast_io::in_place::InPlace> {
+    voxcast_io::in_place::open_in_place(path, &voxcast_io::ImportOptions::default(), IN_PLACE_BRICK)
+        .with_context(|| format!("cannot read {} in place", path.display()))
+}
+
+/// Channel `channel` of the dataset at `dir`, or the OME-Zarr image there read in place (one
+/// channel).
+pub fn open_volume(dir: &Path, access: Access, channel: u32) -> Result<TreeVolume> {
+    if is_store(dir, &classify(dir)) {
+        if channel != 0 {
+            bail!(
+                "channel {channel} does not exist: {} is read in place as one channel (0)",
+                dir.display()
+            );
+        }
+        return Ok(open_store(dir)?.volume);
+    }
+    TreeVolume::open_channel(dir, access, channel).with_context(|| format!("cannot open dataset {}", dir.display()))
+}
+
 /// Check, before any work, that a file can be written at `path`: its folder exists and is a
 /// folder, and `path` itself is not a folder. `what` names the file in the message.
 pub fn check_output_file(path: &Path, what: &str) -> Result<()> {

@@ -17,6 +17,7 @@ pub mod dicom;
 pub mod element;
 mod error;
 mod gunzip;
+pub mod in_place;
 pub mod limits;
 pub mod nifti;
 pub mod nrrd;

@@ -73,7 +73,7 @@ fn read_json(path: &Path) -> Result<Option<Value>, ImportError> {
 }
 
 /// A node's metadata: (is an array, array metadata, attributes).
-fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
+pub(crate) fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
     if let Some(v) = read_json(&dir.join("zarr.json"))? {
         let is_array = v["node_type"] == "array";
         let attrs = v.get("attributes").cloned().unwrap_or(Value::Null);
@@ -87,7 +87,7 @@ fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
 }
 
 /// The OME multiscales list of a group's attributes (0.4: top level; 0.5: under `ome`).
-fn multiscales(attrs: &Value) -> Option<&Value> {
+pub(crate) fn multiscales(attrs: &Value) -> Option<&Value> {
     attrs
         .get("multiscales")
         .or_else(|| attrs.get("ome").and_then(|o| o.get("multiscales")))

@@ -733,6 +733,57 @@ struct FilterShape<'a> {
     taps: [&'a [[usize; 3]]; 3],
     coarse: [usize; 2],
     fine: [usize; 2],
+    /// One task per coarse z-plane on the rayon pool, or all on the caller's thread.
+    parallel: bool,
+}
+
+/// `body(state, (k, plane k of out))` for every plane of `plane` elements of `out`: on the rayon
+/// pool (one `init()` per task) or serially on the caller's thread.
+fn planes<T: Send, S>(
+    out: &mut [T],
+    plane: usize,
+    parallel: bool,
+    init: impl Fn() -> S + Sync + Send,
+    body: impl Fn(&mut S, (usize, &mut [T])) + Sync + Send,
+) {
+    if parallel {
+        out.par_chunks_mut(plane).enumerate().for_each_init(init, body);
+    } else {
+        let mut state = init();
+        out.chunks_mut(plane)
+            .enumerate()
+            .for_each(|item| body(&mut state, item));
+    }
+}
+
+/// Level l+1's box `[origin, origin + size)` into `out` (row-major, x fastest) from `fine`, the
+/// level-l box that [`fine_box`] names for it (row-major), with the converter's filter (the
+/// mode for `labels`): the same voxels [`convert`] writes there. Serial, on the caller's thread,
+/// for callers inside a lazily filled brick (`TreeVolume::from_source`), where rayon's work
+/// stealing could run a task that waits on the brick being filled.
+pub(crate) fn filter_level_box<T: Voxel>(
+    fine: &[T],
+    fine_dims: [u64; 3],
+    origin: [u64; 3],
+    size: [u64; 3],
+    out: &mut [T],
+    labels: bool,
+) {
+    let (flo, fsize) = fine_box(origin, size, fine_dims);
+    let tx = taps(origin[0], size[0], fine_dims[0], flo[0]);
+    let ty = taps(origin[1], size[1], fine_dims[1], flo[1]);
+    let tz = taps(origin[2], size[2], fine_dims[2], flo[2]);
+    let shape = FilterShape {
+        taps: [&tx, &ty, &tz],
+        coarse: [size[0] as usize, size[1] as usize],
+        fine: [fsize[0] as usize, fsize[1] as usize],
+        parallel: false,
+    };
+    if labels {
+        mode_box(fine, out, &shape);
+    } else {
+        filter_box(fine, out, &shape);
+    }
 }
 
 /// Voxel types whose filter sums fit an `i32` (at most 64 times the largest magnitude): for
@@ -794,7 +845,10 @@ fn filter_int<P: SmallInt>(fine: &[P], out: &mut [P], shape: &FilterShape<'_>) {
     let [tx, ty, tz] = shape.taps;
     let [cx, cy] = shape.coarse;
     let [fx, fy] = shape.fine;
-    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+    planes(
+        out,
+        cx * cy,
+        shape.parallel,
         || (vec![0i32; fy * cx], vec![0i32; cx * cy], vec![0i32; cx * cy]),
         |(xpass, plane, acc), (k, dst)| {
             for (t, &fz) in tz[k].iter().enumerate() {
@@ -835,7 +889,10 @@ fn filter_f64<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
     let [tx, ty, tz] = shape.taps;
     let [cx, cy] = shape.coarse;
     let [fx, fy] = shape.fine;
-    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+    planes(
+        out,
+        cx * cy,
+        shape.parallel,
         || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy]),
         |(xpass, plane, acc), (k, dst)| {
             for (t, &fz) in tz[k].iter().enumerate() {
@@ -881,7 +938,7 @@ fn filter_constant<T: Voxel>(v: T) -> T {
 }
 
 /// The fine box (level l) needed for the coarse box `[origin, origin+size)` at level l+1.
-fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) -> ([u64; 3], [u64; 3]) {
+pub(crate) fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) -> ([u64; 3], [u64; 3]) {
     let lo = [0, 1, 2].map(|a| (2 * origin[a]).saturating_sub(1).min(fine_dims[a] - 1));
     let hi = [0, 1, 2].map(|a| (2 * (origin[a] + size[a] - 1) + 1).min(fine_dims[a] - 1));
     (lo, [0, 1, 2].map(|a| hi[a] - lo[a] + 1))
@@ -900,6 +957,7 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
             taps: [&tx, &ty, &tz],
             coarse: [size[0] as usize, size[1] as usize],
             fine: [fsize[0] as usize, fsize[1] as usize],
+            parallel: true,
         };
         if self.labels {
             mode_box(&fine, out, &shape);
@@ -950,7 +1008,10 @@ fn mode_box<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
     let [cx, cy] = shape.coarse;
     let [fx, fy] = shape.fine;
     const W: [u32; 3] = [1, 2, 1];
-    out.par_chunks_mut(cx * cy).enumerate().for_each_init(
+    planes(
+        out,
+        cx * cy,
+        shape.parallel,
         || Vec::<(f64, T, u32)>::with_capacity(27),
         |votes, (k, dst)| {
             for (j, tpy) in ty.iter().enumerate() {
@@ -2782,6 +2843,7 @@ mod tests {
             taps: [&t[0], &t[1], &t[2]],
             coarse: [size[0] as usize, size[1] as usize],
             fine: [fsize[0] as usize, fsize[1] as usize],
+            parallel: true,
         };
         let mut got = vec![T::default(); size.iter().product::<u64>() as usize];
         filter_box(&fine, &mut got, &shape);

@@ -6,6 +6,7 @@
 //! The converter ([`convert`](mod@convert)) turns any [`VolumeSource`] into a dataset in one streaming pass
 //! with bounded memory; [`generate`] writes deterministic synthetic volumes for tests and benchmarks.
 
+pub mod brick_source;
 pub mod convert;
 mod dataset;
 mod error;
@@ -20,6 +21,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
+pub use brick_source::BrickSource;
 pub use convert::{convert, convert_channels, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;

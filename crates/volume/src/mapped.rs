@@ -253,21 +253,18 @@ impl CheckedMap {
     }
 }
 
-/// The plain-read store for a data file: no file mapping. Bricks are read with `pread` into
-/// private anonymous memory the first time they are asked for, and their checksum is checked
-/// then. A file that changes or shrinks after opening gives zeroed bricks and a recorded error,
-/// never SIGBUS. Memory grows with the bricks touched (at most the data file's size); the
-/// anonymous region is reserved without swap accounting (`MAP_NORESERVE`), so a dataset larger
-/// than memory plus swap opens.
-pub struct ReadStore {
-    file: File,
-    path: PathBuf,
+/// An anonymous, lazily filled region of bricks: the machinery behind [`ReadStore`] and the
+/// in-place stores of [`TreeVolume::from_source`](crate::TreeVolume::from_source). Each brick
+/// (starting on its own page) is filled by a caller-given filler the first time it is asked for,
+/// by exactly one thread, through a lock-free per-brick state machine; a filler's error zeroes
+/// the brick and is kept for the caller. The region is reserved without swap accounting
+/// (`MAP_NORESERVE`) and costs memory only for the bricks filled.
+pub(crate) struct LazyRegion {
     /// Owns the anonymous region; never touched through a reference after construction.
     _buf: Option<memmap2::MmapMut>,
     /// The region's base, taken once from the owning `MmapMut`: every access goes through it,
     /// so writers and readers of different bricks never meet in one Rust borrow.
     base: *mut u8,
-    /// The region's length (the data file's `data_bytes`).
     len: usize,
     /// Per page of the region (every brick starts on its own page): 0 not loaded, 1 loading,
     /// 2 ready, for the brick that starts there.
@@ -280,44 +277,37 @@ pub struct ReadStore {
 }
 
 // SAFETY: `base` points into the anonymous region owned by `_buf`, which lives as long as the
-// store and is never moved or unmapped before it. Each brick's bytes are written by exactly one
+// region and is never moved or unmapped before it. Each brick's bytes are written by exactly one
 // thread (the one that moved its state 0 -> 1) and read only after its state became 2
-// (Release/Acquire); bricks never overlap (the octree's validation checks that they are dense
-// and disjoint), so sharing the store between threads never races on a byte.
-unsafe impl Send for ReadStore {}
+// (Release/Acquire); bricks never overlap (their owners lay them out dense and disjoint: the
+// octree's validation checks a dataset's, `from_source` assigns its own), so sharing the region
+// between threads never races on a byte.
+unsafe impl Send for LazyRegion {}
 // SAFETY: as for Send.
-unsafe impl Sync for ReadStore {}
+unsafe impl Sync for LazyRegion {}
 
-impl ReadStore {
-    pub fn open(path: &Path, len: u64) -> Result<ReadStore, VolumeError> {
-        let file = File::open(path).map_err(VolumeError::io(path))?;
-        let actual = file.metadata().map_err(VolumeError::io(path))?.len();
-        if actual < len {
-            return Err(VolumeError::DataTooShort {
-                path: path.to_path_buf(),
-                needed: len,
-                actual,
-            });
-        }
+impl LazyRegion {
+    /// A region of `len` bytes (`name` for errors).
+    pub(crate) fn new(len: u64, name: &Path) -> Result<LazyRegion, VolumeError> {
+        let size = usize::try_from(len)
+            .map_err(|_| VolumeError::Invalid(format!("{}: {len} bytes do not fit in memory", name.display())))?;
         let mut buf = if len == 0 {
             None
         } else {
             Some(
                 MmapOptions::new()
-                    .len(len as usize)
+                    .len(size)
                     .no_reserve_swap()
                     .map_anon()
-                    .map_err(VolumeError::io(path))?,
+                    .map_err(VolumeError::io(name))?,
             )
         };
         let base = buf.as_mut().map_or(std::ptr::null_mut(), |b| b.as_mut_ptr());
         let pages = len.div_ceil(voxcast_format::PAGE) as usize;
-        Ok(ReadStore {
-            file,
-            path: path.to_path_buf(),
+        Ok(LazyRegion {
             _buf: buf,
             base,
-            len: len as usize,
+            len: size,
             state: zeroed_atomics(pages)?,
             ready: (Mutex::new(()), Condvar::new()),
             loaded: AtomicU64::new(0),
@@ -325,12 +315,12 @@ impl ReadStore {
         })
     }
 
-    /// The `len` bytes of the brick at byte `offset` (page-aligned, inside the store; the
-    /// octree's validation guarantees both, and this checks them), read and checked against
-    /// `crc` on first use.
-    pub fn brick(&self, offset: u64, len: u64, crc: u32) -> &[u8] {
-        use std::os::unix::fs::FileExt;
-        assert!(!self.base.is_null(), "a stored brick implies a non-empty data file");
+    /// The `len` bytes of the brick at byte `offset` (page-aligned, inside the region: asserted),
+    /// filled by `fill` on first use. `fill` returns a problem to record (the brick then reads
+    /// as zeros). It runs with the brick marked loading: it may ask for *other* bricks of the
+    /// region (a coarse brick filtered from finer ones), never for this one.
+    pub(crate) fn brick(&self, offset: u64, len: u64, fill: impl FnOnce(&mut [u8]) -> Option<String>) -> &[u8] {
+        assert!(!self.base.is_null(), "a stored brick implies a non-empty region");
         let (start, len) = (offset as usize, len as usize);
         assert!(start.is_multiple_of(voxcast_format::PAGE as usize) && start + len <= self.len);
         let state = &self.state[start / voxcast_format::PAGE as usize];
@@ -343,18 +333,7 @@ impl ReadStore {
                 // reader looks at them before it becomes 2, bricks do not overlap), and the range
                 // lies inside the region (asserted above).
                 let dst = unsafe { std::slice::from_raw_parts_mut(self.base.add(start), len) };
-                let problem = match self.file.read_exact_at(dst, offset) {
-                    Err(e) => Some(format!(
-                        "{}: reading brick at offset {offset}: {e}",
-                        self.path.display()
-                    )),
-                    Ok(()) if voxcast_format::checksum(dst) != crc => Some(format!(
-                        "{}: brick at offset {offset} fails its checksum",
-                        self.path.display()
-                    )),
-                    Ok(()) => None,
-                };
-                if let Some(p) = problem {
+                if let Some(p) = fill(&mut *dst) {
                     dst.fill(0);
                     self.error.set(p);
                 }
@@ -363,7 +342,7 @@ impl ReadStore {
                 state.store(2, Ordering::Release);
                 self.ready.1.notify_all();
             } else {
-                // Another thread is reading this brick: sleep until it is ready.
+                // Another thread is filling this brick: sleep until it is ready.
                 let mut guard = self.ready.0.lock().unwrap_or_else(|e| e.into_inner());
                 while state.load(Ordering::Acquire) != 2 {
                     guard = self.ready.1.wait(guard).unwrap_or_else(|e| e.into_inner());
@@ -375,20 +354,82 @@ impl ReadStore {
         unsafe { std::slice::from_raw_parts(self.base.add(start), len) }
     }
 
-    /// The first read or checksum error since opening, if any.
-    pub fn error(&self) -> Option<String> {
+    pub(crate) fn error(&self) -> Option<String> {
         self.error.get()
     }
 
-    /// Whether the brick at byte `offset` has been read already.
-    pub fn is_loaded(&self, offset: u64) -> bool {
+    pub(crate) fn is_loaded(&self, offset: u64) -> bool {
         let page = (offset / voxcast_format::PAGE) as usize;
         self.state.get(page).is_some_and(|s| s.load(Ordering::Relaxed) == 2)
     }
 
+    pub(crate) fn loaded_bytes(&self) -> u64 {
+        self.loaded.load(Ordering::Relaxed)
+    }
+}
+
+/// The plain-read store for a data file: no file mapping. Bricks are read with `pread` into
+/// private anonymous memory (a [`LazyRegion`]) the first time they are asked for, and their
+/// checksum is checked then. A file that changes or shrinks after opening gives zeroed bricks
+/// and a recorded error, never SIGBUS. Memory grows with the bricks touched (at most the data
+/// file's size); the anonymous region is reserved without swap accounting (`MAP_NORESERVE`), so
+/// a dataset larger than memory plus swap opens.
+pub struct ReadStore {
+    file: File,
+    path: PathBuf,
+    region: LazyRegion,
+}
+
+impl ReadStore {
+    pub fn open(path: &Path, len: u64) -> Result<ReadStore, VolumeError> {
+        let file = File::open(path).map_err(VolumeError::io(path))?;
+        let actual = file.metadata().map_err(VolumeError::io(path))?.len();
+        if actual < len {
+            return Err(VolumeError::DataTooShort {
+                path: path.to_path_buf(),
+                needed: len,
+                actual,
+            });
+        }
+        Ok(ReadStore {
+            file,
+            path: path.to_path_buf(),
+            region: LazyRegion::new(len, path)?,
+        })
+    }
+
+    /// The `len` bytes of the brick at byte `offset` (page-aligned, inside the store; the
+    /// octree's validation guarantees both, and this checks them), read and checked against
+    /// `crc` on first use.
+    pub fn brick(&self, offset: u64, len: u64, crc: u32) -> &[u8] {
+        use std::os::unix::fs::FileExt;
+        self.region
+            .brick(offset, len, |dst| match self.file.read_exact_at(dst, offset) {
+                Err(e) => Some(format!(
+                    "{}: reading brick at offset {offset}: {e}",
+                    self.path.display()
+                )),
+                Ok(()) if voxcast_format::checksum(dst) != crc => Some(format!(
+                    "{}: brick at offset {offset} fails its checksum",
+                    self.path.display()
+                )),
+                Ok(()) => None,
+            })
+    }
+
+    /// The first read or checksum error since opening, if any.
+    pub fn error(&self) -> Option<String> {
+        self.region.error()
+    }
+
+    /// Whether the brick at byte `offset` has been read already.
+    pub fn is_loaded(&self, offset: u64) -> bool {
+        self.region.is_loaded(offset)
+    }
+
     /// Bytes of bricks loaded so far.
     pub fn loaded_bytes(&self) -> u64 {
-        self.loaded.load(Ordering::Relaxed)
+        self.region.loaded_bytes()
     }
 }
 

@@ -7,13 +7,15 @@
 //! with the node count. In [`Access::Read`] mode (no maps), and for a version-2 dataset (which
 //! has no chunk table), every record is checked while opening, through a small buffer.
 
-use crate::mapped::{CheckedMap, FirstError, ReadStore};
+use crate::brick_source::{BrickSource, SourceStore};
+use crate::mapped::{CheckedMap, FirstError, LazyRegion, ReadStore};
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
 use voxcast_format::{
     checksum, BrickIndexer, Geometry, Header, Layout, Node, OctreeCheck, OctreeChunk, Voxel, CHUNK_NODES, HEADER_BYTES,
     NODE_BYTES, NOT_STORED,
@@ -135,6 +137,8 @@ pub enum Access {
 enum Store {
     Mapped(CheckedMap),
     Read(ReadStore),
+    /// Read in place from a foreign store ([`TreeVolume::from_source`]).
+    Source(SourceStore),
 }
 
 /// An opened dataset, one channel of it (docs/format.md section 2b): node `i` is the channel's
@@ -337,6 +341,223 @@ impl TreeVolume {
         })
     }
 
+    /// A volume whose bricks are read in place from `source` (an OME-Zarr image, say) the first
+    /// time a ray asks for them, into private anonymous memory that grows with the bricks
+    /// touched (docs/in-place.md). `header` gives the voxel type, layout, brick size, level-0
+    /// dimensions, spacing, affine, labels flag and value range; the rest is derived. `name`
+    /// names the store in errors.
+    ///
+    /// The octree is synthesized, since nothing was measured: every brick is stored, its value
+    /// range is the voxel type's whole range (so no node is ever skipped as empty: the place
+    /// for measured per-chunk ranges is here), and a coarse brick's stored error is the largest
+    /// (so the error-aware level rule never stays coarse on a guess; the opacity and footprint
+    /// rules work as on a dataset). Levels the source lacks are filtered, brick by brick, from
+    /// the next finer level (read through this same volume) with the converter's filter, so they
+    /// hold what [`convert`](crate::convert::convert) writes from the same finer level.
+    pub fn from_source(header: Header, source: Arc<dyn BrickSource>, name: &Path) -> Result<TreeVolume, VolumeError> {
+        let geometry = Geometry::new(header.dims, header.brick).map_err(VolumeError::format(name))?;
+        let (indexers, shapes) = brick_shapes(header.layout, &geometry);
+        let (lo, hi) = header.dtype.type_range().unwrap_or((-f32::MAX as f64, f32::MAX as f64));
+        let size = header.dtype.size() as u64;
+        let mut offset = 0u64;
+        let mut nodes = Vec::with_capacity(geometry.node_count() as usize);
+        for (l, lg) in geometry.levels().iter().enumerate() {
+            let err = if l == 0 { 0.0 } else { f32::MAX };
+            for i in 0..lg.brick_count() {
+                let bytes = indexers[shapes[(lg.first_node + i) as usize] as usize].voxels() as u64 * size;
+                nodes.push(Node {
+                    range_min: lo,
+                    range_max: hi,
+                    brick_min: lo,
+                    brick_max: hi,
+                    offset,
+                    crc: 0,
+                    flags: 0,
+                    err_max: err,
+                    err_rms: err,
+                });
+                offset = offset
+                    .checked_add(voxcast_format::page_round(bytes))
+                    .ok_or(voxcast_format::FormatError::Overflow("data size"))
+                    .map_err(VolumeError::format(name))?;
+            }
+        }
+        let header = Header {
+            version: voxcast_format::VERSION,
+            channels: 1,
+            stored_bricks: geometry.node_count(),
+            data_bytes: offset,
+            octree_crc: 0,
+            ..header
+        };
+        let region = LazyRegion::new(offset, name)?;
+        Ok(TreeVolume {
+            header,
+            geometry,
+            channel: 0,
+            base: 0,
+            nodes: Nodes::Owned(nodes),
+            chunk_table: Vec::new(),
+            data: Store::Source(SourceStore::new(region, source, name.to_path_buf())?),
+            indexers,
+            shapes,
+            paths: DatasetPaths::new(name),
+        })
+    }
+
+    /// Whether this volume reads its bricks in place from a foreign store
+    /// ([`from_source`](Self::from_source)).
+    pub fn is_in_place(&self) -> bool {
+        matches!(self.data, Store::Source(_))
+    }
+
+    /// Voxel bytes read from the store so far ([`from_source`](Self::from_source); 0 for a
+    /// dataset): the levels read from it, not the ones computed.
+    pub fn source_read_bytes(&self) -> u64 {
+        match &self.data {
+            Store::Source(s) => s.read_bytes(),
+            _ => 0,
+        }
+    }
+
+    /// Fill node `node`'s brick (`dst`, its stored bytes) from the source, or filtered from the
+    /// finer level; a problem to record, if any.
+    fn fill_from_source(&self, s: &SourceStore, node: usize, dst: &mut [u8]) -> Option<String> {
+        let Some((l, b)) = self.geometry.node_position(node as u64) else {
+            return Some(format!("{}: node {node} out of range", s.name.display()));
+        };
+        let done = match self.header.dtype {
+            voxcast_format::DType::U8 => self.fill_typed::<u8>(s, l, b, node, dst),
+            voxcast_format::DType::I8 => self.fill_typed::<i8>(s, l, b, node, dst),
+            voxcast_format::DType::U16 => self.fill_typed::<u16>(s, l, b, node, dst),
+            voxcast_format::DType::I16 => self.fill_typed::<i16>(s, l, b, node, dst),
+            voxcast_format::DType::U32 => self.fill_typed::<u32>(s, l, b, node, dst),
+            voxcast_format::DType::F32 => self.fill_typed::<f32>(s, l, b, node, dst),
+        };
+        done.err()
+    }
+
+    fn fill_typed<T: Voxel>(
+        &self,
+        s: &SourceStore,
+        l: usize,
+        b: [u64; 3],
+        node: usize,
+        dst: &mut [u8],
+    ) -> Result<(), String> {
+        let (origin, size) = (self.geometry.brick_origin(b), self.geometry.brick_valid(l, b));
+        let mut rows = vec![T::default(); size.iter().product::<u64>() as usize];
+        if s.has_level(l) {
+            s.read_box(l, origin, size, bytemuck::cast_slice_mut(&mut rows))?;
+            if T::DTYPE.is_float() {
+                // The converter's policy: +-Inf becomes +-f32::MAX.
+                for v in bytemuck::cast_slice_mut::<T, f32>(&mut rows) {
+                    if v.is_infinite() {
+                        *v = v.signum() * f32::MAX;
+                    }
+                }
+            }
+        } else {
+            let fine_dims = self.geometry.level(l - 1).dims;
+            let (flo, fsize) = crate::convert::fine_box(origin, size, fine_dims);
+            let mut fine = vec![T::default(); fsize.iter().product::<u64>() as usize];
+            self.read_box(l - 1, flo, fsize, &mut fine).map_err(|e| e.to_string())?;
+            crate::convert::filter_level_box(&fine, fine_dims, origin, size, &mut rows, self.header.labels);
+        }
+        // Row-major to the brick's layout (an edge brick's shape addresses only its valid voxels).
+        let ix = self.brick_indexer(node);
+        let out: &mut [T] = bytemuck::cast_slice_mut(dst);
+        let (nx, ny) = (size[0] as usize, size[1] as usize);
+        for (z, &iz) in ix.z()[..size[2] as usize].iter().enumerate() {
+            for (y, &iy) in ix.y()[..ny].iter().enumerate() {
+                let row = &rows[(z * ny + y) * nx..][..nx];
+                for (v, &ixx) in row.iter().zip(&ix.x()[..nx]) {
+                    out[(iz + iy + ixx) as usize] = *v;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The voxels of the box `[origin, origin + size)` of level `level` into `out` (x fastest,
+    /// then y, then z), read through the bricks (shared borders make any brick holding a voxel
+    /// hold the same value). `T` must be the voxel type. A brick that fails to read gives zeros
+    /// and [`read_error`](Self::read_error) says why.
+    pub fn read_box<T: Voxel>(
+        &self,
+        level: usize,
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [T],
+    ) -> Result<(), VolumeError> {
+        if T::DTYPE != self.header.dtype {
+            return Err(VolumeError::Invalid(format!(
+                "read_box as {} of a {} volume",
+                T::DTYPE,
+                self.header.dtype
+            )));
+        }
+        let lg = *self
+            .geometry
+            .levels()
+            .get(level)
+            .ok_or_else(|| VolumeError::Invalid(format!("level {level} does not exist")))?;
+        let n = size.iter().try_fold(1u64, |a, &v| a.checked_mul(v));
+        if (0..3).any(|a| size[a] == 0 || origin[a].checked_add(size[a]).is_none_or(|e| e > lg.dims[a]))
+            || n != Some(out.len() as u64)
+        {
+            return Err(VolumeError::Invalid(format!(
+                "box {origin:?}+{size:?} does not fit level {level} ({:?}) or a buffer of {}",
+                lg.dims,
+                out.len()
+            )));
+        }
+        let c = self.geometry.brick() - 1;
+        let hi = [0, 1, 2].map(|a| origin[a] + size[a] - 1);
+        // Brick i owns voxels i*c ..= i*c+c-1 (the last brick through the end): every output
+        // voxel is written once.
+        let owned = |a: usize, i: u64| -> (u64, u64) {
+            let lo = i * c;
+            let end = if i + 1 == lg.bricks[a] {
+                lg.dims[a] - 1
+            } else {
+                lo + c - 1
+            };
+            (lo.max(origin[a]), end.min(hi[a]))
+        };
+        let range = |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=(hi[a] / c).min(lg.bricks[a] - 1);
+        let (sx, sy) = (size[0] as usize, size[1] as usize);
+        for bz in range(2) {
+            let (z0, z1) = owned(2, bz);
+            for by in range(1) {
+                let (y0, y1) = owned(1, by);
+                for bx in range(0) {
+                    let (x0, x1) = owned(0, bx);
+                    let ni = self.geometry.node_index(level, [bx, by, bz]) as usize;
+                    let bo = self.geometry.brick_origin([bx, by, bz]);
+                    let brick = self.brick::<T>(ni);
+                    for z in z0..=z1 {
+                        for y in y0..=y1 {
+                            let at = ((z - origin[2]) as usize * sy + (y - origin[1]) as usize) * sx;
+                            let dst = &mut out[at + (x0 - origin[0]) as usize..][..(x1 - x0 + 1) as usize];
+                            match brick {
+                                Brick::Stored(v, ix) => {
+                                    let iyz = ix.z()[(z - bo[2]) as usize] + ix.y()[(y - bo[1]) as usize];
+                                    let tx = &ix.x()[(x0 - bo[0]) as usize..][..dst.len()];
+                                    for (d, &t) in dst.iter_mut().zip(tx) {
+                                        *d = v[(iyz + t) as usize];
+                                    }
+                                }
+                                Brick::Constant(_) => dst.fill(T::from_f64(self.node(ni).brick_min)),
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     pub fn header(&self) -> &Header {
         &self.header
     }
@@ -453,7 +674,7 @@ impl TreeVolume {
     pub fn data_file(&self) -> Option<&MappedFile> {
         match &self.data {
             Store::Mapped(m) => Some(m.map()),
-            Store::Read(_) => None,
+            Store::Read(_) | Store::Source(_) => None,
         }
     }
 
@@ -461,7 +682,7 @@ impl TreeVolume {
     pub fn access(&self) -> Access {
         match &self.data {
             Store::Mapped(_) => Access::Mmap,
-            Store::Read(_) => Access::Read,
+            Store::Read(_) | Store::Source(_) => Access::Read,
         }
     }
 
@@ -476,6 +697,7 @@ impl TreeVolume {
         match &self.data {
             Store::Mapped(m) => m.error(),
             Store::Read(r) => r.error(),
+            Store::Source(s) => s.region.error(),
         }
     }
 
@@ -484,6 +706,7 @@ impl TreeVolume {
         match &self.data {
             Store::Mapped(m) => m.map().resident_bytes(0, m.map().len()),
             Store::Read(r) => r.loaded_bytes(),
+            Store::Source(s) => s.region.loaded_bytes(),
         }
     }
     /// Whether node `node`'s brick is in memory now: every page of it resident in the page
@@ -498,6 +721,7 @@ impl TreeVolume {
         match &self.data {
             Store::Mapped(m) => m.map().resident_bytes(n.offset, len) >= len,
             Store::Read(r) => r.is_loaded(n.offset),
+            Store::Source(s) => s.region.is_loaded(n.offset),
         }
     }
 
@@ -549,6 +773,7 @@ impl TreeVolume {
         match &self.data {
             Store::Mapped(m) => Some(m.brick(n.offset, len, n.crc)),
             Store::Read(r) => Some(r.brick(n.offset, len, n.crc)),
+            Store::Source(s) => Some(s.region.brick(n.offset, len, |dst| self.fill_from_source(s, node, dst))),
         }
     }
 
@@ -576,6 +801,11 @@ impl TreeVolume {
     /// file through a small buffer: memory stays bounded whatever the octree's size (walking
     /// [`iter_nodes`](Self::iter_nodes) would page the whole mapped octree in).
     pub fn for_each_node(&self, mut each: impl FnMut(usize, &Node)) -> Result<(), VolumeError> {
+        if let (Store::Source(_), Nodes::Owned(nodes)) = (&self.data, &self.nodes) {
+            // Synthesized records: in memory, no file.
+            nodes.iter().enumerate().for_each(|(i, n)| each(i, n));
+            return Ok(());
+        }
         let meta_path = self.paths.meta();
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
         let (base, n) = (self.base as u64, self.geometry.node_count());
@@ -607,6 +837,12 @@ impl TreeVolume {
     /// dataset's pages would otherwise all stay resident), so it holds one piece of records plus
     /// a brick per thread.
     pub fn verify(&self, progress: &(dyn Fn(u64) + Sync)) -> Result<u64, VolumeError> {
+        if let Store::Source(s) = &self.data {
+            return Err(VolumeError::Invalid(format!(
+                "{} is a store read in place: it has no Voxcast checksums to verify (convert it first)",
+                s.name.display()
+            )));
+        }
         let (meta_path, data_path) = (self.paths.meta(), self.paths.data());
         let meta = File::open(&meta_path).map_err(VolumeError::io(&meta_path))?;
         let data = File::open(&data_path).map_err(VolumeError::io(&data_path))?;

@@ -1,0 +1,103 @@
+//! Bricks read in place from a foreign multiscale store (an OME-Zarr image), lazily.
+//!
+//! A [`BrickSource`] serves boxes of voxels of some levels of a pyramid whose geometry is the
+//! dataset's ([`voxcast_format::Geometry`]); [`TreeVolume::from_source`](crate::TreeVolume::from_source)
+//! wraps it as a tree volume whose bricks are filled the first time a ray asks for them (the
+//! lazily filled region behind plain reads, [`crate::mapped`]), and whose missing levels are
+//! filtered from the next finer level with the converter's own filter, one brick at a time,
+//! memoized by the same region.
+
+use crate::mapped::LazyRegion;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Voxels of a multiscale store, level by level, in the dataset's geometry.
+///
+/// Level `l` of the source must have exactly the voxel grid of the geometry's level `l`
+/// (`Geometry::level(l).dims`), level-`l` voxel `j` sitting at level-0 index position
+/// `j * 2^l`. Levels the source does not have are computed by the volume.
+///
+/// `read_box` may use rayon: the volume runs it on a pool of its own, never on the pool of the
+/// rays that wait for the brick.
+pub trait BrickSource: Send + Sync {
+    /// Whether level `level` is read from the source (level 0 always is); otherwise the volume
+    /// filters it from level `level - 1`.
+    fn has_level(&self, level: usize) -> bool;
+
+    /// The voxels of the box `[origin, origin + size)` of level `level` into `out`: x fastest,
+    /// then y, then z, native byte order, the header's voxel type (`out.len()` is the box's
+    /// voxel count times the voxel size). An error is one line naming what failed (the chunk,
+    /// the file); it fails the frame that asked.
+    fn read_box(&self, level: usize, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), String>;
+}
+
+/// The bricks of a volume read in place: the lazily filled region, the source, and the pool its
+/// reads run on.
+pub(crate) struct SourceStore {
+    pub(crate) region: LazyRegion,
+    source: Arc<dyn BrickSource>,
+    /// The source's reads run here: a rayon task that waits for a brick being filled must never
+    /// be stolen by the thread filling it (which would wait for itself), so the filling thread
+    /// blocks on a plain thread that runs the read on this pool, whose workers never wait for
+    /// a brick.
+    pool: rayon::ThreadPool,
+    /// Voxel bytes read from the source so far.
+    read: AtomicU64,
+    /// Names the store in errors.
+    pub(crate) name: PathBuf,
+}
+
+impl SourceStore {
+    pub(crate) fn new(
+        region: LazyRegion,
+        source: Arc<dyn BrickSource>,
+        name: PathBuf,
+    ) -> Result<SourceStore, crate::VolumeError> {
+        let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("voxcast-store-{i}"))
+            .build()
+            .map_err(|e| crate::VolumeError::Invalid(format!("cannot start the store readers: {e}")))?;
+        Ok(SourceStore {
+            region,
+            source,
+            pool,
+            read: AtomicU64::new(0),
+            name,
+        })
+    }
+
+    pub(crate) fn has_level(&self, level: usize) -> bool {
+        level == 0 || self.source.has_level(level)
+    }
+
+    /// The source's box, read on the store's own pool (see [`SourceStore::pool`]).
+    pub(crate) fn read_box(
+        &self,
+        level: usize,
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [u8],
+    ) -> Result<(), String> {
+        self.read.fetch_add(out.len() as u64, Ordering::Relaxed);
+        let read = move || {
+            self.pool
+                .install(move || self.source.read_box(level, origin, size, out))
+        };
+        if rayon::current_thread_index().is_none() {
+            // Not a rayon worker: `install` blocks this thread without running other tasks.
+            return read();
+        }
+        std::thread::scope(|s| {
+            s.spawn(read)
+                .join()
+                .unwrap_or_else(|_| Err(format!("{}: the store reader panicked", self.name.display())))
+        })
+    }
+
+    pub(crate) fn read_bytes(&self) -> u64 {
+        self.read.load(Ordering::Relaxed)
+    }
+}
