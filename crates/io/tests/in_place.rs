@@ -1,0 +1,324 @@
+//! Issue 20: an OME-Zarr image read in place. Stores are written here (metadata as JSON, every
+//! chunk and shard encoded by zarrs itself): Zarr v2 and v3, sharded or not, shapes that are
+//! multiples of neither the chunk nor the brick, u8, u16 and f32. Every brick of every level the
+//! store has equals the store's voxels bit for bit (shared borders included); every computed
+//! level equals what `convert` writes from the same level 0; a missing chunk reads as the fill
+//! value and a corrupt or short chunk fails the read with a line naming it.
+
+use serde_json::json;
+use std::path::Path;
+use std::sync::Arc;
+use voxcast_format::Voxel;
+use voxcast_io::in_place::{open_in_place, LevelOrigin};
+use voxcast_io::ImportOptions;
+use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
+use voxcast_volume::{Brick, MemorySource, TreeVolume};
+use zarrs::array::{Array, ArraySubset, Element};
+use zarrs::filesystem::FilesystemStore;
+
+/// x, y, z: a multiple of neither the chunk (10) nor the brick's cells (15).
+const DIMS: [u64; 3] = [45, 38, 29];
+const CHUNK: u64 = 10;
+const BRICK: u64 = 16;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kind {
+    V2,
+    V3,
+    V3Sharded,
+}
+
+trait Sample: Voxel + Element + Copy {
+    const V2: &'static str;
+    const V3: &'static str;
+    fn make(i: u64) -> Self;
+}
+impl Sample for u8 {
+    const V2: &'static str = "|u1";
+    const V3: &'static str = "uint8";
+    fn make(i: u64) -> u8 {
+        (i * 37 % 251) as u8
+    }
+}
+impl Sample for u16 {
+    const V2: &'static str = "<u2";
+    const V3: &'static str = "uint16";
+    fn make(i: u64) -> u16 {
+        (i * 7919 % 65521) as u16
+    }
+}
+impl Sample for f32 {
+    const V2: &'static str = "<f4";
+    const V3: &'static str = "float32";
+    fn make(i: u64) -> f32 {
+        ((i * 7919 % 10007) as f32 - 5000.0) * 0.37
+    }
+}
+
+/// Level `k` of the store: level 0 sampled every 2^k voxels (`ceil(n / 2^k)` per axis, the
+/// shape `[::2^k]` gives), with its dims.
+fn level_data<T: Sample>(k: u32) -> (Vec<T>, [u64; 3]) {
+    let f = 1u64 << k;
+    let d = DIMS.map(|n| n.div_ceil(f));
+    let mut v = Vec::with_capacity(d.iter().product::<u64>() as usize);
+    for z in 0..d[2] {
+        for y in 0..d[1] {
+            for x in 0..d[0] {
+                v.push(T::make((z * f * DIMS[1] + y * f) * DIMS[0] + x * f));
+            }
+        }
+    }
+    (v, d)
+}
+
+fn write_json(path: &Path, v: serde_json::Value) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+}
+
+/// Write a store with `levels` store levels (datasets "0", "1", ...), the fill value 0.
+fn write_store<T: Sample>(root: &Path, kind: Kind, levels: u32) {
+    let axes = json!([{"name": "z", "type": "space"}, {"name": "y", "type": "space"}, {"name": "x", "type": "space"}]);
+    let datasets: Vec<_> = (0..levels)
+        .map(|k| {
+            let s = (1u64 << k) as f64 * 0.5;
+            json!({"path": k.to_string(), "coordinateTransformations": [{"type": "scale", "scale": [s, s, s]}]})
+        })
+        .collect();
+    match kind {
+        Kind::V2 => {
+            write_json(&root.join(".zgroup"), json!({"zarr_format": 2}));
+            write_json(
+                &root.join(".zattrs"),
+                json!({"multiscales": [{"version": "0.4", "axes": axes, "datasets": datasets}]}),
+            );
+        }
+        _ => write_json(
+            &root.join("zarr.json"),
+            json!({"zarr_format": 3, "node_type": "group", "attributes": {"ome": {"version": "0.5",
+                "multiscales": [{"axes": axes, "datasets": datasets}]}}}),
+        ),
+    }
+    let store = Arc::new(FilesystemStore::new(root).unwrap());
+    for k in 0..levels {
+        let (data, d) = level_data::<T>(k);
+        let shape = json!([d[2], d[1], d[0]]);
+        let c = json!([CHUNK, CHUNK, CHUNK]);
+        let bytes = json!({"name": "bytes", "configuration": {"endian": "little"}});
+        let gzip = json!({"name": "gzip", "configuration": {"level": 1}});
+        let meta = match kind {
+            Kind::V2 => json!({"zarr_format": 2, "shape": shape, "chunks": c, "dtype": T::V2,
+                "compressor": null, "fill_value": 0, "order": "C", "filters": null}),
+            Kind::V3 => json!({"zarr_format": 3, "node_type": "array", "shape": shape, "data_type": T::V3,
+                "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": c}},
+                "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+                "fill_value": 0, "codecs": [bytes, gzip]}),
+            Kind::V3Sharded => json!({"zarr_format": 3, "node_type": "array", "shape": shape, "data_type": T::V3,
+                "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": [2 * CHUNK, 2 * CHUNK, 2 * CHUNK]}},
+                "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+                "fill_value": 0, "codecs": [{"name": "sharding_indexed", "configuration": {
+                    "chunk_shape": c, "codecs": [bytes, gzip],
+                    "index_codecs": [bytes, {"name": "crc32c"}], "index_location": "end"}}]}),
+        };
+        let file = if kind == Kind::V2 { ".zarray" } else { "zarr.json" };
+        write_json(&root.join(k.to_string()).join(file), meta);
+        let array = Array::open(store.clone(), &format!("/{k}")).unwrap();
+        let subset = ArraySubset::new_with_ranges(&[0..d[2], 0..d[1], 0..d[0]]);
+        array.store_array_subset(&subset, &data).unwrap();
+    }
+}
+
+/// Level `l` of the geometry as the store defines it: the store's level with its far layers
+/// (the ones `[::2^l]` lacks against the geometry) repeating its last.
+fn expected_level<T: Sample>(vol: &TreeVolume, l: usize) -> Vec<T> {
+    let (have, d) = level_data::<T>(l as u32);
+    let want = vol.geometry().level(l).dims;
+    let mut v = Vec::with_capacity(want.iter().product::<u64>() as usize);
+    for z in 0..want[2] {
+        for y in 0..want[1] {
+            for x in 0..want[0] {
+                let (x, y, z) = (x.min(d[0] - 1), y.min(d[1] - 1), z.min(d[2] - 1));
+                v.push(have[((z * d[1] + y) * d[0] + x) as usize]);
+            }
+        }
+    }
+    v
+}
+
+/// Every brick of level `l`, every voxel it stores (borders included), against `want` (the
+/// whole level, x fastest). The first mismatch, if any.
+fn check_bricks<T: Sample>(vol: &TreeVolume, l: usize, want: &[T]) -> Result<(), String> {
+    let g = vol.geometry();
+    let lg = g.level(l);
+    for bz in 0..lg.bricks[2] {
+        for by in 0..lg.bricks[1] {
+            for bx in 0..lg.bricks[0] {
+                let b = [bx, by, bz];
+                let ni = g.node_index(l, b) as usize;
+                let (o, v) = (g.brick_origin(b), g.brick_valid(l, b));
+                let Brick::Stored(vals, ix) = vol.brick::<T>(ni) else {
+                    return Err(format!("level {l} brick {b:?} is not stored"));
+                };
+                for z in 0..v[2] as usize {
+                    for y in 0..v[1] as usize {
+                        for x in 0..v[0] as usize {
+                            let got = vals[(ix.z()[z] + ix.y()[y] + ix.x()[x]) as usize];
+                            let p = [o[0] + x as u64, o[1] + y as u64, o[2] + z as u64];
+                            let w = want[((p[2] * lg.dims[1] + p[1]) * lg.dims[0] + p[0]) as usize];
+                            if got.bits() != w.bits() {
+                                return Err(format!(
+                                    "level {l} brick {b:?} voxel {p:?}: {got:?} but the store has {w:?}"
+                                ));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn open(root: &Path) -> voxcast_io::in_place::InPlace {
+    open_in_place(root, &ImportOptions::default(), BRICK).unwrap()
+}
+
+/// Stores with a level per halving: every level the store has is read bit for bit.
+fn store_levels_are_the_store<T: Sample>(kind: Kind) {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<T>(&root, kind, 3);
+    let s = open(&root);
+    let vol = &s.volume;
+    assert_eq!(vol.geometry().level_count(), 3, "{kind:?}");
+    assert!(s.unused.is_empty(), "{:?}", s.unused);
+    for l in 0..3 {
+        assert!(matches!(s.levels[l], LevelOrigin::Store { .. }), "{kind:?} level {l}");
+        check_bricks(vol, l, &expected_level::<T>(vol, l)).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    }
+    assert_eq!(vol.read_error(), None);
+    assert!(vol.source_read_bytes() > 0);
+}
+
+#[test]
+fn v2_u8_levels_are_the_store() {
+    store_levels_are_the_store::<u8>(Kind::V2);
+}
+
+#[test]
+fn v3_u16_levels_are_the_store() {
+    store_levels_are_the_store::<u16>(Kind::V3);
+}
+
+#[test]
+fn v3_sharded_f32_levels_are_the_store() {
+    store_levels_are_the_store::<f32>(Kind::V3Sharded);
+}
+
+/// A store with level 0 only: the computed levels are, byte for byte, what `convert` writes.
+fn computed_levels_are_converted<T: Sample>(kind: Kind) {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<T>(&root, kind, 1);
+    let s = open(&root);
+    assert_eq!(s.levels[1], LevelOrigin::Computed);
+    let (level0, _) = level_data::<T>(0);
+    let out = tmp.path().join("c.vxc");
+    let opts = ConvertOptions {
+        brick: BRICK,
+        threads: Some(2),
+        ..Default::default()
+    };
+    convert(&MemorySource::from_voxels(DIMS, &level0), &out, &opts, &NoProgress).unwrap();
+    let conv = TreeVolume::open(&out).unwrap();
+    assert_eq!(conv.geometry(), s.volume.geometry());
+    check_bricks(&s.volume, 0, &level0).unwrap();
+    for l in 1..conv.geometry().level_count() {
+        let d = conv.geometry().level(l).dims;
+        let mut want = vec![T::default(); d.iter().product::<u64>() as usize];
+        conv.read_box(l, [0; 3], d, &mut want).unwrap();
+        check_bricks(&s.volume, l, &want).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    }
+    assert_eq!(s.volume.read_error(), None);
+}
+
+#[test]
+fn v2_u16_computed_levels_are_converted() {
+    computed_levels_are_converted::<u16>(Kind::V2);
+}
+
+#[test]
+fn v3_sharded_u8_computed_levels_are_converted() {
+    computed_levels_are_converted::<u8>(Kind::V3Sharded);
+}
+
+#[test]
+fn v3_f32_computed_levels_are_converted() {
+    computed_levels_are_converted::<f32>(Kind::V3);
+}
+
+/// A level that does not halve every axis (1, 2, 2, as anisotropic microscopy has) is not used:
+/// it is computed, and `unused` says why.
+#[test]
+fn a_level_that_keeps_z_is_computed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3, 2);
+    let meta = root.join("zarr.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta).unwrap()).unwrap();
+    v["attributes"]["ome"]["multiscales"][0]["datasets"][1]["coordinateTransformations"][0]["scale"] =
+        json!([0.5, 1.0, 1.0]);
+    write_json(&meta, v);
+    let s = open(&root);
+    assert_eq!(s.levels[1], LevelOrigin::Computed);
+    assert_eq!(s.unused.len(), 1, "{:?}", s.unused);
+    assert!(s.unused[0].contains("power of two"), "{:?}", s.unused);
+}
+
+/// A chunk that does not exist is the fill value, never an error.
+#[test]
+fn a_missing_chunk_is_the_fill_value() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V2, 1);
+    // Chunk (z, y, x) = (1, 2, 3) of level 0: voxels z 10..20, y 20..30, x 30..40.
+    std::fs::remove_file(root.join("0").join("1.2.3")).unwrap();
+    let s = open(&root);
+    let (mut want, _) = level_data::<u16>(0);
+    for z in 10..20 {
+        for y in 20..30 {
+            for x in 30..40 {
+                want[((z * DIMS[1] + y) * DIMS[0] + x) as usize] = 0;
+            }
+        }
+    }
+    check_bricks(&s.volume, 0, &want).unwrap();
+    assert_eq!(s.volume.read_error(), None);
+}
+
+/// A chunk whose bytes are short, or garbage under gzip, fails the read of every brick over it
+/// with one line naming the store; the brick reads as zeros (the frame is then refused).
+#[test]
+fn a_short_or_corrupt_chunk_is_an_error() {
+    for (kind, chunk) in [(Kind::V2, "1.2.3"), (Kind::V3, "c/1/2/3")] {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("img.zarr");
+        write_store::<u16>(&root, kind, 1);
+        let file = root.join("0").join(chunk);
+        let bytes = std::fs::read(&file).unwrap();
+        match kind {
+            Kind::V2 => std::fs::write(&file, &bytes[..bytes.len() / 2]).unwrap(),
+            _ => std::fs::write(&file, vec![0x5a; bytes.len()]).unwrap(),
+        }
+        let s = open(&root);
+        let vol = &s.volume;
+        // Brick (2, 1, 0) of level 0 (x 30..46, y 15..31, z 0..16) overlaps the chunk.
+        let ni = vol.geometry().node_index(0, [2, 1, 0]) as usize;
+        let Brick::Stored(v, _) = vol.brick::<u16>(ni) else {
+            panic!()
+        };
+        assert!(v.iter().all(|&x| x == 0), "{kind:?}");
+        let e = vol.read_error().unwrap_or_else(|| panic!("{kind:?}: no error"));
+        assert!(e.contains("img.zarr") && !e.contains('\n'), "{kind:?}: {e}");
+    }
+}
