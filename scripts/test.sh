@@ -48,7 +48,8 @@ step "cargo test"
 if ! command -v strace >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
   apt-get update -qq && apt-get install -y -qq --no-install-recommends strace >/dev/null
 fi
-cargo test --workspace
+# The fixture tests run again with their fixtures in scripts/ci/io.sh, so here they may skip.
+VOXCAST_FIXTURES_LATER=1 cargo test --workspace
 
 step "MPI: the mpi feature's lints, render --mpi and convert --mpi under mpirun (docs/mpi.md)"
 # Debian's OpenMPI and libclang (the MPI bindings' build runs bindgen). Elsewhere install an MPI

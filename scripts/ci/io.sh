@@ -35,3 +35,5 @@ python3 crates/io/fixtures/make_hostile.py >/dev/null
 git diff --quiet --exit-code -- crates/io/tests/hostile 2>/dev/null ||
     echo "warning: crates/io/tests/hostile differs from make_hostile.py's output" >&2
 cargo test -p voxcast-io
+# Issue 20: the zarr-python pyramid read in place renders like its conversion (via the CLI).
+cargo test -p voxcast --test cli_in_place

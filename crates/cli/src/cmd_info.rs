@@ -197,6 +197,7 @@ fn run_store(a: &Args) -> anyhow::Result<()> {
                 o
             }).collect::<Vec<_>>(),
             "unused_datasets": store.unused,
+            "store_channels": store.channels,
             "store_bytes": store.levels.iter().enumerate().filter(|(_, o)| matches!(o, LevelOrigin::Store { .. }))
                 .map(|(l, _)| g.level(l).dims.iter().product::<u64>() * voxel).sum::<u64>(),
         });
@@ -214,6 +215,12 @@ fn run_store(a: &Args) -> anyhow::Result<()> {
         println!("labels     yes (pyramid by the most frequent id, nearest sampling)");
     }
     println!("bricks     {}^3 (filled from the store's chunks on first use)", h.brick);
+    if store.channels > 1 {
+        println!(
+            "channels   channel 0 of {} (in place reads one; convert the store for all)",
+            store.channels
+        );
+    }
     if h.dtype.is_float() {
         match (h.value_min <= h.value_max).then_some((h.value_min, h.value_max)) {
             Some((lo, hi)) => {

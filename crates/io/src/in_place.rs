@@ -39,6 +39,9 @@ pub struct InPlace {
     pub levels: Vec<LevelOrigin>,
     /// Store datasets not used, and why (one line each).
     pub unused: Vec<String>,
+    /// Entries along the store's channel axis (1 without one); the volume reads the one
+    /// `ImportOptions::channel` names, channel 0 by default.
+    pub channels: u64,
 }
 
 /// Whether `dir` is a Zarr group with OME `multiscales` metadata (an image to read in place).
@@ -134,7 +137,31 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
         };
         crate::zarr::open(dir, &o)
     };
-    let first = open_level(0)?;
+    // A channel axis with several entries: channel 0 unless one is chosen (one channel a volume).
+    let (first, opts, channels) = match open_level(0) {
+        Err(ImportError::Channels { count, .. }) if opts.channel.is_none() => {
+            let o = ImportOptions {
+                channel: Some(0),
+                ..opts.clone()
+            };
+            let first = crate::zarr::open(
+                dir,
+                &ImportOptions {
+                    level: Some(0),
+                    ..o.clone()
+                },
+            )?;
+            (first, o, count)
+        }
+        other => (other?, opts.clone(), 1),
+    };
+    let open_level = |k: usize| {
+        let o = ImportOptions {
+            level: Some(k as u64),
+            ..opts.clone()
+        };
+        crate::zarr::open(dir, &o)
+    };
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).
     let s0 = first.spacing();
@@ -235,7 +262,12 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
         voxel: dtype.size(),
     };
     let volume = TreeVolume::from_source(header, Arc::new(source), &PathBuf::from(dir))?;
-    Ok(InPlace { volume, levels, unused })
+    Ok(InPlace {
+        volume,
+        levels,
+        unused,
+        channels,
+    })
 }
 
 /// Voxels of the coarsest store level read whole to estimate a float image's value range.

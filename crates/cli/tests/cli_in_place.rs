@@ -1,0 +1,192 @@
+//! Issue 20: `voxcast render` and `voxcast info` read an OME-Zarr image in place.
+
+mod common;
+
+use common::{ok, voxcast};
+use std::path::{Path, PathBuf};
+
+/// A Zarr v2 OME-Zarr 0.4 image written by hand (uncompressed chunks: the format is the JSON
+/// and the raw bytes), level 0 only: 70 x 40 x 30 u16 in 16^3 chunks.
+fn write_v2_store(root: &Path) {
+    let (dims, c) = ([70u64, 40, 30], 16u64);
+    std::fs::create_dir_all(root.join("0")).unwrap();
+    std::fs::write(root.join(".zgroup"), r#"{"zarr_format": 2}"#).unwrap();
+    std::fs::write(
+        root.join(".zattrs"),
+        r#"{"multiscales": [{"version": "0.4", "axes": ["z", "y", "x"],
+            "datasets": [{"path": "0", "coordinateTransformations": [{"type": "scale", "scale": [1, 1, 1]}]}]}]}"#,
+    )
+    .unwrap();
+    let meta = format!(
+        r#"{{"zarr_format": 2, "shape": [{}, {}, {}], "chunks": [{c}, {c}, {c}], "dtype": "<u2",
+            "compressor": null, "fill_value": 0, "order": "C", "filters": null}}"#,
+        dims[2], dims[1], dims[0]
+    );
+    std::fs::write(root.join("0/.zarray"), meta).unwrap();
+    let n = dims.map(|d| d.div_ceil(c));
+    for cz in 0..n[2] {
+        for cy in 0..n[1] {
+            for cx in 0..n[0] {
+                // A v2 chunk is always whole (C order), also at the edges.
+                let mut bytes = Vec::with_capacity((c * c * c * 2) as usize);
+                for z in cz * c..(cz + 1) * c {
+                    for y in cy * c..(cy + 1) * c {
+                        for x in cx * c..(cx + 1) * c {
+                            let v = (((x as i64 - 35).pow(2) + (y as i64 - 20).pow(2) + (z as i64 - 15).pow(2)) * 40)
+                                .min(65535) as u16;
+                            bytes.extend_from_slice(&(65535 - v).to_le_bytes());
+                        }
+                    }
+                }
+                std::fs::write(root.join(format!("0/{cz}.{cy}.{cx}")), bytes).unwrap();
+            }
+        }
+    }
+}
+
+#[test]
+fn info_says_what_is_read_and_what_is_computed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_v2_store(&store);
+    let out = ok(&["info", store.to_str().unwrap()], tmp.path());
+    assert!(out.contains("read in place"), "{out}");
+    assert!(
+        out.contains("store '0'") && out.contains("computed from level 0"),
+        "{out}"
+    );
+    let json = ok(&["info", store.to_str().unwrap(), "--json"], tmp.path());
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["in_place"], true);
+    assert_eq!(v["levels"][1]["from"], "computed");
+}
+
+#[test]
+fn a_missing_chunk_renders_and_a_short_one_fails_in_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_v2_store(&store);
+    std::fs::remove_file(store.join("0/0.0.0")).unwrap();
+    let png = tmp.path().join("a.png");
+    ok(
+        &[
+            "render",
+            store.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--lossless",
+        ],
+        tmp.path(),
+    );
+    assert!(png.is_file());
+    // The chunk at the volume's centre, cut short: the frame that reads it fails.
+    let chunk = store.join("0/0.1.2");
+    let bytes = std::fs::read(&chunk).unwrap();
+    std::fs::write(&chunk, &bytes[..bytes.len() / 3]).unwrap();
+    let bad = tmp.path().join("b.png");
+    let out = voxcast(
+        &[
+            "render",
+            store.to_str().unwrap(),
+            "-o",
+            bad.to_str().unwrap(),
+            "--lossless",
+        ],
+        tmp.path(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("img.zarr") && err.contains("no image written"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!bad.exists());
+}
+
+#[test]
+fn a_plain_array_still_needs_converting() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_v2_store(&store);
+    let array = store.join("0");
+    let out = voxcast(
+        &[
+            "render",
+            array.to_str().unwrap(),
+            "-o",
+            tmp.path().join("a.png").to_str().unwrap(),
+        ],
+        tmp.path(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("convert it first"), "{err}");
+}
+
+/// The fixtures of `crates/io/fixtures/make_fixtures.py` (section `inplace`), or `None` with a
+/// notice; under CI=true a missing fixture folder fails, unless the suite runs this test again
+/// with the fixtures later (`VOXCAST_FIXTURES_LATER=1`, set by scripts/test.sh for its first
+/// `cargo test`; scripts/ci/io.sh makes the fixtures and runs it).
+fn fixtures() -> Option<PathBuf> {
+    match std::env::var_os("VOXCAST_FIXTURES") {
+        Some(d) => Some(PathBuf::from(d)),
+        None => {
+            let why = "VOXCAST_FIXTURES is unset: skipped the zarr-python in-place test (scripts/ci/io.sh runs it)";
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true")
+                    || std::env::var("VOXCAST_FIXTURES_LATER").as_deref() == Ok("1"),
+                "not skipped under CI=true: {why}"
+            );
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "{why}");
+            None
+        }
+    }
+}
+
+fn psnr(a: &Path, b: &Path, cwd: &Path) -> f64 {
+    let out = ok(&["compare", a.to_str().unwrap(), b.to_str().unwrap()], cwd);
+    let word = out.split_whitespace().nth(1).unwrap_or_default();
+    if word == "inf" {
+        f64::INFINITY
+    } else {
+        word.parse()
+            .unwrap_or_else(|_| panic!("cannot read a PSNR from {out:?}"))
+    }
+}
+
+/// The issue's test: an OME-Zarr image with a real pyramid, written by zarr-python and
+/// ome-zarr-py, rendered lossless in place is within 60 dB of rendering it converted (same
+/// camera and transfer function).
+#[test]
+fn a_zarr_python_pyramid_renders_lossless_like_its_conversion() {
+    let Some(dir) = fixtures() else { return };
+    let list = std::fs::read_to_string(dir.join("in_place.json")).expect("in_place.json (make_fixtures.py inplace)");
+    let cases: serde_json::Value = serde_json::from_str(&list).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let cases = cases.as_array().unwrap();
+    assert!(!cases.is_empty());
+    for c in cases {
+        let (name, store) = (c["name"].as_str().unwrap(), dir.join(c["store"].as_str().unwrap()));
+        let info = ok(&["info", store.to_str().unwrap()], tmp.path());
+        assert!(info.contains("read in place"), "{name}: {info}");
+        let ds = tmp.path().join(format!("{name}.vxc"));
+        ok(
+            &["convert", store.to_str().unwrap(), "-o", ds.to_str().unwrap()],
+            tmp.path(),
+        );
+        let (direct, converted) = (
+            tmp.path().join(format!("{name}-d.png")),
+            tmp.path().join(format!("{name}-c.png")),
+        );
+        let args = ["--lossless", "--size", "160x120"];
+        let render = |input: &Path, out: &Path| {
+            let mut a = vec!["render", input.to_str().unwrap(), "-o", out.to_str().unwrap()];
+            a.extend(args);
+            ok(&a, tmp.path());
+        };
+        render(&store, &direct);
+        render(&ds, &converted);
+        let p = psnr(&converted, &direct, tmp.path());
+        assert!(p >= 60.0, "{name}: in place vs converted {p} dB");
+    }
+}
