@@ -3,7 +3,7 @@
 //! A [`BrickSource`] serves boxes of voxels of some levels of a pyramid whose geometry is the
 //! dataset's ([`voxcast_format::Geometry`]); [`TreeVolume::from_source`](crate::TreeVolume::from_source)
 //! wraps it as a tree volume whose bricks are filled the first time a ray asks for them (the
-//! lazily filled region behind plain reads, [`crate::mapped`]), and whose missing levels are
+//! lazily filled region behind plain reads, `--no-mmap`), and whose missing levels are
 //! filtered from the next finer level with the converter's own filter, one brick at a time,
 //! memoized by the same region.
 
