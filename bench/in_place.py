@@ -50,10 +50,9 @@ def volume(n):
     return v.astype(np.uint16)
 
 
-def render(vx, inp, lod, runs, tmp):
+def render(vx, inp, lod, runs, tmp, out):
     rows = []
     for _ in range(runs):
-        out = os.path.join(tmp, "frame.png")
         cmd = [vx, "render", inp, "-o", out, "--size", "512x512", "--stats-json"] + (["--lossless"] if lod == "lossless" else [])
         p = subprocess.run(cmd, capture_output=True, text=True, check=True)
         s = json.loads(p.stdout)
@@ -81,8 +80,17 @@ def main():
         load0 = os.getloadavg()[0]
         results = {}
         for lod in ("lossless", "lod"):
+            ref = None
             for name, inp in (("converted", ds), ("in-place pyramid", pyr), ("in-place level 0 only", flat)):
-                results[f"{name}, {lod}"] = render(vx, inp, lod, runs, tmp)
+                img = os.path.join(tmp, f"{len(results)}.png")
+                r = render(vx, inp, lod, runs, tmp, img)
+                # PSNR against the converted dataset's frame at the same LOD setting.
+                if ref is None:
+                    ref = img
+                else:
+                    c = subprocess.run([vx, "compare", ref, img], capture_output=True, text=True, check=True).stdout
+                    r["psnr_vs_converted"] = c.split()[1]
+                results[f"{name}, {lod}"] = r
         report = {"dims": [n, n, n], "dtype": "u16", "image": [512, 512], "runs": runs,
                   "load_avg_1min": [load0, os.getloadavg()[0]], "info": info, "results": results}
         with open(out, "w") as fh:
@@ -91,7 +99,7 @@ def main():
             m = r["median"]
             print(f"{k:36} {m['time_s']:7.3f} s  {int(m['samples']):>10} samples  "
                   f"{m['bytes_touched'] / 1e6:8.1f} MB touched  {m['store_bytes_read'] / 1e6:8.1f} MB read from store  "
-                  f"mean level {m['mean_level']:.2f}")
+                  f"mean level {m['mean_level']:.2f}  PSNR vs converted {r.get('psnr_vs_converted', '-')}")
         print(f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
