@@ -20,6 +20,11 @@ use std::sync::Arc;
 use voxcast_format::{Geometry, Header, Layout};
 use voxcast_volume::{BrickSource, TreeVolume, VolumeSource};
 
+/// Decoded chunks kept per store level: a brick shares its chunks with its neighbours (up to 8
+/// chunks a brick when both are 64^3, since bricks share a border), so without a cache each chunk
+/// would be decoded once per brick over it.
+pub const CHUNK_CACHE_BYTES: u64 = 128 << 20;
+
 /// Where one level of an in-place volume comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LevelOrigin {
@@ -135,7 +140,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open(dir, &o)
+        crate::zarr::open_cached(dir, &o, CHUNK_CACHE_BYTES)
     };
     // A channel axis with several entries: channel 0 unless one is chosen (one channel a volume).
     let (first, opts, channels) = match open_level(0) {
@@ -144,13 +149,11 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
                 channel: Some(0),
                 ..opts.clone()
             };
-            let first = crate::zarr::open(
-                dir,
-                &ImportOptions {
-                    level: Some(0),
-                    ..o.clone()
-                },
-            )?;
+            let zero = ImportOptions {
+                level: Some(0),
+                ..o.clone()
+            };
+            let first = crate::zarr::open_cached(dir, &zero, CHUNK_CACHE_BYTES)?;
             (first, o, count)
         }
         other => (other?, opts.clone(), 1),
@@ -160,7 +163,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open(dir, &o)
+        crate::zarr::open_cached(dir, &o, CHUNK_CACHE_BYTES)
     };
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).

@@ -27,8 +27,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use voxcast_format::DType;
 use voxcast_volume::{Endian, VolumeError, VolumeSource};
-use zarrs::array::{Array, ArrayBytes, ArraySubset};
+use zarrs::array::chunk_cache::{ChunkCache, ChunkCacheDecodedLruSizeLimit};
+use zarrs::array::{Array, ArrayBytes, ArraySubset, CodecOptions};
 use zarrs::filesystem::FilesystemStore;
+use zarrs::storage::ReadableStorageTraits;
 
 /// Whether `dir` is a Zarr store (array or group, v2 or v3).
 pub fn is_zarr(dir: &Path) -> bool {
@@ -179,6 +181,9 @@ pub struct ZarrSource {
     origin: [f64; 3],
     /// The group is an OME-Zarr `image-label`.
     labels: bool,
+    /// Decoded chunks kept for the next boxes (reading in place: neighbouring bricks share
+    /// chunks), or none (converting reads each chunk about once).
+    cache: Option<ChunkCacheDecodedLruSizeLimit>,
 }
 
 impl ZarrSource {
@@ -266,10 +271,11 @@ impl VolumeSource for ZarrSource {
             let file = zarr_guard::chunk_file(&self.root, key.as_str());
             self.guard.check(idx, &file).map_err(err)
         })?;
-        let bytes: ArrayBytes<'static> = self
-            .array
-            .retrieve_array_subset(&subset)
-            .map_err(|e| err(e.to_string()))?;
+        let bytes: ArrayBytes<'static> = match &self.cache {
+            Some(c) => c.retrieve_array_subset(&subset, &CodecOptions::default()),
+            None => self.array.retrieve_array_subset(&subset),
+        }
+        .map_err(|e| err(e.to_string()))?;
         let raw = bytes.into_fixed().map_err(|e| err(e.to_string()))?;
         let n = size.iter().product::<u64>() as usize;
         if raw.len() != n * self.decode.src.size() {
@@ -283,6 +289,15 @@ impl VolumeSource for ZarrSource {
 
 /// Open a Zarr array or OME-Zarr image.
 pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, ImportError> {
+    open_cached(path, opts, 0)
+}
+
+/// [`open`] with a cache of up to `cache_bytes` of decoded chunks (none for 0).
+pub(crate) fn open_cached(
+    path: &Path,
+    opts: &ImportOptions,
+    cache_bytes: u64,
+) -> Result<Box<dyn VolumeSource>, ImportError> {
     let root = if path.is_file() {
         path.parent().unwrap_or(Path::new(".")).to_path_buf()
     } else {
@@ -344,6 +359,14 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     let store = FilesystemStore::new(&root).map_err(|e| ImportError::invalid(&root, e.to_string()))?;
     let key = format!("/{array_path}");
     let array = Array::open(Arc::new(store), &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
+    let cache = if cache_bytes == 0 {
+        None
+    } else {
+        let store = FilesystemStore::new(&root).map_err(|e| ImportError::invalid(&root, e.to_string()))?;
+        let store: Arc<dyn ReadableStorageTraits> = Arc::new(store);
+        let a = Array::open(store, &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
+        Some(ChunkCacheDecodedLruSizeLimit::new(Arc::new(a), cache_bytes))
+    };
     let shape = array.shape().to_vec();
     let nd = shape.len();
     if nd == 0 {
@@ -472,6 +495,7 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
         spacing,
         origin,
         labels: image_label(&root_attrs),
+        cache,
     }))
 }
 
