@@ -30,13 +30,26 @@ pub struct Dataset {
     path: PathBuf,
 }
 
-/// Open a converted dataset directory. Raises `VoxcastError` when it is missing or invalid
+/// Open a converted dataset directory, or an OME-Zarr multiscale image read in place (not
+/// converted: docs/in-place.md). Raises `VoxcastError` when it is missing or invalid
 /// (checksums of the header and octree, every field and brick address are checked). With
 /// `mmap=False` bricks are read with plain reads instead of a memory map (network filesystems,
 /// disks that may fail: no SIGBUS), each checked against its checksum when first read.
 #[pyfunction]
 #[pyo3(signature = (path, mmap=true))]
 pub fn open(py: Python<'_>, path: PathBuf, mmap: bool) -> PyResult<Dataset> {
+    // An OME-Zarr multiscale image is read in place (docs/in-place.md): one channel, 64^3 bricks.
+    if voxcast_io::in_place::is_multiscale(&path) {
+        let store = py
+            .detach(|| voxcast_io::in_place::open_in_place(&path, &voxcast_io::ImportOptions::default(), 64))
+            .map_err(crate::errors::vx)?;
+        let vol = Arc::new(store.volume);
+        return Ok(Dataset {
+            vol: vol.clone(),
+            all: vec![vol],
+            path,
+        });
+    }
     let access = if mmap {
         voxcast_volume::Access::Mmap
     } else {
