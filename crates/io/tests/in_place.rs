@@ -322,3 +322,33 @@ fn a_short_or_corrupt_chunk_is_an_error() {
         assert!(e.contains("img.zarr") && !e.contains('\n'), "{kind:?}: {e}");
     }
 }
+
+/// Bricks asked for from many rayon threads at once, coarse first (each computed brick fills
+/// its finer bricks while other threads wait on them): every brick comes out as when asked for
+/// one by one, and nothing waits for itself (a deadlock would hang here).
+#[test]
+fn many_threads_fill_computed_levels_at_once() {
+    use rayon::prelude::*;
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3Sharded, 1);
+    let b = open(&root);
+    let n = b.volume.node_count();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(8).build().unwrap();
+    // Several fresh volumes, for several interleavings.
+    for _ in 0..10 {
+        let a = open(&root);
+        let together: Vec<(usize, Vec<u8>)> = pool.install(|| {
+            (0..n)
+                .into_par_iter()
+                .rev()
+                .map(|i| (i, a.volume.brick_bytes(i).unwrap().to_vec()))
+                .collect()
+        });
+        assert_eq!(together.len(), n);
+        for (i, bytes) in &together {
+            assert!(bytes.as_slice() == b.volume.brick_bytes(*i).unwrap(), "node {i}");
+        }
+        assert_eq!(a.volume.read_error(), None);
+    }
+}
