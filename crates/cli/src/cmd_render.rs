@@ -486,7 +486,8 @@ pub struct Args {
 }
 
 /// Render a dataset directory to `out`, returning the stats. `out` has been checked
-/// ([`paths::check_output_png`]) and `dir` classified as a dataset by the caller.
+/// ([`paths::check_output_png`]) and `dir` classified as a dataset (or an OME-Zarr image read in
+/// place) by the caller.
 pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderStats> {
     let access = if view.no_mmap { Access::Read } else { Access::Mmap };
     let open = |c: u32| paths::open_volume(dir, access, c);
