@@ -2,7 +2,7 @@
 
 use crate::paths::{self, Input};
 use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
     channels::default_tf, render, render_channels, render_raw, Budget, Camera, Clip, LabelTable, Layer, LodRule,
