@@ -7,7 +7,8 @@ use voxcast_view::{Viewer, ViewerConfig};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The dataset directory (made by `voxcast convert`).
+    /// The dataset directory (made by `voxcast convert`), or an OME-Zarr multiscale image read in
+    /// place (docs/in-place.md).
     pub dataset: PathBuf,
     /// Port to listen on (0: any free port).
     #[arg(long, default_value_t = 0)]
@@ -43,8 +44,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         overlays: args.overlay.clone(),
         ..Default::default()
     };
-    // One line for a path that is not a dataset, before the server starts.
-    drop(crate::paths::open_dataset(&args.dataset, voxcast_volume::Access::Mmap)?);
+    // An OME-Zarr image is read in place; anything else must be a dataset (one line if not),
+    // before the server starts.
+    let store = crate::paths::is_store(&args.dataset, &crate::paths::classify(&args.dataset));
+    let in_place = if store {
+        Some(crate::paths::open_store(&args.dataset)?.volume)
+    } else {
+        drop(crate::paths::open_dataset(&args.dataset, voxcast_volume::Access::Mmap)?);
+        None
+    };
     for o in &args.overlay {
         let what = crate::paths::classify(o);
         if !matches!(what, crate::paths::Input::Dataset) {
@@ -52,7 +60,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let dataset = args.dataset.clone();
-    Viewer::run_blocking(&args.dataset, config, |viewer| {
+    let ready = |viewer: &Viewer| {
         let url = viewer.url();
         println!("voxcast view: serving {} at", dataset.display());
         println!("    {url}");
@@ -73,7 +81,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if !args.no_browser {
             open_browser(&url);
         }
-    })
+    };
+    match in_place {
+        Some(volume) => {
+            let name = args
+                .dataset
+                .file_name()
+                .map_or_else(|| "store".into(), |n| n.to_string_lossy().into_owned());
+            Viewer::run_blocking_with(vec![volume], name, config, ready)
+        }
+        None => Viewer::run_blocking(&args.dataset, config, ready),
+    }
     .with_context(|| format!("viewing {}", args.dataset.display()))
 }
 

@@ -190,3 +190,54 @@ fn a_zarr_python_pyramid_renders_lossless_like_its_conversion() {
         assert!(p >= 60.0, "{name}: in place vs converted {p} dB");
     }
 }
+
+/// `voxcast view STORE` serves the image read in place: it opens the store, computes the
+/// page's histogram from it (a read of one level), binds and prints its URL; the page's info
+/// names the store and its grid.
+#[test]
+fn view_serves_a_store_in_place() {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_v2_store(&store);
+    // Stopped when the test ends, however it ends.
+    struct Server(std::process::Child);
+    impl Drop for Server {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut server = Server(
+        std::process::Command::new(env!("CARGO_BIN_EXE_voxcast"))
+            .args(["view", store.to_str().unwrap(), "--no-browser"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let mut lines = BufReader::new(server.0.stdout.take().unwrap()).lines();
+    let url = loop {
+        let line = lines.next().expect("voxcast view ended before printing a URL").unwrap();
+        if let Some(at) = line.find("http://") {
+            break line[at..].trim().to_string();
+        }
+    };
+    // http://127.0.0.1:PORT/?token=T: ask for /api/info with the token's cookie.
+    let rest = &url["http://".len()..];
+    let (addr, query) = rest.split_once('/').unwrap();
+    let token = query.split("token=").nth(1).unwrap();
+    let port = addr.rsplit(':').next().unwrap();
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
+    write!(
+        s,
+        "GET /api/info HTTP/1.1\r\nHost: {addr}\r\nCookie: voxcast-token-{port}={token}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut reply = String::new();
+    let _ = s.read_to_string(&mut reply);
+    assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
+    assert!(reply.contains(r#""name":"img.zarr""#), "{reply}");
+    assert!(reply.contains(r#""dims":[70,40,30]"#), "{reply}");
+}

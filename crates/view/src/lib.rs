@@ -268,19 +268,38 @@ impl Viewer {
         config: ViewerConfig,
         ready: impl FnOnce(&Viewer),
     ) -> Result<(), ViewError> {
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()
-            .map_err(ViewError::Serve)?;
-        rt.block_on(async {
-            let viewer = Viewer::start(dir, config).await?;
-            ready(&viewer);
-            viewer
-                .serve(async {
-                    let _ = tokio::signal::ctrl_c().await;
-                })
-                .await
-        })
+        block_on_viewer(Viewer::start(dir, config), ready)
     }
+
+    /// [`run_blocking`](Self::run_blocking) for volumes already opened (the channels of one
+    /// dataset, or an OME-Zarr image read in place), served under `name`.
+    pub fn run_blocking_with(
+        volumes: Vec<TreeVolume>,
+        name: String,
+        config: ViewerConfig,
+        ready: impl FnOnce(&Viewer),
+    ) -> Result<(), ViewError> {
+        block_on_viewer(Viewer::with_channels(volumes, name, config), ready)
+    }
+}
+
+/// Bind the viewer `start` makes on a new runtime, call `ready`, and serve until Ctrl-C.
+fn block_on_viewer(
+    start: impl Future<Output = Result<Viewer, ViewError>>,
+    ready: impl FnOnce(&Viewer),
+) -> Result<(), ViewError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(ViewError::Serve)?;
+    rt.block_on(async {
+        let viewer = start.await?;
+        ready(&viewer);
+        viewer
+            .serve(async {
+                let _ = tokio::signal::ctrl_c().await;
+            })
+            .await
+    })
 }
