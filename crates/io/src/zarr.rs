@@ -272,7 +272,11 @@ impl VolumeSource for ZarrSource {
             self.guard.check(idx, &file).map_err(err)
         })?;
         let bytes: ArrayBytes<'static> = match &self.cache {
-            Some(c) => c.retrieve_array_subset(&subset, &CodecOptions::default()),
+            // One thread per retrieval: the cache decodes a chunk under its entry's lock, and a
+            // decode that forked rayon tasks could steal another retrieval's wait for that same
+            // entry and deadlock (seen with 8 threads filling an in-place volume at once).
+            // Concurrency comes from the callers, each filling its own brick.
+            Some(c) => c.retrieve_array_subset(&subset, &CodecOptions::default().with_concurrent_target(1)),
             None => self.array.retrieve_array_subset(&subset),
         }
         .map_err(|e| err(e.to_string()))?;
