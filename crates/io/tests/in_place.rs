@@ -325,9 +325,27 @@ fn a_short_or_corrupt_chunk_is_an_error() {
 
 /// Bricks asked for from many rayon threads at once, coarse first (each computed brick fills
 /// its finer bricks while other threads wait on them): every brick comes out as when asked for
-/// one by one, and nothing waits for itself (a deadlock would hang here).
+/// one by one, and nothing waits for itself (a deadlock fails the test after 180 s).
 #[test]
 fn many_threads_fill_computed_levels_at_once() {
+    // A deadlock fails this test in bounded time instead of hanging the suite (one was found
+    // here: zarrs' chunk cache decoding under an entry's lock while rayon stole a wait for it).
+    let (done, finished) = std::sync::mpsc::channel();
+    let run = std::thread::spawn(move || {
+        fill_concurrently();
+        let _ = done.send(());
+    });
+    match finished.recv_timeout(std::time::Duration::from_secs(180)) {
+        Ok(()) => run.join().unwrap(),
+        // The filling thread panicked: report its panic.
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => run.join().unwrap(),
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+            panic!("filling bricks from 8 threads did not finish in 180 s: a deadlock")
+        }
+    }
+}
+
+fn fill_concurrently() {
     use rayon::prelude::*;
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("img.zarr");
