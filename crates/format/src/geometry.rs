@@ -137,6 +137,28 @@ impl Geometry {
         b.map(|i| i * (self.brick - 1))
     }
 
+    /// The bricks of level `l` along axis `a` that own the voxels `lo ..= hi` (inside the
+    /// level). Brick `i` owns voxels `i(B-1) ..= i(B-1)+B-2`, the last brick through the level's
+    /// end, so the owned parts partition the axis: reading a box brick by brick through
+    /// [`Geometry::owned_part`] writes each voxel once.
+    pub fn owning_bricks(&self, l: usize, a: usize, lo: u64, hi: u64) -> std::ops::RangeInclusive<u64> {
+        let (c, last) = (self.brick - 1, self.levels[l].bricks[a] - 1);
+        (lo / c).min(last)..=(hi / c).min(last)
+    }
+
+    /// The part of `lo ..= hi` that brick `i` of level `l` owns along axis `a` (see
+    /// [`Geometry::owning_bricks`]).
+    pub fn owned_part(&self, l: usize, a: usize, i: u64, lo: u64, hi: u64) -> (u64, u64) {
+        let (c, lg) = (self.brick - 1, &self.levels[l]);
+        let start = i * c;
+        let end = if i + 1 == lg.bricks[a] {
+            lg.dims[a] - 1
+        } else {
+            start + c - 1
+        };
+        (start.max(lo), end.min(hi))
+    }
+
     /// Valid voxels of brick `b` at level `l` per axis, `min(n - origin, B)`: what the brick
     /// stores (B on every axis for a full brick, fewer for an edge brick).
     pub fn brick_valid(&self, l: usize, b: [u64; 3]) -> [u64; 3] {
@@ -180,6 +202,34 @@ impl Geometry {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The owned parts partition every axis of every level: each voxel is owned by exactly one
+    /// brick, which holds it, and a box's owning bricks are exactly those owning one of its voxels.
+    #[test]
+    fn owned_parts_partition_each_axis() {
+        for (dims, brick) in [([100u64, 33, 16], 16u64), ([17, 1, 2], 16), ([300, 64, 65], 32)] {
+            let g = Geometry::new(dims, brick).unwrap();
+            for l in 0..g.level_count() {
+                let lg = *g.level(l);
+                for a in 0..3 {
+                    for v in 0..lg.dims[a] {
+                        let owners: Vec<u64> = (0..lg.bricks[a])
+                            .filter(|&i| {
+                                let (lo, hi) = g.owned_part(l, a, i, v, v);
+                                lo <= hi
+                            })
+                            .collect();
+                        assert_eq!(owners.len(), 1, "{dims:?} level {l} axis {a} voxel {v}");
+                        let i = owners[0];
+                        assert!(v >= i * (brick - 1) && v < i * (brick - 1) + brick);
+                        assert_eq!(g.owning_bricks(l, a, v, v), i..=i);
+                    }
+                    let hi = lg.dims[a] - 1;
+                    assert_eq!(g.owning_bricks(l, a, 0, hi), 0..=lg.bricks[a] - 1);
+                }
+            }
+        }
+    }
 
     #[test]
     fn small_volume_is_one_brick() {

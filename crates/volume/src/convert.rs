@@ -584,11 +584,8 @@ impl<T: Voxel> LevelReader<'_, T> {
     /// constant with the same bits: read from the octree, no voxel touched.
     fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
         let g = self.ctx.geometry;
-        let lg = g.level(self.level);
-        let c = self.ctx.brick - 1;
-        // Voxel v lies in brick min(v / c, last), so these bricks hold the whole box.
-        let range =
-            |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=((origin[a] + size[a] - 1) / c).min(lg.bricks[a] - 1);
+        // The bricks owning the box's voxels hold the whole box.
+        let range = |a: usize| g.owning_bricks(self.level, a, origin[a], origin[a] + size[a] - 1);
         let mut value: Option<T> = None;
         for bz in range(2) {
             for by in range(1) {
@@ -612,21 +609,10 @@ impl<T: Voxel> LevelReader<'_, T> {
 impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
     fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
         let g = self.ctx.geometry;
-        let lg = g.level(self.level);
-        let c = self.ctx.brick - 1;
         let hi = [0, 1, 2].map(|a| origin[a] + size[a] - 1);
-        // Brick i owns voxels i*c ..= i*c+c-1 (the last brick owns through the end), so the
-        // owned ranges partition each axis and every output voxel is written exactly once.
-        let owned = |a: usize, i: u64| -> (u64, u64) {
-            let lo = i * c;
-            let end = if i + 1 == lg.bricks[a] {
-                lg.dims[a] - 1
-            } else {
-                lo + c - 1
-            };
-            (lo.max(origin[a]), end.min(hi[a]))
-        };
-        let range = |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=(hi[a] / c).min(lg.bricks[a] - 1);
+        // The owned parts partition each axis, so every output voxel is written exactly once.
+        let owned = |a: usize, i: u64| g.owned_part(self.level, a, i, origin[a], hi[a]);
+        let range = |a: usize| g.owning_bricks(self.level, a, origin[a], hi[a]);
         let plane = (size[0] * size[1]) as usize;
         // Split the output into the z-ranges owned by each brick layer: contiguous chunks.
         let mut chunks: Vec<(u64, &mut [T])> = Vec::new();

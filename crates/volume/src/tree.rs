@@ -512,20 +512,11 @@ impl TreeVolume {
                 out.len()
             )));
         }
-        let c = self.geometry.brick() - 1;
         let hi = [0, 1, 2].map(|a| origin[a] + size[a] - 1);
-        // Brick i owns voxels i*c ..= i*c+c-1 (the last brick through the end): every output
-        // voxel is written once.
-        let owned = |a: usize, i: u64| -> (u64, u64) {
-            let lo = i * c;
-            let end = if i + 1 == lg.bricks[a] {
-                lg.dims[a] - 1
-            } else {
-                lo + c - 1
-            };
-            (lo.max(origin[a]), end.min(hi[a]))
-        };
-        let range = |a: usize| (origin[a] / c).min(lg.bricks[a] - 1)..=(hi[a] / c).min(lg.bricks[a] - 1);
+        // Every output voxel is written once, by the brick that owns it.
+        let g = &self.geometry;
+        let owned = |a: usize, i: u64| g.owned_part(level, a, i, origin[a], hi[a]);
+        let range = |a: usize| g.owning_bricks(level, a, origin[a], hi[a]);
         let (sx, sy) = (size[0] as usize, size[1] as usize);
         for bz in range(2) {
             let (z0, z1) = owned(2, bz);
