@@ -619,19 +619,8 @@ impl Dataset {
             _ if !overlays.is_empty() => vec![voxcast_render::Layer::new(vol, &tf)],
             _ => Vec::new(),
         };
-        let mut next_tf = overlay_tfs.iter();
-        for (k, o) in overlays.iter().enumerate() {
-            // A label layer's colours come from the label table; its `tf` is not read.
-            let otf = if o.header().labels {
-                &tf
-            } else {
-                next_tf.next().expect("one per intensity overlay")
-            };
-            layers.push(voxcast_render::Layer {
-                dataset: k as u32 + 1,
-                ..voxcast_render::Layer::new(o, otf)
-            });
-        }
+        voxcast_render::channels::push_overlays(&mut layers, overlays.iter().map(|o| &**o), &overlay_tfs)
+            .map_err(invalid)?;
         let cancel = settings.cancel.clone().expect("set above");
         // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
         // and raises the render's cancel flag when one arrives.

@@ -5,8 +5,9 @@ use crate::progress::{human_bytes, parse_dims, parse_dtype, parse_spacing};
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 use voxcast_render::{
-    channels::default_tf, render, render_channels, render_raw, Budget, Camera, Clip, LabelTable, Layer, LodRule,
-    Projection, RenderSettings, RenderStats, RendererKind, TransferFunction, World, MAX_CLIP_PLANES,
+    channels::{default_tf, push_overlays},
+    render, render_channels, render_raw, Budget, Camera, Clip, LabelTable, Layer, LodRule, Projection, RenderSettings,
+    RenderStats, RendererKind, TransferFunction, World, MAX_CLIP_PLANES,
 };
 use voxcast_volume::format::DType;
 use voxcast_volume::{Access, RawVolume, TreeVolume};
@@ -592,20 +593,8 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
         }
         None => (0..intensity).map(|k| default_tf(chosen.len() + k)).collect(),
     };
-    let label_tf = default_tf(0);
     let mut layers: Vec<Layer<'_>> = vols.iter().zip(&tfs).map(|(vol, tf)| Layer::new(vol, tf)).collect();
-    let mut next_tf = overlay_tfs.iter();
-    for (k, o) in overlays.iter().enumerate() {
-        let tf = if o.header().labels {
-            &label_tf
-        } else {
-            next_tf.next().expect("one per intensity overlay")
-        };
-        layers.push(Layer {
-            dataset: k as u32 + 1,
-            ..Layer::new(o, tf)
-        });
-    }
+    push_overlays(&mut layers, &overlays, &overlay_tfs)?;
     let (img, stats) = render_channels(&layers, &view.camera(), &settings)?;
     if let Some(e) = vols.iter().copied().chain(&overlays).find_map(|v| v.read_error()) {
         bail!("{e}; no image written");

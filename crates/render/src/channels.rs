@@ -29,13 +29,12 @@
 //! shading, MinIP and isosurfaces, label layers in MIP, and a byte budget (`Budget::Bytes`); the
 //! prefetch pass does not steer it (the page cache still holds what it reads).
 
-use crate::frame::Frame;
+use crate::frame::{frame_space, Frame};
 use crate::kernel::Sampler;
 use crate::labels::LabelTable;
 use crate::lanes::Isa;
 use crate::packet::{composite, grid, Counters, NodeSet, Packet};
 use crate::settings::{cancelled, value_range, Lod, Mode, RenderSettings, RendererKind, World};
-use crate::space::Space;
 use crate::stats::{count_touched, finish_stats, level_stats, ChannelStats};
 use crate::tiles::with_pool;
 use crate::trace::{node_error, node_error_rate, relative_error, stays};
@@ -77,6 +76,34 @@ impl<'a> Layer<'a> {
             dataset: 0,
         }
     }
+}
+
+/// Append `overlays` (datasets on the frame's grid) to `layers` as datasets 1, 2, ...: an
+/// intensity overlay takes the next of `tfs` (one per intensity overlay, which the caller
+/// counted), a label overlay its label table (its `tf`, never read, is the first layer's).
+pub fn push_overlays<'a>(
+    layers: &mut Vec<Layer<'a>>,
+    overlays: impl IntoIterator<Item = &'a TreeVolume>,
+    tfs: &'a [TransferFunction],
+) -> Result<(), RenderError> {
+    let Some(first) = layers.first().map(|l| l.tf) else {
+        return Err(RenderError::Invalid("overlays need a layer to lie over".into()));
+    };
+    let mut next_tf = tfs.iter();
+    for (k, o) in overlays.into_iter().enumerate() {
+        let tf = if o.header().labels {
+            first
+        } else {
+            next_tf
+                .next()
+                .ok_or_else(|| RenderError::Invalid("an intensity overlay has no transfer function".into()))?
+        };
+        layers.push(Layer {
+            dataset: k as u32 + 1,
+            ..Layer::new(o, tf)
+        });
+    }
+    Ok(())
 }
 
 /// The default colour of channel `c` when no transfer function is given: green, magenta, cyan,
@@ -232,13 +259,9 @@ fn run(layers: &[Layer<'_>], camera: &Camera, settings: &RenderSettings) -> Resu
     for l in layers {
         let lh = l.vol.header();
         if lh.labels {
-            let own = if lh.value_min <= lh.value_max {
-                [lh.value_min, lh.value_max]
-            } else {
-                [0.0, 0.0]
-            };
+            // Its own ids unless the layer names some (`--range` is the intensity layers').
             let table = l.labels.or(settings.labels.as_ref()).cloned().unwrap_or_default();
-            let (range, t) = crate::label_tables(l.range.unwrap_or(own), &table)?;
+            let (range, t) = crate::label_tables(l.range, lh, &table)?;
             ranges.push(range);
             tables.push(t);
         } else {
@@ -249,10 +272,7 @@ fn run(layers: &[Layer<'_>], camera: &Camera, settings: &RenderSettings) -> Resu
             ranges.push(range);
         }
     }
-    let space = match settings.world {
-        World::Index => Space::new(h.dims, h.spacing, settings.step),
-        World::Physical => Space::physical(h.dims, &h.affine, settings.step),
-    };
+    let space = frame_space(h, settings);
     let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol0.geometry().level_count();

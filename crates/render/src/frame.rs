@@ -5,7 +5,7 @@ use crate::budget::BudgetState;
 use crate::camera::{Camera, Projection};
 use crate::lanes::Isa;
 use crate::packet::NodeSet;
-use crate::settings::{Lod, RenderSettings};
+use crate::settings::{Lod, RenderSettings, World};
 use crate::space::Space;
 use crate::transfer::TfTables;
 use voxcast_volume::TreeVolume;
@@ -31,6 +31,15 @@ pub(crate) struct Frame<'a> {
     pub budget: Option<&'a BudgetState>,
     /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
     pub inv_range: f32,
+}
+
+/// The index space a frame of a volume with header `h` traces: the voxel grid scaled by its
+/// spacing, or through its affine for [`World::Physical`].
+pub(crate) fn frame_space(h: &voxcast_format::Header, settings: &RenderSettings) -> Space {
+    match settings.world {
+        World::Index => Space::new(h.dims, h.spacing, settings.step),
+        World::Physical => Space::physical(h.dims, &h.affine, settings.step),
+    }
 }
 
 impl<'a> Frame<'a> {

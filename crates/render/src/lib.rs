@@ -68,7 +68,6 @@ use frame::Frame;
 use packet::{Counters, NodeSet, Packet};
 use partial::FrameOutput;
 use settings::cancelled;
-use space::Space;
 use stats::finish_stats;
 use std::time::Instant;
 use tiles::{run_tiles, with_pool};
@@ -128,10 +127,19 @@ pub fn render(
     }
 }
 
-/// The tables of a label dataset colouring the ids of `range` (`[lo, hi]`, widened to whole
-/// ids; at most [`labels::MAX_LABEL_SPAN`] consecutive ids) with `table`, and the value range
-/// they cover.
-pub(crate) fn label_tables(range: [f64; 2], table: &LabelTable) -> Result<([f64; 2], TfTables), RenderError> {
+/// The tables of a label dataset with header `h` colouring the ids of `range` (`[lo, hi]`,
+/// widened to whole ids; default the dataset's own ids; at most [`labels::MAX_LABEL_SPAN`]
+/// consecutive ids) with `table`, and the value range they cover.
+pub(crate) fn label_tables(
+    range: Option<[f64; 2]>,
+    h: &voxcast_format::Header,
+    table: &LabelTable,
+) -> Result<([f64; 2], TfTables), RenderError> {
+    let range = match range {
+        Some(r) => r,
+        None if h.value_min <= h.value_max => [h.value_min, h.value_max],
+        None => [0.0, 0.0],
+    };
     let (lo, hi) = (range[0].floor(), range[1].ceil());
     if hi - lo >= labels::MAX_LABEL_SPAN as f64 {
         return Err(RenderError::Invalid(format!(
@@ -209,21 +217,13 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     let h = vol.header();
     let (range, tables) = if h.labels {
         // Ids from `--range`'s low end (default the smallest id).
-        let range = match settings.range {
-            Some(r) => r,
-            None if h.value_min <= h.value_max => [h.value_min, h.value_max],
-            None => [0.0, 0.0],
-        };
-        label_tables(range, &settings.labels.clone().unwrap_or_default())?
+        label_tables(settings.range, h, &settings.labels.clone().unwrap_or_default())?
     } else {
         // A channel's own range (the header's for a single-channel dataset).
         let range = value_range(settings, tf, h.dtype, vol.value_range());
         (range, TfTables::new(tf, range[0], range[1], settings.preintegration))
     };
-    let space = match settings.world {
-        World::Index => Space::new(h.dims, h.spacing, settings.step),
-        World::Physical => Space::physical(h.dims, &h.affine, settings.step),
-    };
+    let space = frame::frame_space(h, settings);
     let clip = clip::IndexClip::new(&settings.clip, &space);
     let isa = settings.isa.map(Isa::capped).unwrap_or_else(Isa::detect);
     let levels = vol.geometry().level_count();
