@@ -86,13 +86,13 @@ pub fn push_overlays<'a>(
     overlays: impl IntoIterator<Item = &'a TreeVolume>,
     tfs: &'a [TransferFunction],
 ) -> Result<(), RenderError> {
-    let Some(first) = layers.first().map(|l| l.tf) else {
-        return Err(RenderError::Invalid("overlays need a layer to lie over".into()));
-    };
     let mut next_tf = tfs.iter();
     for (k, o) in overlays.into_iter().enumerate() {
         let tf = if o.header().labels {
-            first
+            layers
+                .first()
+                .map(|l| l.tf)
+                .ok_or_else(|| RenderError::Invalid("an overlay needs a layer to lie over".into()))?
         } else {
             next_tf
                 .next()
