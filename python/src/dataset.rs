@@ -31,17 +31,32 @@ pub struct Dataset {
 }
 
 /// Open a converted dataset directory, or an OME-Zarr multiscale image read in place (not
-/// converted: docs/in-place.md). Raises `VoxcastError` when it is missing or invalid
-/// (checksums of the header and octree, every field and brick address are checked). With
-/// `mmap=False` bricks are read with plain reads instead of a memory map (network filesystems,
-/// disks that may fail: no SIGBUS), each checked against its checksum when first read.
+/// converted: docs/in-place.md): a folder, an `http(s)://` URL or an `s3://bucket/path`
+/// (`s3_endpoint` names an S3-compatible server; default the AWS environment variables).
+/// Raises `VoxcastError` when it is missing or invalid (checksums of the header and octree,
+/// every field and brick address are checked). With `mmap=False` bricks are read with plain
+/// reads instead of a memory map (network filesystems, disks that may fail: no SIGBUS), each
+/// checked against its checksum when first read.
 #[pyfunction]
-#[pyo3(signature = (path, mmap=true))]
-pub fn open(py: Python<'_>, path: PathBuf, mmap: bool) -> PyResult<Dataset> {
+#[pyo3(signature = (path, mmap=true, s3_endpoint=None))]
+pub fn open(py: Python<'_>, path: PathBuf, mmap: bool, s3_endpoint: Option<String>) -> PyResult<Dataset> {
     // An OME-Zarr multiscale image is read in place (docs/in-place.md): one channel, 64^3 bricks.
-    if voxcast_io::in_place::is_multiscale(&path) {
+    let remote = path.to_str().filter(|p| voxcast_io::store::is_remote(p)).map(str::to_string);
+    if remote.is_some() || voxcast_io::in_place::is_multiscale(&path) {
+        let location = remote.unwrap_or_else(|| path.to_string_lossy().into_owned());
+        let options = voxcast_io::store::RemoteOptions {
+            s3_endpoint,
+            ..voxcast_io::store::RemoteOptions::from_env()
+        };
         let store = py
-            .detach(|| voxcast_io::in_place::open_in_place(&path, &voxcast_io::ImportOptions::default(), 64))
+            .detach(|| {
+                voxcast_io::in_place::open_location_in_place(
+                    &location,
+                    &options,
+                    &voxcast_io::ImportOptions::default(),
+                    64,
+                )
+            })
             .map_err(crate::errors::vx)?;
         let vol = Arc::new(store.volume);
         return Ok(Dataset {

@@ -63,8 +63,10 @@ def convert(
     The GIL is released while converting; Ctrl-C cancels and removes the output.
     """
 
-def open(path: PathLike) -> Dataset:
-    """Open a converted dataset directory (memory-mapped)."""
+def open(path: Union[PathLike, str], mmap: bool = True, s3_endpoint: Optional[str] = None) -> Dataset:
+    """Open a converted dataset directory (memory-mapped), or an OME-Zarr multiscale image read
+    in place: a folder, an ``http(s)://`` URL or an ``s3://bucket/path`` (``s3_endpoint``: an
+    S3-compatible server, default the AWS environment variables)."""
 
 class Dataset:
     """An opened dataset. ``shape`` and ``spacing`` are numpy order ``(z, y, x)``; ``dims`` is

@@ -22,7 +22,7 @@ fi
 # shellcheck disable=SC1091
 source "$VENV/bin/activate"
 python -m pip install -q --disable-pip-version-check "maturin>=1.7,<2" "numpy>=1.21" "scipy>=1.7" "pytest>=7" \
-  "zarr>=2.16" "dask[array]>=2023.1"
+  "zarr>=2.16" "dask[array]>=2023.1" "moto[server]>=5" "boto3>=1.28"
 
 # The extension builds in $CARGO_TARGET_DIR/python (its own Cargo workspace and lock file, so it never
 # waits on the main workspace's build lock); --no-build-isolation reuses the maturin above.

@@ -7,14 +7,20 @@ use voxcast_volume::{Access, TreeVolume};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The dataset directory, or an OME-Zarr image (read in place).
+    /// The dataset directory, or an OME-Zarr image read in place: a folder, an http(s):// URL
+    /// or an s3://bucket/path.
     pub dataset: PathBuf,
+    /// For an s3:// store: the S3-compatible endpoint (http(s)://host:port); default
+    /// AWS_ENDPOINT_URL_S3, then AWS_ENDPOINT_URL, then AWS's own (docs/in-place.md).
+    #[arg(long, value_name = "URL")]
+    pub s3_endpoint: Option<String>,
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    crate::paths::set_s3_endpoint(a.s3_endpoint.clone());
     if crate::paths::is_store(&a.dataset, &crate::paths::classify(&a.dataset)) {
         return run_store(&a);
     }

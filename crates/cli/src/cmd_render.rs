@@ -462,8 +462,14 @@ pub fn print_stats(s: &RenderStats) {
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A dataset directory, or a raw file (give --dims and --dtype).
+    /// A dataset directory, a raw file (give --dims and --dtype), or an OME-Zarr image read in
+    /// place: a folder, an http(s):// URL or an s3://bucket/path.
     pub input: PathBuf,
+    /// For an s3:// store: the S3-compatible endpoint (http(s)://host:port); default
+    /// AWS_ENDPOINT_URL_S3, then AWS_ENDPOINT_URL, then AWS's own (docs/in-place.md).
+    #[arg(long, value_name = "URL")]
+    pub s3_endpoint: Option<String>,
+
     /// Output image (PNG: the name must end in .png). Its folder is checked before rendering.
     #[arg(short = 'o', long = "output", value_name = "OUT.png")]
     pub output: PathBuf,
@@ -544,6 +550,12 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
                 vol.source_read_bytes(),
                 vol.resident_bytes()
             );
+            if let Some(r) = &stats.requests {
+                eprintln!(
+                    "remote store: {} requests ({} retried, {} failed), {} bytes, {:.3} s waited (summed over threads)",
+                    r.requests, r.retries, r.failures, r.bytes, r.waited_s
+                );
+            }
         }
         paths::write_png(&img, out)?;
         return Ok(stats);
@@ -627,6 +639,7 @@ fn open_overlays(paths: &[PathBuf], access: Access) -> Result<Vec<TreeVolume>> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    paths::set_s3_endpoint(a.s3_endpoint.clone());
     if a.mpi {
         return crate::cmd_mpi::render(a);
     }

@@ -8,8 +8,12 @@ use voxcast_view::{Viewer, ViewerConfig};
 #[derive(clap::Args)]
 pub struct Args {
     /// The dataset directory (made by `voxcast convert`), or an OME-Zarr multiscale image read in
-    /// place (docs/in-place.md).
+    /// place: a folder, an http(s):// URL or an s3://bucket/path (docs/in-place.md).
     pub dataset: PathBuf,
+    /// For an s3:// store: the S3-compatible endpoint (http(s)://host:port); default
+    /// AWS_ENDPOINT_URL_S3, then AWS_ENDPOINT_URL, then AWS's own (docs/in-place.md).
+    #[arg(long, value_name = "URL")]
+    pub s3_endpoint: Option<String>,
     /// Port to listen on (0: any free port).
     #[arg(long, default_value_t = 0)]
     pub port: u16,
@@ -33,6 +37,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    crate::paths::set_s3_endpoint(args.s3_endpoint.clone());
     let config = ViewerConfig {
         bind: SocketAddr::new(args.bind, args.port),
         max_sessions: args.max_sessions,

@@ -114,16 +114,41 @@ pub fn open_dataset(path: &Path, access: Access) -> Result<TreeVolume> {
 /// has no brick size of its own, and `render` has no option for it).
 pub const IN_PLACE_BRICK: u64 = 64;
 
-/// Whether `path`, classified as `what`, is an OME-Zarr multiscale image that `render` and
-/// `info` read in place (docs/in-place.md).
-pub fn is_store(path: &Path, what: &Input) -> bool {
-    matches!(what, Input::Importable(Format::Zarr, true)) && voxcast_io::in_place::is_multiscale(path)
+/// The `--s3-endpoint` of this run, set once by the command that parsed it.
+static S3_ENDPOINT: std::sync::OnceLock<Option<String>> = std::sync::OnceLock::new();
+
+/// Record `--s3-endpoint` (the first call wins; a command runs once per process).
+pub fn set_s3_endpoint(endpoint: Option<String>) {
+    let _ = S3_ENDPOINT.set(endpoint);
 }
 
-/// Open the OME-Zarr image at `path` in place.
+/// Whether `path` is a remote store's URL (`http(s)://`, `s3://`), read in place.
+pub fn is_remote(path: &Path) -> bool {
+    path.to_str().is_some_and(voxcast_io::store::is_remote)
+}
+
+/// Whether `path`, classified as `what`, is an OME-Zarr multiscale image that `render` and
+/// `info` read in place (docs/in-place.md): a local one, or any remote store URL (what it holds
+/// is checked when it is opened).
+pub fn is_store(path: &Path, what: &Input) -> bool {
+    is_remote(path)
+        || matches!(what, Input::Importable(Format::Zarr, true)) && voxcast_io::in_place::is_multiscale(path)
+}
+
+/// Open the OME-Zarr image at `path` (a folder or a remote store's URL) in place.
 pub fn open_store(path: &Path) -> Result<voxcast_io::in_place::InPlace> {
-    voxcast_io::in_place::open_in_place(path, &voxcast_io::ImportOptions::default(), IN_PLACE_BRICK)
-        .with_context(|| format!("cannot read {} in place", path.display()))
+    let opts = voxcast_io::ImportOptions::default();
+    match path.to_str().filter(|p| voxcast_io::store::is_remote(p)) {
+        Some(url) => {
+            let remote = voxcast_io::store::RemoteOptions {
+                s3_endpoint: S3_ENDPOINT.get().cloned().flatten(),
+                ..voxcast_io::store::RemoteOptions::from_env()
+            };
+            voxcast_io::in_place::open_location_in_place(url, &remote, &opts, IN_PLACE_BRICK)
+        }
+        None => voxcast_io::in_place::open_in_place(path, &opts, IN_PLACE_BRICK),
+    }
+    .with_context(|| format!("cannot read {} in place", path.display()))
 }
 
 /// Channel `channel` of the dataset at `dir`, or the OME-Zarr image there read in place (one

@@ -1,6 +1,8 @@
 //! Issue 20: `voxcast render` and `voxcast info` read an OME-Zarr image in place.
 
 mod common;
+#[path = "../../io/tests/http_server/mod.rs"]
+mod http_server;
 
 use common::{ok, voxcast};
 use std::path::{Path, PathBuf};
@@ -188,6 +190,18 @@ fn a_zarr_python_pyramid_renders_lossless_like_its_conversion() {
         render(&ds, &converted);
         let p = psnr(&converted, &direct, tmp.path());
         assert!(p >= 60.0, "{name}: in place vs converted {p} dB");
+        // The same store from a real HTTP server: the identical image.
+        let server = http_server::serve(store.parent().unwrap());
+        let url = format!("{}/{}", server.url, store.file_name().unwrap().to_str().unwrap());
+        let remote = tmp.path().join(format!("{name}-r.png"));
+        let mut a = vec!["render", url.as_str(), "-o", remote.to_str().unwrap()];
+        a.extend(args);
+        ok(&a, tmp.path());
+        assert_eq!(
+            std::fs::read(&remote).unwrap(),
+            std::fs::read(&direct).unwrap(),
+            "{name}: over HTTP differs from the folder"
+        );
     }
 }
 
@@ -240,4 +254,77 @@ fn view_serves_a_store_in_place() {
     assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
     assert!(reply.contains(r#""name":"img.zarr""#), "{reply}");
     assert!(reply.contains(r#""dims":[70,40,30]"#), "{reply}");
+}
+
+/// `render URL` over a real HTTP server: the folder's image byte for byte, the requests in
+/// `--stats`; a server that fails every chunk gives one line naming the URL, a nonzero exit
+/// and no image, in bounded time; a URL with nothing there says so in one line.
+#[test]
+fn render_over_http_and_a_dead_server() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_v2_store(&store);
+    let server = http_server::serve(tmp.path());
+    let url = format!("{}/img.zarr", server.url);
+    let (local, remote) = (tmp.path().join("l.png"), tmp.path().join("r.png"));
+    ok(
+        &[
+            "render",
+            store.to_str().unwrap(),
+            "-o",
+            local.to_str().unwrap(),
+            "--size",
+            "96x64",
+        ],
+        tmp.path(),
+    );
+    let out = voxcast(
+        &[
+            "render",
+            &url,
+            "-o",
+            remote.to_str().unwrap(),
+            "--size",
+            "96x64",
+            "--stats",
+        ],
+        tmp.path(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert_eq!(std::fs::read(&remote).unwrap(), std::fs::read(&local).unwrap());
+    assert!(err.contains("remote store:") && err.contains("requests"), "{err}");
+    let info = ok(&["info", &url], tmp.path());
+    assert!(info.contains("read in place"), "{info}");
+
+    // Every request fails from now on: retried, then one line and no image.
+    server.faults.fail_from.store(1, std::sync::atomic::Ordering::SeqCst);
+    let dead = tmp.path().join("dead.png");
+    let start = std::time::Instant::now();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_voxcast"))
+        .args(["render", &url, "-o", dead.to_str().unwrap(), "--size", "96x64"])
+        .env("VOXCAST_REMOTE_TRIES", "3")
+        .env("VOXCAST_REMOTE_BACKOFF_MS", "10")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && !dead.exists(), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("HTTP 500") && err.contains("3 tries"), "{err}");
+    assert!(start.elapsed().as_secs() < 20, "{:?}", start.elapsed());
+
+    // Nothing there.
+    server.faults.fail_from.store(0, std::sync::atomic::Ordering::SeqCst);
+    let out = voxcast(
+        &[
+            "render",
+            &format!("{}/nothing.zarr", server.url),
+            "-o",
+            dead.to_str().unwrap(),
+        ],
+        tmp.path(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && !dead.exists(), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
 }

@@ -55,6 +55,13 @@ pub enum ImportError {
         /// Entries along the channel axis.
         count: u64,
     },
+    /// A remote store did not answer as it should (the message names the URL and what went
+    /// wrong, after the retries).
+    #[error("{msg}")]
+    Remote {
+        /// The URL and the failure.
+        msg: String,
+    },
     /// An error of the volume layer.
     #[error(transparent)]
     Volume(#[from] VolumeError),

@@ -12,13 +12,14 @@
 //! reader ([`crate::zarr`]): the same axis choice, decoding, key checks and decompression caps
 //! as `voxcast convert`.
 
-use crate::zarr::{multiscales, node};
+use crate::store::{is_remote, RemoteOptions, Store};
+use crate::zarr::{multiscales, node, node_at};
 use crate::{ImportError, ImportOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use voxcast_format::{Geometry, Header, Layout};
-use voxcast_volume::{BrickSource, TreeVolume, VolumeSource};
+use voxcast_volume::{BrickSource, RequestStats, TreeVolume, VolumeSource};
 
 /// Decoded chunks kept per store level: a brick shares its chunks with its neighbours (up to 8
 /// chunks a brick when both are 64^3, since bricks share a border), so without a cache each chunk
@@ -54,6 +55,10 @@ pub fn is_multiscale(dir: &Path) -> bool {
     dir.is_dir() && node(dir).is_ok_and(|(is_array, _, attrs)| !is_array && multiscales(&attrs).is_some())
 }
 
+/// Bricks filled at once by a frame's prefetch from a remote store: with up to 8 chunks a
+/// brick, enough to keep [`RemoteOptions::parallel`] requests in flight.
+const REMOTE_FILLS: usize = 8;
+
 /// The store's levels, in the volume's geometry.
 struct Levels {
     /// Per volume level: the store's reader, or `None` (computed).
@@ -61,9 +66,23 @@ struct Levels {
     /// Per volume level, its dimensions.
     dims: Vec<[u64; 3]>,
     voxel: usize,
+    /// The store, for its request counts.
+    store: Store,
 }
 
 impl BrickSource for Levels {
+    fn parallel_fills(&self) -> usize {
+        if self.store.remote().is_some() {
+            REMOTE_FILLS
+        } else {
+            1
+        }
+    }
+
+    fn requests(&self) -> Option<RequestStats> {
+        self.store.remote().map(|r| r.stats())
+    }
+
     fn has_level(&self, level: usize) -> bool {
         self.readers.get(level).is_some_and(Option::is_some)
     }
@@ -107,7 +126,36 @@ impl BrickSource for Levels {
 /// Open the OME-Zarr image at `dir` in place with bricks of `brick` voxels. `opts` chooses the
 /// time point and channel as for `voxcast convert` (`--array` and `--level` do not apply).
 pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InPlace, ImportError> {
-    let (is_array, _, attrs) = node(dir)?;
+    open_store_in_place(&Store::local(dir)?, opts, brick)
+}
+
+/// [`open_in_place`] for a folder or a remote store (`http(s)://`, `s3://`; see
+/// [`Store::open`]).
+pub fn open_location_in_place(
+    location: &str,
+    remote: &RemoteOptions,
+    opts: &ImportOptions,
+    brick: u64,
+) -> Result<InPlace, ImportError> {
+    if !is_remote(location) && !is_multiscale(Path::new(location)) {
+        return Err(ImportError::unsupported(
+            Path::new(location),
+            "reading in place needs an OME-Zarr multiscale image (a group with 'multiscales' metadata)",
+        ));
+    }
+    open_store_in_place(&Store::open(location, remote)?, opts, brick)
+}
+
+/// [`open_in_place`] for the store `store`.
+pub fn open_store_in_place(store: &Store, opts: &ImportOptions, brick: u64) -> Result<InPlace, ImportError> {
+    let dir = &store.display("");
+    let (is_array, meta, attrs) = node_at(store, "")?;
+    if !is_array && meta.is_null() && attrs.is_null() {
+        return Err(ImportError::invalid(
+            dir,
+            "no Zarr metadata here (no zarr.json, .zattrs or .zarray): not a Zarr store",
+        ));
+    }
     let ms = match (is_array, multiscales(&attrs).and_then(|m| m.get(0))) {
         (false, Some(m)) => m.clone(),
         _ => {
@@ -140,7 +188,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open_cached(dir, &o, CHUNK_CACHE_BYTES)
+        crate::zarr::open_at(store, &o, CHUNK_CACHE_BYTES)
     };
     // A channel axis with several entries: channel 0 unless one is chosen (one channel a volume).
     let (first, opts, channels) = match open_level(0) {
@@ -153,7 +201,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
                 level: Some(0),
                 ..o.clone()
             };
-            let first = crate::zarr::open_cached(dir, &zero, CHUNK_CACHE_BYTES)?;
+            let first = crate::zarr::open_at(store, &zero, CHUNK_CACHE_BYTES)?;
             (first, o, count)
         }
         other => (other?, opts.clone(), 1),
@@ -163,7 +211,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open_cached(dir, &o, CHUNK_CACHE_BYTES)
+        crate::zarr::open_at(store, &o, CHUNK_CACHE_BYTES)
     };
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).
@@ -263,6 +311,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
         readers,
         dims: geometry.levels().iter().map(|g| g.dims).collect(),
         voxel: dtype.size(),
+        store: store.clone(),
     };
     let volume = TreeVolume::from_source(header, Arc::new(source), &PathBuf::from(dir))?;
     Ok(InPlace {

@@ -23,6 +23,7 @@ pub mod nifti;
 pub mod nrrd;
 mod region;
 pub mod select;
+pub mod store;
 pub mod tiff;
 pub mod zarr;
 pub mod zarr_guard;

@@ -19,6 +19,7 @@
 use crate::element::{Decode, SrcType};
 use crate::error::ImportError;
 use crate::select::{select, Axis, AxisKind};
+use crate::store::{join_key, Store};
 use crate::zarr_guard::{self, ChunkGuard};
 use crate::{limits, ImportOptions};
 use rayon::prelude::*;
@@ -29,7 +30,6 @@ use voxcast_format::DType;
 use voxcast_volume::{Endian, VolumeError, VolumeSource};
 use zarrs::array::chunk_cache::{ChunkCache, ChunkCacheDecodedLruSizeLimit};
 use zarrs::array::{Array, ArrayBytes, ArraySubset, CodecOptions};
-use zarrs::filesystem::FilesystemStore;
 use zarrs::storage::ReadableStorageTraits;
 
 /// Whether `dir` is a Zarr store (array or group, v2 or v3).
@@ -56,33 +56,20 @@ pub fn validate_key(key: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Read a JSON metadata file, capped.
-fn read_json(path: &Path) -> Result<Option<Value>, ImportError> {
-    let meta = match std::fs::metadata(path) {
-        Ok(m) => m,
-        Err(_) => return Ok(None),
-    };
-    if meta.len() > limits::MAX_HEADER_BYTES {
-        return Err(ImportError::limit(
-            path,
-            format!("metadata of {} bytes exceeds the cap", meta.len()),
-        ));
-    }
-    let text = std::fs::read(path).map_err(ImportError::io(path))?;
-    serde_json::from_slice(&text)
-        .map(Some)
-        .map_err(|e| ImportError::invalid(path, format!("metadata is not JSON: {e}")))
+/// A node's metadata: (is an array, array metadata, attributes), for the folder `dir`.
+pub(crate) fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
+    node_at(&Store::local(dir)?, "")
 }
 
-/// A node's metadata: (is an array, array metadata, attributes).
-pub(crate) fn node(dir: &Path) -> Result<(bool, Value, Value), ImportError> {
-    if let Some(v) = read_json(&dir.join("zarr.json"))? {
+/// The metadata of the node at `prefix` of `store`: (is an array, array metadata, attributes).
+pub(crate) fn node_at(store: &Store, prefix: &str) -> Result<(bool, Value, Value), ImportError> {
+    if let Some(v) = store.get_json(&join_key(prefix, "zarr.json"))? {
         let is_array = v["node_type"] == "array";
         let attrs = v.get("attributes").cloned().unwrap_or(Value::Null);
         return Ok((is_array, v, attrs));
     }
-    let attrs = read_json(&dir.join(".zattrs"))?.unwrap_or(Value::Null);
-    match read_json(&dir.join(".zarray"))? {
+    let attrs = store.get_json(&join_key(prefix, ".zattrs"))?.unwrap_or(Value::Null);
+    match store.get_json(&join_key(prefix, ".zarray"))? {
         Some(a) => Ok((true, a, attrs)),
         None => Ok((false, Value::Null, attrs)),
     }
@@ -166,10 +153,10 @@ fn transforms(v: Option<&Value>, n: usize) -> (Vec<f64>, Vec<f64>) {
 
 /// A Zarr array as a [`VolumeSource`].
 pub struct ZarrSource {
-    array: Array<FilesystemStore>,
+    array: Array<dyn ReadableStorageTraits>,
     path: PathBuf,
-    /// The store's folder (chunk keys are relative to it).
-    root: PathBuf,
+    /// The store (chunk keys are relative to its root).
+    store: Store,
     /// Bounds each chunk's decompression before zarrs decodes it.
     guard: ChunkGuard,
     /// Per array dimension (C order): `Some(k)` = spatial axis k (0 = x), `None` = fixed at `fixed[d]`.
@@ -236,9 +223,8 @@ impl VolumeSource for ZarrSource {
             .ok()??;
         for idx in chunks.indices() {
             let key = self.array.chunk_key(&idx);
-            let file = zarr_guard::chunk_file(&self.root, key.as_str());
-            match std::fs::symlink_metadata(&file) {
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            match self.store.storage().size_key(&key) {
+                Ok(None) => {}
                 _ => return None,
             }
         }
@@ -266,11 +252,23 @@ impl VolumeSource for ZarrSource {
         // Checked in parallel on the caller's rayon pool (as zarrs then decodes them): each check
         // holds at most about twice one decoded chunk, so memory stays threads x that bound.
         let indices: Vec<_> = chunks.iter().flat_map(|c| c.indices()).collect();
-        indices.par_iter().try_for_each(|idx| {
+        let check = |idx: &[u64]| {
             let key = self.array.chunk_key(idx);
-            let file = zarr_guard::chunk_file(&self.root, key.as_str());
-            self.guard.check(idx, &file).map_err(err)
-        })?;
+            self.guard.check(idx, &self.store, key.as_str()).map_err(err)
+        };
+        if self.store.remote().is_some() {
+            // Remote: one thread a chunk, so the box's requests are in flight together (the
+            // store bounds how many); the bodies fetched are kept for the decode below.
+            std::thread::scope(|s| {
+                let checks: Vec<_> = indices.iter().map(|idx| s.spawn(move || check(idx))).collect();
+                checks.into_iter().try_for_each(|c| {
+                    c.join()
+                        .unwrap_or_else(|_| Err(err("a chunk check panicked".to_string())))
+                })
+            })?;
+        } else {
+            indices.par_iter().try_for_each(|idx| check(idx))?;
+        }
         let bytes: ArrayBytes<'static> = match &self.cache {
             // One thread per retrieval: the cache decodes a chunk under its entry's lock, and a
             // decode that forked rayon tasks could steal another retrieval's wait for that same
@@ -307,7 +305,17 @@ pub(crate) fn open_cached(
     } else {
         path.to_path_buf()
     };
-    let (root_is_array, _, root_attrs) = node(&root)?;
+    open_at(&Store::local(&root)?, opts, cache_bytes)
+}
+
+/// [`open_cached`] for the store `store` (a folder, or a remote one).
+pub(crate) fn open_at(
+    store: &Store,
+    opts: &ImportOptions,
+    cache_bytes: u64,
+) -> Result<Box<dyn VolumeSource>, ImportError> {
+    let root = store.display("");
+    let (root_is_array, _, root_attrs) = node_at(store, "")?;
     let ms = multiscales(&root_attrs).and_then(|m| m.get(0)).cloned();
     let array_path = match (&opts.array, &ms) {
         (Some(a), _) => {
@@ -350,25 +358,18 @@ pub(crate) fn open_cached(
         }
     };
     validate_key(&array_path).map_err(|m| ImportError::invalid(&root, m))?;
-    let array_dir = if array_path.is_empty() {
-        root.clone()
-    } else {
-        root.join(&array_path)
-    };
-    let (is_array, meta, _) = node(&array_dir)?;
+    let array_dir = store.display(&array_path);
+    let (is_array, meta, _) = node_at(store, &array_path)?;
     if !is_array {
         return Err(ImportError::invalid(&array_dir, "is not a Zarr array"));
     }
     let src = src_type(&array_dir, &meta)?;
-    let store = FilesystemStore::new(&root).map_err(|e| ImportError::invalid(&root, e.to_string()))?;
     let key = format!("/{array_path}");
-    let array = Array::open(Arc::new(store), &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
+    let array = Array::open(store.storage(), &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
     let cache = if cache_bytes == 0 {
         None
     } else {
-        let store = FilesystemStore::new(&root).map_err(|e| ImportError::invalid(&root, e.to_string()))?;
-        let store: Arc<dyn ReadableStorageTraits> = Arc::new(store);
-        let a = Array::open(store, &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
+        let a = Array::open(store.storage(), &key).map_err(|e| ImportError::invalid(&array_dir, e.to_string()))?;
         Some(ChunkCacheDecodedLruSizeLimit::new(Arc::new(a), cache_bytes))
     };
     let shape = array.shape().to_vec();
@@ -490,7 +491,7 @@ pub(crate) fn open_cached(
     Ok(Box::new(ZarrSource {
         array,
         path: array_dir,
-        root,
+        store: store.clone(),
         guard: ChunkGuard::new(chunk_layout, chunk_bytes),
         spatial,
         fixed,

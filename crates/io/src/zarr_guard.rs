@@ -12,11 +12,13 @@
 //! size, whatever the file says. The price is one extra decompression of each chunk, once per
 //! chunk per open source.
 
+use crate::store::Store;
 use serde_json::Value;
 use std::collections::HashSet;
 use std::io::Read;
-use std::path::{Path, PathBuf};
 use std::sync::Mutex;
+use zarrs::storage::byte_range::ByteRange;
+use zarrs::storage::ReadableStorageTraits;
 
 /// One bytes-to-bytes codec, as the metadata names it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -242,28 +244,61 @@ impl ChunkGuard {
         }
     }
 
-    /// Check the chunk stored at `file` (absent: the fill value, nothing to check).
-    pub(crate) fn check(&self, indices: &[u64], file: &Path) -> Result<(), String> {
+    /// Check the chunk stored at `key` of `store` (absent: the fill value, nothing to check).
+    pub(crate) fn check(&self, indices: &[u64], store: &Store, key: &str) -> Result<(), String> {
         if self.checked.lock().unwrap_or_else(|e| e.into_inner()).contains(indices) {
             return Ok(());
         }
-        let f = match std::fs::File::open(file) {
-            Ok(f) => f,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-            Err(e) => return Err(format!("{}: {e}", file.display())),
+        let file = store.display(key);
+        let file = file.display();
+        let k = crate::store::store_key(key)?;
+        let storage = store.storage();
+        // A remote store's whole chunk is fetched without asking its size first (one request,
+        // not two), its body capped at what its decoded size allows.
+        if let (Layout::Plain(stages), Some(r)) = (&self.layout, store.remote()) {
+            let cap = slack(self.decoded);
+            let bytes = match r.get_kept(key, ByteRange::FromStart(0, None), cap) {
+                Ok(Some(b)) => b,
+                Ok(None) => return Ok(()),
+                Err(e) => return Err(e),
+            };
+            check_unit(stages, &bytes, self.decoded).map_err(|e| format!("{file}: {e}"))?;
+            self.checked
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .insert(indices.to_vec());
+            return Ok(());
+        }
+        let len = match storage.size_key(&k) {
+            Ok(Some(n)) => n,
+            Ok(None) => return Ok(()),
+            Err(e) => return Err(format!("{file}: {e}")),
         };
-        let len = f.metadata().map_err(|e| format!("{}: {e}", file.display()))?.len();
+        // A remote store keeps what the check fetched for the decode that follows.
+        let read = |range: ByteRange| -> Result<Vec<u8>, String> {
+            let got = match store.remote() {
+                Some(r) => r.get_kept(key, range, len),
+                None => storage.get_partial(&k, range).map_err(|e| e.to_string()),
+            };
+            match got {
+                Ok(Some(b)) => Ok(b.to_vec()),
+                Ok(None) => Err(format!("{file}: the chunk went away while being read")),
+                Err(e) => Err(format!("{file}: {e}")),
+            }
+        };
         match &self.layout {
             Layout::Plain(stages) => {
                 if len > slack(self.decoded) {
                     return Err(format!(
-                        "{}: a stored chunk of {len} bytes is larger than its {} decoded bytes allow",
-                        file.display(),
+                        "{file}: a stored chunk of {len} bytes is larger than its {} decoded bytes allow",
                         self.decoded
                     ));
                 }
-                let bytes = read_at(&f, 0, len).map_err(|e| format!("{}: {e}", file.display()))?;
-                check_unit(stages, &bytes, self.decoded).map_err(|e| format!("{}: {e}", file.display()))?;
+                let bytes = read(ByteRange::FromStart(0, None))?;
+                if bytes.len() as u64 != len {
+                    return Err(format!("{file}: read {} bytes of a {len}-byte chunk", bytes.len()));
+                }
+                check_unit(stages, &bytes, self.decoded).map_err(|e| format!("{file}: {e}"))?;
             }
             Layout::Shard {
                 inner,
@@ -276,9 +311,20 @@ impl ChunkGuard {
                     .checked_mul(16)
                     .and_then(|n| n.checked_add(if *index_crc { 4 } else { 0 }))
                     .filter(|&n| n <= len)
-                    .ok_or_else(|| format!("{}: shard is shorter than its index", file.display()))?;
-                let at = if *index_at_start { 0 } else { len - index_len };
-                let index = read_at(&f, at, index_len).map_err(|e| format!("{}: {e}", file.display()))?;
+                    .ok_or_else(|| format!("{file}: shard is shorter than its index"))?;
+                // The same ranges `zarrs` asks for, so a remote store's kept bodies serve it.
+                let range = if *index_at_start {
+                    ByteRange::FromStart(0, Some(index_len))
+                } else {
+                    ByteRange::Suffix(index_len)
+                };
+                let index = read(range)?;
+                if index.len() as u64 != index_len {
+                    return Err(format!(
+                        "{file}: read {} bytes of a {index_len}-byte shard index",
+                        index.len()
+                    ));
+                }
                 for entry in index[..(*count * 16) as usize].chunks_exact(16) {
                     let off = u64::from_le_bytes(entry[..8].try_into().unwrap());
                     let n = u64::from_le_bytes(entry[8..].try_into().unwrap());
@@ -287,12 +333,14 @@ impl ChunkGuard {
                     }
                     if n > slack(*inner_bytes) || off.checked_add(n).is_none_or(|e| e > len) {
                         return Err(format!(
-                            "{}: an inner chunk of {n} bytes at {off} does not fit the shard or its {inner_bytes} decoded bytes",
-                            file.display()
+                            "{file}: an inner chunk of {n} bytes at {off} does not fit the shard or its {inner_bytes} decoded bytes"
                         ));
                     }
-                    let bytes = read_at(&f, off, n).map_err(|e| format!("{}: {e}", file.display()))?;
-                    check_unit(inner, &bytes, *inner_bytes).map_err(|e| format!("{}: {e}", file.display()))?;
+                    let bytes = read(ByteRange::FromStart(off, Some(n)))?;
+                    if bytes.len() as u64 != n {
+                        return Err(format!("{file}: read {} bytes of a {n}-byte inner chunk", bytes.len()));
+                    }
+                    check_unit(inner, &bytes, *inner_bytes).map_err(|e| format!("{file}: {e}"))?;
                 }
             }
         }
@@ -302,18 +350,6 @@ impl ChunkGuard {
             .insert(indices.to_vec());
         Ok(())
     }
-}
-
-fn read_at(f: &std::fs::File, offset: u64, len: u64) -> std::io::Result<Vec<u8>> {
-    use std::os::unix::fs::FileExt;
-    let mut buf = vec![0u8; len as usize];
-    f.read_exact_at(&mut buf, offset)?;
-    Ok(buf)
-}
-
-/// The file a chunk key names in a filesystem store rooted at `root`.
-pub(crate) fn chunk_file(root: &Path, key: &str) -> PathBuf {
-    root.join(key.trim_start_matches('/'))
 }
 
 #[cfg(test)]

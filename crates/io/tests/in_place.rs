@@ -370,3 +370,128 @@ fn fill_concurrently() {
         assert_eq!(a.volume.read_error(), None);
     }
 }
+
+mod http_server;
+
+/// Remote options for tests: few, quick retries.
+fn quick(tries: u32, timeout_s: f64) -> voxcast_io::store::RemoteOptions {
+    voxcast_io::store::RemoteOptions {
+        tries,
+        backoff: std::time::Duration::from_millis(5),
+        timeout: std::time::Duration::from_secs_f64(timeout_s),
+        ..Default::default()
+    }
+}
+
+fn open_url(url: &str, remote: &voxcast_io::store::RemoteOptions) -> voxcast_io::in_place::InPlace {
+    voxcast_io::in_place::open_location_in_place(url, remote, &ImportOptions::default(), BRICK).unwrap()
+}
+
+/// Every level of every kind of store, served over a real HTTP server, reads bit for bit
+/// what the folder reads, through ranged GETs for the shards; the volume counts its requests.
+#[test]
+fn a_store_over_http_reads_like_its_folder() {
+    for kind in [Kind::V2, Kind::V3, Kind::V3Sharded] {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("img.zarr");
+        write_store::<u16>(&root, kind, 2);
+        let server = http_server::serve(tmp.path());
+        let s = open_url(&format!("{}/img.zarr", server.url), &quick(2, 10.0));
+        let local = open(&root);
+        assert_eq!(s.levels, local.levels, "{kind:?}");
+        for l in 0..2 {
+            check_bricks(&s.volume, l, &expected_level::<u16>(&s.volume, l))
+                .unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+        }
+        // The computed level too, brick for brick.
+        for i in 0..s.volume.node_count() {
+            assert_eq!(
+                s.volume.brick_bytes(i),
+                local.volume.brick_bytes(i),
+                "{kind:?} node {i}"
+            );
+        }
+        assert_eq!(s.volume.read_error(), None, "{kind:?}");
+        let r = s.volume.request_stats().unwrap();
+        assert_eq!(
+            r.requests,
+            server.requests.load(std::sync::atomic::Ordering::SeqCst),
+            "{kind:?}"
+        );
+        assert!(r.bytes > 0 && r.retries == 0 && r.failures == 0, "{kind:?}: {r:?}");
+        // Each chunk (or shard range) was fetched once: the check's fetch serves the decode.
+        let gets = server.gets.lock().unwrap().clone();
+        let chunks: Vec<_> = gets
+            .iter()
+            .filter(|p| !p.ends_with("json") && !p.contains("/.z"))
+            .collect();
+        let mut distinct = chunks.clone();
+        distinct.sort();
+        distinct.dedup();
+        if kind != Kind::V3Sharded {
+            assert_eq!(chunks.len(), distinct.len(), "{kind:?}: a chunk fetched twice");
+        }
+    }
+}
+
+/// 500s and dropped connections mid-read are retried: the bricks are still exact, and the
+/// stats count the retries.
+#[test]
+fn failed_and_dropped_requests_are_retried() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3, 1);
+    let server = http_server::serve(tmp.path());
+    let s = open_url(&format!("{}/img.zarr", server.url), &quick(4, 10.0));
+    use std::sync::atomic::Ordering::SeqCst;
+    server.faults.fail_first.store(3, SeqCst);
+    server.faults.drop_first.store(2, SeqCst);
+    check_bricks(&s.volume, 0, &expected_level::<u16>(&s.volume, 0)).unwrap();
+    assert_eq!(s.volume.read_error(), None);
+    let r = s.volume.request_stats().unwrap();
+    assert!(r.retries >= 5 && r.failures == 0, "{r:?}");
+}
+
+/// A server that answers 500 from some request on, or stops answering, fails the read with one
+/// line naming the URL and the tries, in bounded time (later requests fail at once), and the
+/// bricks it could not give read as zeros (the frame is refused, never silently wrong).
+#[test]
+fn a_dead_server_fails_in_one_line_in_bounded_time() {
+    use std::sync::atomic::Ordering::SeqCst;
+    for hang in [false, true] {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("img.zarr");
+        write_store::<u16>(&root, Kind::V3, 1);
+        let server = http_server::serve(tmp.path());
+        let s = open_url(&format!("{}/img.zarr", server.url), &quick(3, 0.5));
+        if hang {
+            server.faults.hang.store(true, SeqCst);
+        } else {
+            let n = server.requests.load(SeqCst);
+            server.faults.fail_from.store(n + 4, SeqCst);
+        }
+        let start = std::time::Instant::now();
+        let n = s.volume.node_count();
+        for i in 0..n {
+            let _ = s.volume.brick_bytes(i);
+        }
+        let took = start.elapsed();
+        let e = s.volume.read_error().expect("no error from a dead server");
+        assert!(
+            !e.contains('\n') && e.contains(&server.url) && e.contains("3 tries"),
+            "{e}"
+        );
+        assert!(
+            if hang {
+                e.contains("imeout") || e.contains("timed out")
+            } else {
+                e.contains("HTTP 500")
+            },
+            "{e}"
+        );
+        // One request's tries (3 x 0.5 s at most when hanging), not one per brick.
+        assert!(took.as_secs_f64() < 8.0, "hang {hang}: {took:?} for {n} bricks");
+        let r = s.volume.request_stats().unwrap();
+        assert!(r.failures > 0, "{r:?}");
+    }
+}

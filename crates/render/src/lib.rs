@@ -82,10 +82,10 @@ pub const LOD_ERROR_ALLOWANCE: f32 = 0.002;
 /// The budget plan traces one probe ray per `PROBE_STRIDE^2` pixels.
 const PROBE_STRIDE: u32 = 4;
 
-/// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel.
+/// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel, or fill them
+/// from a remote store ([`TreeVolume::prefetch_nodes`]).
 fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
-    use rayon::prelude::*;
-    nodes.par_iter().for_each(|&i| vol.prefetch(i));
+    vol.prefetch_nodes(nodes);
 }
 
 /// Set lane `k` of a packet from an index-space ray, then clip it.
@@ -117,14 +117,17 @@ pub fn render(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     settings.validate_for(vol.geometry().level_count())?;
-    match vol.header().dtype {
+    let before = vol.request_stats();
+    let (img, mut stats) = match vol.header().dtype {
         DType::U8 => render_typed::<u8, Image>(vol, camera, tf, settings),
         DType::I8 => render_typed::<i8, Image>(vol, camera, tf, settings),
         DType::U16 => render_typed::<u16, Image>(vol, camera, tf, settings),
         DType::I16 => render_typed::<i16, Image>(vol, camera, tf, settings),
         DType::U32 => render_typed::<u32, Image>(vol, camera, tf, settings),
         DType::F32 => render_typed::<f32, Image>(vol, camera, tf, settings),
-    }
+    }?;
+    stats.requests = vol.request_stats().zip(before).map(|(now, b)| now.since(&b));
+    Ok((img, stats))
 }
 
 /// The tables of a label dataset with header `h` colouring the ids of `range` (`[lo, hi]`,

@@ -103,6 +103,9 @@ pub struct RenderStats {
     /// Per channel, for a frame of several channels (empty for one): the bricks and bytes
     /// counted in `bricks_touched` and `bytes_touched`, split by channel.
     pub channels: Vec<ChannelStats>,
+    /// A volume read in place from a remote store: the frame's requests, retries, failures,
+    /// bytes and time waited (`None` otherwise).
+    pub requests: Option<voxcast_volume::RequestStats>,
 }
 
 impl RenderStats {
@@ -199,5 +202,6 @@ pub(crate) fn finish_stats(
         threads,
         range,
         channels: Vec::new(),
+        requests: None,
     }
 }

@@ -30,6 +30,47 @@ pub trait BrickSource: Send + Sync {
     /// voxel count times the voxel size). An error is one line naming what failed (the chunk,
     /// the file); it fails the frame that asked.
     fn read_box(&self, level: usize, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), String>;
+
+    /// Bricks worth filling at once when a frame prefetches (a remote store, whose requests
+    /// wait on the network, wants many); 1, the default, means prefetching fills nothing and
+    /// the rays fill what they reach.
+    fn parallel_fills(&self) -> usize {
+        1
+    }
+
+    /// The source's requests so far, for a remote one.
+    fn requests(&self) -> Option<RequestStats> {
+        None
+    }
+}
+
+/// Counts of a remote source's requests so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct RequestStats {
+    /// Requests sent, retries included.
+    pub requests: u64,
+    /// Of those, retries (a try after a timeout, a dropped connection or a 5xx).
+    pub retries: u64,
+    /// Requests that failed after their last try.
+    pub failures: u64,
+    /// Body bytes received.
+    pub bytes: u64,
+    /// Seconds callers spent waiting for answers (queueing, the requests, the waits between
+    /// tries), summed over the threads that waited.
+    pub waited_s: f64,
+}
+
+impl RequestStats {
+    /// What happened between `before` and `self`.
+    pub fn since(&self, before: &RequestStats) -> RequestStats {
+        RequestStats {
+            requests: self.requests - before.requests,
+            retries: self.retries - before.retries,
+            failures: self.failures - before.failures,
+            bytes: self.bytes - before.bytes,
+            waited_s: self.waited_s - before.waited_s,
+        }
+    }
 }
 
 /// The bricks of a volume read in place: the lazily filled region, the source, and the pool its
@@ -95,6 +136,10 @@ impl SourceStore {
                 .join()
                 .unwrap_or_else(|_| Err(format!("{}: the store reader panicked", self.name.display())))
         })
+    }
+
+    pub(crate) fn source(&self) -> &dyn BrickSource {
+        self.source.as_ref()
     }
 
     pub(crate) fn read_bytes(&self) -> u64 {

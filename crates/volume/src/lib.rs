@@ -21,7 +21,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
-pub use brick_source::BrickSource;
+pub use brick_source::{BrickSource, RequestStats};
 pub use convert::{convert, convert_channels, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;

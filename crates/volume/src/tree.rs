@@ -420,6 +420,14 @@ impl TreeVolume {
         }
     }
 
+    /// The store's requests so far, for a volume read in place from a remote store.
+    pub fn request_stats(&self) -> Option<crate::RequestStats> {
+        match &self.data {
+            Store::Source(s) => s.source().requests(),
+            _ => None,
+        }
+    }
+
     /// Fill node `node`'s brick (`dst`, its stored bytes) from the source, or filtered from the
     /// finer level; a problem to record, if any.
     fn fill_from_source(&self, s: &SourceStore, node: usize, dst: &mut [u8]) -> Option<String> {
@@ -786,6 +794,33 @@ impl TreeVolume {
             Store::Mapped(m) if !n.is_constant() => m.map().will_need(n.offset, self.stored_bytes(node)),
             _ => {}
         }
+    }
+
+    /// Prefetch these nodes' bricks: ask the kernel for them (a dataset, in parallel on the
+    /// caller's rayon pool), or, for a volume read in place from a source that waits on the
+    /// network ([`BrickSource::parallel_fills`](crate::BrickSource::parallel_fills) > 1), fill
+    /// them now with that many threads, so their requests are in flight together.
+    pub fn prefetch_nodes(&self, nodes: &[usize]) {
+        use rayon::prelude::*;
+        let fills = match &self.data {
+            Store::Source(s) => s.source().parallel_fills().min(nodes.len()),
+            _ => 0,
+        };
+        if fills <= 1 {
+            nodes.par_iter().for_each(|&i| self.prefetch(i));
+            return;
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        std::thread::scope(|sc| {
+            for _ in 0..fills {
+                sc.spawn(|| loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&i) = nodes.get(k) else { break };
+                    // A brick that fails records its problem in the region, as on a ray.
+                    let _ = self.brick_bytes(i);
+                });
+            }
+        });
     }
 
     /// Call `each(index, node)` for every node in order, reading the records from the metadata
