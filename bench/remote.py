@@ -3,10 +3,9 @@
 dataset and against its folder: first frame and steady frames, requests and bytes per frame,
 with and without added latency per request.
 
-Usage: python bench/remote.py OUT.json [--dims N] [--frames 4] [--latency-ms 0,20]
+Usage: python bench/remote.py OUT.json [--dims N] [--frames 4] [--latency-ms 0,20] [--modes lod,lossless]
 (run with the venv of scripts/ci/python.sh, which has voxcast, numpy and zarr:
-TARGET/venv-python/bin/python; it needs the `voxcast` CLI on PATH or in $VOXCAST_CLI for the
-conversion).
+TARGET/venv-python/bin/python).
 
 Writes, under $TMPDIR, an N^3 u16 OME-Zarr 0.5 image (zarr-python, 64^3 chunks, zstd, a level
 per halving down to 64 voxels, each the 2x2x2 mean of the one below), converts it, and serves
@@ -92,10 +91,12 @@ def frames(ds, n, lossless):
     return rows
 
 
-def case(location, n):
+def case(location, n, modes):
     out = {}
     # A fresh open for each mode, so each first frame starts with nothing filled.
     for name, lossless in (("lod", False), ("lossless", True)):
+        if name not in modes:
+            continue
         start = time.perf_counter()
         ds = voxcast.open(location)
         out[f"{name}_open_s"] = time.perf_counter() - start
@@ -111,7 +112,9 @@ def main():
     arg = lambda k, d: sys.argv[sys.argv.index(k) + 1] if k in sys.argv else d  # noqa: E731
     n, nframes = int(arg("--dims", "512")), int(arg("--frames", "4"))
     latencies = [int(x) for x in arg("--latency-ms", "0,20").split(",")]
-    cli = os.environ.get("VOXCAST_CLI", "voxcast")
+    # A lossless first frame in place fills every level-0 brick its rays reach, in memory (no
+    # brick is evicted yet): leave it out for stores near the machine's RAM.
+    modes = arg("--modes", "lod,lossless").split(",")
     tmp = tempfile.mkdtemp(prefix="voxcast-remote-")
     try:
         store = os.path.join(tmp, "img.ome.zarr")
@@ -120,9 +123,9 @@ def main():
         write_s = time.perf_counter() - t
         store_bytes = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(store) for f in fs)
         ds = os.path.join(tmp, "img.vxc")
-        subprocess.run([cli, "convert", store, "-o", ds], check=True, capture_output=True)
+        voxcast.convert(store, ds)
         load0 = os.getloadavg()[0]
-        results = {"converted": case(ds, nframes), "in place, folder": case(store, nframes)}
+        results = {"converted": case(ds, nframes, modes), "in place, folder": case(store, nframes, modes)}
         here = os.path.dirname(os.path.abspath(__file__))
         for ms in latencies:
             port = free_port()
@@ -135,18 +138,18 @@ def main():
                         break
                     except OSError:
                         time.sleep(0.05)
-                results[f"in place, HTTP +{ms} ms"] = case(f"http://127.0.0.1:{port}/img.ome.zarr", nframes)
+                results[f"in place, HTTP +{ms} ms"] = case(f"http://127.0.0.1:{port}/img.ome.zarr", nframes, modes)
             finally:
                 srv.kill()
                 srv.wait()
-        report = {"dims": [n] * 3, "dtype": "u16", "store_bytes": store_bytes, "write_s": write_s,
+        report = {"dims": [n] * 3, "modes": modes, "dtype": "u16", "store_bytes": store_bytes, "write_s": write_s,
                   "image": [512, 512], "frames": nframes, "cpus": os.cpu_count(),
                   "load_avg_1min": [load0, os.getloadavg()[0]], "results": results}
         with open(out, "w") as fh:
             json.dump(report, fh, indent=1)
         print(f"{n}^3 u16, store {store_bytes / 1e9:.2f} GB, load {load0:.2f} -> {os.getloadavg()[0]:.2f}")
         for k, r in results.items():
-            for mode in ("lod", "lossless"):
+            for mode in modes:
                 f, m = r[mode]["first"], r[mode]
                 print(f"{k:24} {mode:8} first {f['time_s']:7.2f} s ({f['requests']:6} requests, "
                       f"{f['body_bytes'] / 1e6:8.1f} MB, {f['waited_s']:7.1f} s waited)  "

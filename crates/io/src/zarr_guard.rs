@@ -14,9 +14,9 @@
 
 use crate::store::Store;
 use serde_json::Value;
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::io::Read;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, OnceLock};
 use zarrs::storage::byte_range::ByteRange;
 use zarrs::storage::ReadableStorageTraits;
 
@@ -232,7 +232,10 @@ pub(crate) fn check_unit(stages: &[Stage], bytes: &[u8], decoded: u64) -> Result
 pub(crate) struct ChunkGuard {
     layout: Layout,
     decoded: u64,
-    checked: Mutex<HashSet<Vec<u64>>>,
+    /// Per chunk, its check: done (passed) or under way. A second caller waits for the first's
+    /// check instead of reading the chunk again (neighbouring bricks share chunks and are filled
+    /// at once); a failed check is dropped, so a later read tries again.
+    checked: Mutex<HashMap<Vec<u64>, Arc<OnceLock<Result<(), String>>>>>,
 }
 
 impl ChunkGuard {
@@ -240,15 +243,28 @@ impl ChunkGuard {
         ChunkGuard {
             layout,
             decoded,
-            checked: Mutex::new(HashSet::new()),
+            checked: Mutex::new(HashMap::new()),
         }
     }
 
     /// Check the chunk stored at `key` of `store` (absent: the fill value, nothing to check).
     pub(crate) fn check(&self, indices: &[u64], store: &Store, key: &str) -> Result<(), String> {
-        if self.checked.lock().unwrap_or_else(|e| e.into_inner()).contains(indices) {
-            return Ok(());
+        let cell = self
+            .checked
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(indices.to_vec())
+            .or_default()
+            .clone();
+        let out = cell.get_or_init(|| self.check_now(store, key)).clone();
+        if out.is_err() {
+            self.checked.lock().unwrap_or_else(|e| e.into_inner()).remove(indices);
         }
+        out
+    }
+
+    /// The check itself.
+    fn check_now(&self, store: &Store, key: &str) -> Result<(), String> {
         let file = store.display(key);
         let file = file.display();
         let k = crate::store::store_key(key)?;
@@ -262,12 +278,7 @@ impl ChunkGuard {
                 Ok(None) => return Ok(()),
                 Err(e) => return Err(e),
             };
-            check_unit(stages, &bytes, self.decoded).map_err(|e| format!("{file}: {e}"))?;
-            self.checked
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .insert(indices.to_vec());
-            return Ok(());
+            return check_unit(stages, &bytes, self.decoded).map_err(|e| format!("{file}: {e}"));
         }
         let len = match storage.size_key(&k) {
             Ok(Some(n)) => n,
@@ -344,10 +355,6 @@ impl ChunkGuard {
                 }
             }
         }
-        self.checked
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .insert(indices.to_vec());
         Ok(())
     }
 }
