@@ -235,8 +235,11 @@ pub(crate) struct ChunkGuard {
     /// Per chunk, its check: done (passed) or under way. A second caller waits for the first's
     /// check instead of reading the chunk again (neighbouring bricks share chunks and are filled
     /// at once); a failed check is dropped, so a later read tries again.
-    checked: Mutex<HashMap<Vec<u64>, Arc<OnceLock<Result<(), String>>>>>,
+    checked: Mutex<HashMap<Vec<u64>, Arc<CheckCell>>>,
 }
+
+/// One chunk's check, once.
+type CheckCell = OnceLock<Result<(), String>>;
 
 impl ChunkGuard {
     pub(crate) fn new(layout: Layout, decoded: u64) -> ChunkGuard {
