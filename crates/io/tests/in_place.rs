@@ -495,3 +495,23 @@ fn a_dead_server_fails_in_one_line_in_bounded_time() {
         assert!(r.failures > 0, "{r:?}");
     }
 }
+
+/// A chunk that does not exist is the fill value over HTTP too, and is asked for once: the
+/// check's 404 serves the decode.
+#[test]
+fn a_missing_chunk_over_http_is_asked_for_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V2, 1);
+    std::fs::remove_file(root.join("0").join("1.2.3")).unwrap();
+    let server = http_server::serve(tmp.path());
+    let s = open_url(&format!("{}/img.zarr", server.url), &quick(2, 10.0));
+    let local = open(&root);
+    for i in 0..s.volume.node_count() {
+        assert_eq!(s.volume.brick_bytes(i), local.volume.brick_bytes(i), "node {i}");
+    }
+    assert_eq!(s.volume.read_error(), None);
+    let asked = server.asked.lock().unwrap().clone();
+    let missing = asked.iter().filter(|a| a.ends_with("img.zarr/0/1.2.3")).count();
+    assert_eq!(missing, 1, "{asked:?}");
+}

@@ -29,6 +29,9 @@ const MAX_BODY: u64 = crate::limits::MAX_DECODED_UNIT + (64 << 20);
 /// [`HttpStore::get_kept`]); past this the oldest are dropped (and fetched again if asked).
 const KEPT_BYTES: usize = 64 << 20;
 
+/// At most this many kept answers (missing keys weigh nothing).
+const KEPT_ENTRIES: usize = 1 << 16;
+
 /// How long a store whose request failed after its last try fails every request at once.
 pub const DEAD_FOR: Duration = Duration::from_secs(30);
 
@@ -58,10 +61,11 @@ impl Drop for SlotGuard<'_> {
     }
 }
 
-/// Bodies kept between a chunk check and the decode of the same chunk, oldest dropped first.
+/// Bodies kept between a chunk check and the decode of the same chunk, oldest dropped first
+/// (`None`: the key does not exist, so the decode does not ask again).
 #[derive(Default)]
 struct Kept {
-    bodies: HashMap<(String, RangeId), Bytes>,
+    bodies: HashMap<(String, RangeId), Option<Bytes>>,
     order: VecDeque<(String, RangeId)>,
     bytes: usize,
 }
@@ -184,30 +188,30 @@ impl HttpStore {
     /// A body over `cap` bytes fails the read (a chunk larger than its decoded size allows).
     pub(crate) fn get_kept(&self, key: &str, range: ByteRange, cap: u64) -> Result<Option<Bytes>, String> {
         let got = self.get_capped(key, range, cap)?;
-        if let Some(b) = &got {
-            if b.len() <= KEPT_BYTES / 4 {
-                let mut k = self.kept.lock().unwrap_or_else(|e| e.into_inner());
-                let id = (key.to_string(), range_id(range));
-                if k.bodies.insert(id.clone(), b.clone()).is_none() {
-                    k.order.push_back(id);
-                    k.bytes += b.len();
-                }
-                while k.bytes > KEPT_BYTES {
-                    let Some(old) = k.order.pop_front() else { break };
-                    if let Some(b) = k.bodies.remove(&old) {
-                        k.bytes -= b.len();
-                    }
+        let len = got.as_ref().map_or(0, Bytes::len);
+        if len <= KEPT_BYTES / 4 {
+            let mut k = self.kept.lock().unwrap_or_else(|e| e.into_inner());
+            let id = (key.to_string(), range_id(range));
+            if k.bodies.insert(id.clone(), got.clone()).is_none() {
+                k.order.push_back(id);
+                k.bytes += len;
+            }
+            while k.bytes > KEPT_BYTES || k.order.len() > KEPT_ENTRIES {
+                let Some(old) = k.order.pop_front() else { break };
+                if let Some(b) = k.bodies.remove(&old) {
+                    k.bytes -= b.map_or(0, |b| b.len());
                 }
             }
         }
         Ok(got)
     }
 
-    /// A kept body for `key` and `range`, taken (each is used once).
-    fn take_kept(&self, key: &str, range: ByteRange) -> Option<Bytes> {
+    /// A kept answer for `key` and `range`, taken (each is used once): `Some(None)` is a key
+    /// known not to exist.
+    fn take_kept(&self, key: &str, range: ByteRange) -> Option<Option<Bytes>> {
         let mut k = self.kept.lock().unwrap_or_else(|e| e.into_inner());
         let b = k.bodies.remove(&(key.to_string(), range_id(range)))?;
-        k.bytes -= b.len();
+        k.bytes -= b.as_ref().map_or(0, Bytes::len);
         Some(b)
     }
 
@@ -426,7 +430,7 @@ impl ReadableStorageTraits for HttpStore {
         let mut out = Vec::new();
         for r in byte_ranges {
             let got = match self.take_kept(key.as_str(), r) {
-                Some(b) => Some(b),
+                Some(b) => b,
                 None => self.get_range(key.as_str(), r).map_err(StorageError::Other)?,
             };
             match got {
@@ -440,7 +444,7 @@ impl ReadableStorageTraits for HttpStore {
     fn get(&self, key: &StoreKey) -> Result<MaybeBytes, StorageError> {
         let r = ByteRange::FromStart(0, None);
         if let Some(b) = self.take_kept(key.as_str(), r) {
-            return Ok(Some(b));
+            return Ok(b);
         }
         self.get_range(key.as_str(), r).map_err(StorageError::Other)
     }

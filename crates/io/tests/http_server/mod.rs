@@ -34,6 +34,8 @@ pub struct Server {
     pub requests: Arc<AtomicU64>,
     /// The paths of the GETs answered 200 or 206, in order.
     pub gets: Arc<Mutex<Vec<String>>>,
+    /// Every request's method and path (`GET img.zarr/0/1.2.3`), in order, whatever the answer.
+    pub asked: Arc<Mutex<Vec<String>>>,
     stop: Arc<AtomicBool>,
     addr: std::net::SocketAddr,
 }
@@ -50,22 +52,29 @@ impl Drop for Server {
 pub fn serve(root: &Path) -> Server {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
-    let (faults, requests, gets, stop) = (
+    let (faults, requests, gets, asked, stop) = (
         Arc::new(Faults::default()),
         Arc::new(AtomicU64::new(0)),
+        Arc::new(Mutex::new(Vec::new())),
         Arc::new(Mutex::new(Vec::new())),
         Arc::new(AtomicBool::new(false)),
     );
     let root = root.to_path_buf();
-    let (f, r, g, s) = (faults.clone(), requests.clone(), gets.clone(), stop.clone());
+    let (f, r, g, a, s) = (
+        faults.clone(),
+        requests.clone(),
+        gets.clone(),
+        asked.clone(),
+        stop.clone(),
+    );
     std::thread::spawn(move || {
         for conn in listener.incoming() {
             if s.load(Ordering::SeqCst) {
                 break;
             }
             let Ok(conn) = conn else { continue };
-            let (root, f, r, g) = (root.clone(), f.clone(), r.clone(), g.clone());
-            std::thread::spawn(move || answer(conn, &root, &f, &r, &g));
+            let (root, f, r, g, a) = (root.clone(), f.clone(), r.clone(), g.clone(), a.clone());
+            std::thread::spawn(move || answer(conn, &root, &f, &r, (&g, &a)));
         }
     });
     Server {
@@ -73,6 +82,7 @@ pub fn serve(root: &Path) -> Server {
         faults,
         requests,
         gets,
+        asked,
         stop,
         addr,
     }
@@ -83,7 +93,9 @@ fn take_one(n: &AtomicU64) -> bool {
         .is_ok()
 }
 
-fn answer(mut conn: TcpStream, root: &Path, f: &Faults, count: &AtomicU64, gets: &Mutex<Vec<String>>) {
+type Log<'a> = (&'a Mutex<Vec<String>>, &'a Mutex<Vec<String>>);
+
+fn answer(mut conn: TcpStream, root: &Path, f: &Faults, count: &AtomicU64, (gets, asked): Log<'_>) {
     let _ = conn.set_read_timeout(Some(Duration::from_secs(10)));
     let mut head = Vec::new();
     let mut b = [0u8; 1];
@@ -109,6 +121,10 @@ fn answer(mut conn: TcpStream, root: &Path, f: &Faults, count: &AtomicU64, gets:
     let mut lines = text.split("\r\n");
     let mut first = lines.next().unwrap_or("").split(' ');
     let (method, target) = (first.next().unwrap_or(""), first.next().unwrap_or("/"));
+    asked
+        .lock()
+        .unwrap()
+        .push(format!("{method} {}", target.trim_start_matches('/')));
     let range = lines
         .filter_map(|l| l.split_once(':'))
         .find(|(k, _)| k.trim().eq_ignore_ascii_case("range"))
