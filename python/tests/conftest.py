@@ -1,5 +1,11 @@
+import os
+import tempfile
+
 import numpy as np
 import pytest
+
+# Stores read in place cache their chunk ranges; never in the real home from the tests.
+os.environ["VOXCAST_CACHE_DIR"] = tempfile.mkdtemp(prefix="voxcast-test-cache-")
 
 
 @pytest.fixture

@@ -544,6 +544,16 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
                 vol.source_read_bytes(),
                 vol.resident_bytes()
             );
+            vol.refresh_ranges();
+            if let Some((c, nodes)) = vol.range_counts() {
+                eprintln!(
+                    "chunk ranges: {} known at open, {} learned, {} chunk requests; {nodes} of {} nodes with a measured range",
+                    c.known_at_open,
+                    c.learned,
+                    c.requests,
+                    vol.node_count()
+                );
+            }
         }
         paths::write_png(&img, out)?;
         return Ok(stats);

@@ -12,13 +12,13 @@
 //! reader ([`crate::zarr`]): the same axis choice, decoding, key checks and decompression caps
 //! as `voxcast convert`.
 
-use crate::zarr::{multiscales, node};
+use crate::zarr::{multiscales, node, ZarrSource};
 use crate::{ImportError, ImportOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use voxcast_format::{Geometry, Header, Layout};
-use voxcast_volume::{BrickSource, TreeVolume, VolumeSource};
+use voxcast_volume::{BrickSource, RangeCounts, TreeVolume, VolumeSource};
 
 /// Decoded chunks kept per store level: a brick shares its chunks with its neighbours (up to 8
 /// chunks a brick when both are 64^3, since bricks share a border), so without a cache each chunk
@@ -57,7 +57,7 @@ pub fn is_multiscale(dir: &Path) -> bool {
 /// The store's levels, in the volume's geometry.
 struct Levels {
     /// Per volume level: the store's reader, or `None` (computed).
-    readers: Vec<Option<Box<dyn VolumeSource>>>,
+    readers: Vec<Option<ZarrSource>>,
     /// Per volume level, its dimensions.
     dims: Vec<[u64; 3]>,
     voxel: usize,
@@ -68,9 +68,34 @@ impl BrickSource for Levels {
         self.readers.get(level).is_some_and(Option::is_some)
     }
 
+    fn box_range(&self, level: usize, origin: [u64; 3], size: [u64; 3]) -> Option<(f64, f64)> {
+        let src = self.readers.get(level)?.as_ref()?;
+        // The far layers the store lacks repeat its last (as `read_box` reads them).
+        let have = src.dims();
+        let lo = [0, 1, 2].map(|a| origin[a].min(have[a] - 1));
+        let n = [0, 1, 2].map(|a| (origin[a] + size[a]).min(have[a]) - lo[a]);
+        src.box_range(lo, n)
+    }
+
+    fn range_counts(&self) -> RangeCounts {
+        self.readers
+            .iter()
+            .flatten()
+            .map(ZarrSource::range_counts)
+            .fold(RangeCounts::default(), |a, c| RangeCounts {
+                known_at_open: a.known_at_open + c.known_at_open,
+                learned: a.learned + c.learned,
+                requests: a.requests + c.requests,
+            })
+    }
+
+    fn save_ranges(&self) {
+        self.readers.iter().flatten().for_each(ZarrSource::save_ranges);
+    }
+
     fn read_box(&self, level: usize, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), String> {
         let src = self.readers[level]
-            .as_deref()
+            .as_ref()
             .ok_or_else(|| format!("level {level} is not in the store"))?;
         let have = src.dims();
         let want = self.dims[level];
@@ -106,7 +131,19 @@ impl BrickSource for Levels {
 
 /// Open the OME-Zarr image at `dir` in place with bricks of `brick` voxels. `opts` chooses the
 /// time point and channel as for `voxcast convert` (`--array` and `--level` do not apply).
+/// Chunk ranges are cached in [`crate::zarr::cache_dir`] (the environment's choice).
 pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InPlace, ImportError> {
+    open_in_place_with(dir, opts, brick, crate::zarr::cache_dir().as_deref())
+}
+
+/// [`open_in_place`] with the chunk range cache in the folder `range_cache` (`None`: no cache;
+/// ranges are still learned for this session).
+pub fn open_in_place_with(
+    dir: &Path,
+    opts: &ImportOptions,
+    brick: u64,
+    range_cache: Option<&Path>,
+) -> Result<InPlace, ImportError> {
     let (is_array, _, attrs) = node(dir)?;
     let ms = match (is_array, multiscales(&attrs).and_then(|m| m.get(0))) {
         (false, Some(m)) => m.clone(),
@@ -168,7 +205,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).
     let s0 = first.spacing();
-    let mut readers: Vec<Option<Box<dyn VolumeSource>>> = (0..geometry.level_count()).map(|_| None).collect();
+    let mut readers: Vec<Option<ZarrSource>> = (0..geometry.level_count()).map(|_| None).collect();
     let mut levels = vec![LevelOrigin::Computed; geometry.level_count()];
     let mut unused = Vec::new();
     levels[0] = LevelOrigin::Store {
@@ -178,7 +215,7 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
     };
     let (n0, o0) = (first.dims(), first.origin());
     for k in 1..datasets.len() {
-        let src = open_level(k)?;
+        let mut src = open_level(k)?;
         let (path, shape, s) = (path_of(k), src.dims(), src.spacing());
         let ratio = [0, 1, 2].map(|a| s[a] / s0[a]);
         let l = ratio[0].log2().round();
@@ -233,13 +270,16 @@ pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InP
             continue;
         }
         levels[l] = LevelOrigin::Store { path, shape, shift };
+        src.enable_ranges(range_cache);
         readers[l] = Some(src);
     }
+    let mut first = first;
+    first.enable_ranges(range_cache);
     let dtype = first.dtype();
     let (spacing, origin) = (first.spacing(), first.origin());
     let (value_min, value_max) = match dtype.type_range() {
         Some(r) => r,
-        None => float_range(&readers, first.as_ref()),
+        None => float_range(&readers, &first),
     };
     let header = Header {
         version: voxcast_format::VERSION,
@@ -279,8 +319,8 @@ const RANGE_SCAN_VOXELS: u64 = 1 << 24;
 /// A float image's value range for the transfer function's default mapping: the finite values
 /// of the coarsest level the store has, when it is small enough to read whole (an estimate:
 /// a coarse level can miss the extremes; `--range` sets it exactly), else `(+inf, -inf)` (none).
-fn float_range(readers: &[Option<Box<dyn VolumeSource>>], first: &dyn VolumeSource) -> (f64, f64) {
-    let coarsest = readers.iter().rev().flatten().next().map_or(first, |b| b.as_ref());
+fn float_range(readers: &[Option<ZarrSource>], first: &ZarrSource) -> (f64, f64) {
+    let coarsest = readers.iter().rev().flatten().next().unwrap_or(first);
     let d = coarsest.dims();
     let n = d.iter().product::<u64>();
     if n > RANGE_SCAN_VOXELS {

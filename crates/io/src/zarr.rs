@@ -32,6 +32,9 @@ use zarrs::array::{Array, ArrayBytes, ArraySubset, CodecOptions};
 use zarrs::filesystem::FilesystemStore;
 use zarrs::storage::ReadableStorageTraits;
 
+mod chunk_ranges;
+pub use chunk_ranges::{cache_dir, CACHE_DIR_BYTES};
+
 /// Whether `dir` is a Zarr store (array or group, v2 or v3).
 pub fn is_zarr(dir: &Path) -> bool {
     ["zarr.json", ".zarray", ".zgroup", ".zattrs"]
@@ -184,6 +187,8 @@ pub struct ZarrSource {
     /// Decoded chunks kept for the next boxes (reading in place: neighbouring bricks share
     /// chunks), or none (converting reads each chunk about once).
     cache: Option<ChunkCacheDecodedLruSizeLimit>,
+    /// Per-chunk value ranges, when reading in place keeps them ([`chunk_ranges`]).
+    ranges: Option<chunk_ranges::ChunkRanges>,
 }
 
 impl ZarrSource {
@@ -252,6 +257,9 @@ impl VolumeSource for ZarrSource {
         Some(out)
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        if let Some(r) = &self.ranges {
+            return self.read_box_by_chunk(r, origin, size, out);
+        }
         let d = self.dims;
         let ranges = self
             .array_ranges(origin, size)
@@ -293,15 +301,11 @@ impl VolumeSource for ZarrSource {
 
 /// Open a Zarr array or OME-Zarr image.
 pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, ImportError> {
-    open_cached(path, opts, 0)
+    Ok(Box::new(open_cached(path, opts, 0)?))
 }
 
 /// [`open`] with a cache of up to `cache_bytes` of decoded chunks (none for 0).
-pub(crate) fn open_cached(
-    path: &Path,
-    opts: &ImportOptions,
-    cache_bytes: u64,
-) -> Result<Box<dyn VolumeSource>, ImportError> {
+pub(crate) fn open_cached(path: &Path, opts: &ImportOptions, cache_bytes: u64) -> Result<ZarrSource, ImportError> {
     let root = if path.is_file() {
         path.parent().unwrap_or(Path::new(".")).to_path_buf()
     } else {
@@ -487,7 +491,7 @@ pub(crate) fn open_cached(
     };
     let decode =
         Decode::new(src, native, None, opts.rescale, None).map_err(|e| ImportError::unsupported(&array_dir, e.0))?;
-    Ok(Box::new(ZarrSource {
+    Ok(ZarrSource {
         array,
         path: array_dir,
         root,
@@ -500,7 +504,8 @@ pub(crate) fn open_cached(
         origin,
         labels: image_label(&root_attrs),
         cache,
-    }))
+        ranges: None,
+    })
 }
 
 /// Whether a group's attributes mark an OME-Zarr label image (`image-label`; 0.4: top level,

@@ -9,7 +9,7 @@ use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
 use voxcast_format::Voxel;
-use voxcast_io::in_place::{open_in_place, LevelOrigin};
+use voxcast_io::in_place::{open_in_place_with, LevelOrigin};
 use voxcast_io::ImportOptions;
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::{Brick, MemorySource, TreeVolume};
@@ -180,7 +180,8 @@ fn check_bricks<T: Sample>(vol: &TreeVolume, l: usize, want: &[T]) -> Result<(),
 }
 
 fn open(root: &Path) -> voxcast_io::in_place::InPlace {
-    open_in_place(root, &ImportOptions::default(), BRICK).unwrap()
+    // No range cache (tests never write the real home's; tests/range_cache.rs tests it).
+    open_in_place_with(root, &ImportOptions::default(), BRICK, None).unwrap()
 }
 
 /// Stores with a level per halving: every level the store has is read bit for bit.

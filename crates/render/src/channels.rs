@@ -150,6 +150,8 @@ pub fn render_channels(
     }
     let h0 = first.vol.header();
     for l in layers {
+        // Ranges learned by earlier frames of a volume read in place (a no-op for a dataset).
+        l.vol.refresh_ranges();
         check_same_grid(h0, l.vol.header(), settings.world == World::Physical)?;
     }
     settings.validate_for(first.vol.geometry().level_count())?;

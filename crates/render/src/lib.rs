@@ -202,6 +202,9 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     settings: &RenderSettings,
 ) -> Result<(O, RenderStats), RenderError> {
     let start = Instant::now();
+    // A volume read in place takes the value ranges learned by the frames before (a no-op for
+    // a dataset), so this frame skips what they found empty.
+    vol.refresh_ranges();
     // Gradient-magnitude opacity makes flat (homogeneous) regions transparent, so they must be
     // sampled (their gradient is zero) rather than integrated in one step at full extinction.
     let adjusted;

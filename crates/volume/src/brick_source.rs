@@ -30,6 +30,35 @@ pub trait BrickSource: Send + Sync {
     /// voxel count times the voxel size). An error is one line naming what failed (the chunk,
     /// the file); it fails the frame that asked.
     fn read_box(&self, level: usize, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), String>;
+
+    /// The smallest and largest value of the box `[origin, origin + size)` of level `level` (as
+    /// `read_box` gives them, NaN left out, +-Inf as +-f32::MAX), when the source knows them
+    /// without reading anything; `None` otherwise. A bound is enough: the volume skips a node
+    /// as empty only where the transfer function is zero over the whole range.
+    fn box_range(&self, _level: usize, _origin: [u64; 3], _size: [u64; 3]) -> Option<(f64, f64)> {
+        None
+    }
+
+    /// How many ranges the source knows and how it learned them. `known_at_open + learned` only
+    /// grows; the volume looks at `box_range` again when it does.
+    fn range_counts(&self) -> RangeCounts {
+        RangeCounts::default()
+    }
+
+    /// Keep what was learned for the next session (the range cache), if the source has one.
+    fn save_ranges(&self) {}
+}
+
+/// What a [`BrickSource`] knows about its values without reading them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RangeCounts {
+    /// Chunk ranges known when the source was opened (from the range cache).
+    pub known_at_open: u64,
+    /// Chunk ranges learned since, each the first time its chunk was decoded or found missing.
+    pub learned: u64,
+    /// Chunks asked of the store: read (or taken from its decoded-chunk cache) or found missing.
+    /// A chunk known to be one value (a missing one is the fill value) is never asked again.
+    pub requests: u64,
 }
 
 /// The bricks of a volume read in place: the lazily filled region, the source, and the pool its
@@ -95,6 +124,18 @@ impl SourceStore {
                 .join()
                 .unwrap_or_else(|_| Err(format!("{}: the store reader panicked", self.name.display())))
         })
+    }
+
+    pub(crate) fn box_range(&self, level: usize, origin: [u64; 3], size: [u64; 3]) -> Option<(f64, f64)> {
+        self.source.box_range(level, origin, size)
+    }
+
+    pub(crate) fn range_counts(&self) -> RangeCounts {
+        self.source.range_counts()
+    }
+
+    pub(crate) fn save_ranges(&self) {
+        self.source.save_ranges()
     }
 
     pub(crate) fn read_bytes(&self) -> u64 {

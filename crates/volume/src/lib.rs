@@ -13,6 +13,7 @@ mod error;
 pub mod generate;
 pub mod isa;
 pub mod lanes;
+mod live_nodes;
 mod mapped;
 pub mod publish;
 mod raw;
@@ -21,7 +22,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
-pub use brick_source::BrickSource;
+pub use brick_source::{BrickSource, RangeCounts};
 pub use convert::{convert, convert_channels, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;

@@ -7,7 +7,8 @@
 //! with the node count. In [`Access::Read`] mode (no maps), and for a version-2 dataset (which
 //! has no chunk table), every record is checked while opening, through a small buffer.
 
-use crate::brick_source::{BrickSource, SourceStore};
+use crate::brick_source::{BrickSource, RangeCounts, SourceStore};
+use crate::live_nodes::LiveNodes;
 use crate::mapped::{CheckedMap, FirstError, LazyRegion, ReadStore};
 use crate::{DatasetPaths, MappedFile, VolumeError};
 use rayon::prelude::*;
@@ -57,6 +58,8 @@ enum Nodes {
     },
     /// Decoded into memory and checked (plain-read mode, or a big-endian machine).
     Owned(Vec<Node>),
+    /// Synthesized for a volume read in place, its ranges measured as the source learns them.
+    Live(LiveNodes),
 }
 
 /// Stream the octree records `records` of `file` (after the header; the range starts on a chunk
@@ -347,11 +350,13 @@ impl TreeVolume {
     /// dimensions, spacing, affine, labels flag and value range; the rest is derived. `name`
     /// names the store in errors.
     ///
-    /// The octree is synthesized, since nothing was measured: every brick is stored, its value
-    /// range is the voxel type's whole range (so no node is ever skipped as empty: the place
-    /// for measured per-chunk ranges is here), and a coarse brick's stored error is the largest
-    /// (so the error-aware level rule never stays coarse on a guess; the opacity and footprint
-    /// rules work as on a dataset). Levels the source lacks are filtered, brick by brick, from
+    /// The octree is synthesized: every brick is stored, and a coarse brick's stored error is
+    /// the largest (so the error-aware level rule never stays coarse on a guess; the opacity and
+    /// footprint rules work as on a dataset). A node's value range is the voxel type's whole
+    /// range (never skipped as empty) until the source knows the range of every chunk under its
+    /// brick and every brick below it ([`BrickSource::box_range`]); then it is that measured
+    /// bound, taken at open (ranges the source had cached) and by
+    /// [`refresh_ranges`](Self::refresh_ranges). Levels the source lacks are filtered, brick by brick, from
     /// the next finer level (read through this same volume) with the converter's filter, so they
     /// hold what [`convert`](crate::convert::convert) writes from the same finer level.
     pub fn from_source(header: Header, source: Arc<dyn BrickSource>, name: &Path) -> Result<TreeVolume, VolumeError> {
@@ -391,18 +396,46 @@ impl TreeVolume {
             ..header
         };
         let region = LazyRegion::new(offset, name)?;
-        Ok(TreeVolume {
+        let vol = TreeVolume {
             header,
             geometry,
             channel: 0,
             base: 0,
-            nodes: Nodes::Owned(nodes),
+            nodes: Nodes::Live(LiveNodes::new(nodes)),
             chunk_table: Vec::new(),
             data: Store::Source(SourceStore::new(region, source, name.to_path_buf())?),
             indexers,
             shapes,
             paths: DatasetPaths::new(name),
-        })
+        };
+        vol.refresh_ranges();
+        Ok(vol)
+    }
+
+    /// Of a volume read in place: take the value ranges its source has learned since the last
+    /// call (chunks decoded by the frames before), so the frames after skip what is now known
+    /// to be empty, and save them to the source's range cache. The renderers call it at the
+    /// start of each frame; a frame already running keeps the octree it started with or sees
+    /// the new one (both are right). Whether the octree changed; `false` for a dataset.
+    pub fn refresh_ranges(&self) -> bool {
+        let (Store::Source(s), Nodes::Live(live)) = (&self.data, &self.nodes) else {
+            return false;
+        };
+        let changed = live.refresh(&self.geometry, s);
+        if changed {
+            s.save_ranges();
+        }
+        changed
+    }
+
+    /// Of a volume read in place: the chunk ranges its source knew at open and has learned,
+    /// the chunks asked of the store, and the nodes whose measured range the octree holds
+    /// (the others keep the voxel type's whole range). `None` for a dataset.
+    pub fn range_counts(&self) -> Option<(RangeCounts, usize)> {
+        match (&self.data, &self.nodes) {
+            (Store::Source(s), Nodes::Live(live)) => Some((s.range_counts(), live.known_count())),
+            _ => None,
+        }
     }
 
     /// Whether this volume reads its bricks in place from a foreign store
@@ -598,6 +631,7 @@ impl TreeVolume {
     pub fn node(&self, i: usize) -> &Node {
         match &self.nodes {
             Nodes::Owned(v) => &v[i],
+            Nodes::Live(v) => v.get(i),
             Nodes::Mapped { map, state, .. } => {
                 assert!(i < self.node_count(), "node {i} out of range");
                 let r = self.base + i;
@@ -649,7 +683,7 @@ impl TreeVolume {
                 state.iter().filter(|s| s.load(Ordering::Relaxed) != UNCHECKED).count(),
                 total,
             ),
-            Nodes::Owned(_) => (total, total),
+            Nodes::Owned(_) | Nodes::Live(_) => (total, total),
         }
     }
 
@@ -792,9 +826,9 @@ impl TreeVolume {
     /// file through a small buffer: memory stays bounded whatever the octree's size (walking
     /// [`iter_nodes`](Self::iter_nodes) would page the whole mapped octree in).
     pub fn for_each_node(&self, mut each: impl FnMut(usize, &Node)) -> Result<(), VolumeError> {
-        if let (Store::Source(_), Nodes::Owned(nodes)) = (&self.data, &self.nodes) {
+        if let Nodes::Live(nodes) = &self.nodes {
             // Synthesized records: in memory, no file.
-            nodes.iter().enumerate().for_each(|(i, n)| each(i, n));
+            nodes.all().iter().enumerate().for_each(|(i, n)| each(i, n));
             return Ok(());
         }
         let meta_path = self.paths.meta();
