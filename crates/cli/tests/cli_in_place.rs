@@ -241,3 +241,118 @@ fn view_serves_a_store_in_place() {
     assert!(reply.contains(r#""name":"img.zarr""#), "{reply}");
     assert!(reply.contains(r#""dims":[70,40,30]"#), "{reply}");
 }
+
+/// A v2 image of 190 x 64 x 40 u16 in 16^3 uncompressed chunks: zeros for x < 140 (two of the
+/// three 64^3 bricks across, and the computed level-1 brick over them), a noisy ramp beyond.
+fn write_sparse_store(root: &Path) {
+    let (dims, c) = ([190u64, 64, 40], 16u64);
+    std::fs::create_dir_all(root.join("0")).unwrap();
+    std::fs::write(root.join(".zgroup"), r#"{"zarr_format": 2}"#).unwrap();
+    std::fs::write(
+        root.join(".zattrs"),
+        r#"{"multiscales": [{"version": "0.4", "axes": ["z", "y", "x"],
+            "datasets": [{"path": "0", "coordinateTransformations": [{"type": "scale", "scale": [1, 1, 1]}]}]}]}"#,
+    )
+    .unwrap();
+    let meta = format!(
+        r#"{{"zarr_format": 2, "shape": [{}, {}, {}], "chunks": [{c}, {c}, {c}], "dtype": "<u2",
+            "compressor": null, "fill_value": 0, "order": "C", "filters": null}}"#,
+        dims[2], dims[1], dims[0]
+    );
+    std::fs::write(root.join("0/.zarray"), meta).unwrap();
+    let n = dims.map(|d| d.div_ceil(c));
+    for cz in 0..n[2] {
+        for cy in 0..n[1] {
+            for cx in 0..n[0] {
+                let mut bytes = Vec::with_capacity((c * c * c * 2) as usize);
+                for z in cz * c..(cz + 1) * c {
+                    for y in cy * c..(cy + 1) * c {
+                        for x in cx * c..(cx + 1) * c {
+                            let v = if x < 140 {
+                                0
+                            } else {
+                                ((x - 140) * 900 + (x * 31 + y * 17 + z * 7) % 97 * 40) as u16
+                            };
+                            bytes.extend_from_slice(&v.to_le_bytes());
+                        }
+                    }
+                }
+                std::fs::write(root.join(format!("0/{cz}.{cy}.{cx}")), bytes).unwrap();
+            }
+        }
+    }
+}
+
+/// The number before `what` in the line of `text` that starts with `line`.
+fn number_in(text: &str, line: &str, what: &str) -> u64 {
+    let l = text
+        .lines()
+        .find(|l| l.starts_with(line))
+        .unwrap_or_else(|| panic!("no line '{line}' in {text}"));
+    let at = l.find(what).unwrap_or_else(|| panic!("no '{what}' in {l}"));
+    let n = l[..at].split_whitespace().last().unwrap_or_default();
+    n.parse().unwrap_or_else(|_| panic!("no number before '{what}' in {l}"))
+}
+
+/// Issue 20 item 2: with a transfer function transparent at 0, the first render of a store
+/// learns its chunk ranges; a second render (a new process) takes them from the range cache,
+/// skips the empty bricks and reads clearly fewer bytes, and its lossless image is the first's
+/// and the converted dataset's, bit for bit. A range cache turned off (empty
+/// VOXCAST_CACHE_DIR) learns nothing for the next run.
+#[test]
+fn a_second_render_skips_what_the_first_found_empty() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("img.zarr");
+    write_sparse_store(&store);
+    let tf = tmp.path().join("tf.txt");
+    std::fs::write(&tf, "2\n0 1 1 1\n1 1 0.5 0\n3\n0 0\n0.05 0\n1 40\n").unwrap();
+    let cache = tmp.path().join("cache");
+    let env = [("VOXCAST_CACHE_DIR", cache.to_str().unwrap())];
+    let render = |input: &Path, png: &str, env: &[(&str, &str)]| {
+        let out = common::voxcast_env(
+            &[
+                "render",
+                input.to_str().unwrap(),
+                "-o",
+                png,
+                "--lossless",
+                "--size",
+                "96x72",
+                "--tf",
+                tf.to_str().unwrap(),
+                "--stats",
+            ],
+            tmp.path(),
+            env,
+        );
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let (o, e) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        format!("{o}{e}")
+    };
+    let cold = render(&store, "cold.png", &env);
+    let warm = render(&store, "warm.png", &env);
+    let read = |s: &str| number_in(s, "store read in place", "bytes of voxels read");
+    let (r1, r2) = (read(&cold), read(&warm));
+    assert_eq!(number_in(&cold, "chunk ranges", "known at open"), 0, "{cold}");
+    assert!(number_in(&cold, "chunk ranges", "learned") > 0, "{cold}");
+    assert!(number_in(&warm, "chunk ranges", "known at open") > 0, "{warm}");
+    assert_eq!(number_in(&cold, "nodes skipped", "(empty"), 0, "{cold}");
+    assert!(number_in(&warm, "nodes skipped", "(empty") > 0, "{warm}");
+    assert!(r2 * 2 < r1, "warm read {r2} bytes, cold {r1}");
+    let png = |n: &str| std::fs::read(tmp.path().join(n)).unwrap();
+    assert_eq!(png("cold.png"), png("warm.png"));
+    let ds = tmp.path().join("c.vxc");
+    ok(
+        &["convert", store.to_str().unwrap(), "-o", ds.to_str().unwrap(), "--brick", "64"],
+        tmp.path(),
+    );
+    render(&ds, "converted.png", &[]);
+    assert_eq!(png("cold.png"), png("converted.png"));
+    // No cache: the next run knows nothing at open.
+    let off = [("VOXCAST_CACHE_DIR", "")];
+    let a = render(&store, "off1.png", &off);
+    assert_eq!(number_in(&a, "chunk ranges", "known at open"), 0, "{a}");
+    let b = render(&store, "off2.png", &off);
+    assert_eq!(number_in(&b, "chunk ranges", "known at open"), 0, "{b}");
+    assert_eq!(png("off2.png"), png("cold.png"));
+}
