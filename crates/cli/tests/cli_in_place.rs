@@ -326,7 +326,10 @@ fn a_second_render_skips_what_the_first_found_empty() {
             env,
         );
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let (o, e) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        let (o, e) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
         format!("{o}{e}")
     };
     let cold = render(&store, "cold.png", &env);
@@ -343,7 +346,14 @@ fn a_second_render_skips_what_the_first_found_empty() {
     assert_eq!(png("cold.png"), png("warm.png"));
     let ds = tmp.path().join("c.vxc");
     ok(
-        &["convert", store.to_str().unwrap(), "-o", ds.to_str().unwrap(), "--brick", "64"],
+        &[
+            "convert",
+            store.to_str().unwrap(),
+            "-o",
+            ds.to_str().unwrap(),
+            "--brick",
+            "64",
+        ],
         tmp.path(),
     );
     render(&ds, "converted.png", &[]);

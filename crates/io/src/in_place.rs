@@ -133,17 +133,35 @@ impl BrickSource for Levels {
 /// time point and channel as for `voxcast convert` (`--array` and `--level` do not apply).
 /// Chunk ranges are cached in [`crate::zarr::cache_dir`] (the environment's choice).
 pub fn open_in_place(dir: &Path, opts: &ImportOptions, brick: u64) -> Result<InPlace, ImportError> {
-    open_in_place_with(dir, opts, brick, crate::zarr::cache_dir().as_deref())
+    let cache = crate::zarr::cache_dir();
+    let ranges = cache.as_deref().map_or(Ranges::Session, Ranges::Cached);
+    open_in_place_with(dir, opts, brick, ranges)
 }
 
-/// [`open_in_place`] with the chunk range cache in the folder `range_cache` (`None`: no cache;
-/// ranges are still learned for this session).
+/// Where an in-place volume keeps the per-chunk value ranges it learns (docs/in-place.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ranges<'a> {
+    /// Learned, and kept in the range cache in this folder for the next sessions.
+    Cached(&'a Path),
+    /// Learned for this session only.
+    Session,
+    /// Not kept: boxes are read whole through zarrs, nothing is ever skipped as empty (the
+    /// reads of the first step of issue 20, kept for comparisons).
+    Off,
+}
+
+/// [`open_in_place`] with the chunk ranges kept as `ranges` says.
 pub fn open_in_place_with(
     dir: &Path,
     opts: &ImportOptions,
     brick: u64,
-    range_cache: Option<&Path>,
+    ranges: Ranges<'_>,
 ) -> Result<InPlace, ImportError> {
+    let enable = |src: &mut ZarrSource| match ranges {
+        Ranges::Cached(d) => src.enable_ranges(Some(d)),
+        Ranges::Session => src.enable_ranges(None),
+        Ranges::Off => {}
+    };
     let (is_array, _, attrs) = node(dir)?;
     let ms = match (is_array, multiscales(&attrs).and_then(|m| m.get(0))) {
         (false, Some(m)) => m.clone(),
@@ -270,11 +288,11 @@ pub fn open_in_place_with(
             continue;
         }
         levels[l] = LevelOrigin::Store { path, shape, shift };
-        src.enable_ranges(range_cache);
+        enable(&mut src);
         readers[l] = Some(src);
     }
     let mut first = first;
-    first.enable_ranges(range_cache);
+    enable(&mut first);
     let dtype = first.dtype();
     let (spacing, origin) = (first.spacing(), first.origin());
     let (value_min, value_max) = match dtype.type_range() {

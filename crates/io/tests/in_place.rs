@@ -9,7 +9,7 @@ use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
 use voxcast_format::Voxel;
-use voxcast_io::in_place::{open_in_place_with, LevelOrigin};
+use voxcast_io::in_place::{open_in_place_with, LevelOrigin, Ranges};
 use voxcast_io::ImportOptions;
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::{Brick, MemorySource, TreeVolume};
@@ -181,7 +181,7 @@ fn check_bricks<T: Sample>(vol: &TreeVolume, l: usize, want: &[T]) -> Result<(),
 
 fn open(root: &Path) -> voxcast_io::in_place::InPlace {
     // No range cache (tests never write the real home's; tests/range_cache.rs tests it).
-    open_in_place_with(root, &ImportOptions::default(), BRICK, None).unwrap()
+    open_in_place_with(root, &ImportOptions::default(), BRICK, Ranges::Session).unwrap()
 }
 
 /// Stores with a level per halving: every level the store has is read bit for bit.
@@ -199,6 +199,12 @@ fn store_levels_are_the_store<T: Sample>(kind: Kind) {
     }
     assert_eq!(vol.read_error(), None);
     assert!(vol.source_read_bytes() > 0);
+    // Without chunk ranges (whole boxes through zarrs), the same voxels.
+    let off = open_in_place_with(&root, &ImportOptions::default(), BRICK, Ranges::Off).unwrap();
+    for l in 0..3 {
+        check_bricks(&off.volume, l, &expected_level::<T>(&off.volume, l)).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    }
+    assert_eq!(off.volume.range_counts().unwrap().0, Default::default());
 }
 
 #[test]

@@ -6,7 +6,7 @@
 use serde_json::json;
 use std::path::Path;
 use std::sync::Arc;
-use voxcast_io::in_place::{open_in_place_with, InPlace};
+use voxcast_io::in_place::{open_in_place_with, InPlace, Ranges};
 use voxcast_io::ImportOptions;
 use voxcast_volume::{Brick, TreeVolume};
 use zarrs::array::{Array, ArraySubset};
@@ -72,12 +72,14 @@ fn write_store(root: &Path, scale: u16) {
 }
 
 fn open(root: &Path, cache: &Path) -> InPlace {
-    open_in_place_with(root, &ImportOptions::default(), BRICK, Some(cache)).unwrap()
+    open_in_place_with(root, &ImportOptions::default(), BRICK, Ranges::Cached(cache)).unwrap()
 }
 
 /// Every node's brick, in node order (fills every brick of every level).
 fn all_bricks(vol: &TreeVolume) -> Vec<Vec<u8>> {
-    (0..vol.node_count()).map(|i| vol.brick_bytes(i).unwrap().to_vec()).collect()
+    (0..vol.node_count())
+        .map(|i| vol.brick_bytes(i).unwrap().to_vec())
+        .collect()
 }
 
 /// The true range of each node's own brick and subtree, from its voxels.
@@ -120,9 +122,18 @@ fn check_bounds(vol: &TreeVolume) -> usize {
             continue;
         }
         known += 1;
-        assert!(n.range_min <= slo && n.range_max >= shi, "node {i}: {n:?} vs subtree {slo}..{shi}");
-        assert!(n.brick_min <= blo && n.brick_max >= bhi, "node {i}: {n:?} vs brick {blo}..{bhi}");
-        assert!(n.range_min <= n.brick_min && n.range_max >= n.brick_max, "node {i}: {n:?}");
+        assert!(
+            n.range_min <= slo && n.range_max >= shi,
+            "node {i}: {n:?} vs subtree {slo}..{shi}"
+        );
+        assert!(
+            n.brick_min <= blo && n.brick_max >= bhi,
+            "node {i}: {n:?} vs brick {blo}..{bhi}"
+        );
+        assert!(
+            n.range_min <= n.brick_min && n.range_max >= n.brick_max,
+            "node {i}: {n:?}"
+        );
     }
     known
 }
@@ -285,7 +296,7 @@ fn an_unwritable_cache_only_disables_the_cache() {
     drop(s);
     let again = open(&root, &cache);
     assert_eq!(again.volume.range_counts().unwrap().0.known_at_open, 0);
-    let none = open_in_place_with(&root, &ImportOptions::default(), BRICK, None).unwrap();
+    let none = open_in_place_with(&root, &ImportOptions::default(), BRICK, Ranges::Session).unwrap();
     all_bricks(&none.volume);
     assert!(none.volume.refresh_ranges());
 }

@@ -130,3 +130,32 @@ proptest! {
         prop_assert!(a.pixels == b.pixels, "images differ ({} nodes skipped)", sa.nodes_skipped);
     }
 }
+
+/// The case the property leans on: seen from the side of the zeros, the knowing volume skips
+/// nodes (so the property compares skipping against none) and the images are the same.
+#[test]
+fn the_zeros_are_skipped_and_the_image_is_the_same() {
+    let dims = [48u64, 30, 30];
+    let voxels: Vec<u16> = (0..dims.iter().product::<u64>())
+        .map(|i| if i % 48 < 31 { 0 } else { (i * 2654435761 >> 5) as u16 })
+        .collect();
+    let tf = TransferFunction::new(vec![(0.0, [1.0; 3])], vec![(0.0, 0.0), (0.1, 0.0), (1.0, 20.0)], None).unwrap();
+    let camera = Camera::orbit(180.0, 10.0, 2.2, [0.0; 3].into(), 35.0);
+    let settings = RenderSettings {
+        width: 40,
+        height: 32,
+        threads: Some(2),
+        lod: Lod::Lossless,
+        ..Default::default()
+    };
+    let (a, sa) = render(&volume(dims, voxels.clone(), true), &camera, &tf, &settings).unwrap();
+    let (b, sb) = render(&volume(dims, voxels, false), &camera, &tf, &settings).unwrap();
+    assert!(
+        sa.nodes_skipped > 0 && sb.nodes_skipped == 0,
+        "{} {}",
+        sa.nodes_skipped,
+        sb.nodes_skipped
+    );
+    assert!(a.pixels == b.pixels);
+    assert!(a.pixels.iter().any(|&p| p > 0), "something is drawn");
+}

@@ -11,6 +11,7 @@
 use crate::brick_source::SourceStore;
 use std::sync::atomic::{AtomicPtr, Ordering};
 use std::sync::Mutex;
+use std::time::Instant;
 use voxcast_format::{Geometry, Node};
 
 /// Memory all snapshots of one octree may take together (at least two are always allowed:
@@ -36,6 +37,9 @@ struct State {
     known: Vec<bool>,
     /// The source's count of known chunk ranges at the last refresh.
     seen: u64,
+    /// No refresh before this: a refresh walks every node not yet known, so on a large octree
+    /// it waits ten times its own duration (at most a tenth of the time goes to refreshing).
+    not_before: Option<Instant>,
 }
 
 impl LiveNodes {
@@ -51,6 +55,7 @@ impl LiveNodes {
                 brick: vec![None; len],
                 known: vec![false; len],
                 seen: 0,
+                not_before: None,
             }),
         }
     }
@@ -90,15 +95,22 @@ impl LiveNodes {
         let counts = store.range_counts();
         let generation = counts.known_at_open + counts.learned;
         let mut st = self.lock();
-        if generation == st.seen {
+        if generation == st.seen || st.not_before.is_some_and(|t| Instant::now() < t) {
             return false;
         }
+        let start = Instant::now();
         let bytes = self.len * std::mem::size_of::<Node>();
         if st.snapshots.len() >= 2 && (st.snapshots.len() + 1) * bytes > MAX_RETAINED_BYTES {
             return false;
         }
         st.seen = generation;
-        let State { brick, known, .. } = &mut *st;
+        let published = self.rebuild(g, store, &mut st);
+        st.not_before = Some(Instant::now() + start.elapsed() * 10);
+        published
+    }
+
+    fn rebuild(&self, g: &Geometry, store: &SourceStore, st: &mut State) -> bool {
+        let State { brick, known, .. } = st;
         // Own bricks, finest level first: a computed level is bounded by the finer bricks its
         // filter reads (a weighted mean, or the mode for labels, stays within its inputs).
         for (l, lg) in g.levels().iter().enumerate() {

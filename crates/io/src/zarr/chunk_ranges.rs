@@ -31,6 +31,9 @@ pub(crate) const MAX_CHUNKS: u64 = 1 << 21;
 pub const CACHE_DIR_BYTES: u64 = 256 << 20;
 
 const MAGIC: &[u8; 8] = b"VXCRNG01";
+/// The least time between two writes of a cache file while the volume is open.
+const SAVE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// Entry bytes in a file: chunk index (u64), state (u8), min and max (f64 bits).
 const ENTRY_BYTES: usize = 25;
 
@@ -77,8 +80,8 @@ pub(crate) struct ChunkRanges {
     requests: AtomicU64,
     /// The cache file and the key it must hold; `None`: no cache.
     file: Option<(PathBuf, Vec<u8>)>,
-    /// `learned` at the last save.
-    saved: Mutex<u64>,
+    /// `learned` at the last save, and when it was.
+    saved: Mutex<(u64, Option<std::time::Instant>)>,
     /// A save failed (read-only folder, say): no more tries.
     broken: AtomicBool,
 }
@@ -210,15 +213,17 @@ impl ChunkRanges {
         v.len() as u64
     }
 
-    /// Write the cache file if ranges were learned since the last write (temp file + rename).
+    /// Write the cache file if ranges were learned since the last write (temp file + rename),
+    /// and, unless `now`, at least [`SAVE_INTERVAL`] after it (frames come fast in the viewer).
     /// A failure only turns saving off.
-    pub(crate) fn save(&self) {
+    pub(crate) fn save(&self, now: bool) {
         let Some((path, key)) = &self.file else {
             return;
         };
         let mut saved = self.saved.lock().unwrap_or_else(|e| e.into_inner());
         let learned = self.learned.load(Ordering::Relaxed);
-        if learned == *saved || self.broken.load(Ordering::Relaxed) {
+        let early = saved.1.is_some_and(|t| t.elapsed() < SAVE_INTERVAL);
+        if learned == saved.0 || (early && !now) || self.broken.load(Ordering::Relaxed) {
             return;
         }
         let bytes = self.encode(key);
@@ -239,14 +244,14 @@ impl ChunkRanges {
             self.broken.store(true, Ordering::Relaxed);
             return;
         }
-        *saved = learned;
+        *saved = (learned, Some(std::time::Instant::now()));
         trim_dir(dir, path);
     }
 }
 
 impl Drop for ChunkRanges {
     fn drop(&mut self) {
-        self.save();
+        self.save(true);
     }
 }
 
@@ -390,7 +395,7 @@ impl ZarrSource {
             learned: AtomicU64::new(0),
             requests: AtomicU64::new(0),
             file: None,
-            saved: Mutex::new(0),
+            saved: Mutex::new((0, None)),
             broken: AtomicBool::new(false),
         };
         if let Some((path, key)) = dir.and_then(|d| self.cache_key().map(|k| (d, k))).map(|(d, key)| {
@@ -583,7 +588,7 @@ impl ZarrSource {
 
     pub(crate) fn save_ranges(&self) {
         if let Some(r) = &self.ranges {
-            r.save();
+            r.save(false);
         }
     }
 }
