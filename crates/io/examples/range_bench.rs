@@ -3,7 +3,7 @@
 //! the first step (whole boxes through zarrs, `Ranges::Off`) and chunk by chunk with ranges
 //! learned (`Ranges::Session`), alternately, each in a fresh volume; medians of the runs.
 //!
-//! `cargo run --release -p voxcast-io --example range_bench -- SCRATCH_DIR [EDGE] [RUNS]`
+//! `cargo run --release -p voxcast-io --example range_bench -- SCRATCH_DIR [EDGE] [RUNS] [dense]`
 
 use rayon::prelude::*;
 use serde_json::json;
@@ -15,7 +15,7 @@ use voxcast_io::ImportOptions;
 use zarrs::array::{Array, ArraySubset};
 use zarrs::filesystem::FilesystemStore;
 
-fn write_store(root: &Path, n: u64) {
+fn write_store(root: &Path, n: u64, dense: bool) {
     let _ = std::fs::remove_dir_all(root);
     std::fs::create_dir_all(root.join("0")).unwrap();
     let axes = json!([{"name": "z", "type": "space"}, {"name": "y", "type": "space"}, {"name": "x", "type": "space"}]);
@@ -32,7 +32,7 @@ fn write_store(root: &Path, n: u64) {
     let data: Vec<u16> = (0..n * n * n)
         .map(|i| {
             let x = i % n;
-            if x < n / 2 {
+            if x < n / 2 && !dense {
                 0
             } else {
                 ((x * 200) as u16).wrapping_add((i * 2654435761 >> 9) as u16 % 512)
@@ -54,13 +54,15 @@ fn median(v: &mut [f64]) -> f64 {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let Some(scratch) = args.first() else {
-        eprintln!("usage: range_bench SCRATCH_DIR [EDGE] [RUNS]");
+        eprintln!("usage: range_bench SCRATCH_DIR [EDGE] [RUNS] [dense]");
         std::process::exit(2);
     };
     let n: u64 = args.get(1).and_then(|v| v.parse().ok()).unwrap_or(256);
     let runs: usize = args.get(2).and_then(|v| v.parse().ok()).unwrap_or(5);
     let root = Path::new(scratch).join("range-bench.zarr");
-    write_store(&root, n);
+    // `dense`: no zero half (every chunk stored and varied: the ranges' pure overhead).
+    let dense = args.get(3).is_some_and(|a| a == "dense");
+    write_store(&root, n, dense);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let mut times = [Vec::new(), Vec::new()];
     let mut bytes = [0u64; 2];
@@ -73,7 +75,9 @@ fn main() {
             pool.install(|| {
                 (0..lg.brick_count() as usize)
                     .into_par_iter()
-                    .for_each(|i| drop(vol.brick_bytes(lg.first_node as usize + i)))
+                    .for_each(|i| {
+                        let _ = vol.brick_bytes(lg.first_node as usize + i);
+                    })
             });
             times[k].push(t.elapsed().as_secs_f64());
             bytes[k] = vol.source_read_bytes();
@@ -82,7 +86,7 @@ fn main() {
     }
     let (off, on) = (median(&mut times[0]), median(&mut times[1]));
     println!(
-        "{{\"edge\": {n}, \"runs\": {runs}, \"bricks_off_s\": {off:.4}, \"bricks_ranges_s\": {on:.4}, \"ratio\": {:.3}, \"bytes\": [{}, {}], \"all_off_s\": {:?}, \"all_ranges_s\": {:?}}}",
+        "{{\"edge\": {n}, \"dense\": {dense}, \"runs\": {runs}, \"bricks_off_s\": {off:.4}, \"bricks_ranges_s\": {on:.4}, \"ratio\": {:.3}, \"bytes\": [{}, {}], \"all_off_s\": {:?}, \"all_ranges_s\": {:?}}}",
         on / off,
         bytes[0],
         bytes[1],
