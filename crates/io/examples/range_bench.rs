@@ -73,11 +73,9 @@ fn main() {
             let lg = *vol.geometry().level(0);
             let t = Instant::now();
             pool.install(|| {
-                (0..lg.brick_count() as usize)
-                    .into_par_iter()
-                    .for_each(|i| {
-                        let _ = vol.brick_bytes(lg.first_node as usize + i);
-                    })
+                (0..lg.brick_count() as usize).into_par_iter().for_each(|i| {
+                    let _ = vol.brick_bytes(lg.first_node as usize + i);
+                })
             });
             times[k].push(t.elapsed().as_secs_f64());
             bytes[k] = vol.source_read_bytes();

@@ -480,7 +480,12 @@ impl TreeVolume {
     ) -> Result<(), String> {
         let (origin, size) = (self.geometry.brick_origin(b), self.geometry.brick_valid(l, b));
         let mut rows = vec![T::default(); size.iter().product::<u64>() as usize];
-        if s.has_level(l) {
+        let n = *self.node(node);
+        if !T::DTYPE.is_float() && n.brick_min == n.brick_max {
+            // A measured integer range of one value: every voxel is it (the filter of equal
+            // values is that value too), so nothing is read. A float range leaves NaN out.
+            rows.fill(T::from_f64(n.brick_min));
+        } else if s.has_level(l) {
             s.read_box(l, origin, size, bytemuck::cast_slice_mut(&mut rows))?;
             if T::DTYPE.is_float() {
                 // The converter's policy: +-Inf becomes +-f32::MAX.
