@@ -35,7 +35,7 @@ fn write_store(root: &Path, n: u64, dense: bool) {
             if x < n / 2 && !dense {
                 0
             } else {
-                ((x * 200) as u16).wrapping_add((i * 2654435761 >> 9) as u16 % 512)
+                ((x * 200) as u16).wrapping_add(((i * 2654435761) >> 9) as u16 % 512)
             }
         })
         .collect();

@@ -111,7 +111,7 @@ proptest! {
             None,
         )
         .unwrap();
-        let camera = Camera::orbit(az, el, 2.2, [0.0; 3].into(), 35.0);
+        let camera = Camera::orbit(az, el, 2.2, [0.0; 3], 35.0);
         let settings = RenderSettings {
             width: 40,
             height: 32,
@@ -137,10 +137,10 @@ proptest! {
 fn the_zeros_are_skipped_and_the_image_is_the_same() {
     let dims = [48u64, 30, 30];
     let voxels: Vec<u16> = (0..dims.iter().product::<u64>())
-        .map(|i| if i % 48 < 31 { 0 } else { (i * 2654435761 >> 5) as u16 })
+        .map(|i| if i % 48 < 31 { 0 } else { ((i * 2654435761) >> 5) as u16 })
         .collect();
     let tf = TransferFunction::new(vec![(0.0, [1.0; 3])], vec![(0.0, 0.0), (0.1, 0.0), (1.0, 20.0)], None).unwrap();
-    let camera = Camera::orbit(180.0, 10.0, 2.2, [0.0; 3].into(), 35.0);
+    let camera = Camera::orbit(180.0, 10.0, 2.2, [0.0; 3], 35.0);
     let settings = RenderSettings {
         width: 40,
         height: 32,

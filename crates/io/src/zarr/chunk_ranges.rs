@@ -362,6 +362,10 @@ fn put(
     }
 }
 
+/// A chunk's position in the spatial chunk grid, and the first voxel and voxel counts (x, y,
+/// z) of its part inside the array.
+type ChunkBox = ([u64; 3], [u64; 3], [u64; 3]);
+
 impl ZarrSource {
     /// Keep per-chunk ranges for this array, loading them from the cache in `dir` (none: no
     /// cache). An array of more than [`MAX_CHUNKS`] chunks keeps none.
@@ -454,7 +458,7 @@ impl ZarrSource {
 
     /// The chunk (in the spatial grid) and the volume box of its voxels of chunk `idx` (array
     /// indices), bounded by the array.
-    fn chunk_box(&self, idx: &[u64]) -> Result<([u64; 3], [u64; 3], [u64; 3]), String> {
+    fn chunk_box(&self, idx: &[u64]) -> Result<ChunkBox, String> {
         let sub = self.array.chunk_subset_bounded(idx).map_err(|e| e.to_string())?;
         let (mut c, mut lo, mut n) = ([0u64; 3], [0u64; 3], [1u64; 3]);
         for (d, s) in self.spatial.iter().enumerate() {
