@@ -31,7 +31,8 @@ fn write_json(path: &Path, v: serde_json::Value) {
     std::fs::write(path, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
 }
 
-/// A v3 OME-Zarr image with 2 store levels (level 1: level 0 every second voxel), u16, fill 0.
+/// A v3 OME-Zarr image with 2 store levels (level 1: level 0 every second voxel, halved), u16,
+/// fill 0.
 fn write_store(root: &Path, scale: u16) {
     let axes = json!([{"name": "z", "type": "space"}, {"name": "y", "type": "space"}, {"name": "x", "type": "space"}]);
     let datasets: Vec<_> = (0..2)
@@ -53,7 +54,8 @@ fn write_store(root: &Path, scale: u16) {
         for z in 0..d[2] {
             for y in 0..d[1] {
                 for x in 0..d[0] {
-                    data.push(value([x * f, y * f, z * f], scale));
+                    // Level 1 halves the values: a coarse store level need not bound the finer.
+                    data.push(value([x * f, y * f, z * f], scale) >> k);
                 }
             }
         }
