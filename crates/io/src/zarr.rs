@@ -32,6 +32,9 @@ use zarrs::array::chunk_cache::{ChunkCache, ChunkCacheDecodedLruSizeLimit};
 use zarrs::array::{Array, ArrayBytes, ArraySubset, CodecOptions};
 use zarrs::storage::ReadableStorageTraits;
 
+mod chunk_ranges;
+pub use chunk_ranges::{cache_dir, CACHE_DIR_BYTES};
+
 /// Whether `dir` is a Zarr store (array or group, v2 or v3).
 pub fn is_zarr(dir: &Path) -> bool {
     ["zarr.json", ".zarray", ".zgroup", ".zattrs"]
@@ -157,6 +160,8 @@ pub struct ZarrSource {
     path: PathBuf,
     /// The store (chunk keys are relative to its root).
     store: Store,
+    /// The array's path in the store (`""`: the store's root is the array).
+    array_path: String,
     /// Bounds each chunk's decompression before zarrs decodes it.
     guard: ChunkGuard,
     /// Per array dimension (C order): `Some(k)` = spatial axis k (0 = x), `None` = fixed at `fixed[d]`.
@@ -171,6 +176,8 @@ pub struct ZarrSource {
     /// Decoded chunks kept for the next boxes (reading in place: neighbouring bricks share
     /// chunks), or none (converting reads each chunk about once).
     cache: Option<ChunkCacheDecodedLruSizeLimit>,
+    /// Per-chunk value ranges, when reading in place keeps them ([`chunk_ranges`]).
+    ranges: Option<chunk_ranges::ChunkRanges>,
 }
 
 impl ZarrSource {
@@ -238,6 +245,9 @@ impl VolumeSource for ZarrSource {
         Some(out)
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        if let Some(r) = &self.ranges {
+            return self.read_box_by_chunk(r, origin, size, out);
+        }
         let d = self.dims;
         let ranges = self
             .array_ranges(origin, size)
@@ -291,15 +301,11 @@ impl VolumeSource for ZarrSource {
 
 /// Open a Zarr array or OME-Zarr image.
 pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, ImportError> {
-    open_cached(path, opts, 0)
+    Ok(Box::new(open_cached(path, opts, 0)?))
 }
 
 /// [`open`] with a cache of up to `cache_bytes` of decoded chunks (none for 0).
-pub(crate) fn open_cached(
-    path: &Path,
-    opts: &ImportOptions,
-    cache_bytes: u64,
-) -> Result<Box<dyn VolumeSource>, ImportError> {
+pub(crate) fn open_cached(path: &Path, opts: &ImportOptions, cache_bytes: u64) -> Result<ZarrSource, ImportError> {
     let root = if path.is_file() {
         path.parent().unwrap_or(Path::new(".")).to_path_buf()
     } else {
@@ -309,11 +315,7 @@ pub(crate) fn open_cached(
 }
 
 /// [`open_cached`] for the store `store` (a folder, or a remote one).
-pub(crate) fn open_at(
-    store: &Store,
-    opts: &ImportOptions,
-    cache_bytes: u64,
-) -> Result<Box<dyn VolumeSource>, ImportError> {
+pub(crate) fn open_at(store: &Store, opts: &ImportOptions, cache_bytes: u64) -> Result<ZarrSource, ImportError> {
     let root = store.display("");
     let (root_is_array, _, root_attrs) = node_at(store, "")?;
     let ms = multiscales(&root_attrs).and_then(|m| m.get(0)).cloned();
@@ -488,10 +490,11 @@ pub(crate) fn open_at(
     };
     let decode =
         Decode::new(src, native, None, opts.rescale, None).map_err(|e| ImportError::unsupported(&array_dir, e.0))?;
-    Ok(Box::new(ZarrSource {
+    Ok(ZarrSource {
         array,
         path: array_dir,
         store: store.clone(),
+        array_path: array_path.clone(),
         guard: ChunkGuard::new(chunk_layout, chunk_bytes),
         spatial,
         fixed,
@@ -501,7 +504,8 @@ pub(crate) fn open_at(
         origin,
         labels: image_label(&root_attrs),
         cache,
-    }))
+        ranges: None,
+    })
 }
 
 /// Whether a group's attributes mark an OME-Zarr label image (`image-label`; 0.4: top level,
