@@ -522,3 +522,34 @@ fn a_missing_chunk_over_http_is_asked_for_once() {
     let missing = asked.iter().filter(|a| a.ends_with("img.zarr/0/1.2.3")).count();
     assert_eq!(missing, 1, "{asked:?}");
 }
+
+/// Over HTTP, the range cache works as for a folder: a second open of the same URL knows the
+/// missing chunk without asking for it, and reads the same bricks.
+#[test]
+fn a_remote_store_uses_the_range_cache() {
+    use voxcast_io::in_place::{open_store_in_place, Ranges};
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V2, 1);
+    std::fs::remove_file(root.join("0").join("1.2.3")).unwrap();
+    let cache = tmp.path().join("cache");
+    let server = http_server::serve(tmp.path());
+    let url = format!("{}/img.zarr", server.url);
+    let asked_missing = || {
+        let asked = server.asked.lock().unwrap();
+        asked.iter().filter(|a| a.ends_with("img.zarr/0/1.2.3")).count()
+    };
+    let mut bricks = Vec::new();
+    for round in 0..2 {
+        let store = voxcast_io::store::Store::open(&url, &quick(2, 10.0)).unwrap();
+        let s = open_store_in_place(&store, &ImportOptions::default(), BRICK, Ranges::Cached(&cache)).unwrap();
+        let got: Vec<Option<Vec<u8>>> = (0..s.volume.node_count())
+            .map(|i| s.volume.brick_bytes(i).map(<[u8]>::to_vec))
+            .collect();
+        assert_eq!(s.volume.read_error(), None);
+        bricks.push(got);
+        drop(s); // writes the cache
+        assert_eq!(asked_missing(), 1, "round {round}");
+    }
+    assert_eq!(bricks[0], bricks[1]);
+}
