@@ -225,6 +225,8 @@ fn view_serves_a_store_in_place() {
     let mut server = Server(
         std::process::Command::new(env!("CARGO_BIN_EXE_voxcast"))
             .args(["view", store.to_str().unwrap(), "--no-browser"])
+            // The range cache off: never the real home's.
+            .env("VOXCAST_CACHE_DIR", "")
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::null())
             .spawn()
@@ -305,6 +307,7 @@ fn render_over_http_and_a_dead_server() {
         .args(["render", &url, "-o", dead.to_str().unwrap(), "--size", "96x64"])
         .env("VOXCAST_REMOTE_TRIES", "3")
         .env("VOXCAST_REMOTE_BACKOFF_MS", "10")
+        .env("VOXCAST_CACHE_DIR", "")
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

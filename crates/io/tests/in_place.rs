@@ -390,8 +390,11 @@ fn quick(tries: u32, timeout_s: f64) -> voxcast_io::store::RemoteOptions {
     }
 }
 
+/// Ranges for the session only: a test never writes the real home's range cache.
 fn open_url(url: &str, remote: &voxcast_io::store::RemoteOptions) -> voxcast_io::in_place::InPlace {
-    voxcast_io::in_place::open_location_in_place(url, remote, &ImportOptions::default(), BRICK).unwrap()
+    let store = voxcast_io::store::Store::open(url, remote).unwrap();
+    let ranges = voxcast_io::in_place::Ranges::Session;
+    voxcast_io::in_place::open_store_in_place(&store, &ImportOptions::default(), BRICK, ranges).unwrap()
 }
 
 /// Every level of every kind of store, served over a real HTTP server, reads bit for bit
