@@ -88,6 +88,18 @@ fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
     vol.prefetch_nodes(nodes);
 }
 
+/// A frame's worker threads: the settings' choice, else all cores; but a volume whose rays wait
+/// on the network while they fill bricks (a remote store) gets at least as many threads as it
+/// fills bricks at once, so the core of a thread waiting on a request goes to another thread.
+/// Images do not depend on the thread count.
+fn frame_threads(threads: Option<usize>, vol: &TreeVolume) -> Option<usize> {
+    let fills = vol.parallel_fills();
+    match threads {
+        None if fills > rayon::current_num_threads() => Some(fills),
+        t => t,
+    }
+}
+
 /// Set lane `k` of a packet from an index-space ray, then clip it.
 #[inline]
 fn set_lane<const N: usize>(
@@ -302,7 +314,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
         };
     }
     // One pool for the whole frame: collect, plan, prefetch and the rays.
-    let (frame_result, threads) = with_pool(settings.threads, || {
+    let (frame_result, threads) = with_pool(frame_threads(settings.threads, vol), || {
         let prefetch_start = Instant::now();
         let candidates = NodeSet::new(if run_collect { vol.node_count() } else { 0 });
         if run_collect {

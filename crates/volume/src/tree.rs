@@ -453,6 +453,16 @@ impl TreeVolume {
         }
     }
 
+    /// Bricks worth filling at once: more than 1 for a volume read in place from a source that
+    /// waits on the network ([`BrickSource::parallel_fills`](crate::BrickSource::parallel_fills)),
+    /// 1 otherwise.
+    pub fn parallel_fills(&self) -> usize {
+        match &self.data {
+            Store::Source(s) => s.source().parallel_fills().max(1),
+            _ => 1,
+        }
+    }
+
     /// The store's requests so far, for a volume read in place from a remote store.
     pub fn request_stats(&self) -> Option<crate::RequestStats> {
         match &self.data {
@@ -841,10 +851,7 @@ impl TreeVolume {
     /// them now with that many threads, so their requests are in flight together.
     pub fn prefetch_nodes(&self, nodes: &[usize]) {
         use rayon::prelude::*;
-        let fills = match &self.data {
-            Store::Source(s) => s.source().parallel_fills().min(nodes.len()),
-            _ => 0,
-        };
+        let fills = self.parallel_fills().min(nodes.len());
         if fills <= 1 {
             nodes.par_iter().for_each(|&i| self.prefetch(i));
             return;
