@@ -41,7 +41,10 @@ pub struct Dataset {
 #[pyo3(signature = (path, mmap=true, s3_endpoint=None))]
 pub fn open(py: Python<'_>, path: PathBuf, mmap: bool, s3_endpoint: Option<String>) -> PyResult<Dataset> {
     // An OME-Zarr multiscale image is read in place (docs/in-place.md): one channel, 64^3 bricks.
-    let remote = path.to_str().filter(|p| voxcast_io::store::is_remote(p)).map(str::to_string);
+    let remote = path
+        .to_str()
+        .filter(|p| voxcast_io::store::is_remote(p))
+        .map(str::to_string);
     if remote.is_some() || voxcast_io::in_place::is_multiscale(&path) {
         let location = remote.unwrap_or_else(|| path.to_string_lossy().into_owned());
         let options = voxcast_io::store::RemoteOptions {
