@@ -235,14 +235,7 @@ impl VolumeSource for ZarrSource {
                 _ => return None,
             }
         }
-        let fill = self.array.fill_value().as_ne_bytes();
-        if fill.len() != self.decode.src.size() {
-            return None;
-        }
-        let mut out = vec![0u8; self.decode.out.size()];
-        // Decoded like any element (zarrs gives native byte order, which `decode` expects).
-        self.decode.run(fill, 1, 1, &mut out);
-        Some(out)
+        self.fill_voxel()
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         if let Some(r) = &self.ranges {
