@@ -181,6 +181,26 @@ pub struct ZarrSource {
 }
 
 impl ZarrSource {
+    /// Check the chunks `indices` (each decompresses within its shape's size) before zarrs
+    /// decodes them: in parallel on the caller's rayon pool, or for a remote store one thread a
+    /// chunk, so their requests are in flight together (the store bounds how many) and the
+    /// bodies fetched are kept for the decode that follows.
+    fn check_chunks<I: AsRef<[u64]> + Sync>(&self, indices: &[I]) -> Result<(), String> {
+        let check = |idx: &[u64]| {
+            let key = self.array.chunk_key(idx);
+            self.guard.check(idx, &self.store, key.as_str())
+        };
+        if self.store.remote().is_none() {
+            return indices.par_iter().try_for_each(|idx| check(idx.as_ref()));
+        }
+        std::thread::scope(|s| {
+            let checks: Vec<_> = indices.iter().map(|idx| s.spawn(move || check(idx.as_ref()))).collect();
+            checks
+                .into_iter()
+                .try_for_each(|c| c.join().unwrap_or_else(|_| Err("a chunk check panicked".to_string())))
+        })
+    }
+
     /// The array's index ranges for the volume box `[origin, origin + size)` (the fixed index on
     /// non-spatial axes); `None` when the box is empty or leaves the volume.
     fn array_ranges(&self, origin: [u64; 3], size: [u64; 3]) -> Option<Vec<std::ops::Range<u64>>> {
@@ -255,23 +275,7 @@ impl VolumeSource for ZarrSource {
         // Checked in parallel on the caller's rayon pool (as zarrs then decodes them): each check
         // holds at most about twice one decoded chunk, so memory stays threads x that bound.
         let indices: Vec<_> = chunks.iter().flat_map(|c| c.indices()).collect();
-        let check = |idx: &[u64]| {
-            let key = self.array.chunk_key(idx);
-            self.guard.check(idx, &self.store, key.as_str()).map_err(err)
-        };
-        if self.store.remote().is_some() {
-            // Remote: one thread a chunk, so the box's requests are in flight together (the
-            // store bounds how many); the bodies fetched are kept for the decode below.
-            std::thread::scope(|s| {
-                let checks: Vec<_> = indices.iter().map(|idx| s.spawn(move || check(idx))).collect();
-                checks.into_iter().try_for_each(|c| {
-                    c.join()
-                        .unwrap_or_else(|_| Err(err("a chunk check panicked".to_string())))
-                })
-            })?;
-        } else {
-            indices.par_iter().try_for_each(|idx| check(idx))?;
-        }
+        self.check_chunks(&indices).map_err(err)?;
         let bytes: ArrayBytes<'static> = match &self.cache {
             // One thread per retrieval: the cache decodes a chunk under its entry's lock, and a
             // decode that forked rayon tasks could steal another retrieval's wait for that same

@@ -569,10 +569,10 @@ impl ZarrSource {
         Ok(())
     }
 
-    /// Check (so fetch, and keep for the decode) together, one thread each, the chunks of a box
-    /// of a remote store that the loop of [`read_box_by_chunk`](Self::read_box_by_chunk) will
-    /// read: its requests are then in flight at once (the store bounds how many), not one
-    /// after the other.
+    /// Check (so fetch, and keep for the decode) together the chunks of a box of a remote store
+    /// that the loop of [`read_box_by_chunk`](Self::read_box_by_chunk) will read
+    /// ([`check_chunks`](ZarrSource::check_chunks)): its requests are then in flight at once,
+    /// not one after the other.
     fn check_remote_chunks(&self, r: &ChunkRanges, chunks: &zarrs::array::ArraySubset) -> Result<(), String> {
         let mut wanted = Vec::new();
         for idx in chunks.indices() {
@@ -585,20 +585,7 @@ impl ZarrSource {
         if wanted.len() < 2 {
             return Ok(());
         }
-        std::thread::scope(|s| {
-            let checks: Vec<_> = wanted
-                .iter()
-                .map(|idx| {
-                    s.spawn(move || {
-                        let key = self.array.chunk_key(idx);
-                        self.guard.check(idx, &self.store, key.as_str())
-                    })
-                })
-                .collect();
-            checks
-                .into_iter()
-                .try_for_each(|c| c.join().unwrap_or_else(|_| Err("a chunk check panicked".to_string())))
-        })
+        self.check_chunks(&wanted)
     }
 
     /// The range of the volume box `[origin, origin + size)` when every chunk it overlaps is
