@@ -82,12 +82,6 @@ pub const LOD_ERROR_ALLOWANCE: f32 = 0.002;
 /// The budget plan traces one probe ray per `PROBE_STRIDE^2` pixels.
 const PROBE_STRIDE: u32 = 4;
 
-/// Ask the kernel for these nodes' bricks (`madvise(WILLNEED)`), in parallel, or fill them
-/// from a remote store ([`TreeVolume::prefetch_nodes`]).
-fn prefetch_nodes(vol: &TreeVolume, nodes: &[usize]) {
-    vol.prefetch_nodes(nodes);
-}
-
 /// A frame's worker threads: the settings' choice, else all cores; but a volume whose rays wait
 /// on the network while they fill bricks (a remote store) gets at least as many threads as it
 /// fills bricks at once, so the core of a thread waiting on a request goes to another thread.
@@ -393,7 +387,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
                     break;
                 }
                 if settings.prefetch {
-                    prefetch_nodes(vol, &new);
+                    vol.prefetch_nodes(&new);
                 }
             }
             bs.set_on_demand(true);
@@ -410,7 +404,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
             (Some(bs), true) => bs.allowed().iter().collect(),
             (None, true) => {
                 let all: Vec<usize> = candidates.iter().collect();
-                prefetch_nodes(vol, &all);
+                vol.prefetch_nodes(&all);
                 all
             }
         };
