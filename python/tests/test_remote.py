@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 import voxcast
 
-zarr = pytest.importorskip("zarr")
+try:
+    import zarr
+except ImportError:
+    if os.environ.get("CI") == "true":
+        raise
+    print("skipped: zarr is not installed (scripts/ci/python.sh installs it)")
+    pytest.skip("zarr is not installed", allow_module_level=True)
 
 
 def free_port():
