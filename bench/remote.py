@@ -4,6 +4,7 @@ dataset and against its folder: first frame and steady frames, requests and byte
 with and without added latency per request.
 
 Usage: python bench/remote.py OUT.json [--dims N] [--frames 4] [--latency-ms 0,20] [--modes lod,lossless]
+       [--keep DIR] [--prepare-only]
 (run with the venv of scripts/ci/python.sh, which has voxcast, numpy and zarr:
 TARGET/venv-python/bin/python).
 
@@ -14,7 +15,11 @@ the volume once in this process (voxcast.open) and renders `--frames` 512x512 fr
 view at the default LOD (and, from a fresh open, lossless): frame 1 is the first (nothing
 filled yet), the rest are steady (the bricks are in memory). Reports time, requests, retries, body bytes and the time
 waited per frame, with the 1-minute load average before and after. The page cache is warm for
-every case after the first.
+every case after the first (when it fits in RAM).
+
+`--keep DIR` writes the store and its conversion under DIR, or reuses them when DIR already has
+them (a large store takes half an hour to write); `--prepare-only` stops after that, so that the
+frames can be timed later on a quiet machine. DIR is left for the caller to delete.
 """
 
 import json
@@ -115,15 +120,30 @@ def main():
     # A lossless first frame in place fills every level-0 brick its rays reach, in memory (no
     # brick is evicted yet): leave it out for stores near the machine's RAM.
     modes = arg("--modes", "lod,lossless").split(",")
-    tmp = tempfile.mkdtemp(prefix="voxcast-remote-")
+    keep = arg("--keep", None)
+    tmp = keep or tempfile.mkdtemp(prefix="voxcast-remote-")
     try:
         store = os.path.join(tmp, "img.ome.zarr")
-        t = time.perf_counter()
-        write_store(store, n)
-        write_s = time.perf_counter() - t
-        store_bytes = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(store) for f in fs)
         ds = os.path.join(tmp, "img.vxc")
-        voxcast.convert(store, ds)
+        done = os.path.join(tmp, "prepared.json")
+        if keep and os.path.exists(done):
+            with open(done) as fh:
+                prep = json.load(fh)
+            if prep["dims"] != n:
+                sys.exit(f"{keep} holds a {prep['dims']}^3 store, not {n}^3")
+            write_s = prep["write_s"]
+        else:
+            t = time.perf_counter()
+            write_store(store, n)
+            write_s = time.perf_counter() - t
+            t = time.perf_counter()
+            voxcast.convert(store, ds)
+            with open(done, "w") as fh:
+                json.dump({"dims": n, "write_s": write_s, "convert_s": time.perf_counter() - t}, fh)
+        store_bytes = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(store) for f in fs)
+        if "--prepare-only" in sys.argv:
+            print(f"{n}^3 u16 store of {store_bytes / 1e9:.2f} GB and its conversion in {tmp}")
+            return
         load0 = os.getloadavg()[0]
         results = {"converted": case(ds, nframes, modes), "in place, folder": case(store, nframes, modes)}
         here = os.path.dirname(os.path.abspath(__file__))
@@ -155,7 +175,8 @@ def main():
                       f"{f['body_bytes'] / 1e6:8.1f} MB, {f['waited_s']:7.1f} s waited)  "
                       f"steady {m['steady_median_time_s']:6.3f} s ({m['frames'][-1]['requests']} requests)")
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -179,8 +179,13 @@ fn run_store(a: &Args) -> anyhow::Result<()> {
             .map_or(0, |k| g.level(k).dims.iter().product::<u64>() * voxel)
     };
     let level_json = |l: usize| match &store.levels[l] {
-        LevelOrigin::Store { path, shape, shift } => {
-            json!({"from": "store", "path": path, "shape": shape, "shift_voxels": shift})
+        LevelOrigin::Store {
+            path,
+            shape,
+            shift,
+            halvings,
+        } => {
+            json!({"from": "store", "path": path, "shape": shape, "shift_voxels": shift, "halvings": halvings})
         }
         LevelOrigin::Computed => json!({"from": "computed", "top_brick_reads_bytes": coarsest_read(l)}),
     };
@@ -238,16 +243,35 @@ fn run_store(a: &Args) -> anyhow::Result<()> {
     println!("levels     {}", g.level_count());
     for (l, lg) in g.levels().iter().enumerate() {
         let from = match &store.levels[l] {
-            LevelOrigin::Store { path, shape, shift } => {
+            LevelOrigin::Store {
+                path,
+                shape,
+                shift,
+                halvings,
+            } => {
                 let mut s = format!("store '{path}'");
-                if *shape != lg.dims {
+                let grid = [0, 1, 2].map(|a| g.level(l - halvings[a] as usize).dims[a]);
+                if *shape != grid {
                     s += &format!(
                         " ({} x {} x {}; far layers repeat its last)",
                         shape[0], shape[1], shape[2]
                     );
                 }
-                if *shift != 0.0 {
-                    s += &format!(", pixel-centred: placed {shift} voxels off");
+                if halvings.iter().any(|&h| h > 0) {
+                    let axes: Vec<String> = (0..3)
+                        .filter(|&a| halvings[a] > 0)
+                        .map(|a| match halvings[a] {
+                            1 => "xyz"[a..a + 1].to_string(),
+                            h => format!("{} {h} times", &"xyz"[a..a + 1]),
+                        })
+                        .collect();
+                    s += &format!(", halved along {}", axes.join(", "));
+                }
+                if shift.iter().any(|&t| t != 0.0) {
+                    s += &format!(
+                        ", pixel-centred: placed {} x {} x {} voxels off",
+                        shift[0], shift[1], shift[2]
+                    );
                 }
                 s
             }

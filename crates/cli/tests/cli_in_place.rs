@@ -171,6 +171,14 @@ fn a_zarr_python_pyramid_renders_lossless_like_its_conversion() {
         let (name, store) = (c["name"].as_str().unwrap(), dir.join(c["store"].as_str().unwrap()));
         let info = ok(&["info", store.to_str().unwrap()], tmp.path());
         assert!(info.contains("read in place"), "{name}: {info}");
+        if c["halved_in_z"].as_bool() == Some(true) {
+            // Levels 1 and 2 (factors 1, 2, 2 and 2, 4, 4) come from the store, halved along z.
+            let halved = info
+                .lines()
+                .filter(|l| l.contains("store 's") && l.contains("halved along z"));
+            assert_eq!(halved.count(), 2, "{name}: {info}");
+            assert!(!info.contains("not used"), "{name}: {info}");
+        }
         let ds = tmp.path().join(format!("{name}.vxc"));
         ok(
             &["convert", store.to_str().unwrap(), "-o", ds.to_str().unwrap()],

@@ -1,16 +1,20 @@
 //! An OME-Zarr multiscale image read in place: its levels serve as the pyramid of a
 //! [`TreeVolume`] ([`TreeVolume::from_source`]), without converting (docs/in-place.md).
 //!
-//! Level `l` of the volume is the store's dataset whose scale is exactly `2^l` times level 0's
-//! on every spatial axis, whose translation is level 0's or the pixel-centred `(2^l - 1) / 2`
-//! level-0 voxels more, and whose grid reaches the far edge of the volume to within one of its
-//! voxels. The geometry's level `l` has `ceil((n - 1) / 2) + 1` voxels per halving, so a store
-//! that halves by `floor` or `ceil` lacks a far layer or two; they repeat the store's last one
-//! (the converter's filter clamps at the edges the same way). Any other dataset (a factor of 1
-//! on an axis, as anisotropic microscopy has, a scale of 2.07 from halving an odd extent, or a
-//! shorter grid) is not used, and the volume filters that level from the finer one. Every dataset used goes through the importer's own
-//! reader ([`crate::zarr`]): the same axis choice, decoding, key checks and decompression caps
-//! as `voxcast convert`.
+//! A store dataset whose scale is `2^e` times level 0's on each spatial axis (`e` per axis, at
+//! least one of them 1 or more) serves level `l = max(e)` of the volume: read through the
+//! importer's own reader ([`crate::zarr`]: the same axis choice, decoding, key checks and
+//! decompression caps as `voxcast convert`), then halved `l - e` times along each axis it keeps
+//! finer (factors 1, 2, 2 in z, y, x, as anisotropic microscopy writes, serve level 1, halved
+//! once along z), with the converter's filter along those axes only. Its
+//! translation must be level 0's or the pixel-centred `(2^e - 1) / 2` level-0 voxels more on
+//! every axis, and its grid must reach the volume's far edge to within one of its voxels on a
+//! halved axis (the geometry's level has `ceil((n - 1) / 2) + 1` voxels per halving, so a store
+//! that halves by `floor` or `ceil` lacks a far layer or two; they repeat the store's last one,
+//! as the converter's filter clamps at the edges), exactly on a kept one. Of two datasets for one
+//! level the one with fewer halvings serves it. Any other dataset (a scale of 2.07 from halving
+//! an odd extent, a shorter grid) is not used, and a level without a dataset is filtered from
+//! the finer one.
 
 use crate::store::{is_remote, RemoteOptions, Store};
 use crate::zarr::{multiscales, node, node_at, ZarrSource};
@@ -18,7 +22,7 @@ use crate::{ImportError, ImportOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use voxcast_format::{Geometry, Header, Layout};
+use voxcast_format::{DType, Geometry, Header, Layout};
 use voxcast_volume::{BrickSource, RangeCounts, RequestStats, TreeVolume, VolumeSource};
 
 /// Decoded chunks kept per store level: a brick shares its chunks with its neighbours (up to 8
@@ -30,10 +34,18 @@ pub const CHUNK_CACHE_BYTES: u64 = 128 << 20;
 #[derive(Debug, Clone, PartialEq)]
 pub enum LevelOrigin {
     /// Read from the store's dataset at this path: its shape (x, y, z; a layer or two short of
-    /// the level's where the store halves by floor or ceil, and those layers repeat its last)
-    /// and how far its voxels sit from where the level places them, in level-0 voxels (0, or
-    /// `(2^l - 1) / 2` for a store whose translations put voxels at pixel centres).
-    Store { path: String, shape: [u64; 3], shift: f64 },
+    /// the grid it stands for where the store halves by floor or ceil, and those layers repeat
+    /// its last), how far its voxels sit from where the volume places them, per axis in level-0
+    /// voxels (0, or `(f - 1) / 2` for a store whose translations put voxels at pixel centres,
+    /// `f` the axis's factor), and how many times each axis is halved after reading: 0 on every
+    /// axis for a dataset that halves every axis as often as the level does, more on the axes a
+    /// dataset with per-axis factors (1, 2, 2) keeps finer.
+    Store {
+        path: String,
+        shape: [u64; 3],
+        shift: [f64; 3],
+        halvings: [u32; 3],
+    },
     /// Filtered from the next finer level, brick by brick, on first use.
     Computed,
 }
@@ -59,15 +71,128 @@ pub fn is_multiscale(dir: &Path) -> bool {
 /// brick, enough to keep [`RemoteOptions::parallel`] requests in flight.
 const REMOTE_FILLS: usize = 8;
 
+/// One store dataset serving a level of the volume: its reader and its factor per axis as powers
+/// of two (x, y, z); the level is the largest, and the axes with smaller ones are halved.
+struct StoreLevel {
+    src: ZarrSource,
+    exps: [u32; 3],
+}
+
 /// The store's levels, in the volume's geometry.
 struct Levels {
-    /// Per volume level: the store's reader, or `None` (computed).
-    readers: Vec<Option<ZarrSource>>,
+    /// Per volume level: the store's dataset, or `None` (computed).
+    readers: Vec<Option<StoreLevel>>,
     /// Per volume level, its dimensions.
     dims: Vec<[u64; 3]>,
-    voxel: usize,
+    dtype: DType,
+    labels: bool,
     /// The store, for its request counts.
     store: Store,
+}
+
+impl Levels {
+    /// The grid whose axis `a` is volume level `exps[a]`'s (the volume's levels halve each axis
+    /// on its own, so any mix of them is a grid).
+    fn dims_at(&self, exps: [u32; 3]) -> [u64; 3] {
+        [0, 1, 2].map(|a| self.dims[exps[a] as usize][a])
+    }
+
+    /// One halving step below `cur` towards the dataset's `exps`: the finer grid and the axes
+    /// halved from it (every axis still coarser than the dataset's).
+    fn finer(exps: [u32; 3], cur: [u32; 3]) -> ([u32; 3], [bool; 3]) {
+        let halve = [0, 1, 2].map(|a| cur[a] > exps[a]);
+        ([0, 1, 2].map(|a| cur[a] - halve[a] as u32), halve)
+    }
+
+    /// The dataset's box that the box `[origin, origin + size)` of grid `cur` is filtered from,
+    /// clamped to the dataset's shape (its far layers repeat its last).
+    fn store_box(
+        &self,
+        sl: &StoreLevel,
+        mut cur: [u32; 3],
+        mut origin: [u64; 3],
+        mut size: [u64; 3],
+    ) -> ([u64; 3], [u64; 3]) {
+        while cur != sl.exps {
+            let (prev, halve) = Self::finer(sl.exps, cur);
+            (origin, size) = voxcast_volume::convert::fine_box_axes(origin, size, self.dims_at(prev), halve);
+            cur = prev;
+        }
+        let have = sl.src.dims();
+        let lo = [0, 1, 2].map(|a| origin[a].min(have[a] - 1));
+        (lo, [0, 1, 2].map(|a| (origin[a] + size[a]).min(have[a]) - lo[a]))
+    }
+
+    /// The box `[origin, origin + size)` of grid `cur` (row-major, x fastest): read from the
+    /// dataset at its own grid, else filtered from the next finer grid.
+    fn read_grid(
+        &self,
+        sl: &StoreLevel,
+        cur: [u32; 3],
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [u8],
+    ) -> Result<(), String> {
+        if cur == sl.exps {
+            return self.read_store(sl, self.dims_at(cur), origin, size, out);
+        }
+        let (prev, halve) = Self::finer(sl.exps, cur);
+        let prev_dims = self.dims_at(prev);
+        let (flo, fsize) = voxcast_volume::convert::fine_box_axes(origin, size, prev_dims, halve);
+        let mut fine = vec![0u8; fsize.iter().product::<u64>() as usize * self.dtype.size()];
+        self.read_grid(sl, prev, flo, fsize, &mut fine)?;
+        if self.dtype.is_float() {
+            // The converter's policy before it filters: +-Inf is +-f32::MAX.
+            for c in fine.chunks_exact_mut(4) {
+                let v = f32::from_ne_bytes([c[0], c[1], c[2], c[3]]);
+                if v.is_infinite() {
+                    c.copy_from_slice(&(v.signum() * f32::MAX).to_ne_bytes());
+                }
+            }
+        }
+        voxcast_volume::convert::halve_axes_box(self.dtype, self.labels, &fine, prev_dims, origin, size, halve, out);
+        Ok(())
+    }
+
+    /// The box `[origin, origin + size)` of a grid of `want` voxels from the dataset, whose
+    /// shape may lack a far layer or two (at most one of its voxels' spacing, checked at open):
+    /// those repeat its last.
+    fn read_store(
+        &self,
+        sl: &StoreLevel,
+        want: [u64; 3],
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [u8],
+    ) -> Result<(), String> {
+        let src = &sl.src;
+        let have = src.dims();
+        if (0..3).all(|a| origin[a] + size[a] <= have[a]) {
+            return src.read_box(origin, size, out).map_err(|e| e.to_string());
+        }
+        if (0..3).any(|a| origin[a] + size[a] > want[a]) {
+            return Err(format!("box {origin:?}+{size:?} is outside the grid {want:?}"));
+        }
+        let lo = [0, 1, 2].map(|a| origin[a].min(have[a] - 1));
+        let part = [0, 1, 2].map(|a| (origin[a] + size[a]).min(have[a]) - lo[a]);
+        let vs = self.dtype.size();
+        let mut got = vec![0u8; part.iter().product::<u64>() as usize * vs];
+        src.read_box(lo, part, &mut got).map_err(|e| e.to_string())?;
+        // Output index i along an axis reads the store's voxel origin + i, clamped.
+        let at = |a: usize, i: usize| ((origin[a] + i as u64).min(have[a] - 1) - lo[a]) as usize;
+        let (s, p) = (size.map(|v| v as usize), part.map(|v| v as usize));
+        for z in 0..s[2] {
+            for y in 0..s[1] {
+                let from = (at(2, z) * p[1] + at(1, y)) * p[0];
+                let to = (z * s[1] + y) * s[0];
+                for x in 0..s[0] {
+                    let (f, t) = ((from + at(0, x)) * vs, (to + x) * vs);
+                    out[t..t + vs].copy_from_slice(&got[f..f + vs]);
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 impl BrickSource for Levels {
@@ -87,20 +212,19 @@ impl BrickSource for Levels {
         self.readers.get(level).is_some_and(Option::is_some)
     }
 
+    /// The dataset's range over the box the level's box is read or filtered from: a bound for
+    /// the filtered voxels too (a weighted mean, or the mode, of the voxels it reads).
     fn box_range(&self, level: usize, origin: [u64; 3], size: [u64; 3]) -> Option<(f64, f64)> {
-        let src = self.readers.get(level)?.as_ref()?;
-        // The far layers the store lacks repeat its last (as `read_box` reads them).
-        let have = src.dims();
-        let lo = [0, 1, 2].map(|a| origin[a].min(have[a] - 1));
-        let n = [0, 1, 2].map(|a| (origin[a] + size[a]).min(have[a]) - lo[a]);
-        src.box_range(lo, n)
+        let sl = self.readers.get(level)?.as_ref()?;
+        let (lo, n) = self.store_box(sl, [level as u32; 3], origin, size);
+        sl.src.box_range(lo, n)
     }
 
     fn range_counts(&self) -> RangeCounts {
         self.readers
             .iter()
             .flatten()
-            .map(ZarrSource::range_counts)
+            .map(|sl| sl.src.range_counts())
             .fold(RangeCounts::default(), |a, c| RangeCounts {
                 known_at_open: a.known_at_open + c.known_at_open,
                 learned: a.learned + c.learned,
@@ -109,42 +233,18 @@ impl BrickSource for Levels {
     }
 
     fn save_ranges(&self) {
-        self.readers.iter().flatten().for_each(ZarrSource::save_ranges);
+        self.readers.iter().flatten().for_each(|sl| sl.src.save_ranges());
     }
 
     fn read_box(&self, level: usize, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), String> {
-        let src = self.readers[level]
+        let sl = self.readers[level]
             .as_ref()
             .ok_or_else(|| format!("level {level} is not in the store"))?;
-        let have = src.dims();
         let want = self.dims[level];
-        if (0..3).all(|a| origin[a] + size[a] <= have[a]) {
-            return src.read_box(origin, size, out).map_err(|e| e.to_string());
-        }
-        // The box reaches the far layers the store lacks (at most one of its voxels' spacing,
-        // checked at open): read what it has, then repeat its last layer outwards.
         if (0..3).any(|a| origin[a] + size[a] > want[a]) {
             return Err(format!("box {origin:?}+{size:?} is outside level {level} ({want:?})"));
         }
-        let lo = [0, 1, 2].map(|a| origin[a].min(have[a] - 1));
-        let part = [0, 1, 2].map(|a| (origin[a] + size[a]).min(have[a]) - lo[a]);
-        let mut got = vec![0u8; part.iter().product::<u64>() as usize * self.voxel];
-        src.read_box(lo, part, &mut got).map_err(|e| e.to_string())?;
-        let vs = self.voxel;
-        // Output index i along an axis reads the store's voxel origin + i, clamped.
-        let at = |a: usize, i: usize| ((origin[a] + i as u64).min(have[a] - 1) - lo[a]) as usize;
-        let (s, p) = (size.map(|v| v as usize), part.map(|v| v as usize));
-        for z in 0..s[2] {
-            for y in 0..s[1] {
-                let from = (at(2, z) * p[1] + at(1, y)) * p[0];
-                let to = (z * s[1] + y) * s[0];
-                for x in 0..s[0] {
-                    let (f, t) = ((from + at(0, x)) * vs, (to + x) * vs);
-                    out[t..t + vs].copy_from_slice(&got[f..f + vs]);
-                }
-            }
-        }
-        Ok(())
+        self.read_grid(sl, [level as u32; 3], origin, size, out)
     }
 }
 
@@ -282,55 +382,68 @@ pub fn open_store_in_place(
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).
     let s0 = first.spacing();
-    let mut readers: Vec<Option<ZarrSource>> = (0..geometry.level_count()).map(|_| None).collect();
+    let mut readers: Vec<Option<StoreLevel>> = (0..geometry.level_count()).map(|_| None).collect();
     let mut levels = vec![LevelOrigin::Computed; geometry.level_count()];
     let mut unused = Vec::new();
     levels[0] = LevelOrigin::Store {
         path: path_of(0),
         shape: first.dims(),
-        shift: 0.0,
+        shift: [0.0; 3],
+        halvings: [0; 3],
     };
     let (n0, o0) = (first.dims(), first.origin());
+    // Per axis, the volume level `e`'s extent (each axis halves on its own).
+    let axis_dims = |e: u32, a: usize| geometry.levels().get(e as usize).map(|g| g.dims[a]);
     for k in 1..datasets.len() {
         let mut src = open_level(k)?;
         let (path, shape, s) = (path_of(k), src.dims(), src.spacing());
         let ratio = [0, 1, 2].map(|a| s[a] / s0[a]);
-        let l = ratio[0].log2().round();
-        let exact = l >= 1.0 && ratio.iter().all(|&r| (r - l.exp2()).abs() <= 1e-9 * l.exp2());
-        if !exact {
+        let exps = ratio.map(|r| r.log2().round());
+        let exact = (0..3).all(|a| exps[a] >= 0.0 && (ratio[a] - exps[a].exp2()).abs() <= 1e-9 * exps[a].exp2());
+        if !exact || exps.iter().all(|&e| e == 0.0) {
             unused.push(format!(
-                "{path}: scale factors {:?} against level 0 are not one power of two on every axis",
-                ratio
+                "{path}: scale factors {ratio:?} against level 0 are not powers of two of at least 1, one of them 2 or more"
             ));
             continue;
         }
-        let l = l as usize;
-        let Some(want) = geometry.levels().get(l).map(|g| g.dims) else {
+        let exps = exps.map(|e| e as u32);
+        // The level it serves: its coarsest axis; the finer axes are halved to it.
+        let l = *exps.iter().max().expect("three axes");
+        let Some(want) = [0, 1, 2]
+            .map(|a| axis_dims(exps[a], a))
+            .into_iter()
+            .collect::<Option<Vec<u64>>>()
+            .filter(|_| (l as usize) < geometry.level_count())
+        else {
             unused.push(format!("{path}: level {l} is coarser than the pyramid's top"));
             continue;
         };
         // The store's grid must reach the volume's far edge to within one of its voxels (what
-        // floor or ceil halving gives); the layers it lacks repeat its last.
-        let f = 1u64 << l;
-        if (0..3).any(|a| shape[a] > want[a] || shape[a].saturating_mul(f) + 1 < n0[a]) {
+        // floor or ceil halving gives) on a halved axis, exactly on a kept one; the layers it
+        // lacks repeat its last.
+        let short = |a: usize| {
+            let f = 1u64 << exps[a];
+            shape[a] > want[a] || shape[a].saturating_mul(f) + u64::from(f > 1) < n0[a]
+        };
+        if (0..3).any(short) {
             unused.push(format!(
-                "{path}: shape {shape:?} (x, y, z) does not cover level {l}'s {want:?} to within one voxel"
+                "{path}: shape {shape:?} (x, y, z) does not cover the grid {want:?} it stands for to within one voxel"
             ));
             continue;
         }
-        // Translation against level 0, in level-0 voxels: 0 (voxel j at j * 2^l, our
-        // convention) or (2^l - 1) / 2 (pixel centres, what mean downsampling writes); the
-        // latter is read as the former, shifted by that much (reported).
-        let shift = [0, 1, 2].map(|a| (src.origin()[a] - o0[a]) / s0[a]);
-        let centred = (f as f64 - 1.0) / 2.0;
-        let near = |v: f64, w: f64| (v - w).abs() <= 1e-6 * f as f64;
-        let shift = if shift.iter().all(|&t| near(t, 0.0)) {
-            0.0
-        } else if shift.iter().all(|&t| near(t, centred)) {
+        // Translation against level 0, in level-0 voxels: 0 on every axis (voxel j at j * f,
+        // our convention) or (f - 1) / 2 on every axis (pixel centres, what mean downsampling
+        // writes); the latter is read as the former, shifted by that much (reported).
+        let t = [0, 1, 2].map(|a| (src.origin()[a] - o0[a]) / s0[a]);
+        let centred = exps.map(|e| ((1u64 << e) as f64 - 1.0) / 2.0);
+        let near = |v: f64, w: f64| (v - w).abs() <= 1e-6 * (1u64 << l) as f64;
+        let shift = if (0..3).all(|a| near(t[a], 0.0)) {
+            [0.0; 3]
+        } else if (0..3).all(|a| near(t[a], centred[a])) {
             centred
         } else {
             unused.push(format!(
-                "{path}: translation {shift:?} (level-0 voxels) is neither 0 nor the pixel-centred {centred}"
+                "{path}: translation {t:?} (level-0 voxels) is neither 0 nor the pixel-centred {centred:?}"
             ));
             continue;
         };
@@ -342,13 +455,31 @@ pub fn open_store_in_place(
             ));
             continue;
         }
-        if readers[l].is_some() {
-            unused.push(format!("{path}: level {l} is given twice"));
-            continue;
+        let halvings = exps.map(|e| l - e);
+        // Of two datasets for one level, the one with the fewest voxels to read (fewest halvings).
+        let cost = |h: [u32; 3]| h.iter().sum::<u32>();
+        if let LevelOrigin::Store {
+            path: had, halvings: h, ..
+        } = &levels[l as usize]
+        {
+            if cost(*h) <= cost(halvings) {
+                unused.push(format!(
+                    "{path}: level {l} is given by '{had}' with fewer voxels to read"
+                ));
+                continue;
+            }
+            unused.push(format!(
+                "{had}: level {l} is given by '{path}' with fewer voxels to read"
+            ));
         }
-        levels[l] = LevelOrigin::Store { path, shape, shift };
+        levels[l as usize] = LevelOrigin::Store {
+            path,
+            shape,
+            shift,
+            halvings,
+        };
         enable(&mut src);
-        readers[l] = Some(src);
+        readers[l as usize] = Some(StoreLevel { src, exps });
     }
     let mut first = first;
     enable(&mut first);
@@ -375,11 +506,16 @@ pub fn open_store_in_place(
         data_bytes: 0,
         octree_crc: 0,
     };
-    readers[0] = Some(first);
+    let labels = first.labels();
+    readers[0] = Some(StoreLevel {
+        src: first,
+        exps: [0; 3],
+    });
     let source = Levels {
         readers,
         dims: geometry.levels().iter().map(|g| g.dims).collect(),
-        voxel: dtype.size(),
+        dtype,
+        labels,
         store: store.clone(),
     };
     let volume = TreeVolume::from_source(header, Arc::new(source), &PathBuf::from(dir))?;
@@ -397,8 +533,8 @@ const RANGE_SCAN_VOXELS: u64 = 1 << 24;
 /// A float image's value range for the transfer function's default mapping: the finite values
 /// of the coarsest level the store has, when it is small enough to read whole (an estimate:
 /// a coarse level can miss the extremes; `--range` sets it exactly), else `(+inf, -inf)` (none).
-fn float_range(readers: &[Option<ZarrSource>], first: &ZarrSource) -> (f64, f64) {
-    let coarsest = readers.iter().rev().flatten().next().unwrap_or(first);
+fn float_range(readers: &[Option<StoreLevel>], first: &ZarrSource) -> (f64, f64) {
+    let coarsest = readers.iter().rev().flatten().next().map_or(first, |sl| &sl.src);
     let d = coarsest.dims();
     let n = d.iter().product::<u64>();
     if n > RANGE_SCAN_VOXELS {

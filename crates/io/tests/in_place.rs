@@ -58,13 +58,19 @@ impl Sample for f32 {
 /// Level `k` of the store: level 0 sampled every 2^k voxels (`ceil(n / 2^k)` per axis, the
 /// shape `[::2^k]` gives), with its dims.
 fn level_data<T: Sample>(k: u32) -> (Vec<T>, [u64; 3]) {
-    let f = 1u64 << k;
-    let d = DIMS.map(|n| n.div_ceil(f));
+    level_data_axes([k; 3])
+}
+
+/// A store level with per-axis factors `2^e` (x, y, z): level 0 sampled every `2^e[a]` voxels
+/// along axis `a`.
+fn level_data_axes<T: Sample>(e: [u32; 3]) -> (Vec<T>, [u64; 3]) {
+    let f = e.map(|e| 1u64 << e);
+    let d = [0, 1, 2].map(|a| DIMS[a].div_ceil(f[a]));
     let mut v = Vec::with_capacity(d.iter().product::<u64>() as usize);
     for z in 0..d[2] {
         for y in 0..d[1] {
             for x in 0..d[0] {
-                v.push(T::make((z * f * DIMS[1] + y * f) * DIMS[0] + x * f));
+                v.push(T::make((z * f[2] * DIMS[1] + y * f[1]) * DIMS[0] + x * f[0]));
             }
         }
     }
@@ -78,11 +84,19 @@ fn write_json(path: &Path, v: serde_json::Value) {
 
 /// Write a store with `levels` store levels (datasets "0", "1", ...), the fill value 0.
 fn write_store<T: Sample>(root: &Path, kind: Kind, levels: u32) {
+    write_store_axes::<T>(root, kind, &(0..levels).map(|k| [k; 3]).collect::<Vec<_>>());
+}
+
+/// Write a store whose dataset `k` has the per-axis factors `2^exps[k][a]` (x, y, z) against
+/// dataset 0 (exps[0] is [0, 0, 0]).
+fn write_store_axes<T: Sample>(root: &Path, kind: Kind, exps: &[[u32; 3]]) {
     let axes = json!([{"name": "z", "type": "space"}, {"name": "y", "type": "space"}, {"name": "x", "type": "space"}]);
-    let datasets: Vec<_> = (0..levels)
-        .map(|k| {
-            let s = (1u64 << k) as f64 * 0.5;
-            json!({"path": k.to_string(), "coordinateTransformations": [{"type": "scale", "scale": [s, s, s]}]})
+    let datasets: Vec<_> = exps
+        .iter()
+        .enumerate()
+        .map(|(k, e)| {
+            let s = e.map(|e| (1u64 << e) as f64 * 0.5);
+            json!({"path": k.to_string(), "coordinateTransformations": [{"type": "scale", "scale": [s[2], s[1], s[0]]}]})
         })
         .collect();
     match kind {
@@ -100,8 +114,8 @@ fn write_store<T: Sample>(root: &Path, kind: Kind, levels: u32) {
         ),
     }
     let store = Arc::new(FilesystemStore::new(root).unwrap());
-    for k in 0..levels {
-        let (data, d) = level_data::<T>(k);
+    for (k, &e) in exps.iter().enumerate() {
+        let (data, d) = level_data_axes::<T>(e);
         let shape = json!([d[2], d[1], d[0]]);
         let c = json!([CHUNK, CHUNK, CHUNK]);
         let bytes = json!({"name": "bytes", "configuration": {"endian": "little"}});
@@ -264,22 +278,105 @@ fn v3_f32_computed_levels_are_converted() {
     computed_levels_are_converted::<f32>(Kind::V3);
 }
 
-/// A level that does not halve every axis (1, 2, 2, as anisotropic microscopy has) is not used:
-/// it is computed, and `unused` says why.
-#[test]
-fn a_level_that_keeps_z_is_computed() {
+/// The store level `e` (x, y, z powers of two) on the volume's grid for those per-axis levels
+/// (far layers repeating its last), then halved along z, with the converter's filter and its
+/// rounding, until z is as coarse as x and y: what level `e[0]` of the volume must hold.
+fn halved_in_z<T: Sample>(vol: &TreeVolume, e: [u32; 3]) -> Vec<T> {
+    let (have, hd) = level_data_axes::<T>(e);
+    let g = vol.geometry();
+    let mut d = [0, 1, 2].map(|a| g.level(e[a] as usize).dims[a]);
+    let mut v = Vec::new();
+    for z in 0..d[2] {
+        for y in 0..d[1] {
+            for x in 0..d[0] {
+                let (x, y, z) = (x.min(hd[0] - 1), y.min(hd[1] - 1), z.min(hd[2] - 1));
+                v.push(have[((z * hd[1] + y) * hd[0] + x) as usize]);
+            }
+        }
+    }
+    for level in e[2] + 1..=e[0] {
+        let nz = g.level(level as usize).dims[2];
+        let plane = (d[0] * d[1]) as usize;
+        let at = |k: i64| k.clamp(0, d[2] as i64 - 1) as usize * plane;
+        let mut out = Vec::with_capacity(plane * nz as usize);
+        for k in 0..nz as i64 {
+            for i in 0..plane {
+                let f = |dk: i64| v[at(2 * k + dk) + i].to_f64();
+                out.push(T::from_f64((0.25 * f(-1) + 0.5 * f(0)) + 0.25 * f(1)));
+            }
+        }
+        (v, d[2]) = (out, nz);
+    }
+    v
+}
+
+/// Levels with per-axis factors (1, 2, 2 and 2, 4, 4 in z, y, x, as anisotropic microscopy
+/// writes; or z never halved) serve the levels of their coarsest axes: read from the store and
+/// halved along z, exactly as the converter's filter halves an axis, and the volume's finer
+/// levels are not read for them.
+fn anisotropic_levels<T: Sample>(kind: Kind, exps: &[[u32; 3]]) {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("img.zarr");
-    write_store::<u16>(&root, Kind::V3, 2);
+    write_store_axes::<T>(&root, kind, exps);
+    let s = open(&root);
+    let vol = &s.volume;
+    assert_eq!(vol.geometry().level_count(), 3);
+    assert!(s.unused.is_empty(), "{:?}", s.unused);
+    for &e in &exps[1..] {
+        let l = e[0] as usize;
+        match &s.levels[l] {
+            LevelOrigin::Store { halvings, shift, .. } => {
+                assert_eq!(*halvings, [0, 0, e[0] - e[2]], "{kind:?} level {l}");
+                assert_eq!(*shift, [0.0; 3]);
+            }
+            o => panic!("{kind:?} level {l}: {o:?}"),
+        }
+    }
+    // The coarse levels first, so their reads are counted before level 0 is.
+    for l in (1..3).rev() {
+        let e = exps.iter().find(|e| e[0] == l as u32).unwrap();
+        check_bricks(vol, l, &halved_in_z::<T>(vol, *e)).unwrap_or_else(|e| panic!("{kind:?}: {e}"));
+    }
+    let level0 = DIMS.iter().product::<u64>() * T::DTYPE.size() as u64;
+    let read = vol.source_read_bytes();
+    assert!(
+        read < level0 / 2,
+        "{kind:?}: the coarse levels read {read} bytes, level 0 is {level0}"
+    );
+    check_bricks(vol, 0, &expected_level::<T>(vol, 0)).unwrap();
+    assert_eq!(vol.read_error(), None);
+}
+
+#[test]
+fn v3_u16_levels_of_1_2_2_are_halved_in_z() {
+    anisotropic_levels::<u16>(Kind::V3, &[[0, 0, 0], [1, 1, 0], [2, 2, 1]]);
+}
+
+#[test]
+fn v2_f32_levels_that_keep_z_are_halved_twice() {
+    anisotropic_levels::<f32>(Kind::V2, &[[0, 0, 0], [1, 1, 0], [2, 2, 0]]);
+}
+
+/// A level finer than level 0 on an axis, or a grid that does not cover what its factors say,
+/// is not used: it is computed, and `unused` says why.
+#[test]
+fn levels_that_do_not_fit_are_computed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3, 3);
     let meta = root.join("zarr.json");
     let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&meta).unwrap()).unwrap();
-    v["attributes"]["ome"]["multiscales"][0]["datasets"][1]["coordinateTransformations"][0]["scale"] =
-        json!([0.5, 1.0, 1.0]);
+    let ds = &mut v["attributes"]["ome"]["multiscales"][0]["datasets"];
+    // Level 1 finer than level 0 in z; level 2's grid (halved in z) labelled as z kept.
+    ds[1]["coordinateTransformations"][0]["scale"] = json!([0.25, 1.0, 1.0]);
+    ds[2]["coordinateTransformations"][0]["scale"] = json!([0.5, 2.0, 2.0]);
     write_json(&meta, v);
     let s = open(&root);
     assert_eq!(s.levels[1], LevelOrigin::Computed);
-    assert_eq!(s.unused.len(), 1, "{:?}", s.unused);
-    assert!(s.unused[0].contains("power of two"), "{:?}", s.unused);
+    assert_eq!(s.levels[2], LevelOrigin::Computed);
+    assert_eq!(s.unused.len(), 2, "{:?}", s.unused);
+    assert!(s.unused[0].contains("powers of two"), "{:?}", s.unused);
+    assert!(s.unused[1].contains("does not cover"), "{:?}", s.unused);
 }
 
 /// A chunk that does not exist is the fill value, never an error.

@@ -755,10 +755,32 @@ pub(crate) fn filter_level_box<T: Voxel>(
     out: &mut [T],
     labels: bool,
 ) {
-    let (flo, fsize) = fine_box(origin, size, fine_dims);
-    let tx = taps(origin[0], size[0], fine_dims[0], flo[0]);
-    let ty = taps(origin[1], size[1], fine_dims[1], flo[1]);
-    let tz = taps(origin[2], size[2], fine_dims[2], flo[2]);
+    filter_axes_box(fine, fine_dims, origin, size, out, labels, [true; 3]);
+}
+
+/// [`filter_level_box`] halving only the axes `halve` names: along the others a coarse voxel
+/// is its fine voxel (the filter's three taps all read it, which the filter keeps exactly), and
+/// `fine` is the box [`fine_box_axes`] names.
+fn filter_axes_box<T: Voxel>(
+    fine: &[T],
+    fine_dims: [u64; 3],
+    origin: [u64; 3],
+    size: [u64; 3],
+    out: &mut [T],
+    labels: bool,
+    halve: [bool; 3],
+) {
+    let (flo, fsize) = fine_box_axes(origin, size, fine_dims, halve);
+    let axis = |a: usize| {
+        if halve[a] {
+            taps(origin[a], size[a], fine_dims[a], flo[a])
+        } else {
+            (origin[a]..origin[a] + size[a])
+                .map(|j| [(j - flo[a]) as usize; 3])
+                .collect()
+        }
+    };
+    let (tx, ty, tz) = (axis(0), axis(1), axis(2));
     let shape = FilterShape {
         taps: [&tx, &ty, &tz],
         coarse: [size[0] as usize, size[1] as usize],
@@ -921,6 +943,63 @@ fn filter_constant<T: Voxel>(v: T) -> T {
     acc += 0.5 * y;
     acc += 0.25 * y;
     T::from_f64(acc)
+}
+
+/// [`fine_box`] along the axes `halve` names; along the others the fine box is the coarse one.
+pub fn fine_box_axes(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3], halve: [bool; 3]) -> ([u64; 3], [u64; 3]) {
+    let (lo, n) = fine_box(origin, size, fine_dims);
+    (
+        [0, 1, 2].map(|a| if halve[a] { lo[a] } else { origin[a] }),
+        [0, 1, 2].map(|a| if halve[a] { n[a] } else { size[a] }),
+    )
+}
+
+/// Halve the axes `halve` names of a box of voxels of type `dtype` (native byte order): `fine`
+/// is the box [`fine_box_axes`] names in a grid of `fine_dims`, `out` gets the box
+/// `[origin, origin + size)` of the halved grid, filtered as the converter filters a level from
+/// the one below it (the mode for `labels`), identity along the other axes. An OME-Zarr level
+/// with per-axis factors (1, 2, 2) becomes the pyramid's isotropic level this way
+/// (docs/in-place.md). Panics unless both byte counts match their boxes.
+#[allow(clippy::too_many_arguments)]
+pub fn halve_axes_box(
+    dtype: DType,
+    labels: bool,
+    fine: &[u8],
+    fine_dims: [u64; 3],
+    origin: [u64; 3],
+    size: [u64; 3],
+    halve: [bool; 3],
+    out: &mut [u8],
+) {
+    fn run<T: Voxel>(
+        labels: bool,
+        fine: &[u8],
+        fine_dims: [u64; 3],
+        origin: [u64; 3],
+        size: [u64; 3],
+        halve: [bool; 3],
+        out: &mut [u8],
+    ) {
+        let (_, fsize) = fine_box_axes(origin, size, fine_dims, halve);
+        let n = |s: [u64; 3]| s.iter().product::<u64>() as usize * std::mem::size_of::<T>();
+        assert!(
+            fine.len() == n(fsize) && out.len() == n(size),
+            "halve_axes_box: byte counts"
+        );
+        // Copies: the byte buffers need not be aligned for T.
+        let fine: Vec<T> = bytemuck::pod_collect_to_vec(fine);
+        let mut coarse = vec![T::default(); size.iter().product::<u64>() as usize];
+        filter_axes_box(&fine, fine_dims, origin, size, &mut coarse, labels, halve);
+        out.copy_from_slice(bytemuck::cast_slice(&coarse));
+    }
+    match dtype {
+        DType::U8 => run::<u8>(labels, fine, fine_dims, origin, size, halve, out),
+        DType::I8 => run::<i8>(labels, fine, fine_dims, origin, size, halve, out),
+        DType::U16 => run::<u16>(labels, fine, fine_dims, origin, size, halve, out),
+        DType::I16 => run::<i16>(labels, fine, fine_dims, origin, size, halve, out),
+        DType::U32 => run::<u32>(labels, fine, fine_dims, origin, size, halve, out),
+        DType::F32 => run::<f32>(labels, fine, fine_dims, origin, size, halve, out),
+    }
 }
 
 /// The fine box (level l) needed for the coarse box `[origin, origin+size)` at level l+1.
