@@ -43,13 +43,23 @@ def blobs(n):
 
 def slab(n, z0, z1, spots):
     """Voxels z0..z1 of the N^3 volume: soft blobs in noise (as bench/in_place.py), a TF-visible
-    structure with a transparent background; made slab by slab so memory stays bounded."""
-    z, y, x = np.ogrid[z0:z1, :n, :n]
+    structure with a transparent background; made slab by slab so memory stays bounded. Each
+    Gaussian is the product of its 1D factors (an outer product per blob, scaled per slice): the
+    same field as the 3D formula up to rounding, ten times faster to make (session 10; the noise
+    is float32 normals since then, the 384^3 and 1792^3 runs of session 9 used float64 ones)."""
     v = np.zeros((z1 - z0, n, n), np.float32)
+    x = np.arange(n, dtype=np.float64)
+    z = np.arange(z0, z1, dtype=np.float64)
     for c, r in spots:
-        v += np.exp(-(((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) / (2 * r * r)), dtype=np.float32)
+        def g(t, m):
+            return np.exp(-((t - m) ** 2) / (2 * r * r)).astype(np.float32)
+        plane = np.outer(g(x, c[1]), g(x, c[0]))  # y, x
+        ez = g(z, c[2])
+        for k in range(z1 - z0):
+            if ez[k] > 1e-12:
+                v[k] += ez[k] * plane
     v *= 40000
-    v += np.random.default_rng(z0).normal(0, 800, v.shape).astype(np.float32)
+    v += np.random.default_rng(z0).standard_normal(v.shape, dtype=np.float32) * 800
     np.clip(v, 0, 65535, out=v)
     return v.astype(np.uint16)
 

@@ -556,6 +556,15 @@ pub fn render_dataset(dir: &Path, view: &ViewArgs, out: &Path) -> Result<RenderS
                     r.requests, r.retries, r.failures, r.bytes, r.waited_s
                 );
             }
+            if let Some(c) = &stats.decoded_chunks {
+                eprintln!(
+                    "decoded chunks: {} held (cap {}); this frame found {} there and decoded {}",
+                    human_bytes(c.held_bytes),
+                    human_bytes(c.cap_bytes),
+                    c.hits,
+                    c.misses
+                );
+            }
             vol.refresh_ranges();
             if let Some((c, nodes)) = vol.range_counts() {
                 eprintln!(

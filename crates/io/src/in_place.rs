@@ -17,18 +17,24 @@
 //! the finer one.
 
 use crate::store::{is_remote, RemoteOptions, Store};
+use crate::zarr::decoded::{DecodedChunks, DecodedStats, DEFAULT_CAP};
 use crate::zarr::{multiscales, node, node_at, ZarrSource};
 use crate::{ImportError, ImportOptions};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use voxcast_format::{DType, Geometry, Header, Layout};
-use voxcast_volume::{BrickSource, RangeCounts, RequestStats, TreeVolume, VolumeSource};
+use voxcast_volume::{BrickSource, CacheStats, RangeCounts, RequestStats, TreeVolume, VolumeSource};
 
-/// Decoded chunks kept per store level: a brick shares its chunks with its neighbours (up to 8
-/// chunks a brick when both are 64^3, since bricks share a border), so without a cache each chunk
-/// would be decoded once per brick over it.
+/// Decoded chunks kept per store level by the whole-box reads of [`Ranges::Off`] (the other
+/// reads share [`DecodedChunks`], whose cap follows the frame's budget): a brick shares its
+/// chunks with its neighbours (up to 8 chunks a brick when both are 64^3, since bricks share a
+/// border), so without a cache each chunk would be decoded once per brick over it.
 pub const CHUNK_CACHE_BYTES: u64 = 128 << 20;
+
+/// The share of the frame's brick budget that decoded chunks may hold, and the least they may.
+const DECODED_SHARE: u64 = 4;
+const DECODED_MIN: u64 = 32 << 20;
 
 /// Where one level of an in-place volume comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -88,6 +94,8 @@ struct Levels {
     labels: bool,
     /// The store, for its request counts.
     store: Store,
+    /// The decoded chunks all levels share.
+    decoded: Arc<DecodedChunks>,
 }
 
 impl Levels {
@@ -208,6 +216,28 @@ impl BrickSource for Levels {
         self.store.remote().map(|r| r.stats())
     }
 
+    /// Decoded chunks may hold a quarter of the frame's brick budget (at least 32 MiB); with no
+    /// cap, the cap before any frame.
+    fn set_budget(&self, bytes: Option<u64>) {
+        let cap = bytes.map_or(DEFAULT_CAP, |b| (b / DECODED_SHARE).max(DECODED_MIN));
+        self.decoded.set_cap(cap);
+    }
+
+    fn cache_stats(&self) -> Option<CacheStats> {
+        let DecodedStats {
+            held_bytes,
+            cap_bytes,
+            hits,
+            misses,
+        } = self.decoded.stats();
+        Some(CacheStats {
+            held_bytes,
+            cap_bytes,
+            hits,
+            misses,
+        })
+    }
+
     fn has_level(&self, level: usize) -> bool {
         self.readers.get(level).is_some_and(Option::is_some)
     }
@@ -309,11 +339,19 @@ pub fn open_store_in_place(
     brick: u64,
     ranges: Ranges<'_>,
 ) -> Result<InPlace, ImportError> {
-    let enable = |src: &mut ZarrSource| match ranges {
-        Ranges::Cached(d) => src.enable_ranges(Some(d)),
-        Ranges::Session => src.enable_ranges(None),
-        Ranges::Off => {}
+    let decoded = DecodedChunks::new(DEFAULT_CAP);
+    let mut next_id = 0u32;
+    let mut enable = |src: &mut ZarrSource| {
+        match ranges {
+            Ranges::Cached(d) => src.enable_ranges(Some(d)),
+            Ranges::Session => src.enable_ranges(None),
+            Ranges::Off => return,
+        }
+        src.share_decoded(decoded.clone(), next_id);
+        next_id += 1;
     };
+    // The whole-box reads of `Off` keep zarrs' cache per level; the others share `decoded`.
+    let level_cache = if ranges == Ranges::Off { CHUNK_CACHE_BYTES } else { 0 };
     let dir = &store.display("");
     let (is_array, meta, attrs) = node_at(store, "")?;
     if !is_array && meta.is_null() && attrs.is_null() {
@@ -354,7 +392,7 @@ pub fn open_store_in_place(
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open_at(store, &o, CHUNK_CACHE_BYTES)
+        crate::zarr::open_at(store, &o, level_cache)
     };
     // A channel axis with several entries: channel 0 unless one is chosen (one channel a volume).
     let (first, opts, channels) = match open_level(0) {
@@ -367,7 +405,7 @@ pub fn open_store_in_place(
                 level: Some(0),
                 ..o.clone()
             };
-            let first = crate::zarr::open_at(store, &zero, CHUNK_CACHE_BYTES)?;
+            let first = crate::zarr::open_at(store, &zero, level_cache)?;
             (first, o, count)
         }
         other => (other?, opts.clone(), 1),
@@ -377,7 +415,7 @@ pub fn open_store_in_place(
             level: Some(k as u64),
             ..opts.clone()
         };
-        crate::zarr::open_at(store, &o, CHUNK_CACHE_BYTES)
+        crate::zarr::open_at(store, &o, level_cache)
     };
     let geometry = Geometry::new(first.dims(), brick).map_err(|e| ImportError::invalid(dir, e.to_string()))?;
     // Spacing is the dataset's scale times the multiscale's (the importer composes them).
@@ -517,6 +555,7 @@ pub fn open_store_in_place(
         dtype,
         labels,
         store: store.clone(),
+        decoded,
     };
     let volume = TreeVolume::from_source(header, Arc::new(source), &PathBuf::from(dir))?;
     Ok(InPlace {

@@ -33,6 +33,7 @@ use zarrs::array::{Array, ArrayBytes, ArraySubset, CodecOptions};
 use zarrs::storage::ReadableStorageTraits;
 
 mod chunk_ranges;
+pub mod decoded;
 pub use chunk_ranges::{cache_dir, CACHE_DIR_BYTES};
 
 /// Whether `dir` is a Zarr store (array or group, v2 or v3).
@@ -178,9 +179,18 @@ pub struct ZarrSource {
     cache: Option<ChunkCacheDecodedLruSizeLimit>,
     /// Per-chunk value ranges, when reading in place keeps them ([`chunk_ranges`]).
     ranges: Option<chunk_ranges::ChunkRanges>,
+    /// Reading in place with chunk ranges: the image's decoded chunks, shared by its levels,
+    /// and this level's index among them.
+    decoded: Option<(Arc<decoded::DecodedChunks>, u32)>,
 }
 
 impl ZarrSource {
+    /// Keep decoded chunks in `cache`, shared with the image's other levels (`id` tells this
+    /// one's apart). Used with chunk ranges only: the whole-box reads keep their own cache.
+    pub(crate) fn share_decoded(&mut self, cache: Arc<decoded::DecodedChunks>, id: u32) {
+        self.decoded = Some((cache, id));
+    }
+
     /// Check the chunks `indices` (each decompresses within its shape's size) before zarrs
     /// decodes them: in parallel on the caller's rayon pool, or for a remote store one thread a
     /// chunk, so their requests are in flight together (the store bounds how many) and the
@@ -258,8 +268,10 @@ impl VolumeSource for ZarrSource {
         self.fill_voxel()
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
-        if let Some(r) = &self.ranges {
-            return self.read_box_by_chunk(r, origin, size, out);
+        // Reading in place (chunk ranges, or an array too large to keep them): chunk by chunk,
+        // through the image's shared cache of decoded chunks.
+        if self.ranges.is_some() || self.decoded.is_some() {
+            return self.read_box_by_chunk(self.ranges.as_ref(), origin, size, out);
         }
         let d = self.dims;
         let ranges = self
@@ -502,6 +514,7 @@ pub(crate) fn open_at(store: &Store, opts: &ImportOptions, cache_bytes: u64) -> 
         labels: image_label(&root_attrs),
         cache,
         ranges: None,
+        decoded: None,
     })
 }
 

@@ -653,3 +653,33 @@ fn a_remote_store_uses_the_range_cache() {
     }
     assert_eq!(bricks[0], bricks[1]);
 }
+
+/// Decoded chunks are shared by the bricks over them (each decoded once while the cap holds
+/// them), and their cap follows the frame's budget: a quarter of it, at least 32 MiB; 256 MiB
+/// with no budget.
+#[test]
+fn decoded_chunks_are_shared_and_follow_the_budget() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3, 1);
+    let s = open(&root);
+    let vol = &s.volume;
+    assert_eq!(vol.cache_stats().unwrap().cap_bytes, 256 << 20);
+    vol.set_budget(Some(4 << 30));
+    assert_eq!(vol.cache_stats().unwrap().cap_bytes, 1 << 30);
+    check_bricks(vol, 0, &expected_level::<u16>(vol, 0)).unwrap();
+    let c = vol.cache_stats().unwrap();
+    let chunks = DIMS.iter().map(|d| d.div_ceil(CHUNK)).product::<u64>();
+    assert_eq!(c.misses, chunks, "{c:?}");
+    assert!(c.hits > 0, "{c:?}");
+    assert_eq!(c.held_bytes, DIMS.iter().product::<u64>() * 2, "{c:?}");
+    vol.set_budget(Some(1 << 20));
+    assert_eq!(vol.cache_stats().unwrap().cap_bytes, 32 << 20);
+    vol.set_budget(None);
+    assert_eq!(vol.cache_stats().unwrap().cap_bytes, 256 << 20);
+    // Nothing above depended on the cache for the voxels: a second volume with the smallest
+    // cap reads the same.
+    let small = open(&root);
+    small.volume.set_budget(Some(0));
+    check_bricks(&small.volume, 0, &expected_level::<u16>(&small.volume, 0)).unwrap();
+}

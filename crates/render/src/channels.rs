@@ -152,6 +152,7 @@ pub fn render_channels(
     for l in layers {
         // Ranges learned by earlier frames of a volume read in place (a no-op for a dataset).
         l.vol.refresh_ranges();
+        l.vol.set_budget(settings.budget.resolve());
         check_same_grid(h0, l.vol.header(), settings.world == World::Physical)?;
     }
     settings.validate_for(first.vol.geometry().level_count())?;

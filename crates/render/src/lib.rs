@@ -123,7 +123,7 @@ pub fn render(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     settings.validate_for(vol.geometry().level_count())?;
-    let before = vol.request_stats();
+    let (before, cache_before) = (vol.request_stats(), vol.cache_stats());
     let (img, mut stats) = match vol.header().dtype {
         DType::U8 => render_typed::<u8, Image>(vol, camera, tf, settings),
         DType::I8 => render_typed::<i8, Image>(vol, camera, tf, settings),
@@ -133,6 +133,14 @@ pub fn render(
         DType::F32 => render_typed::<f32, Image>(vol, camera, tf, settings),
     }?;
     stats.requests = vol.request_stats().zip(before).map(|(now, b)| now.since(&b));
+    stats.decoded_chunks = vol
+        .cache_stats()
+        .zip(cache_before)
+        .map(|(now, b)| voxcast_volume::CacheStats {
+            hits: now.hits - b.hits,
+            misses: now.misses - b.misses,
+            ..now
+        });
     Ok((img, stats))
 }
 
@@ -214,6 +222,8 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     // A volume read in place takes the value ranges learned by the frames before (a no-op for
     // a dataset), so this frame skips what they found empty.
     vol.refresh_ranges();
+    // Its caches of decoded chunks stay within a share of this frame's budget.
+    vol.set_budget(settings.budget.resolve());
     // Gradient-magnitude opacity makes flat (homogeneous) regions transparent, so they must be
     // sampled (their gradient is zero) rather than integrated in one step at full extinction.
     let adjusted;

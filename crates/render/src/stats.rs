@@ -106,6 +106,9 @@ pub struct RenderStats {
     /// A volume read in place from a remote store: the frame's requests, retries, failures,
     /// bytes and time waited (`None` otherwise).
     pub requests: Option<voxcast_volume::RequestStats>,
+    /// A volume read in place: its cache of decoded chunks after the frame (bytes held, the
+    /// cap), and the frame's lookups found there and decoded (`None` for a dataset).
+    pub decoded_chunks: Option<voxcast_volume::CacheStats>,
 }
 
 impl RenderStats {
@@ -203,5 +206,6 @@ pub(crate) fn finish_stats(
         range,
         channels: Vec::new(),
         requests: None,
+        decoded_chunks: None,
     }
 }

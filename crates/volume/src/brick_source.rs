@@ -43,6 +43,15 @@ pub trait BrickSource: Send + Sync {
         None
     }
 
+    /// The frame's brick budget in bytes (`None`: no cap), set as each frame starts: a source
+    /// keeps its caches (decoded chunks) within a share of it.
+    fn set_budget(&self, _bytes: Option<u64>) {}
+
+    /// The source's cache of decoded data, if it has one.
+    fn cache_stats(&self) -> Option<CacheStats> {
+        None
+    }
+
     /// The smallest and largest value of the box `[origin, origin + size)` of level `level` (as
     /// `read_box` gives them, NaN left out, +-Inf as +-f32::MAX), when the source knows them
     /// without reading anything; `None` otherwise. A bound is enough: the volume skips a node
@@ -59,6 +68,17 @@ pub trait BrickSource: Send + Sync {
 
     /// Keep what was learned for the next session (the range cache), if the source has one.
     fn save_ranges(&self) {}
+}
+
+/// A source's cache of decoded data (an in-place store's decoded chunks).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CacheStats {
+    /// Bytes held now, and the cap.
+    pub held_bytes: u64,
+    pub cap_bytes: u64,
+    /// Lookups found in the cache, and those that had to decode, so far.
+    pub hits: u64,
+    pub misses: u64,
 }
 
 /// Counts of a remote source's requests so far.

@@ -987,7 +987,9 @@ pub fn halve_axes_box(
             "halve_axes_box: byte counts"
         );
         // Copies: the byte buffers need not be aligned for T.
-        let fine: Vec<T> = bytemuck::pod_collect_to_vec(fine);
+        let mut typed = vec![T::default(); fsize.iter().product::<u64>() as usize];
+        bytemuck::cast_slice_mut::<T, u8>(&mut typed).copy_from_slice(fine);
+        let fine = typed;
         let mut coarse = vec![T::default(); size.iter().product::<u64>() as usize];
         filter_axes_box(&fine, fine_dims, origin, size, &mut coarse, labels, halve);
         out.copy_from_slice(bytemuck::cast_slice(&coarse));

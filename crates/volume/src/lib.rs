@@ -22,7 +22,7 @@ pub mod simd;
 pub mod source;
 mod tree;
 
-pub use brick_source::{BrickSource, RangeCounts, RequestStats};
+pub use brick_source::{BrickSource, CacheStats, RangeCounts, RequestStats};
 pub use convert::{convert, convert_channels, ConvertOptions, ConvertReport, NoProgress, Progress};
 pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;

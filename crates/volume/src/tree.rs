@@ -471,6 +471,23 @@ impl TreeVolume {
         }
     }
 
+    /// Tell a volume read in place the frame's brick budget (`None`: no cap), which its caches
+    /// of decoded data stay within a share of ([`BrickSource::set_budget`](crate::BrickSource::set_budget));
+    /// nothing for a dataset.
+    pub fn set_budget(&self, bytes: Option<u64>) {
+        if let Store::Source(s) = &self.data {
+            s.source().set_budget(bytes);
+        }
+    }
+
+    /// A volume read in place: its source's cache of decoded data.
+    pub fn cache_stats(&self) -> Option<crate::CacheStats> {
+        match &self.data {
+            Store::Source(s) => s.source().cache_stats(),
+            _ => None,
+        }
+    }
+
     /// Fill node `node`'s brick (`dst`, its stored bytes) from the source, or filtered from the
     /// finer level; a problem to record, if any.
     fn fill_from_source(&self, s: &SourceStore, node: usize, dst: &mut [u8]) -> Option<String> {

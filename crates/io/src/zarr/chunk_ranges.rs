@@ -18,7 +18,7 @@
 use super::ZarrSource;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use voxcast_format::{checksum, DType};
 use voxcast_volume::{RangeCounts, VolumeError};
 use zarrs::array::{ArrayBytes, CodecOptions};
@@ -475,27 +475,65 @@ impl ZarrSource {
         Ok((c, lo, n))
     }
 
-    /// The voxels (in the volume's type) of the volume box `[lo, lo + n)`, read through the
-    /// decoded-chunk cache.
-    fn retrieve(&self, lo: [u64; 3], n: [u64; 3]) -> Result<Vec<u8>, String> {
-        let ranges = self.array_ranges(lo, n).ok_or("box outside the array")?;
-        let subset = zarrs::array::ArraySubset::new_with_ranges(&ranges);
-        let bytes: ArrayBytes<'static> = match &self.cache {
-            // One thread per retrieval, as in `read_box`.
-            Some(c) => {
-                use zarrs::array::chunk_cache::ChunkCache;
-                c.retrieve_array_subset(&subset, &CodecOptions::default().with_concurrent_target(1))
+    /// The voxels of chunk `c` (its box `[clo, clo + cn)` inside the array), from the image's
+    /// shared cache of decoded chunks or decoded (and kept there).
+    fn chunk_voxels(&self, idx: &[u64], c: [u64; 3], clo: [u64; 3], cn: [u64; 3]) -> Result<Arc<Vec<u8>>, String> {
+        if let Some((cache, id)) = &self.decoded {
+            if let Some(v) = cache.get((*id, c)) {
+                return Ok(v);
             }
-            None => self.array.retrieve_array_subset(&subset),
         }
-        .map_err(|e| e.to_string())?;
+        let v = Arc::new(self.retrieve_chunk(idx, clo, cn)?);
+        if let Some((cache, id)) = &self.decoded {
+            cache.insert((*id, c), v.clone());
+        }
+        Ok(v)
+    }
+
+    /// The voxels (in the volume's type) of chunk `idx` (array indices), whose part in the
+    /// volume is the box `[clo, clo + cn)`: the whole chunk decoded (one read of its key, as a
+    /// cache of decoded chunks must: a subset would let zarrs read byte ranges of an
+    /// uncompressed chunk, one request each over HTTP), then cut to that box.
+    fn retrieve_chunk(&self, idx: &[u64], clo: [u64; 3], cn: [u64; 3]) -> Result<Vec<u8>, String> {
+        let ranges = self.array_ranges(clo, cn).ok_or("chunk outside the array")?;
+        let whole = self.array.chunk_subset(idx).map_err(|e| e.to_string())?;
+        // One thread, as in `read_box`.
+        let bytes: ArrayBytes<'static> = self
+            .array
+            .retrieve_chunk_opt(idx, &CodecOptions::default().with_concurrent_target(1))
+            .map_err(|e| e.to_string())?;
         let raw = bytes.into_fixed().map_err(|e| e.to_string())?;
-        let count = n.iter().product::<u64>() as usize;
-        if raw.len() != count * self.decode.src.size() {
-            return Err(format!("decoded {} bytes for {count} elements", raw.len()));
+        let es = self.decode.src.size();
+        let shape = whole.shape();
+        if raw.len() as u64 != shape.iter().product::<u64>() * es as u64 {
+            return Err(format!("decoded {} bytes for a chunk of {shape:?}", raw.len()));
+        }
+        let count = cn.iter().product::<u64>() as usize;
+        let mut part = Vec::with_capacity(count * es);
+        // C order: every run along the last axis of the box, in order.
+        let start: Vec<u64> = ranges.iter().zip(whole.start()).map(|(r, s)| r.start - s).collect();
+        let len: Vec<u64> = ranges.iter().map(|r| r.end - r.start).collect();
+        let nd = shape.len();
+        let runs: u64 = len[..nd - 1].iter().product();
+        let mut at = vec![0u64; nd - 1];
+        for _ in 0..runs {
+            let mut off = 0u64;
+            for d in 0..nd {
+                let i = if d < nd - 1 { start[d] + at[d] } else { start[d] };
+                off = off * shape[d] + i;
+            }
+            let from = off as usize * es;
+            part.extend_from_slice(&raw[from..from + len[nd - 1] as usize * es]);
+            for d in (0..nd - 1).rev() {
+                at[d] += 1;
+                if at[d] < len[d] {
+                    break;
+                }
+                at[d] = 0;
+            }
         }
         let mut out = vec![0u8; count * self.decode.out.size()];
-        self.decode.run(&raw, 1, count, &mut out);
+        self.decode.run(&part, 1, count, &mut out);
         Ok(out)
     }
 
@@ -503,7 +541,7 @@ impl ZarrSource {
     /// found missing, and filling the part of a chunk known to be one value without a request.
     pub(super) fn read_box_by_chunk(
         &self,
-        r: &ChunkRanges,
+        r: Option<&ChunkRanges>,
         origin: [u64; 3],
         size: [u64; 3],
         out: &mut [u8],
@@ -524,13 +562,14 @@ impl ZarrSource {
         }
         for idx in chunks.indices() {
             let (c, clo, cn) = self.chunk_box(&idx).map_err(err)?;
-            let i = r.index(c);
+            let i = r.map_or(0, |r| r.index(c));
             // The part of the box in this chunk.
             let plo = [0, 1, 2].map(|a| clo[a].max(origin[a]));
             let pn = [0, 1, 2].map(|a| (clo[a] + cn[a]).min(end[a]) - plo[a]);
             let put_value = |v: &[u8], out: &mut [u8]| put(vs, plo, pn, None, v, out, origin, size);
-            let (state, lo, _) = r.get(i);
-            match (state, &r.fill) {
+            let (state, lo, _) = r.map_or((UNKNOWN, 0.0, 0.0), |r| r.get(i));
+            let fill = r.and_then(|r| r.fill.as_ref());
+            match (state, fill) {
                 (FILL, Some((f, _))) => {
                     put_value(f, out);
                     continue;
@@ -541,11 +580,13 @@ impl ZarrSource {
                 }
                 _ => {}
             }
-            r.requests.fetch_add(1, Ordering::Relaxed);
+            if let Some(r) = r {
+                r.requests.fetch_add(1, Ordering::Relaxed);
+            }
             let key = self.array.chunk_key(&idx);
             // A local chunk file that does not exist is the fill value, known without reading
             // (a remote one is found by the check's request: a 404 is the fill value too).
-            if let (UNKNOWN, Some((f, fr)), Some(dir)) = (state, &r.fill, self.store.local_dir()) {
+            if let (UNKNOWN, Some(r), Some((f, fr)), Some(dir)) = (state, r, fill, self.store.local_dir()) {
                 let file = dir.join(key.as_str().trim_start_matches('/'));
                 if matches!(std::fs::symlink_metadata(&file), Err(e) if e.kind() == std::io::ErrorKind::NotFound) {
                     r.set(i, FILL, *fr);
@@ -555,15 +596,12 @@ impl ZarrSource {
             }
             // Decompresses within its shape's size, checked before zarrs decodes it.
             self.guard.check(&idx, &self.store, key.as_str()).map_err(err)?;
-            if state == KNOWN {
-                let v = self.retrieve(plo, pn).map_err(err)?;
-                put(vs, plo, pn, Some((&v, plo, pn)), &[], out, origin, size);
-                continue;
+            let v = self.chunk_voxels(&idx, c, clo, cn).map_err(err)?;
+            if let (UNKNOWN, Some(r)) = (state, r) {
+                // First decode: the whole chunk (its voxels in the array), for its range.
+                let (range, uniform) = range_of(dt, &v);
+                r.set(i, if uniform { UNIFORM } else { KNOWN }, range);
             }
-            // First decode: the whole chunk (its voxels in the array), for its range.
-            let v = self.retrieve(clo, cn).map_err(err)?;
-            let (range, uniform) = range_of(dt, &v);
-            r.set(i, if uniform { UNIFORM } else { KNOWN }, range);
             put(vs, plo, pn, Some((&v, clo, cn)), &[], out, origin, size);
         }
         Ok(())
@@ -573,11 +611,11 @@ impl ZarrSource {
     /// that the loop of [`read_box_by_chunk`](Self::read_box_by_chunk) will read
     /// ([`check_chunks`](ZarrSource::check_chunks)): its requests are then in flight at once,
     /// not one after the other.
-    fn check_remote_chunks(&self, r: &ChunkRanges, chunks: &zarrs::array::ArraySubset) -> Result<(), String> {
+    fn check_remote_chunks(&self, r: Option<&ChunkRanges>, chunks: &zarrs::array::ArraySubset) -> Result<(), String> {
         let mut wanted = Vec::new();
         for idx in chunks.indices() {
             let (c, _, _) = self.chunk_box(&idx)?;
-            let (state, _, _) = r.get(r.index(c));
+            let state = r.map_or(UNKNOWN, |r| r.get(r.index(c)).0);
             if !matches!(state, FILL | UNIFORM) {
                 wanted.push(idx);
             }
