@@ -683,3 +683,41 @@ fn decoded_chunks_are_shared_and_follow_the_budget() {
     small.volume.set_budget(Some(0));
     check_bricks(&small.volume, 0, &expected_level::<u16>(&small.volume, 0)).unwrap();
 }
+
+/// Filled bricks can be dropped (the viewer does so between frames, under its memory cap):
+/// memory goes back, and a dropped brick is filled again from the store, bit for bit.
+#[test]
+fn evicted_bricks_fill_again_from_the_store() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("img.zarr");
+    write_store::<u16>(&root, Kind::V3, 3);
+    let mut s = open(&root);
+    let want: Vec<Vec<u16>> = (0..3).map(|l| expected_level::<u16>(&s.volume, l)).collect();
+    for (l, w) in want.iter().enumerate() {
+        check_bricks(&s.volume, l, w).unwrap();
+    }
+    let (filled, read) = (s.volume.resident_bytes(), s.volume.source_read_bytes());
+    assert!(filled > 0);
+    // Level 2 asked for since the last eviction: kept, the rest goes first.
+    assert_eq!(s.volume.evict_filled(filled), 0);
+    check_bricks(&s.volume, 2, &want[2]).unwrap();
+    let g = s.volume.geometry().clone();
+    let nodes = |l: usize| {
+        let b = g.level(l).bricks;
+        let g = &g;
+        (0..b[2])
+            .flat_map(move |z| (0..b[1]).flat_map(move |y| (0..b[0]).map(move |x| g.node_index(l, [x, y, z]) as usize)))
+    };
+    let top: u64 = nodes(2).map(|n| s.volume.stored_bytes(n)).sum();
+    assert_eq!(s.volume.evict_filled(top), filled - top);
+    assert!(nodes(2).all(|n| s.volume.is_resident(n)));
+    assert!(nodes(0).all(|n| !s.volume.is_resident(n)));
+    assert_eq!(s.volume.evict_filled(0), top);
+    assert_eq!(s.volume.resident_bytes(), 0);
+    for (l, w) in want.iter().enumerate() {
+        check_bricks(&s.volume, l, w).unwrap();
+    }
+    assert_eq!(s.volume.resident_bytes(), filled);
+    assert!(s.volume.source_read_bytes() > read);
+    assert_eq!(s.volume.read_error(), None);
+}

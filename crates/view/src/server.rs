@@ -8,7 +8,7 @@ use crate::histogram::{histogram, histogram_level, Histogram, MAX_HISTOGRAM_VOXE
 use crate::protocol::{parse_message, TfPoints, MAX_MESSAGE_BYTES};
 use crate::schedule::Scheduler;
 use crate::security::{cookie_name, cookie_value, host_allowed, origin_allowed, query_value, HostPolicy, Token};
-use crate::session::{run_worker, Mailbox, Outgoing};
+use crate::session::{run_worker, Mailbox, Outgoing, Volumes};
 use crate::{ViewError, ViewerConfig};
 use axum::body::Bytes;
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
@@ -105,7 +105,7 @@ pub struct ChannelInfo {
 /// Shared server state.
 pub struct AppState {
     /// The dataset: every channel, in order (one for a single-channel dataset).
-    pub volumes: Arc<Vec<TreeVolume>>,
+    pub volumes: Volumes,
     /// Configuration.
     pub config: ViewerConfig,
     /// The token.
@@ -180,7 +180,7 @@ impl AppState {
             },
         };
         AppState {
-            volumes: Arc::new(volumes),
+            volumes: Arc::new(std::sync::RwLock::new(volumes)),
             config,
             token,
             port,
@@ -464,8 +464,10 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
         let _ = send(&mut socket, Message::Text(error_json("cannot start a render worker"))).await;
         return;
     }
-    let levels = st.volumes[0].geometry().level_count();
-    let channel_count = st.volumes.len() as u32;
+    let (levels, channel_count) = {
+        let v = st.volumes.read().unwrap_or_else(|e| e.into_inner());
+        (v[0].geometry().level_count(), v.len() as u32)
+    };
     let mut ping = tokio::time::interval(PING_INTERVAL);
     let mut last_heard = tokio::time::Instant::now();
     loop {

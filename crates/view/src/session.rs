@@ -14,7 +14,7 @@ use crate::protocol::Job;
 use crate::schedule::Scheduler;
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, RwLock};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use voxcast_render::{render, render_channels, Budget, Cancel, Layer, Lod, RenderError, RenderSettings, RenderStats};
@@ -337,11 +337,29 @@ impl SessionPool {
     }
 }
 
+/// The dataset's channels, shared by the sessions: frames read them under the read lock; the
+/// write lock, taken only when no frame runs, drops filled bricks ([`evict_between_passes`]).
+pub type Volumes = Arc<RwLock<Vec<TreeVolume>>>;
+
+/// A volume whose bricks fill memory (read in place, or `--no-mmap`) keeps them within the
+/// memory-derived cap (the auto budget, shared by the channels): between passes, and only when
+/// no session is rendering, the bricks least recently asked for go. A mapped dataset drops
+/// nothing (the page cache holds its bricks).
+fn evict_between_passes(vols: &Volumes) {
+    let Some(cap) = Budget::Auto.resolve() else { return };
+    if let Ok(mut w) = vols.try_write() {
+        let keep = cap / w.len().max(1) as u64;
+        for v in w.iter_mut() {
+            v.evict_filled(keep);
+        }
+    }
+}
+
 /// Run one session's worker until its mailbox closes. Each pass waits for its turn from the
 /// shared `scheduler` and renders on the session's own pool. `slot` (what counts the session
 /// against the server's cap) is dropped when the worker ends, not when the socket closes.
 pub fn run_worker<S: Send>(
-    vols: Arc<Vec<TreeVolume>>,
+    vols: Volumes,
     mailbox: Arc<Mailbox>,
     frames: watch::Sender<Option<Arc<Outgoing>>>,
     scheduler: Arc<Scheduler>,
@@ -386,9 +404,12 @@ pub fn run_worker<S: Send>(
             let mut pooled = job.clone();
             pooled.settings.threads = None;
             // A newer request cancels the render in flight: nothing is sent for it.
-            let Some(out) = threads.install(|| render_pass(&vols, &pooled, pass, &mut pacer, Some(cancel))) else {
+            evict_between_passes(&vols);
+            let read = vols.read().unwrap_or_else(|e| e.into_inner());
+            let Some(out) = threads.install(|| render_pass(&read, &pooled, pass, &mut pacer, Some(cancel))) else {
                 break;
             };
+            drop(read);
             drop(_turn);
             // A still view whose final frame hit its budget refines with more, frame by frame.
             if let Some(budget) = out.next_budget() {
@@ -760,7 +781,7 @@ mod tests {
     #[test]
     fn a_budget_of_zero_ends_in_a_final_frame() {
         let dir = tempfile::tempdir().unwrap();
-        let vol = Arc::new(vec![small_dataset(dir.path())]);
+        let vol = Arc::new(RwLock::new(vec![small_dataset(dir.path())]));
         let mailbox = Arc::new(Mailbox::default());
         let (tx, mut rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
         let worker = {
@@ -798,7 +819,7 @@ mod tests {
     #[test]
     fn a_session_counts_until_its_worker_ends() {
         let dir = tempfile::tempdir().unwrap();
-        let vol = Arc::new(vec![small_dataset(dir.path())]);
+        let vol = Arc::new(RwLock::new(vec![small_dataset(dir.path())]));
         let mailbox = Arc::new(Mailbox::default());
         let (tx, _rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
         let count = Arc::new(AtomicU64::new(1));

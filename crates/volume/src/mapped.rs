@@ -267,12 +267,15 @@ pub(crate) struct LazyRegion {
     base: *mut u8,
     len: usize,
     /// Per page of the region (every brick starts on its own page): 0 not loaded, 1 loading,
-    /// 2 ready, for the brick that starts there.
+    /// 2 ready, 3 ready and asked for since the last [`evict`](Self::evict), for the brick that
+    /// starts there.
     state: Box<[AtomicU8]>,
     /// Woken when any brick becomes ready, for threads waiting on one another thread loads.
     ready: (Mutex<()>, Condvar),
-    /// Bytes of bricks loaded so far.
+    /// Bytes of bricks loaded now (filled and not evicted).
     loaded: AtomicU64,
+    /// The bricks loaded now, (offset, length), in the order they were filled.
+    filled: Mutex<Vec<(u64, u64)>>,
     error: FirstError,
 }
 
@@ -311,6 +314,7 @@ impl LazyRegion {
             state: zeroed_atomics(pages)?,
             ready: (Mutex::new(()), Condvar::new()),
             loaded: AtomicU64::new(0),
+            filled: Mutex::new(Vec::new()),
             error: FirstError::default(),
         })
     }
@@ -324,7 +328,12 @@ impl LazyRegion {
         let (start, len) = (offset as usize, len as usize);
         assert!(start.is_multiple_of(voxcast_format::PAGE as usize) && start + len <= self.len);
         let state = &self.state[start / voxcast_format::PAGE as usize];
-        if state.load(Ordering::Acquire) != 2 {
+        let now = state.load(Ordering::Acquire);
+        if now == 2 {
+            // First use since the last eviction: marked used. An RMW, so a later Acquire load of
+            // 3 still synchronizes with the filler's Release store (a release sequence).
+            let _ = state.compare_exchange(2, 3, Ordering::Relaxed, Ordering::Relaxed);
+        } else if now < 2 {
             if state
                 .compare_exchange(0, 1, Ordering::AcqRel, Ordering::Acquire)
                 .is_ok()
@@ -338,19 +347,24 @@ impl LazyRegion {
                     self.error.set(p);
                 }
                 self.loaded.fetch_add(len as u64, Ordering::Relaxed);
+                self.filled
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push((offset, len as u64));
                 let _guard = self.ready.0.lock().unwrap_or_else(|e| e.into_inner());
-                state.store(2, Ordering::Release);
+                state.store(3, Ordering::Release);
                 self.ready.1.notify_all();
             } else {
                 // Another thread is filling this brick: sleep until it is ready.
                 let mut guard = self.ready.0.lock().unwrap_or_else(|e| e.into_inner());
-                while state.load(Ordering::Acquire) != 2 {
+                while state.load(Ordering::Acquire) < 2 {
                     guard = self.ready.1.wait(guard).unwrap_or_else(|e| e.into_inner());
                 }
             }
         }
-        // SAFETY: the brick is ready (state 2, acquired above): it is never written again, and
-        // it lies inside the region (asserted above), which outlives `&self`.
+        // SAFETY: the brick is ready (state 2 or 3, acquired above): it is not written again
+        // while `&self` lives (only `evict`, through `&mut self`, drops it), and it lies inside
+        // the region (asserted above), which outlives `&self`.
         unsafe { std::slice::from_raw_parts(self.base.add(start), len) }
     }
 
@@ -360,7 +374,51 @@ impl LazyRegion {
 
     pub(crate) fn is_loaded(&self, offset: u64) -> bool {
         let page = (offset / voxcast_format::PAGE) as usize;
-        self.state.get(page).is_some_and(|s| s.load(Ordering::Relaxed) == 2)
+        self.state.get(page).is_some_and(|s| s.load(Ordering::Relaxed) >= 2)
+    }
+
+    /// Drop loaded bricks until at most `keep` bytes stay loaded: first those not asked for
+    /// since the last call, then the others, each group in the order they were filled; a
+    /// dropped brick's pages go back to the kernel and it is filled again when next asked for.
+    /// Every brick kept counts as not asked for from now on. Returns the bytes dropped.
+    pub(crate) fn evict(&mut self, keep: u64) -> u64 {
+        let mut filled = std::mem::take(self.filled.get_mut().unwrap_or_else(|e| e.into_inner()));
+        let mut left = *self.loaded.get_mut();
+        let mut dropped = 0;
+        let mut kept = Vec::with_capacity(filled.len());
+        for used in [false, true] {
+            // Both passes keep the fill order: the second walks what the first kept.
+            let group = std::mem::take(if used { &mut kept } else { &mut filled });
+            for (offset, len) in group {
+                let page = (offset / voxcast_format::PAGE) as usize;
+                let state = self.state[page].get_mut();
+                let in_group = (*state == 3) == used;
+                if !in_group || left <= keep {
+                    kept.push((offset, len));
+                    continue;
+                }
+                // SAFETY: `&mut self` means no slice of this region is borrowed and no brick is
+                // being filled. `[offset, offset + len)` was filled by `brick`, which asserted
+                // that it lies inside the region and starts on a page; the next brick starts on
+                // a later page, so the kernel's rounding up to a page stays in this brick's.
+                // MADV_DONTNEED on private anonymous memory makes its pages read as zeros again.
+                let r =
+                    unsafe { libc::madvise(self.base.add(offset as usize).cast(), len as usize, libc::MADV_DONTNEED) };
+                if r != 0 {
+                    kept.push((offset, len));
+                    continue;
+                }
+                *state = 0;
+                left -= len;
+                dropped += len;
+            }
+        }
+        for &(offset, _) in &kept {
+            *self.state[(offset / voxcast_format::PAGE) as usize].get_mut() = 2;
+        }
+        *self.loaded.get_mut() = left;
+        *self.filled.get_mut().unwrap_or_else(|e| e.into_inner()) = kept;
+        dropped
     }
 
     pub(crate) fn loaded_bytes(&self) -> u64 {
@@ -396,6 +454,11 @@ impl ReadStore {
             path: path.to_path_buf(),
             region: LazyRegion::new(len, path)?,
         })
+    }
+
+    /// Drop loaded bricks until at most `keep` bytes stay loaded ([`LazyRegion::evict`]).
+    pub(crate) fn evict(&mut self, keep: u64) -> u64 {
+        self.region.evict(keep)
     }
 
     /// The `len` bytes of the brick at byte `offset` (page-aligned, inside the store; the
@@ -533,5 +596,62 @@ mod tests {
             .all(|&b| b == 0));
         assert_eq!(store.error(), None);
         assert_eq!(store.loaded_bytes(), brick);
+    }
+
+    /// Eviction drops the bricks not asked for since the last call first, then the others,
+    /// each in fill order, down to what is kept; a dropped brick is filled again, with what its
+    /// filler gives, and the memory it held goes back (the resident set shrinks).
+    #[test]
+    fn evicted_bricks_go_least_recent_first_and_fill_again() {
+        let page = voxcast_format::PAGE;
+        let brick = 16 * page; // 64 KiB
+        let mut r = LazyRegion::new(8 * brick, Path::new("test")).unwrap();
+        let fills = std::sync::atomic::AtomicU64::new(0);
+        let get = |r: &LazyRegion, i: u64| {
+            r.brick(i * brick, brick, |dst| {
+                fills.fetch_add(1, Ordering::Relaxed);
+                dst.fill(i as u8 + 1);
+                None
+            })[0]
+        };
+        for i in 0..6 {
+            assert_eq!(get(&r, i), i as u8 + 1);
+        }
+        assert_eq!(r.evict(6 * brick), 0); // nothing over; every brick now counts as unused
+        for i in [4, 1] {
+            get(&r, i);
+        }
+        // Over by three bricks: the unused 0, 2, 3 go, in fill order; 5, 4 and 1 stay.
+        assert_eq!(r.evict(3 * brick), 3 * brick);
+        assert_eq!(r.loaded_bytes(), 3 * brick);
+        assert!([1, 4, 5].iter().all(|&i| r.is_loaded(i * brick)));
+        assert!([0, 2, 3].iter().all(|&i| !r.is_loaded(i * brick)));
+        // None used since: down to one brick keeps the last filled (5 was filled after 1 and 4).
+        assert_eq!(r.evict(brick), 2 * brick);
+        assert!(r.is_loaded(5 * brick) && !r.is_loaded(brick) && !r.is_loaded(4 * brick));
+        let before = fills.load(Ordering::Relaxed);
+        assert_eq!(get(&r, 2), 3);
+        assert_eq!(get(&r, 5), 6);
+        assert_eq!(
+            fills.load(Ordering::Relaxed),
+            before + 1,
+            "only the evicted brick is filled again"
+        );
+        // Memory comes back: 64 MiB filled, then evicted.
+        let mut big = LazyRegion::new(64 << 20, Path::new("big")).unwrap();
+        let rss0 = rss_bytes();
+        for i in 0..64u64 {
+            big.brick(i << 20, 1 << 20, |dst| {
+                dst.fill(1);
+                None
+            });
+        }
+        let filled = rss_bytes();
+        assert_eq!(big.evict(0), 64 << 20);
+        let after = rss_bytes();
+        assert!(
+            filled > rss0 + (48 << 20) && after + (48 << 20) < filled,
+            "rss {rss0} -> {filled} -> {after}"
+        );
     }
 }

@@ -480,6 +480,20 @@ impl TreeVolume {
         }
     }
 
+    /// Keep at most `keep` bytes of bricks in memory, for a volume whose bricks are filled into
+    /// memory (read in place, or opened with [`Access::Read`]): the bricks not asked for since
+    /// the last call go first, then the others, each in the order they were filled; a dropped
+    /// brick is filled again when next asked for (read from the store or file again). `&mut`,
+    /// so no frame is reading any brick. A mapped dataset (the page cache holds its bricks)
+    /// drops nothing. Returns the bytes dropped.
+    pub fn evict_filled(&mut self, keep: u64) -> u64 {
+        match &mut self.data {
+            Store::Mapped(_) => 0,
+            Store::Read(r) => r.evict(keep),
+            Store::Source(s) => s.region.evict(keep),
+        }
+    }
+
     /// A volume read in place: its source's cache of decoded data.
     pub fn cache_stats(&self) -> Option<crate::CacheStats> {
         match &self.data {
