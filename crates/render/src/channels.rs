@@ -176,7 +176,8 @@ pub fn render_channels(
             "a label layer composites in DVR only (a maximum of ids means nothing)".into(),
         ));
     }
-    run(layers, camera, settings)
+    let vols: Vec<&TreeVolume> = layers.iter().map(|l| l.vol).collect();
+    crate::with_store_stats(&vols, || run(layers, camera, settings))
 }
 
 /// Whether a layer of header `h` can join a frame whose first layer has header `h0`: the same

@@ -123,25 +123,45 @@ pub fn render(
     settings: &RenderSettings,
 ) -> Result<(Image, RenderStats), RenderError> {
     settings.validate_for(vol.geometry().level_count())?;
-    let (before, cache_before) = (vol.request_stats(), vol.cache_stats());
-    let (img, mut stats) = match vol.header().dtype {
+    with_store_stats(&[vol], || match vol.header().dtype {
         DType::U8 => render_typed::<u8, Image>(vol, camera, tf, settings),
         DType::I8 => render_typed::<i8, Image>(vol, camera, tf, settings),
         DType::U16 => render_typed::<u16, Image>(vol, camera, tf, settings),
         DType::I16 => render_typed::<i16, Image>(vol, camera, tf, settings),
         DType::U32 => render_typed::<u32, Image>(vol, camera, tf, settings),
         DType::F32 => render_typed::<f32, Image>(vol, camera, tf, settings),
-    }?;
-    stats.requests = vol.request_stats().zip(before).map(|(now, b)| now.since(&b));
-    stats.decoded_chunks = vol
-        .cache_stats()
-        .zip(cache_before)
-        .map(|(now, b)| voxcast_volume::CacheStats {
-            hits: now.hits - b.hits,
-            misses: now.misses - b.misses,
-            ..now
-        });
-    Ok((img, stats))
+    })
+}
+
+/// Run `frame` over `vols` and add to its stats what the volumes read in place asked of their
+/// stores meanwhile (requests; decoded chunks), summed over the distinct volumes.
+pub(crate) fn with_store_stats<R>(
+    vols: &[&TreeVolume],
+    frame: impl FnOnce() -> Result<(R, RenderStats), RenderError>,
+) -> Result<(R, RenderStats), RenderError> {
+    let mut vols = vols.to_vec();
+    vols.sort_by_key(|v| *v as *const TreeVolume);
+    vols.dedup_by(|a, b| std::ptr::eq(*a, *b));
+    let before: Vec<_> = vols.iter().map(|v| (v.request_stats(), v.cache_stats())).collect();
+    let (out, mut stats) = frame()?;
+    for (v, (req, cache)) in vols.iter().zip(before) {
+        if let Some(d) = v.request_stats().zip(req).map(|(now, b)| now.since(&b)) {
+            let t = stats.requests.get_or_insert_with(Default::default);
+            t.requests += d.requests;
+            t.retries += d.retries;
+            t.failures += d.failures;
+            t.bytes += d.bytes;
+            t.waited_s += d.waited_s;
+        }
+        if let Some((now, b)) = v.cache_stats().zip(cache) {
+            let t = stats.decoded_chunks.get_or_insert_with(Default::default);
+            t.held_bytes += now.held_bytes;
+            t.cap_bytes += now.cap_bytes;
+            t.hits += now.hits - b.hits;
+            t.misses += now.misses - b.misses;
+        }
+    }
+    Ok((out, stats))
 }
 
 /// The tables of a label dataset with header `h` colouring the ids of `range` (`[lo, hi]`,
