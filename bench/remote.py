@@ -45,8 +45,9 @@ def slab(n, z0, z1, spots):
     """Voxels z0..z1 of the N^3 volume: soft blobs in noise (as bench/in_place.py), a TF-visible
     structure with a transparent background; made slab by slab so memory stays bounded. Each
     Gaussian is the product of its 1D factors (an outer product per blob, scaled per slice): the
-    same field as the 3D formula up to rounding, ten times faster to make (session 10; the noise
-    is float32 normals since then, the 384^3 and 1792^3 runs of session 9 used float64 ones)."""
+    same field as the 3D formula up to rounding, without its full-size float64 temporaries
+    (session 10; the noise is float32 normals since then, the 384^3 and 1792^3 runs of session 9
+    used float64 ones)."""
     v = np.zeros((z1 - z0, n, n), np.float32)
     x = np.arange(n, dtype=np.float64)
     z = np.arange(z0, z1, dtype=np.float64)
