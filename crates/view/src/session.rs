@@ -338,7 +338,7 @@ impl SessionPool {
 }
 
 /// The dataset's channels, shared by the sessions: frames read them under the read lock; the
-/// write lock, taken only when no frame runs, drops filled bricks ([`evict_between_passes`]).
+/// write lock, taken only when no frame runs, drops filled bricks (`TreeVolume::evict_filled`).
 pub type Volumes = Arc<RwLock<Vec<TreeVolume>>>;
 
 /// A volume whose bricks fill memory (read in place, or `--no-mmap`) keeps them within the

@@ -945,7 +945,8 @@ fn filter_constant<T: Voxel>(v: T) -> T {
     T::from_f64(acc)
 }
 
-/// [`fine_box`] along the axes `halve` names; along the others the fine box is the coarse one.
+/// The fine box (level l) that the coarse box `[origin, origin + size)` (level l + 1) is filtered
+/// from, along the axes `halve` names; along the others the fine box is the coarse one.
 pub fn fine_box_axes(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3], halve: [bool; 3]) -> ([u64; 3], [u64; 3]) {
     let (lo, n) = fine_box(origin, size, fine_dims);
     (
