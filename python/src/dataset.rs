@@ -8,7 +8,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, RwLock, RwLockReadGuard};
 use voxcast_format::{DType, Voxel};
 use voxcast_volume::TreeVolume;
 
@@ -24,10 +24,37 @@ use voxcast_volume::TreeVolume;
 #[pyclass(frozen, module = "voxcast")]
 pub struct Dataset {
     /// Channel 0.
-    pub(crate) vol: Arc<TreeVolume>,
+    pub(crate) vol: Shared,
     /// Every channel, channel 0 first.
-    pub(crate) all: Vec<Arc<TreeVolume>>,
+    pub(crate) all: Vec<Shared>,
     path: PathBuf,
+}
+
+/// One channel's volume. Samples and frames read it under the read lock. `render` drops filled
+/// bricks under the write lock, which it only tries for (`try_write`), so it never waits on a
+/// reader and never blocks one for longer than the drop.
+pub(crate) type Shared = Arc<RwLock<TreeVolume>>;
+
+/// The read lock of `v` (a panic under the lock leaves the volume whole: its state changes are
+/// each one step).
+pub(crate) fn read(v: &Shared) -> RwLockReadGuard<'_, TreeVolume> {
+    v.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Before a frame with the brick budget `budget`: a volume whose bricks fill memory (an
+/// OME-Zarr store read in place, or `mmap=False`) keeps them within it (`auto`: half the memory
+/// available; shared by `vols`; none dropped with no budget), the bricks asked for least
+/// recently going first, when nothing else reads it now (docs/in-place.md).
+pub(crate) fn evict_before_frame(vols: &[&Shared], budget: voxcast_render::Budget) {
+    let Some(cap) = budget.resolve() else {
+        return;
+    };
+    let keep = cap / vols.len().max(1) as u64;
+    for v in vols {
+        if let Ok(mut w) = v.try_write() {
+            w.evict_filled(keep);
+        }
+    }
 }
 
 /// Open a converted dataset directory, or an OME-Zarr multiscale image read in place (not
@@ -61,7 +88,7 @@ pub fn open(py: Python<'_>, path: PathBuf, mmap: bool, s3_endpoint: Option<Strin
                 )
             })
             .map_err(crate::errors::vx)?;
-        let vol = Arc::new(store.volume);
+        let vol = Arc::new(RwLock::new(store.volume));
         return Ok(Dataset {
             vol: vol.clone(),
             all: vec![vol],
@@ -73,11 +100,11 @@ pub fn open(py: Python<'_>, path: PathBuf, mmap: bool, s3_endpoint: Option<Strin
     } else {
         voxcast_volume::Access::Read
     };
-    let all: Vec<Arc<TreeVolume>> = py
+    let all: Vec<Shared> = py
         .detach(|| TreeVolume::open_channels(&path, access))
         .map_err(volume)?
         .into_iter()
-        .map(Arc::new)
+        .map(|v| Arc::new(RwLock::new(v)))
         .collect();
     Ok(Dataset {
         vol: all[0].clone(),
@@ -102,39 +129,56 @@ impl Dataset {
     /// Numpy-style shape `(D, H, W)` of level 0.
     #[getter]
     fn shape(&self) -> (u64, u64, u64) {
-        zyx(self.vol.header().dims)
+        zyx(read(&self.vol).header().dims)
     }
 
     /// Voxcast's dims `(W, H, D)` of level 0 (x fastest).
     #[getter]
     fn dims(&self) -> (u64, u64, u64) {
-        let d = self.vol.header().dims;
+        let d = read(&self.vol).header().dims;
         (d[0], d[1], d[2])
     }
 
     /// The voxel type as a `numpy.dtype`.
     #[getter]
     fn dtype<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        crate::util::np_dtype(py, &pyo3::types::PyString::new(py, numpy_name(self.vol.header().dtype)))
+        crate::util::np_dtype(
+            py,
+            &pyo3::types::PyString::new(py, numpy_name(read(&self.vol).header().dtype)),
+        )
     }
 
     /// Voxel spacing in array axis order `(sz, sy, sx)`.
     #[getter]
     fn spacing(&self) -> (f64, f64, f64) {
-        zyx(self.vol.header().spacing)
+        zyx(read(&self.vol).header().spacing)
     }
 
     /// True for a label volume (ids: the pyramid by mode, renders sample the nearest voxel).
     #[getter]
     fn labels(&self) -> bool {
-        self.vol.header().labels
+        read(&self.vol).header().labels
     }
 
     /// The index -> physical affine as three rows `(m0, m1, m2, t)` in Voxcast's `(x, y, z)`
     /// order: `physical = m . (x, y, z) + t` (docs/format.md section 2a).
     #[getter]
     fn affine(&self) -> [[f64; 4]; 3] {
-        self.vol.header().affine
+        read(&self.vol).header().affine
+    }
+
+    /// Bytes of bricks this process holds in its own memory for the dataset, every channel:
+    /// those read with plain reads (`mmap=False`) or from a store read in place. 0 for a
+    /// memory-mapped dataset, whose bricks the page cache holds. `render` keeps them within its
+    /// budget (docs/in-place.md).
+    #[getter]
+    fn memory_bytes(&self) -> u64 {
+        self.all
+            .iter()
+            .map(|v| read(v))
+            .filter(|v| v.access() == voxcast_volume::Access::Read)
+            .map(|v| v.resident_bytes())
+            .sum()
     }
 
     /// Number of channels (each its own pyramid; docs/format.md section 2b).
@@ -150,7 +194,7 @@ impl Dataset {
         self.all
             .iter()
             .map(|v| {
-                let (lo, hi) = v.value_range();
+                let (lo, hi) = read(v).value_range();
                 (lo <= hi).then_some((lo, hi))
             })
             .collect()
@@ -159,13 +203,13 @@ impl Dataset {
     /// Number of levels in the pyramid (level 0 is the finest, `levels - 1` a single brick).
     #[getter]
     fn levels(&self) -> usize {
-        self.vol.geometry().level_count()
+        read(&self.vol).geometry().level_count()
     }
 
     /// Brick edge in voxels.
     #[getter]
     fn brick(&self) -> u64 {
-        self.vol.header().brick
+        read(&self.vol).header().brick
     }
 
     /// The dataset directory.
@@ -176,8 +220,8 @@ impl Dataset {
 
     /// Everything the header and octree say, as a dict (shapes in `(z, y, x)` order).
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let h = self.vol.header();
-        let g = self.vol.geometry();
+        let vol = read(&self.vol);
+        let (h, g) = (vol.header(), vol.geometry());
         let d = PyDict::new(py);
         d.set_item("path", &self.path)?;
         d.set_item("shape", zyx(h.dims))?;
@@ -231,7 +275,7 @@ impl Dataset {
                 self.all.len() - 1
             )));
         };
-        let top = self.vol.top_level();
+        let top = read(&self.vol).top_level();
         if level > top {
             return Err(PyValueError::new_err(format!(
                 "level {level} does not exist: this dataset has levels 0..={top}"
@@ -255,7 +299,8 @@ impl Dataset {
         if let Some(bad) = pts.iter().position(|v| !v.is_finite()) {
             return Err(PyValueError::new_err(format!("point {} is not finite", bad / 3)));
         }
-        let vol = &**vol;
+        let guard = read(vol);
+        let vol = &*guard;
         let out = py.detach(|| match vol.header().dtype {
             DType::U8 => sample_all::<u8>(vol, level, &pts),
             DType::I8 => sample_all::<i8>(vol, level, &pts),
@@ -271,14 +316,15 @@ impl Dataset {
     }
 
     fn __repr__(&self) -> String {
-        let h = self.vol.header();
+        let vol = read(&self.vol);
+        let h = vol.header();
         let (d, hh, w) = zyx(h.dims);
         format!(
             "<voxcast.Dataset {} shape=({d}, {hh}, {w}) dtype={} brick={} levels={}>",
             self.path.display(),
             h.dtype,
             h.brick,
-            self.vol.geometry().level_count()
+            read(&self.vol).geometry().level_count()
         )
     }
 }

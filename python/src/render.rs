@@ -9,7 +9,6 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyString};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
 use voxcast_render::camera::{DEFAULT_AZIMUTH, DEFAULT_DISTANCE, DEFAULT_ELEVATION, DEFAULT_FOV};
 use voxcast_render::{Camera as RCamera, Clip, Image, Isa, Projection, RenderSettings, TransferFunction as RTf};
 use voxcast_volume::TreeVolume;
@@ -484,7 +483,7 @@ impl Dataset {
             None => None,
         };
         // Overlays: single-channel datasets, each a layer after the channels.
-        let overlays: Vec<Arc<TreeVolume>> = overlays
+        let overlays: Vec<crate::dataset::Shared> = overlays
             .unwrap_or_default()
             .iter()
             .map(|d| {
@@ -498,7 +497,10 @@ impl Dataset {
                 Ok(d.vol.clone())
             })
             .collect::<PyResult<_>>()?;
-        let intensity = overlays.iter().filter(|o| !o.header().labels).count();
+        let intensity = overlays
+            .iter()
+            .filter(|o| !crate::dataset::read(o).header().labels)
+            .count();
         let overlay_tfs: Vec<RTf> = match &overlay_tfs {
             Some(list) if list.len() != intensity => {
                 return Err(PyValueError::new_err(format!(
@@ -602,14 +604,21 @@ impl Dataset {
         .lod(quality, lossless, level)
         .mode(mode, iso)
         .shading(shading, gradient_opacity)
-        .build(self.vol.geometry().level_count())
+        .build(crate::dataset::read(&self.vol).geometry().level_count())
         .map_err(invalid)?;
         let settings = RenderSettings {
             labels: label_table.or(settings.labels),
             ..settings
         };
-        let vol = &*self.all[chosen[0]];
-        let vols: Vec<&TreeVolume> = chosen.iter().map(|&c| &*self.all[c]).collect();
+        // Filled bricks over the memory cap go first (nothing reads them now), then the frame
+        // reads every volume under its read lock.
+        let shared: Vec<&crate::dataset::Shared> = chosen.iter().map(|&c| &self.all[c]).chain(&overlays).collect();
+        crate::dataset::evict_before_frame(&shared, settings.budget);
+        let guards: Vec<_> = chosen.iter().map(|&c| crate::dataset::read(&self.all[c])).collect();
+        let overlay_guards: Vec<_> = overlays.iter().map(crate::dataset::read).collect();
+        let overlays: Vec<&TreeVolume> = overlay_guards.iter().map(|g| &**g).collect();
+        let vols: Vec<&TreeVolume> = guards.iter().map(|g| &**g).collect();
+        let vol = vols[0];
         let mut layers: Vec<voxcast_render::Layer<'_>> = match &layer_tfs {
             Some(list) if chosen.len() > 1 => vols
                 .iter()
@@ -619,7 +628,7 @@ impl Dataset {
             _ if !overlays.is_empty() => vec![voxcast_render::Layer::new(vol, &tf)],
             _ => Vec::new(),
         };
-        voxcast_render::channels::push_overlays(&mut layers, overlays.iter().map(|o| &**o), &overlay_tfs)
+        voxcast_render::channels::push_overlays(&mut layers, overlays.iter().copied(), &overlay_tfs)
             .map_err(invalid)?;
         let cancel = settings.cancel.clone().expect("set above");
         // Render on a helper thread while this one checks Python's signals (Ctrl-C) every 20 ms
@@ -655,7 +664,7 @@ impl Dataset {
         if let Some(e) = vols
             .iter()
             .copied()
-            .chain(overlays.iter().map(|o| &**o))
+            .chain(overlays.iter().copied())
             .find_map(|v| v.read_error())
         {
             return Err(VoxcastError::new_err(format!("{e}; no image returned")));

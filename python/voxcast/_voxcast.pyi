@@ -93,6 +93,10 @@ class Dataset:
     def channel_ranges(self) -> list[Optional[Tuple[float, float]]]:
         """Each channel's own level-0 ``(min, max)``."""
     @property
+    def memory_bytes(self) -> int:
+        """Bytes of bricks held in this process's memory (plain reads, stores read in place;
+        0 when memory-mapped); ``render`` keeps them within its budget."""
+    @property
     def levels(self) -> int: ...
     @property
     def brick(self) -> int: ...
