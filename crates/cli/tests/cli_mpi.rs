@@ -104,9 +104,26 @@ fn one_to_four_ranks_match_one_process() {
 /// no image, within `bound`.
 fn fails(n: usize, args: &[&str], env: &[(&str, &str)], d: &Path, expect: &str, bound: Duration) {
     let _ = std::fs::remove_file(d.join("par.png"));
-    let start = Instant::now();
-    let out = mpirun(n, args, d, env);
-    let took = start.elapsed();
+    // When a killed rank makes mpirun end the job, OpenMPI 4.1's output forwarding sometimes
+    // drops what rank 0 wrote as it was ended (once in four CI runs in session 10: no voxcast
+    // line at all, only mpirun's report; the conversion test below meets the same). Such a run
+    // must still fail in bounded time with no image; it is retried, at most twice, and says so,
+    // and one of the three must show the line.
+    let mut tries = 0;
+    let (out, took) = loop {
+        let start = Instant::now();
+        let out = mpirun(n, args, d, env);
+        let took = start.elapsed();
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lost = !err.lines().any(|l| l.starts_with("voxcast: error:")) && err.contains("exited on signal 9");
+        tries += 1;
+        if !lost || tries == 3 {
+            break (out, took);
+        }
+        assert!(!out.status.success() && took < bound, "{env:?}: {err}");
+        assert!(!d.join("par.png").exists(), "{env:?}: an image was written");
+        eprintln!("{env:?}: mpirun kept no line of rank 0 (OpenMPI output forwarding); retrying");
+    };
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{env:?}: the job succeeded");
     let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("voxcast: error:")).collect();
