@@ -219,6 +219,9 @@ pub fn router(state: Arc<AppState>) -> Router {
             "/style.css",
             get(|| async { asset(STYLE_CSS, "text/css; charset=utf-8") }),
         )
+        // The page names no icon (`data:,`), yet a browser may still ask for one (seen once in
+        // the browser test, as a 404 in the console): an empty answer, not an error.
+        .route("/favicon.ico", get(|| async { StatusCode::NO_CONTENT }))
         .route("/api/info", get(info))
         .route("/api/tf/parse", post(tf_parse))
         .route("/api/tf/export", post(tf_export))
