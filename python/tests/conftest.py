@@ -1,11 +1,15 @@
+import atexit
 import os
+import shutil
 import tempfile
 
 import numpy as np
 import pytest
 
-# Stores read in place cache their chunk ranges; never in the real home from the tests.
+# Stores read in place cache their chunk ranges; never in the real home from the tests, and
+# the folder goes when pytest ends (a run outside scripts/ci/python.sh left them in /tmp).
 os.environ["VOXCAST_CACHE_DIR"] = tempfile.mkdtemp(prefix="voxcast-test-cache-")
+atexit.register(shutil.rmtree, os.environ["VOXCAST_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.fixture
