@@ -149,15 +149,7 @@ impl Levels {
         let (flo, fsize) = voxcast_volume::convert::fine_box_axes(origin, size, prev_dims, halve);
         let mut fine = vec![0u8; fsize.iter().product::<u64>() as usize * self.dtype.size()];
         self.read_grid(sl, prev, flo, fsize, &mut fine)?;
-        if self.dtype.is_float() {
-            // The converter's policy before it filters: +-Inf is +-f32::MAX.
-            for c in fine.chunks_exact_mut(4) {
-                let v = f32::from_ne_bytes([c[0], c[1], c[2], c[3]]);
-                if v.is_infinite() {
-                    c.copy_from_slice(&(v.signum() * f32::MAX).to_ne_bytes());
-                }
-            }
-        }
+        // Saturates +-Inf before it filters, as the converter does.
         voxcast_volume::convert::halve_axes_box(self.dtype, self.labels, &fine, prev_dims, origin, size, halve, out);
         Ok(())
     }

@@ -539,14 +539,7 @@ impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
                 *v = T::from_le_slice(bytemuck::bytes_of(v));
             }
         }
-        if T::DTYPE.is_float() {
-            let f: &mut [f32] = bytemuck::cast_slice_mut(out);
-            for v in f.iter_mut() {
-                if v.is_infinite() {
-                    *v = v.signum() * f32::MAX;
-                }
-            }
-        }
+        saturate_infinite(out);
         Ok(())
     }
 
@@ -560,12 +553,7 @@ impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
             return None;
         }
         let mut v = [T::from_le_slice(&bytes)];
-        if T::DTYPE.is_float() {
-            let f: &mut [f32] = bytemuck::cast_slice_mut(&mut v);
-            if f[0].is_infinite() {
-                f[0] = f[0].signum() * f32::MAX;
-            }
-        }
+        saturate_infinite(&mut v);
         Some(v[0])
     }
 }
@@ -955,10 +943,22 @@ pub fn fine_box_axes(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3], halv
     )
 }
 
+/// The converter's policy for float voxels: +-Inf becomes +-f32::MAX (nothing for integer types).
+pub(crate) fn saturate_infinite<T: Voxel>(voxels: &mut [T]) {
+    if T::DTYPE.is_float() {
+        for v in bytemuck::cast_slice_mut::<T, f32>(voxels) {
+            if v.is_infinite() {
+                *v = v.signum() * f32::MAX;
+            }
+        }
+    }
+}
+
 /// Halve the axes `halve` names of a box of voxels of type `dtype` (native byte order): `fine`
 /// is the box [`fine_box_axes`] names in a grid of `fine_dims`, `out` gets the box
 /// `[origin, origin + size)` of the halved grid, filtered as the converter filters a level from
-/// the one below it (the mode for `labels`), identity along the other axes. An OME-Zarr level
+/// the one below it (the mode for `labels`; +-Inf first becomes +-f32::MAX, as the converter
+/// makes it at level 0), identity along the other axes. An OME-Zarr level
 /// with per-axis factors (1, 2, 2) becomes the pyramid's isotropic level this way
 /// (docs/in-place.md). Panics unless both byte counts match their boxes.
 #[allow(clippy::too_many_arguments)]
@@ -990,6 +990,7 @@ pub fn halve_axes_box(
         // Copies: the byte buffers need not be aligned for T.
         let mut typed = vec![T::default(); fsize.iter().product::<u64>() as usize];
         bytemuck::cast_slice_mut::<T, u8>(&mut typed).copy_from_slice(fine);
+        saturate_infinite(&mut typed);
         let fine = typed;
         let mut coarse = vec![T::default(); size.iter().product::<u64>() as usize];
         filter_axes_box(&fine, fine_dims, origin, size, &mut coarse, labels, halve);

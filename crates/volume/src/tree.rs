@@ -536,14 +536,7 @@ impl TreeVolume {
             rows.fill(T::from_f64(n.brick_min));
         } else if s.has_level(l) {
             s.read_box(l, origin, size, bytemuck::cast_slice_mut(&mut rows))?;
-            if T::DTYPE.is_float() {
-                // The converter's policy: +-Inf becomes +-f32::MAX.
-                for v in bytemuck::cast_slice_mut::<T, f32>(&mut rows) {
-                    if v.is_infinite() {
-                        *v = v.signum() * f32::MAX;
-                    }
-                }
-            }
+            crate::convert::saturate_infinite(&mut rows);
         } else {
             let fine_dims = self.geometry.level(l - 1).dims;
             let (flo, fsize) = crate::convert::fine_box(origin, size, fine_dims);
