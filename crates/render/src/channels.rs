@@ -149,10 +149,11 @@ pub fn render_channels(
         )));
     }
     let h0 = first.vol.header();
+    let budget = settings.budget.resolve();
     for l in layers {
         // Ranges learned by earlier frames of a volume read in place (a no-op for a dataset).
         l.vol.refresh_ranges();
-        l.vol.set_budget(settings.budget.resolve());
+        l.vol.set_budget(budget);
         check_same_grid(h0, l.vol.header(), settings.world == World::Physical)?;
     }
     settings.validate_for(first.vol.geometry().level_count())?;

@@ -242,8 +242,10 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     // A volume read in place takes the value ranges learned by the frames before (a no-op for
     // a dataset), so this frame skips what they found empty.
     vol.refresh_ranges();
-    // Its caches of decoded chunks stay within a share of this frame's budget.
-    vol.set_budget(settings.budget.resolve());
+    // The frame's budget, resolved once (`auto` reads the memory available now). A volume read
+    // in place keeps its caches of decoded chunks within a share of it.
+    let budget = settings.budget.resolve();
+    vol.set_budget(budget);
     // Gradient-magnitude opacity makes flat (homogeneous) regions transparent, so they must be
     // sampled (their gradient is zero) rather than integrated in one step at full extinction.
     let adjusted;
@@ -298,7 +300,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     };
     // The budget steers DVR's traversal; the other modes read their level unbudgeted.
     let dvr = settings.mode == Mode::Dvr;
-    let limit = if dvr { settings.budget.resolve() } else { None };
+    let limit = if dvr { budget } else { None };
     // An LOD frame is always planned (see `budget`): under the budget, so it never reads more
     // than that, and so it prefetches what its rays will use at the levels they use.
     let lod = dvr_lod(settings) && !empty;
