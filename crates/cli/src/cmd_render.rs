@@ -206,9 +206,9 @@ pub struct ViewArgs {
     /// The isosurface value, in the data's own units (with --mode iso).
     #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
     pub iso: Option<f32>,
-    /// Gradient (Blinn-Phong headlight) shading of DVR samples. Much slower than unshaded DVR
-    /// (about 20x on a 256^3 CT, docs/rendering.md): each sample also reads its six neighbours for
-    /// a gradient, and shaded rays are traced one at a time whatever --renderer says.
+    /// Gradient (Blinn-Phong headlight) shading of DVR samples. Slower than unshaded DVR (about
+    /// 2-3x the CPU time, docs/rendering.md): each visible sample also reads the 24 voxels around
+    /// its cell for a central-difference gradient.
     #[arg(long)]
     pub shading: bool,
     /// With --shading: scale each sample's extinction by its gradient magnitude.

@@ -15,15 +15,16 @@
 //! Both compute the same arithmetic (the vector code fuses multiply-adds), so every renderer
 //! draws the same picture to float rounding.
 
-use crate::gradient::{gradient_at, WorldAxes};
+use crate::gradient::WorldAxes;
 use crate::packet::{composite, grid, Packet};
 use crate::settings::Shading;
+use crate::shade::gradient_axis_near;
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use crate::transfer::{TfTables, COLOR_SCALE, POINT_TABLE_SIZE, PREINT_TABLE_SIZE};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use voxcast_format::{BrickIndexer, DType, Voxel};
 #[cfg(target_arch = "x86_64")]
-use voxcast_volume::lanes::{brick_fits, lerp, trilinear, Addr, Lanes, V16, V8};
+use voxcast_volume::lanes::{brick_fits, lerp, trilinear, Addr, Cell, Lanes, V16, V8};
 use voxcast_volume::sampler::sample_brick_unchecked;
 use voxcast_volume::{Brick, TreeVolume};
 
@@ -462,7 +463,7 @@ unsafe fn march<V: Lanes, S: VecSample<V>, H: StepHook<V, S>, const PRE: bool>(
             break;
         }
         samples += bits.count_ones() as u64;
-        let val = s.at(pos);
+        let val = hook.sample(s, pos);
         // TF lookup and compositing (dead lanes add 0).
         let (sigma, col, len) = if PRE {
             let (s, col) = preint_v(tables, sf, val);
@@ -557,7 +558,7 @@ unsafe fn lanes<V: Lanes, T: Voxel, const N: usize, const W: usize, const PRE: b
             &mut tr,
         ),
         Some(sa) => {
-            let mut hook = Shade::<W>::new(sa, pk, base);
+            let mut hook = Shade::<V, W>::new(sa, pk, base);
             march::<V, _, _, PRE>(
                 &s,
                 &mut hook,
@@ -764,9 +765,11 @@ pub(crate) struct ShadeArgs<'a> {
     pub g_ref: f32,
 }
 
-/// What `march` does to each step's TF entry before compositing it.
+/// What `march` does to each step's sample and TF entry before compositing it.
 #[cfg(target_arch = "x86_64")]
 trait StepHook<V: Lanes, S> {
+    /// The samples at `pos` (`s.at(pos)`; the shaded kernel keeps the cell for its gradient).
+    unsafe fn sample(&mut self, s: &S, pos: V) -> V;
     /// The extinction and colour to composite for the step ending at `pos` (lanes `live`).
     unsafe fn step(&mut self, s: &S, pos: V, live: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]);
 }
@@ -776,7 +779,11 @@ trait StepHook<V: Lanes, S> {
 struct NoShade;
 
 #[cfg(target_arch = "x86_64")]
-impl<V: Lanes, S> StepHook<V, S> for NoShade {
+impl<V: Lanes, S: VecSample<V>> StepHook<V, S> for NoShade {
+    #[inline(always)]
+    unsafe fn sample(&mut self, s: &S, pos: V) -> V {
+        s.at(pos)
+    }
     #[inline(always)]
     unsafe fn step(&mut self, _: &S, _: V, _: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]) {
         (sigma, col)
@@ -784,102 +791,184 @@ impl<V: Lanes, S> StepHook<V, S> for NoShade {
 }
 
 /// Gradient shading of `W` lanes, as `shade::rays` does it one ray at a time: the gradient by
-/// central differences one level-`l` voxel each side, from the brick (six vector samples) where
-/// all six neighbours lie inside it, else through the level sampler lane by lane; then
-/// Blinn-Phong and (optionally) gradient-magnitude opacity per lane.
+/// central differences one level-`l` voxel each side, each component from the brick (the
+/// sample's [`Cell`] and [`Cell::sides`]) where both its neighbours lie inside it, else
+/// through the level sampler lane by lane; then gradient-magnitude opacity (optionally) and
+/// Blinn-Phong on whole vectors, with the scalar code's operations in its order (no fused
+/// multiply-adds), so they match it bit for bit.
 #[cfg(target_arch = "x86_64")]
-struct Shade<'a, const W: usize> {
+struct Shade<'a, V: Lanes, const W: usize> {
     args: &'a ShadeArgs<'a>,
     /// Index-space origin and direction of each lane's ray, and its unit world direction.
     o: [[f32; W]; 3],
     d: [[f32; W]; 3],
-    view: [[f32; 3]; W],
+    view: [[f32; W]; 3],
+    /// The last sample's cell (a stored brick sampled trilinearly), for its gradient.
+    cell: Option<Cell<V>>,
 }
 
 #[cfg(target_arch = "x86_64")]
-impl<'a, const W: usize> Shade<'a, W> {
+impl<'a, V: Lanes, const W: usize> Shade<'a, V, W> {
     #[inline(always)]
     fn new<const N: usize>(args: &'a ShadeArgs<'a>, pk: &Packet<N>, base: usize) -> Self {
         let o = std::array::from_fn(|a| std::array::from_fn(|i| pk.o[a][base + i]));
         let d: [[f32; W]; 3] = std::array::from_fn(|a| std::array::from_fn(|i| pk.d[a][base + i]));
-        let view = std::array::from_fn(|i| args.axes.direction([d[0][i], d[1][i], d[2][i]]));
-        Shade { args, o, d, view }
+        let lanes: [[f32; 3]; W] = std::array::from_fn(|i| args.axes.direction([d[0][i], d[1][i], d[2][i]]));
+        let view = std::array::from_fn(|a| std::array::from_fn(|i| lanes[i][a]));
+        Shade {
+            args,
+            o,
+            d,
+            view,
+            cell: None,
+        }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
-impl<V: Lanes, T: Voxel, const W: usize> StepHook<V, BrickVec<'_, V, T>> for Shade<'_, W> {
+impl<V: Lanes, T: Voxel, const W: usize> StepHook<V, BrickVec<'_, V, T>> for Shade<'_, V, W> {
+    #[inline(always)]
+    unsafe fn sample(&mut self, s: &BrickVec<'_, V, T>, pos: V) -> V {
+        match s.brick {
+            Brick::Stored(data, ix) if !s.nearest => {
+                let q = [
+                    pos.fma(s.bd[0], s.bo[0]),
+                    pos.fma(s.bd[1], s.bo[1]),
+                    pos.fma(s.bd[2], s.bo[2]),
+                ];
+                let cell = Cell::at::<T>(data, s.addr, ix, s.edge, q);
+                let v = cell.value();
+                self.cell = Some(cell);
+                v
+            }
+            _ => s.at(pos),
+        }
+    }
+
     #[inline(always)]
     unsafe fn step(&mut self, s: &BrickVec<'_, V, T>, pos: V, live: u64, sigma: V, col: [V; 3]) -> (V, [V; 3]) {
         let sa = self.args;
-        let edge = s.edge as f32;
-        // Brick-local position, and the gradient from the brick (valid where the six neighbours
-        // lie inside it; other lanes are redone below).
+        let (zero, one) = (V::splat(0.0), V::splat(1.0));
+        // A step without extinction composites nothing, whatever its colour: no gradient.
+        let lit = live & V::bits(zero.lt(sigma));
+        if lit == 0 {
+            return (sigma, col);
+        }
+        // Brick-local position, and the gradient from the brick (valid per component where both
+        // neighbours lie inside it; the other components of lit lanes are redone below).
         let q = [
             pos.fma(s.bd[0], s.bo[0]),
             pos.fma(s.bd[1], s.bo[1]),
             pos.fma(s.bd[2], s.bo[2]),
         ];
         let inv = V::splat(1.0 / (2 * (1u64 << sa.level)) as f32);
-        let one = V::splat(1.0);
-        let mut g = [V::splat(0.0); 3];
-        if let Brick::Stored(data, ix) = s.brick {
-            for (a, ga) in g.iter_mut().enumerate() {
-                let (mut lo, mut hi) = (q, q);
-                lo[a] = lo[a].sub(one);
-                hi[a] = hi[a].add(one);
-                // Macros, not closures: a closure would not inherit the caller's target features.
-                macro_rules! at {
-                    ($p:expr) => {
-                        trilinear::<V, T>(data, s.addr, ix, s.edge, $p[0], $p[1], $p[2])
-                    };
-                }
-                *ga = at!(hi).sub(at!(lo)).mul(inv);
+        // The two neighbours per axis: from the sample's own cell, or (nearest-voxel sampling)
+        // the cell at `q`; a constant brick's are its value.
+        let sides = match s.brick {
+            Brick::Stored(data, ix) => {
+                let cell = match self.cell.take() {
+                    Some(c) => c,
+                    None => Cell::at::<T>(data, s.addr, ix, s.edge, q),
+                };
+                cell.sides::<T>(data, s.addr, ix, s.edge)
             }
-        }
-        // Per lane: the level sampler near a face, then Blinn-Phong and gradient opacity.
-        let mut qa = [[0f32; W]; 3];
-        let mut ga = [[0f32; W]; 3];
-        let mut ca = [[0f32; W]; 3];
-        let (mut sg, mut ts) = ([0f32; W], [0f32; W]);
+            Brick::Constant(v) => [[V::splat(v); 2]; 3],
+        };
+        let mut g = [zero; 3];
         for a in 0..3 {
-            q[a].store(qa[a].as_mut_ptr());
-            g[a].store(ga[a].as_mut_ptr());
-            col[a].store(ca[a].as_mut_ptr());
+            g[a] = sides[a][1].sub(sides[a][0]).mul(inv);
         }
-        sigma.store(sg.as_mut_ptr());
-        pos.store(ts.as_mut_ptr());
-        let mut left = live;
-        while left != 0 {
-            let i = left.trailing_zeros() as usize;
-            left &= left - 1;
-            let qi = [qa[0][i], qa[1][i], qa[2][i]];
-            let gi = if qi.iter().all(|&v| v >= 1.0 && v <= edge - 2.0) {
-                [ga[0][i], ga[1][i], ga[2][i]]
-            } else {
-                let t = ts[i];
-                let p = std::array::from_fn(|a| self.o[a][i] + t * self.d[a][i]);
-                gradient_at::<T>(sa.vol, sa.level, p)
-            };
-            if sa.shading.gradient_opacity {
-                let m = (gi[0] * gi[0] + gi[1] * gi[1] + gi[2] * gi[2]).sqrt();
-                sg[i] *= (m / sa.g_ref).min(1.0);
-            }
-            let c = sa
-                .shading
-                .apply([ca[0][i], ca[1][i], ca[2][i]], sa.axes.gradient(gi), self.view[i]);
+        // Components of lit lanes whose neighbours leave the brick (or of a NaN position):
+        // `gradient_axis_near`, one lane and axis at a time.
+        let top = V::splat(s.edge as f32 - 2.0);
+        let mut near = [0u64; 3];
+        for a in 0..3 {
+            near[a] = lit & !(V::bits(q[a].ge(one)) & V::bits(top.ge(q[a])));
+        }
+        if near.iter().any(|&m| m != 0) {
+            let (mut ts, mut qa) = ([0f32; W], [[0f32; W]; 3]);
+            let (mut ga, mut lo, mut hi) = ([[0f32; W]; 3], [[0f32; W]; 3], [[0f32; W]; 3]);
+            pos.store(ts.as_mut_ptr());
             for a in 0..3 {
-                ca[a][i] = c[a];
+                q[a].store(qa[a].as_mut_ptr());
+                g[a].store(ga[a].as_mut_ptr());
+                sides[a][0].store(lo[a].as_mut_ptr());
+                sides[a][1].store(hi[a].as_mut_ptr());
             }
+            for (a, &m) in near.iter().enumerate() {
+                let mut m = m;
+                while m != 0 {
+                    let i = m.trailing_zeros() as usize;
+                    m &= m - 1;
+                    let p = std::array::from_fn(|b| self.o[b][i] + ts[i] * self.d[b][i]);
+                    let qi = [qa[0][i], qa[1][i], qa[2][i]];
+                    let inside = [lo[a][i], hi[a][i]];
+                    ga[a][i] = gradient_axis_near::<T>(sa.vol, s.edge as f32, sa.level, qi, p, a, |k| inside[k]);
+                }
+            }
+            g = [
+                V::load(ga[0].as_ptr()),
+                V::load(ga[1].as_ptr()),
+                V::load(ga[2].as_ptr()),
+            ];
         }
-        (
-            V::load(sg.as_ptr()),
-            [
-                V::load(ca[0].as_ptr()),
-                V::load(ca[1].as_ptr()),
-                V::load(ca[2].as_ptr()),
-            ],
-        )
+        // Macros, not closures (target features). Squared length, in the scalar code's order.
+        macro_rules! sq {
+            ($v:expr) => {
+                $v[0].mul($v[0]).add($v[1].mul($v[1])).add($v[2].mul($v[2]))
+            };
+        }
+        let mut sigma = sigma;
+        if sa.shading.gradient_opacity {
+            let m = sq!(g).sqrt();
+            sigma = sigma.mul(m.div(V::splat(sa.g_ref)).min(one));
+        }
+        // Blinn-Phong (`Shading::apply`) on the world gradient; no normal: the colour as it is.
+        let sp = sa.axes.spacing;
+        let wg = [
+            g[0].div(V::splat(sp[0])),
+            g[1].div(V::splat(sp[1])),
+            g[2].div(V::splat(sp[2])),
+        ];
+        let len = sq!(wg).sqrt();
+        let v = [
+            V::load(self.view[0].as_ptr()),
+            V::load(self.view[1].as_ptr()),
+            V::load(self.view[2].as_ptr()),
+        ];
+        let dot = wg[0].mul(v[0]).add(wg[1].mul(v[1])).add(wg[2].mul(v[2]));
+        let cos = dot.div(len);
+        let ndv = cos.max(zero.sub(cos)).min(one);
+        let sh = sa.shading;
+        let k = V::splat(sh.ambient).add(V::splat(sh.diffuse).mul(ndv));
+        let pw = match sh.whole_shininess() {
+            Some(mut n) => {
+                let (mut r, mut b) = (one, ndv);
+                while n > 0 {
+                    if n & 1 == 1 {
+                        r = r.mul(b);
+                    }
+                    b = b.mul(b);
+                    n >>= 1;
+                }
+                r
+            }
+            None => {
+                let mut x = [0f32; W];
+                ndv.store(x.as_mut_ptr());
+                for xi in x.iter_mut() {
+                    *xi = xi.powf(sh.shininess);
+                }
+                V::load(x.as_ptr())
+            }
+        };
+        let spec = V::splat(sh.specular).mul(pw);
+        let has_normal = V::splat(1e-20).lt(len);
+        let mut out = col;
+        for ch in 0..3 {
+            out[ch] = V::select(has_normal, col[ch].mul(k).add(spec), col[ch]);
+        }
+        (sigma, out)
     }
 }
 

@@ -392,8 +392,33 @@ impl Shading {
         }
         let ndv = ((g[0] * v[0] + g[1] * v[1] + g[2] * v[2]) / len).abs().min(1.0);
         let k = self.ambient + self.diffuse * ndv;
-        let s = self.specular * ndv.powf(self.shininess);
+        let s = self.specular * self.power(ndv);
         c.map(|x| x * k + s)
+    }
+
+    /// The whole exponent the vector kernels raise `|n.v|` to by repeated squaring, when the
+    /// shininess is a whole number up to 1024 (the default 32 is); `None`: `powf`.
+    #[inline]
+    pub(crate) fn whole_shininess(&self) -> Option<u32> {
+        (self.shininess.fract() == 0.0 && self.shininess <= 1024.0).then_some(self.shininess as u32)
+    }
+
+    /// `x^shininess`: for a whole shininess by squaring, the multiplications in the order the
+    /// vector kernels do them (so every renderer gets the same bits), else `powf`.
+    #[inline]
+    pub(crate) fn power(&self, x: f32) -> f32 {
+        let Some(mut n) = self.whole_shininess() else {
+            return x.powf(self.shininess);
+        };
+        let (mut r, mut b) = (1.0f32, x);
+        while n > 0 {
+            if n & 1 == 1 {
+                r *= b;
+            }
+            b *= b;
+            n >>= 1;
+        }
+        r
     }
 }
 

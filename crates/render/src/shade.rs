@@ -9,7 +9,7 @@
 //! in O(1). Both read the same stored voxels, so the gradient is continuous across bricks.
 
 use crate::frame::Frame;
-use crate::gradient::{gradient_at, WorldAxes};
+use crate::gradient::WorldAxes;
 use crate::kernel::{ray_with, BrickArgs, Ray, Sampler};
 use crate::packet::{composite, Packet};
 use voxcast_format::Voxel;
@@ -17,8 +17,9 @@ use voxcast_volume::TreeVolume;
 
 pub use crate::settings::{Shading, GRADIENT_OPACITY_REF};
 
-/// [`gradient_at`], reading from the brick `s` when all six neighbours of brick-local point `q`
-/// lie inside it (the common case), else through the level sampler.
+/// [`crate::gradient::gradient_at`], each component read from the brick `s` when both its
+/// neighbours of brick-local point `q` lie inside it (the common case), else by
+/// [`gradient_axis_near`].
 #[inline]
 fn gradient_in<T: Voxel>(
     vol: &TreeVolume,
@@ -28,17 +29,50 @@ fn gradient_in<T: Voxel>(
     q: [f32; 3],
     p: [f32; 3],
 ) -> [f32; 3] {
-    if q.iter().all(|&v| v >= 1.0 && v <= edge - 2.0) {
-        let inv = 1.0 / (2 * (1u64 << l)) as f32;
-        std::array::from_fn(|a| {
+    let inv = 1.0 / (2 * (1u64 << l)) as f32;
+    std::array::from_fn(|a| {
+        if q[a] >= 1.0 && q[a] <= edge - 2.0 {
             let (mut lo, mut hi) = (q, q);
             lo[a] -= 1.0;
             hi[a] += 1.0;
             (s.sample(hi) - s.sample(lo)) * inv
-        })
-    } else {
-        gradient_at::<T>(vol, l, p)
-    }
+        } else {
+            gradient_axis_near::<T>(vol, edge, l, q, p, a, |k| {
+                let mut qn = q;
+                qn[a] += if k == 0 { -1.0 } else { 1.0 };
+                s.sample(qn)
+            })
+        }
+    })
+}
+
+/// Gradient component `a` at a sample whose neighbour along `a` (or both, in a brick of under
+/// three voxels, or a NaN position) leaves its brick: that neighbour through the level sampler
+/// (which finds the next brick), one still inside from `inside(side)` (0: the lower neighbour,
+/// 1: the upper, sampled in the brick). `q` is the brick-local point, `p` the same point at level 0.
+#[inline]
+pub(crate) fn gradient_axis_near<T: Voxel>(
+    vol: &TreeVolume,
+    edge: f32,
+    l: usize,
+    q: [f32; 3],
+    p: [f32; 3],
+    a: usize,
+    inside: impl Fn(usize) -> f32,
+) -> f32 {
+    let step = (1u64 << l) as f32;
+    let at = |k: usize| {
+        let side = if k == 0 { -1.0 } else { 1.0 };
+        let qn = q[a] + side;
+        if qn >= 0.0 && qn <= edge - 1.0 {
+            inside(k)
+        } else {
+            let mut pn = p;
+            pn[a] += side * step;
+            vol.sample::<T>(l, pn)
+        }
+    };
+    (at(1) - at(0)) / (2.0 * step)
 }
 
 /// The shaded DVR brick loop for the lanes of `mask`: the scalar kernel's grid and compositing,
@@ -72,6 +106,11 @@ pub(crate) fn rays<T: Voxel, const N: usize>(
         let view = axes.direction(d);
         // One shaded step ending at `t` (brick-local `q`) with TF entry `e` over length `len`.
         let step = |t: f32, q: [f32; 3], e: [f32; 4], len: f32, c: &mut [f32; 3], trans: &mut f32| {
+            // A step without extinction composites nothing, whatever its colour: no gradient.
+            let lit = e[0] > 0.0;
+            if !lit {
+                return composite(c, trans, e, len);
+            }
             let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
             let g = gradient_in::<T>(f.vol, &s, edge, l, q, p);
             let mut sigma = e[0];

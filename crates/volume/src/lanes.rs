@@ -43,6 +43,10 @@ pub trait Lanes: Copy + Sealed {
     unsafe fn add(self, o: Self) -> Self;
     unsafe fn sub(self, o: Self) -> Self;
     unsafe fn mul(self, o: Self) -> Self;
+    /// Correctly rounded, as scalar `/`.
+    unsafe fn div(self, o: Self) -> Self;
+    /// Correctly rounded, as scalar `sqrt`.
+    unsafe fn sqrt(self) -> Self;
     /// `self * b + c`, fused.
     unsafe fn fma(self, b: Self, c: Self) -> Self;
     /// Minimum; `o` when either is NaN.
@@ -75,6 +79,8 @@ pub trait Lanes: Copy + Sealed {
     unsafe fn mul_ii(a: Self::I, b: Self::I) -> Self::I;
     /// Signed minimum.
     unsafe fn min_ii(a: Self::I, b: Self::I) -> Self::I;
+    /// Signed maximum.
+    unsafe fn max_ii(a: Self::I, b: Self::I) -> Self::I;
     unsafe fn and_ii(a: Self::I, b: Self::I) -> Self::I;
     unsafe fn or_ii(a: Self::I, b: Self::I) -> Self::I;
     /// Shift each lane left by `K` bits (`K` in 1, 2, 4 or 8: what the Morton spread needs).
@@ -158,66 +164,210 @@ pub unsafe fn trilinear<V: Lanes, T: Voxel>(
     y: V,
     z: V,
 ) -> V {
-    let (zero, maxc) = (V::splat(0.0), V::splat((edge - 2) as f32));
-    // Cell corner (clamped to [0, B-2]; NaN becomes 0) and fraction per axis.
-    let (cx, cy, cz) = (
-        x.floor().max(zero).min(maxc),
-        y.floor().max(zero).min(maxc),
-        z.floor().max(zero).min(maxc),
-    );
-    let (fx, fy, fz) = (x.sub(cx), y.sub(cy), z.sub(cz));
-    let (ux, uy, uz) = (cx.to_i(), cy.to_i(), cz.to_i());
-    let one = V::splat_i(1);
-    let (ux1, uy1, uz1) = (V::add_ii(ux, one), V::add_ii(uy, one), V::add_ii(uz, one));
-    // Array offsets of the two corner planes per axis, for the brick's layout.
-    // Full Morton bricks first: the common case.
-    let (x0, x1, y0, y1, z0, z1) = if addr == Addr::Morton {
-        (
-            spread::<V>(ux),
-            spread::<V>(ux1),
-            V::shl_i::<1>(spread::<V>(uy)),
-            V::shl_i::<1>(spread::<V>(uy1)),
-            V::shl_i::<2>(spread::<V>(uz)),
-            V::shl_i::<2>(spread::<V>(uz1)),
-        )
-    } else if addr == Addr::Linear {
-        let (b, bb) = (V::splat_i(edge as i32), V::splat_i((edge * edge) as i32));
-        let (y0, z0) = (V::mul_ii(uy, b), V::mul_ii(uz, bb));
-        (ux, ux1, y0, V::add_ii(y0, b), z0, V::add_ii(z0, bb))
-    } else {
-        // An edge brick: row-major over its extent, each corner clamped to the last valid voxel
-        // (what its indexer's tables hold).
-        let [ex, ey, ez] = ix.extent().map(|e| V::splat_i(e as i32 - 1));
-        let (sy, sz) = (
-            V::splat_i(ix.extent()[0] as i32),
-            V::splat_i((ix.extent()[0] * ix.extent()[1]) as i32),
-        );
-        (
-            V::min_ii(ux, ex),
-            V::min_ii(ux1, ex),
-            V::mul_ii(V::min_ii(uy, ey), sy),
-            V::mul_ii(V::min_ii(uy1, ey), sy),
-            V::mul_ii(V::min_ii(uz, ez), sz),
-            V::mul_ii(V::min_ii(uz1, ez), sz),
-        )
-    };
-    let (y0z0, y1z0, y0z1, y1z1) = (
-        V::add_ii(y0, z0),
-        V::add_ii(y1, z0),
-        V::add_ii(y0, z1),
-        V::add_ii(y1, z1),
-    );
-    // Macros, not closures: a closure would not inherit the caller's target features.
-    macro_rules! g {
-        ($a:expr, $b:expr) => {
-            V::gather_voxels::<T>(data, V::add_ii($a, $b))
-        };
+    Cell::at(data, addr, ix, edge, [x, y, z]).value()
+}
+
+/// The cell of a [`trilinear`] sample: fractions, corner index and plane offsets per axis, and its
+/// eight corner voxels. Kept by the shaded kernel, whose gradient ([`Cell::sides`]) reuses the
+/// corners.
+pub struct Cell<V: Lanes> {
+    f: [V; 3],
+    /// The cell's corner index per axis, in `[0, B-2]`.
+    u: [V::I; 3],
+    /// Offsets of the planes `u` and `u + 1` per axis.
+    o: [[V::I; 2]; 3],
+    /// Corner voxels, `c[x][y][z]`.
+    c: [[[V; 2]; 2]; 2],
+}
+
+impl<V: Lanes> Cell<V> {
+    /// The cell of brick-local `p`, each coordinate clamped to the brick's cells `[0, B-2]` (a
+    /// NaN coordinate reads cell 0), with its corners read. Offsets by `addr`: a full brick's
+    /// layout, or an edge brick's row-major extent, corners clamped to its last valid voxel.
+    ///
+    /// # Safety
+    /// As [`trilinear`].
+    #[inline(always)]
+    pub unsafe fn at<T: Voxel>(data: &[T], addr: Addr, ix: &BrickIndexer, edge: usize, p: [V; 3]) -> Cell<V> {
+        let (zero, maxc) = (V::splat(0.0), V::splat((edge - 2) as f32));
+        let pl = Planes::of(addr, ix, edge);
+        let mut f = [zero; 3];
+        let mut u = [V::splat_i(0); 3];
+        let mut o = [[V::splat_i(0); 2]; 3];
+        // Written per axis: `Planes::at` takes its axis as a constant.
+        macro_rules! axis {
+            ($a:expr) => {{
+                let c = p[$a].floor().max(zero).min(maxc);
+                f[$a] = p[$a].sub(c);
+                u[$a] = c.to_i();
+                o[$a] = [pl.at::<V, $a>(u[$a]), pl.at::<V, $a>(V::add_i(u[$a], 1))];
+            }};
+        }
+        axis!(0);
+        axis!(1);
+        axis!(2);
+        macro_rules! g {
+            ($x:expr, $y:expr, $z:expr) => {
+                V::gather_voxels::<T>(data, V::add_ii(o[0][$x], V::add_ii(o[1][$y], o[2][$z])))
+            };
+        }
+        let c = [
+            [[g!(0, 0, 0), g!(0, 0, 1)], [g!(0, 1, 0), g!(0, 1, 1)]],
+            [[g!(1, 0, 0), g!(1, 0, 1)], [g!(1, 1, 0), g!(1, 1, 1)]],
+        ];
+        Cell { f, u, o, c }
     }
-    let c00 = lerp(g!(x0, y0z0), g!(x1, y0z0), fx);
-    let c10 = lerp(g!(x0, y1z0), g!(x1, y1z0), fx);
-    let c01 = lerp(g!(x0, y0z1), g!(x1, y0z1), fx);
-    let c11 = lerp(g!(x0, y1z1), g!(x1, y1z1), fx);
-    lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz)
+
+    /// The trilinear sample: lerps along x, then y, then z, fused.
+    ///
+    /// # Safety
+    /// `V`'s instruction set is present.
+    #[inline(always)]
+    pub unsafe fn value(&self) -> V {
+        let (c, [fx, fy, fz]) = (&self.c, self.f);
+        let c00 = lerp(c[0][0][0], c[1][0][0], fx);
+        let c10 = lerp(c[0][1][0], c[1][1][0], fx);
+        let c01 = lerp(c[0][0][1], c[1][0][1], fx);
+        let c11 = lerp(c[0][1][1], c[1][1][1], fx);
+        lerp(lerp(c00, c10, fy), lerp(c01, c11, fy), fz)
+    }
+
+    /// The interpolant one voxel each side of the sample along each axis `a`: `[T(p - e_a),
+    /// T(p + e_a)]` (`T` as [`Cell::value`], up to rounding: the six samples share this cell's
+    /// fractions), from the 24 voxels of the planes `u - 1` and `u + 2` around the cell and its
+    /// corners, instead of six samples' 48. The central difference is their difference. Side
+    /// `T(p - e_a)` is meaningful where `p[a] >= 1`, `T(p + e_a)` where `p[a] <= B - 2` (the
+    /// neighbour inside the brick); elsewhere it is some value of the brick's voxels (the planes
+    /// clamp to `[0, B-1]`, so every read stays inside it).
+    ///
+    /// # Safety
+    /// As [`trilinear`], with the `data`, `addr`, `ix` and `edge` of [`Cell::at`].
+    #[inline(always)]
+    pub unsafe fn sides<T: Voxel>(&self, data: &[T], addr: Addr, ix: &BrickIndexer, edge: usize) -> [[V; 2]; 3] {
+        let pl = Planes::of(addr, ix, edge);
+        let (zero_i, top) = (V::splat_i(0), V::splat_i(edge as i32 - 1));
+        let [fx, fy, fz] = self.f;
+        // The outer planes u - 1 and u + 2 per axis, clamped to [0, B-1] (u is in [0, B-2]).
+        let mut out = [[zero_i; 2]; 3];
+        macro_rules! axis {
+            ($a:expr) => {{
+                let u = self.u[$a];
+                out[$a] = [
+                    pl.at::<V, $a>(V::max_ii(V::add_i(u, -1), zero_i)),
+                    pl.at::<V, $a>(V::min_ii(V::add_i(u, 2), top)),
+                ];
+            }};
+        }
+        axis!(0);
+        axis!(1);
+        axis!(2);
+        let (o, c) = (&self.o, &self.c);
+        macro_rules! g {
+            ($x:expr, $y:expr, $z:expr) => {
+                V::gather_voxels::<T>(data, V::add_ii($x, V::add_ii($y, $z)))
+            };
+        }
+        // Along one axis, the lerps at the planes (u - 1, u) and (u + 1, u + 2): the two sides.
+        macro_rules! sides {
+            ($v0:expr, $v1:expr, $v2:expr, $v3:expr, $t:expr) => {
+                [lerp($v0, $v1, $t), lerp($v2, $v3, $t)]
+            };
+        }
+        // Bilinear over the other two axes, both sides.
+        macro_rules! bil {
+            ($s00:expr, $s10:expr, $s01:expr, $s11:expr, $u:expr, $v:expr) => {{
+                let (a, b, c, d) = ($s00, $s10, $s01, $s11);
+                [
+                    lerp(lerp(a[0], b[0], $u), lerp(c[0], d[0], $u), $v),
+                    lerp(lerp(a[1], b[1], $u), lerp(c[1], d[1], $u), $v),
+                ]
+            }};
+        }
+        macro_rules! sx {
+            ($j:expr, $k:expr) => {
+                sides!(
+                    g!(out[0][0], o[1][$j], o[2][$k]),
+                    c[0][$j][$k],
+                    c[1][$j][$k],
+                    g!(out[0][1], o[1][$j], o[2][$k]),
+                    fx
+                )
+            };
+        }
+        macro_rules! sy {
+            ($i:expr, $k:expr) => {
+                sides!(
+                    g!(o[0][$i], out[1][0], o[2][$k]),
+                    c[$i][0][$k],
+                    c[$i][1][$k],
+                    g!(o[0][$i], out[1][1], o[2][$k]),
+                    fy
+                )
+            };
+        }
+        macro_rules! sz {
+            ($i:expr, $j:expr) => {
+                sides!(
+                    g!(o[0][$i], o[1][$j], out[2][0]),
+                    c[$i][$j][0],
+                    c[$i][$j][1],
+                    g!(o[0][$i], o[1][$j], out[2][1]),
+                    fz
+                )
+            };
+        }
+        [
+            bil!(sx!(0, 0), sx!(1, 0), sx!(0, 1), sx!(1, 1), fy, fz),
+            bil!(sy!(0, 0), sy!(1, 0), sy!(0, 1), sy!(1, 1), fx, fz),
+            bil!(sz!(0, 0), sz!(1, 0), sz!(0, 1), sz!(1, 1), fx, fy),
+        ]
+    }
+}
+
+/// The array offset of a voxel plane of a brick, per axis: the one place the vector code forms
+/// offsets from a layout.
+#[derive(Clone, Copy)]
+struct Planes {
+    morton: bool,
+    /// Last index per axis (an edge brick's corners clamp to its last valid voxel), and stride.
+    last: [i32; 3],
+    stride: [i32; 3],
+}
+
+impl Planes {
+    #[inline(always)]
+    fn of(addr: Addr, ix: &BrickIndexer, edge: usize) -> Planes {
+        let e = match addr {
+            Addr::Extent => ix.extent().map(|v| v as i32),
+            Addr::Morton | Addr::Linear => [edge as i32; 3],
+        };
+        Planes {
+            morton: addr == Addr::Morton,
+            last: e.map(|v| v - 1),
+            stride: [1, e[0], e[0] * e[1]],
+        }
+    }
+
+    /// Offset of plane `u` (each lane in `[0, B-1]`) along axis `A`. Morton: the index's bits
+    /// spread to every third bit; row-major: the index (clamped to the extent) times the stride.
+    #[inline(always)]
+    unsafe fn at<V: Lanes, const A: usize>(&self, u: V::I) -> V::I {
+        if self.morton {
+            let s = spread::<V>(u);
+            match A {
+                0 => s,
+                1 => V::shl_i::<1>(s),
+                _ => V::shl_i::<2>(s),
+            }
+        } else {
+            let u = V::min_ii(u, V::splat_i(self.last[A]));
+            if A == 0 {
+                u
+            } else {
+                V::mul_ii(u, V::splat_i(self.stride[A]))
+            }
+        }
+    }
 }
 
 mod x86 {
@@ -313,6 +463,14 @@ mod x86 {
             V16(_mm512_mul_ps(self.0, o.0))
         }
         #[inline(always)]
+        unsafe fn div(self, o: Self) -> Self {
+            V16(_mm512_div_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn sqrt(self) -> Self {
+            V16(_mm512_sqrt_ps(self.0))
+        }
+        #[inline(always)]
         unsafe fn fma(self, b: Self, c: Self) -> Self {
             V16(_mm512_fmadd_ps(self.0, b.0, c.0))
         }
@@ -394,6 +552,10 @@ mod x86 {
         #[inline(always)]
         unsafe fn min_ii(a: __m512i, b: __m512i) -> __m512i {
             _mm512_min_epi32(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max_ii(a: __m512i, b: __m512i) -> __m512i {
+            _mm512_max_epi32(a, b)
         }
         #[inline(always)]
         unsafe fn and_ii(a: __m512i, b: __m512i) -> __m512i {
@@ -479,6 +641,14 @@ mod x86 {
             V8(_mm256_mul_ps(self.0, o.0))
         }
         #[inline(always)]
+        unsafe fn div(self, o: Self) -> Self {
+            V8(_mm256_div_ps(self.0, o.0))
+        }
+        #[inline(always)]
+        unsafe fn sqrt(self) -> Self {
+            V8(_mm256_sqrt_ps(self.0))
+        }
+        #[inline(always)]
         unsafe fn fma(self, b: Self, c: Self) -> Self {
             V8(_mm256_fmadd_ps(self.0, b.0, c.0))
         }
@@ -562,6 +732,10 @@ mod x86 {
         #[inline(always)]
         unsafe fn min_ii(a: __m256i, b: __m256i) -> __m256i {
             _mm256_min_epi32(a, b)
+        }
+        #[inline(always)]
+        unsafe fn max_ii(a: __m256i, b: __m256i) -> __m256i {
+            _mm256_max_epi32(a, b)
         }
         #[inline(always)]
         unsafe fn and_ii(a: __m256i, b: __m256i) -> __m256i {

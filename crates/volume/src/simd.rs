@@ -320,6 +320,136 @@ mod tests {
         }
     }
 
+    /// [`crate::lanes::Cell`] at 16 positions with AVX-512 or (lanes 0..8, then 8..16) AVX2:
+    /// `out[0]` the sample, `out[1 + 2a + k]` side `k` of axis `a`.
+    #[cfg(target_arch = "x86_64")]
+    fn cell_lanes<T: Voxel>(isa: Isa, data: &[T], ix: &BrickIndexer, p: &[[f32; 16]; 3]) -> [[f32; 16]; 7] {
+        use crate::lanes::{Cell, Lanes, V16, V8};
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,bmi1,bmi2")]
+        unsafe fn run16<T: Voxel>(data: &[T], ix: &BrickIndexer, p: &[[f32; 16]; 3], out: &mut [[f32; 16]; 7]) {
+            let e = ix.edge() as usize;
+            let q = [
+                V16::load(p[0].as_ptr()),
+                V16::load(p[1].as_ptr()),
+                V16::load(p[2].as_ptr()),
+            ];
+            let c = Cell::<V16>::at::<T>(data, Addr::of(ix), ix, e, q);
+            c.value().store(out[0].as_mut_ptr());
+            for (a, sides) in c.sides::<T>(data, Addr::of(ix), ix, e).iter().enumerate() {
+                sides[0].store(out[1 + 2 * a].as_mut_ptr());
+                sides[1].store(out[2 + 2 * a].as_mut_ptr());
+            }
+        }
+        #[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+        unsafe fn run8<T: Voxel>(data: &[T], ix: &BrickIndexer, p: &[[f32; 16]; 3], out: &mut [[f32; 16]; 7]) {
+            let e = ix.edge() as usize;
+            for b in [0, 8] {
+                let q = [
+                    V8::load(p[0].as_ptr().add(b)),
+                    V8::load(p[1].as_ptr().add(b)),
+                    V8::load(p[2].as_ptr().add(b)),
+                ];
+                let c = Cell::<V8>::at::<T>(data, Addr::of(ix), ix, e, q);
+                c.value().store(out[0].as_mut_ptr().add(b));
+                for (a, sides) in c.sides::<T>(data, Addr::of(ix), ix, e).iter().enumerate() {
+                    sides[0].store(out[1 + 2 * a].as_mut_ptr().add(b));
+                    sides[1].store(out[2 + 2 * a].as_mut_ptr().add(b));
+                }
+            }
+        }
+        let mut out = [[0f32; 16]; 7];
+        assert!(isa.supported() && brick_fits(data, ix, ix.edge() as usize));
+        // SAFETY: the instruction set was detected and the brick fits (asserted just above); AVX2
+        // is never asked for u32 voxels (the caller's loop).
+        unsafe {
+            match isa {
+                Isa::Avx512 => run16::<T>(data, ix, p, &mut out),
+                _ => run8::<T>(data, ix, p, &mut out),
+            }
+        }
+        out
+    }
+
+    /// Issue 19: the shaded kernel's cell (sample and gradient sides) against scalar samples,
+    /// on full and edge bricks of every layout, wherever a side is meaningful.
+    #[cfg(target_arch = "x86_64")]
+    fn check_cell<T: Voxel>(edge: usize, extent: [u32; 3], layout: Layout, seed: u64, make: impl Fn(u64) -> T) {
+        let ix = BrickIndexer::with_extent(edge as u32, layout, extent);
+        let mut s = seed;
+        let data: Vec<T> = (0..ix.voxels())
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                make(s >> 33)
+            })
+            .collect();
+        if std::mem::size_of_val(data.as_slice()) < 4 {
+            return;
+        }
+        let scale = data.iter().map(|v| v.to_f32().abs()).fold(1.0f32, f32::max);
+        let m = (edge - 1) as f32;
+        for isa in [Isa::Avx2, Isa::Avx512] {
+            if !isa.supported() || (isa == Isa::Avx2 && T::DTYPE == DType::U32) {
+                continue;
+            }
+            for _ in 0..32 {
+                let mut p = [[0f32; 16]; 3];
+                for lane in 0..16 {
+                    for pa in p.iter_mut() {
+                        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        // Whole coordinates too (the clamped planes at 0, 1, B-2 and B-1).
+                        pa[lane] = if (s >> 60) < 3 {
+                            [0.0, 1.0, m - 1.0, m][(s >> 20) as usize % 4]
+                        } else {
+                            ((s >> 24) & 0xffff) as f32 / 65535.0 * m
+                        };
+                    }
+                }
+                let out = cell_lanes::<T>(isa, &data, &ix, &p);
+                for i in 0..16 {
+                    let q = [p[0][i], p[1][i], p[2][i]];
+                    let want = sample_brick(&data, &ix, edge, q);
+                    let tol = 2e-6 * scale;
+                    assert!(
+                        (out[0][i] - want).abs() <= tol,
+                        "{isa:?} value at {q:?}: {} vs {want}",
+                        out[0][i]
+                    );
+                    for a in 0..3 {
+                        for (k, side) in [-1.0f32, 1.0].into_iter().enumerate() {
+                            let mut qn = q;
+                            qn[a] += side;
+                            if !(0.0..=m).contains(&qn[a]) {
+                                continue;
+                            }
+                            let want = sample_brick(&data, &ix, edge, qn);
+                            let got = out[1 + 2 * a + k][i];
+                            assert!(
+                                (got - want).abs() <= tol,
+                                "{isa:?} {:?} {extent:?} {layout:?} axis {a} side {side} at {q:?}: {got} vs {want}",
+                                T::DTYPE
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn cell_sides_match_scalar_samples() {
+        report_missing();
+        for layout in [Layout::Morton, Layout::Linear] {
+            for extent in [[32, 32, 32], [32, 32, 3], [1, 7, 32], [2, 2, 2], [31, 2, 17]] {
+                check_cell::<u8>(32, extent, layout, 1, |v| v as u8);
+                check_cell::<u16>(32, extent, layout, 3, |v| v as u16);
+                check_cell::<i16>(32, extent, layout, 4, |v| v as i16);
+                check_cell::<u32>(32, extent, layout, 5, |v| v as u32);
+                check_cell::<f32>(32, extent, layout, 6, |v| (v as f32 / 1000.0) - 3000.0);
+            }
+        }
+    }
+
     proptest! {
         #[test]
         fn u16_lanes_match_scalar(seed in any::<u64>(), big in any::<bool>()) {
