@@ -139,8 +139,13 @@ pub fn render(a: Args) -> Result<()> {
                     println!("ranks           {} ({})", mpi.ranks, mpi.scheme);
                     let parts: Vec<String> = mpi.render_s.iter().map(|s| format!("{s:.3}")).collect();
                     println!("part time       {} s by rank", parts.join(", "));
+                    let n: Vec<String> = mpi.samples.iter().map(|n| n.to_string()).collect();
+                    println!("part samples    {} by rank", n.join(", "));
                     let w: Vec<String> = mpi.weights.iter().map(|w| format!("{w:.0}")).collect();
-                    println!("part bricks     {} by rank", w.join(", "));
+                    println!(
+                        "part weight     {} by rank (estimated samples, in bricks)",
+                        w.join(", ")
+                    );
                     println!(
                         "compositing     {:.4} s, {} bytes exchanged",
                         mpi.composite_s, mpi.bytes_exchanged

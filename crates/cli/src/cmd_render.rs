@@ -206,7 +206,7 @@ pub struct ViewArgs {
     /// The isosurface value, in the data's own units (with --mode iso).
     #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
     pub iso: Option<f32>,
-    /// Gradient (Blinn-Phong headlight) shading of DVR samples. Slower than unshaded DVR (about
+    /// Gradient (Blinn-Phong headlight) shading of DVR samples, slower than unshaded DVR (about
     /// 2-3x the CPU time, docs/rendering.md): each visible sample also reads the 24 voxels around
     /// its cell for a central-difference gradient.
     #[arg(long)]

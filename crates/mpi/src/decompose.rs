@@ -37,13 +37,18 @@ pub struct Decomposition {
     tree: Kd,
 }
 
-/// Per level-0 brick (x fastest), the work a frame does there: 1 for a stored brick whose value
-/// range the TF does not make empty and that the crop box keeps, 0.001 otherwise.
-pub fn brick_weights(vol: &TreeVolume, tf: &TransferFunction, settings: &RenderSettings) -> Vec<f64> {
+/// Per level-0 brick (x fastest), the work a frame of `camera` does there, up to a common
+/// factor: for a stored brick whose value range the TF does not make empty and that the crop box
+/// keeps, its share of the frame's samples (`view_share`: its voxels, times the density of rays
+/// at its distance, times the part of it the image sees), scaled so such bricks average 1;
+/// `IDLE_WEIGHT` for every other brick (and for one the image does not see).
+pub fn brick_weights(vol: &TreeVolume, camera: &Camera, tf: &TransferFunction, settings: &RenderSettings) -> Vec<f64> {
     let g = vol.geometry();
     let h = vol.header();
     let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
     let key = |v: f64| (v - range[0]) / (range[1] - range[0]);
+    let to_world = world_from_index(vol);
+    let aspect = settings.width as f64 / settings.height.max(1) as f64;
     let nb = g.level(0).bricks;
     let mut w = Vec::with_capacity((nb[0] * nb[1] * nb[2]) as usize);
     for z in 0..nb[2] {
@@ -57,15 +62,100 @@ pub fn brick_weights(vol: &TreeVolume, tf: &TransferFunction, settings: &RenderS
                     .crop
                     .is_some_and(|[clo, chi]| (0..3).any(|a| (hi[a] as f64) < clo[a] || (lo[a] as f64) > chi[a]));
                 let empty = settings.skip_empty && tf.max_sigma(key(node.range_min), key(node.range_max)) == 0.0;
-                w.push(if node.is_constant() || empty || cropped {
-                    IDLE_WEIGHT
+                let idle = node.is_constant() || empty || cropped;
+                let box_ = [lo.map(|v| v as f64), hi.map(|v| v as f64)];
+                w.push(if idle {
+                    0.0
                 } else {
-                    1.0
+                    view_share(camera, aspect, &to_world, box_)
                 });
             }
         }
     }
-    w
+    let busy: Vec<f64> = w.iter().copied().filter(|&v| v > 0.0).collect();
+    let mean = busy.iter().sum::<f64>() / busy.len().max(1) as f64;
+    w.iter()
+        .map(|&v| if v > 0.0 { v / mean } else { IDLE_WEIGHT })
+        .collect()
+}
+
+/// The samples a frame takes in the level-0 box `[lo, hi]` (index space), up to a factor common
+/// to every box of the frame: a ray takes `chord / step` samples in it, and the rays through it
+/// are its cross-section over the area a pixel covers at its depth, so the samples are its
+/// volume over that area (`depth^2` for perspective, constant for orthographic), times the part
+/// of its projection's bounding rectangle inside the image. Early termination is not modelled.
+/// A box with a corner behind the eye counts whole, at the depth of its nearest face.
+pub(crate) fn view_share(
+    camera: &Camera,
+    aspect: f64,
+    to_world: &impl Fn([f64; 3]) -> [f64; 3],
+    [lo, hi]: [[f64; 3]; 2],
+) -> f64 {
+    let f = camera.frame();
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let t = (camera.fov_deg.to_radians() * 0.5).tan();
+    let dist = dot([0, 1, 2].map(|a| camera.target[a] - camera.eye[a]), f.forward);
+    let (mut u, mut v, mut depth) = (
+        [f64::INFINITY, f64::NEG_INFINITY],
+        [f64::INFINITY, f64::NEG_INFINITY],
+        [f64::INFINITY, 0.0f64],
+    );
+    for corner in 0..8 {
+        let c = [0, 1, 2].map(|a| if corner >> a & 1 == 0 { lo[a] } else { hi[a] });
+        let p = to_world(c);
+        let d = [0, 1, 2].map(|a| p[a] - camera.eye[a]);
+        let (x, y, z) = (dot(d, f.right), dot(d, f.up), dot(d, f.forward));
+        depth = [depth[0].min(z), depth[1].max(z)];
+        // Image coordinates in [-1, 1] at this corner's depth (the target plane's, orthographic).
+        let s = match camera.projection {
+            Projection::Perspective => z,
+            Projection::Orthographic => dist,
+        };
+        if s > 1e-12 {
+            u = [u[0].min(x / (s * t * aspect)), u[1].max(x / (s * t * aspect))];
+            v = [v[0].min(y / (s * t)), v[1].max(y / (s * t))];
+        }
+    }
+    // A volume one voxel thin on an axis has bricks of no thickness there: all alike.
+    let voxels: f64 = (0..3).map(|a| (hi[a] - lo[a]).max(1e-6)).product();
+    let behind = depth[0] <= 1e-12 && camera.projection == Projection::Perspective;
+    let seen = if behind {
+        1.0
+    } else {
+        let part = |r: [f64; 2]| (r[1].min(1.0) - r[0].max(-1.0)).max(0.0) / (r[1] - r[0]).max(1e-12);
+        part(u) * part(v)
+    };
+    match camera.projection {
+        Projection::Perspective => {
+            let mid = if behind {
+                depth[1].max(1e-6) * 0.5
+            } else {
+                (depth[0] + depth[1]) * 0.5
+            };
+            voxels * seen / (mid * mid)
+        }
+        Projection::Orthographic => voxels * seen,
+    }
+}
+
+/// The index-to-world map of a volume (DESIGN.md: world = (index * spacing - E/2) / max(E)).
+pub(crate) fn world_from_index(vol: &TreeVolume) -> impl Fn([f64; 3]) -> [f64; 3] {
+    let (extent, max, spacing) = world_axes(vol);
+    move |i| std::array::from_fn(|a| (i[a] * spacing[a] - extent[a] / 2.0) / max)
+}
+
+/// The world-to-index map of a volume, the inverse of [`world_from_index`].
+pub(crate) fn index_from_world(vol: &TreeVolume) -> impl Fn([f64; 3]) -> [f64; 3] {
+    let (extent, max, spacing) = world_axes(vol);
+    move |w| std::array::from_fn(|a| (w[a] * max + extent[a] / 2.0) / spacing[a])
+}
+
+/// The volume's world extent `E` per axis, `max(E)` and its spacing.
+fn world_axes(vol: &TreeVolume) -> ([f64; 3], f64, [f64; 3]) {
+    let h = vol.header();
+    let extent: [f64; 3] = std::array::from_fn(|a| (h.dims[a].saturating_sub(1)) as f64 * h.spacing[a]);
+    let max = extent.iter().cloned().fold(0.0, f64::max).max(1e-300);
+    (extent, max, h.spacing)
 }
 
 impl Decomposition {
@@ -170,12 +260,10 @@ impl Cutter<'_> {
             return Kd::Leaf(first);
         }
         let below_ranks = ranks / 2;
-        // The longest axis (in voxels) that still has two bricks to cut between.
-        let axis = (0..3).filter(|&a| hi[a] - lo[a] >= 2).max_by(|&a, &b| {
-            let (ea, eb) = ((hi[a] - lo[a]) * self.cells, (hi[b] - lo[b]) * self.cells);
-            ea.cmp(&eb).then(b.cmp(&a))
-        });
-        let Some(axis) = axis else {
+        // Axes that still have two bricks to cut between, longest first (in voxels).
+        let mut axes: Vec<usize> = (0..3).filter(|&a| hi[a] - lo[a] >= 2).collect();
+        axes.sort_by(|&a, &b| (hi[b] - lo[b]).cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
+        if axes.is_empty() {
             // One brick left: the first rank takes it, the others get nothing.
             let kd = self.split(lo, hi, first, 1, boxes, weights);
             weights[first + 1..first + ranks].fill(0.0);
@@ -185,28 +273,32 @@ impl Cutter<'_> {
                 below: Box::new(kd),
                 above: Box::new(Kd::Leaf(r)),
             });
-        };
-        // Weight per slab along the axis, then the cut nearest the wanted share.
-        let slabs: Vec<f64> = (lo[axis]..hi[axis])
-            .map(|c| {
-                let (mut a, mut b) = (lo, hi);
-                a[axis] = c;
-                b[axis] = c + 1;
-                self.weight(a, b)
-            })
-            .collect();
-        let total: f64 = slabs.iter().sum();
-        let want = total * below_ranks as f64 / ranks as f64;
-        let mut best = (f64::INFINITY, lo[axis] + 1);
-        let mut acc = 0.0;
-        for (i, s) in slabs.iter().enumerate().take(slabs.len() - 1) {
-            acc += s;
-            let miss = (acc - want).abs();
-            if miss < best.0 {
-                best = (miss, lo[axis] + i as u64 + 1);
+        }
+        // On each axis, the weight per slab and the brick boundary nearest the wanted share; the
+        // axis whose cut misses it least wins (the longest of those that miss alike: a coarse
+        // grid cuts better across than along).
+        let mut best: Option<(f64, usize, u64)> = None;
+        for &axis in &axes {
+            let slabs: Vec<f64> = (lo[axis]..hi[axis])
+                .map(|c| {
+                    let (mut a, mut b) = (lo, hi);
+                    a[axis] = c;
+                    b[axis] = c + 1;
+                    self.weight(a, b)
+                })
+                .collect();
+            let total: f64 = slabs.iter().sum();
+            let want = total * below_ranks as f64 / ranks as f64;
+            let mut acc = 0.0;
+            for (i, s) in slabs.iter().enumerate().take(slabs.len() - 1) {
+                acc += s;
+                let miss = (acc - want).abs() / total.max(1e-300);
+                if best.is_none_or(|(m, _, _)| miss < m - 1e-9) {
+                    best = Some((miss, axis, lo[axis] + i as u64 + 1));
+                }
             }
         }
-        let c = best.1;
+        let (_, axis, c) = best.expect("an axis with two bricks");
         let (mut below_hi, mut above_lo) = (hi, lo);
         below_hi[axis] = c;
         above_lo[axis] = c;
@@ -266,6 +358,47 @@ mod tests {
         let d = Decomposition::new([121, 16, 16], 16, [8, 1, 1], &w, 2);
         assert_eq!(d.boxes[0].unwrap()[1][0], 15.0);
         assert!(d.weights[0] > 0.99 && d.weights[1] > 0.99);
+    }
+
+    /// A brick's share of a frame's samples (issue 18): volume over the squared depth for
+    /// perspective, volume alone for orthographic, nothing outside the image.
+    #[test]
+    fn view_share_follows_depth_and_the_image() {
+        let ident = |p: [f64; 3]| p;
+        let mut cam = Camera {
+            eye: [-3.0, 0.0, 0.0],
+            target: [0.0; 3],
+            up: [0.0, 0.0, 1.0],
+            fov_deg: 35.0,
+            projection: Projection::Perspective,
+        };
+        let near = [[-1.0, -0.05, -0.05], [-0.9, 0.05, 0.05]];
+        let far = [[0.9, -0.05, -0.05], [1.0, 0.05, 0.05]];
+        let aside = [[0.0, 10.0, -0.05], [0.1, 10.1, 0.05]];
+        let (a, b) = (view_share(&cam, 1.0, &ident, near), view_share(&cam, 1.0, &ident, far));
+        let want = (3.95f64 / 2.05).powi(2);
+        assert!(
+            (a / b / want - 1.0).abs() < 0.01,
+            "near / far = {} (want {want})",
+            a / b
+        );
+        assert_eq!(view_share(&cam, 1.0, &ident, aside), 0.0);
+        // Twice the volume, twice the share.
+        let wide = [[-1.0, -0.05, -0.05], [-0.8, 0.05, 0.05]];
+        assert!(view_share(&cam, 1.0, &ident, wide) > 1.9 * a);
+        // Half of a box beyond the image's right edge counts half.
+        let tan = (17.5f64).to_radians().tan();
+        let edge = [[-0.05, -tan * 3.0 - 0.05, -0.05], [0.05, -tan * 3.0 + 0.05, 0.05]];
+        let centre = [[-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]];
+        let half = view_share(&cam, 1.0, &ident, edge) / view_share(&cam, 1.0, &ident, centre);
+        assert!((half - 0.5).abs() < 0.05, "{half}");
+        // A box around the eye counts, finitely.
+        let around = view_share(&cam, 1.0, &ident, [[-3.1, -0.1, -0.1], [-2.9, 0.1, 0.1]]);
+        assert!(around.is_finite() && around > 0.0);
+        cam.projection = Projection::Orthographic;
+        let (a, b) = (view_share(&cam, 1.0, &ident, near), view_share(&cam, 1.0, &ident, far));
+        assert!((a / b - 1.0).abs() < 1e-9);
+        assert_eq!(view_share(&cam, 1.0, &ident, aside), 0.0);
     }
 
     #[test]

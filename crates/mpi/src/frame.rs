@@ -2,7 +2,7 @@
 //! gather of the image and the stats at rank 0.
 
 use crate::composite::{self, composite, decode, encode, final_region};
-use crate::decompose::{brick_weights, Decomposition};
+use crate::decompose::{brick_weights, index_from_world, Decomposition};
 use crate::error::MpiError;
 use crate::transport::{tag, Transport};
 use std::time::Instant;
@@ -21,8 +21,10 @@ pub struct MpiStats {
     pub scheme: String,
     /// Per rank: the wall time of its part.
     pub render_s: Vec<f64>,
-    /// Per rank: the work weight of its box (stored bricks the view reaches, see
-    /// [`brick_weights`]).
+    /// Per rank: the samples its part took (the balance, without the timing noise).
+    pub samples: Vec<u64>,
+    /// Per rank: the work weight of its box (the samples the view takes in its stored bricks,
+    /// estimated: see [`brick_weights`]).
     pub weights: Vec<f64>,
     /// Rank 0's wall time from its part being done to the whole image: the compositing rounds,
     /// the gather and the 8-bit conversion (waiting for slower ranks included).
@@ -158,15 +160,6 @@ fn fail<T: Transport>(t: &T, message: String) -> MpiError {
     MpiError::Local(message)
 }
 
-/// The world-to-index map of a volume (DESIGN.md: world = (index * spacing - E/2) / max(E)).
-fn index_from_world(vol: &TreeVolume) -> impl Fn([f64; 3]) -> [f64; 3] {
-    let h = vol.header();
-    let extent: [f64; 3] = std::array::from_fn(|a| (h.dims[a].saturating_sub(1)) as f64 * h.spacing[a]);
-    let max = extent.iter().cloned().fold(0.0, f64::max).max(1e-300);
-    let spacing = h.spacing;
-    move |w| std::array::from_fn(|a| (w[a] * max + extent[a] / 2.0) / spacing[a])
-}
-
 /// Render one frame on every rank of `t`: each rank opens the dataset with `open` (a failure is
 /// reported by rank 0 as that rank's error), renders its box of the [`Decomposition`], and the
 /// parts are composited in visibility order. Rank 0 gets the image, the stats summed over the
@@ -236,7 +229,7 @@ pub fn render<T: Transport>(
     let vol = vol.map_err(MpiError::Local)?;
     // Every rank cuts the same boxes from the same data: no message needed.
     let g = vol.geometry();
-    let weights = brick_weights(&vol, tf, settings);
+    let weights = brick_weights(&vol, camera, tf, settings);
     let dec = Decomposition::new(g.dims(), g.brick(), g.level(0).bricks, &weights, n);
     let order = dec.visibility_order(camera, index_from_world(&vol));
     let part_start = Instant::now();
@@ -291,6 +284,7 @@ pub fn render<T: Transport>(
         ranks: n,
         scheme: composite::scheme(n),
         render_s: all.iter().map(|v| v[0]).collect(),
+        samples: all.iter().map(|v| v[2] as u64).collect(),
         weights: dec.weights.clone(),
         composite_s: composite_start.elapsed().as_secs_f64(),
         bytes_exchanged: bytes_sent,
