@@ -72,8 +72,11 @@ pub fn brick_weights(vol: &TreeVolume, camera: &Camera, tf: &TransferFunction, s
             }
         }
     }
-    let busy: Vec<f64> = w.iter().copied().filter(|&v| v > 0.0).collect();
-    let mean = busy.iter().sum::<f64>() / busy.len().max(1) as f64;
+    let (sum, busy) = w
+        .iter()
+        .filter(|&&v| v > 0.0)
+        .fold((0.0, 0usize), |(s, n), &v| (s + v, n + 1));
+    let mean = sum / busy.max(1) as f64;
     w.iter()
         .map(|&v| if v > 0.0 { v / mean } else { IDLE_WEIGHT })
         .collect()

@@ -18,7 +18,7 @@
 use crate::gradient::WorldAxes;
 use crate::packet::{composite, grid, Packet};
 use crate::settings::Shading;
-use crate::shade::gradient_axis_near;
+use crate::shade::gradient_axis;
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
 use crate::transfer::{TfTables, COLOR_SCALE, POINT_TABLE_SIZE, PREINT_TABLE_SIZE};
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_imports))]
@@ -879,7 +879,7 @@ impl<V: Lanes, T: Voxel, const W: usize> StepHook<V, BrickVec<'_, V, T>> for Sha
             g[a] = sides[a][1].sub(sides[a][0]).mul(inv);
         }
         // Components of lit lanes whose neighbours leave the brick (or of a NaN position):
-        // `gradient_axis_near`, one lane and axis at a time.
+        // `gradient_axis`, one lane and axis at a time.
         let top = V::splat(s.edge as f32 - 2.0);
         let mut near = [0u64; 3];
         for a in 0..3 {
@@ -903,7 +903,7 @@ impl<V: Lanes, T: Voxel, const W: usize> StepHook<V, BrickVec<'_, V, T>> for Sha
                     let p = std::array::from_fn(|b| self.o[b][i] + ts[i] * self.d[b][i]);
                     let qi = [qa[0][i], qa[1][i], qa[2][i]];
                     let inside = [lo[a][i], hi[a][i]];
-                    ga[a][i] = gradient_axis_near::<T>(sa.vol, s.edge as f32, sa.level, qi, p, a, |k| inside[k]);
+                    ga[a][i] = gradient_axis::<T>(sa.vol, s.edge as f32, sa.level, qi, p, a, |k| inside[k]);
                 }
             }
             g = [

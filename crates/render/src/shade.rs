@@ -17,9 +17,8 @@ use voxcast_volume::TreeVolume;
 
 pub use crate::settings::{Shading, GRADIENT_OPACITY_REF};
 
-/// [`crate::gradient::gradient_at`], each component read from the brick `s` when both its
-/// neighbours of brick-local point `q` lie inside it (the common case), else by
-/// [`gradient_axis_near`].
+/// [`crate::gradient::gradient_at`] at brick-local point `q` (level-0 `p`) of the brick `s`:
+/// per component, [`gradient_axis`] with the neighbours inside the brick sampled from it.
 #[inline]
 fn gradient_in<T: Voxel>(
     vol: &TreeVolume,
@@ -29,29 +28,21 @@ fn gradient_in<T: Voxel>(
     q: [f32; 3],
     p: [f32; 3],
 ) -> [f32; 3] {
-    let inv = 1.0 / (2 * (1u64 << l)) as f32;
     std::array::from_fn(|a| {
-        if q[a] >= 1.0 && q[a] <= edge - 2.0 {
-            let (mut lo, mut hi) = (q, q);
-            lo[a] -= 1.0;
-            hi[a] += 1.0;
-            (s.sample(hi) - s.sample(lo)) * inv
-        } else {
-            gradient_axis_near::<T>(vol, edge, l, q, p, a, |k| {
-                let mut qn = q;
-                qn[a] += if k == 0 { -1.0 } else { 1.0 };
-                s.sample(qn)
-            })
-        }
+        gradient_axis::<T>(vol, edge, l, q, p, a, |k| {
+            let mut qn = q;
+            qn[a] += if k == 0 { -1.0 } else { 1.0 };
+            s.sample(qn)
+        })
     })
 }
 
-/// Gradient component `a` at a sample whose neighbour along `a` (or both, in a brick of under
-/// three voxels, or a NaN position) leaves its brick: that neighbour through the level sampler
-/// (which finds the next brick), one still inside from `inside(side)` (0: the lower neighbour,
-/// 1: the upper, sampled in the brick). `q` is the brick-local point, `p` the same point at level 0.
+/// Gradient component `a` by central differences at brick-local point `q` (level-0 `p`): each
+/// neighbour inside the brick from `inside(side)` (0: the lower neighbour, 1: the upper), one
+/// across a brick face (or both, in a brick of under three voxels, or at a NaN position) through
+/// the level sampler, which finds the next brick.
 #[inline]
-pub(crate) fn gradient_axis_near<T: Voxel>(
+pub(crate) fn gradient_axis<T: Voxel>(
     vol: &TreeVolume,
     edge: f32,
     l: usize,
