@@ -359,12 +359,13 @@ mod tests {
         }
         let mut out = [[0f32; 16]; 7];
         assert!(isa.supported() && brick_fits(data, ix, ix.edge() as usize));
-        // SAFETY: the instruction set was detected and the brick fits (asserted just above); AVX2
-        // is never asked for u32 voxels (the caller's loop).
+        // SAFETY: the instruction set was detected and the brick fits (asserted just above);
+        // AVX2 only for voxels other than u32 (the match guard).
         unsafe {
             match isa {
                 Isa::Avx512 => run16::<T>(data, ix, p, &mut out),
-                _ => run8::<T>(data, ix, p, &mut out),
+                Isa::Avx2 if T::DTYPE != DType::U32 => run8::<T>(data, ix, p, &mut out),
+                _ => panic!("no {isa:?} cell kernel for {:?}", T::DTYPE),
             }
         }
         out
