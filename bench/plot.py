@@ -249,6 +249,55 @@ def main(d=None):
         fig.tight_layout()
         fig.savefig(IMG / "memory.png", dpi=90)
 
+    for kind in ["ct", "em"]:
+        th = load(d, f"thesis-{kind}")
+        if th and th.get("orbits"):
+            thesis_figure(th, kind, plt)
+
+
+def thesis_figure(th, kind, plt):
+    """#15 item 6: the thesis's method (10 frames turning, 256x256, ~500 samples per ray) on a
+    volume larger than RAM: one row per orbit, and time against PSNR for each rule."""
+    orbits = th["orbits"]
+    lossless = {k: v for k, v in orbits.items() if k.endswith(" lossless")}
+    best = {m: min(v[m]["time_s"] for v in lossless.values() if m in v) for m in ["cold", "warm"]
+            if any(m in v for v in lossless.values())}
+    print(f"\n### Thesis method, {kind} {'x'.join(map(str, th['dims']))} (step {th['step']})\n")
+    rows = []
+    for key, o in orbits.items():
+        c, w = o["cold"], o.get("warm")
+        rows.append([key, f"{o['psnr']:.1f} (min {o['psnr_min']:.1f})" if "psnr" in o else "-",
+                     f"{o['psnr_vs_ss']:.1f}" if "psnr_vs_ss" in o else "-",
+                     f"{c['samples'] / 1e6:.1f}", f"{c['bytes_touched'] / 2**30:.2f}",
+                     f"{o['working_set_bytes'] / 2**30:.2f}", f"{c['time_s']:.1f}",
+                     f"{w['time_s']:.1f}" if w else "-",
+                     f"{best['cold'] / c['time_s']:.2f}x" if "cold" in best else "-",
+                     f"{best['warm'] / w['time_s']:.2f}x" if w and "warm" in best else "-"])
+    print(table(["orbit", "dB vs lossless", "dB vs 4x4", "M samples", "GiB touched", "working set GiB",
+                 "cold s", "warm s", "vs best lossless, cold", "warm"], rows))
+    if not plt:
+        return
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    groups = {"both (default)": "both", "opacity (thesis)": "opacity", "footprint": "footprint",
+              "uniform level": "level"}
+    for a, mode in zip(ax, ["cold", "warm"]):
+        for name, word in groups.items():
+            pts = sorted((o["psnr"], o[mode]["time_s"]) for k, o in orbits.items()
+                         if f" {word} " in f" {k} " and "psnr" in o and mode in o and o["psnr"] != float("inf"))
+            if pts:
+                a.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=name)
+        for k, o in lossless.items():
+            if mode in o:
+                a.axhline(o[mode]["time_s"], lw=0.8, ls="--", color="gray")
+        a.axvline(45, lw=0.8, color="red")
+        a.set_yscale("log")
+        a.set_xlabel("PSNR against the lossless orbit, dB")
+        a.set_ylabel("10-frame orbit, s")
+        a.set_title(f"{kind}: {mode} (dashed: lossless per brick size)")
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(IMG / f"thesis-{kind}.png", dpi=90)
+
 
 if __name__ == "__main__":
     main(Path(sys.argv[1]) if len(sys.argv) > 1 else None)

@@ -10,6 +10,7 @@ on a speed.
     python3 bench/run.py limits convert ...  # chosen figures
     python3 bench/run.py --large volumes lod # add the larger-than-RAM volume (check df first)
     python3 bench/run.py large large-bricks large-raw large-em   # the runs larger than RAM (25-34 GB each)
+    python3 bench/run.py thesis thesis-em  # the thesis's own LOD method larger than RAM (#15)
     python3 bench/run.py scans               # the real scans (scripts/fetch-real-scans.sh)
     python3 bench/run.py plot RESULTS_DIR    # plots + tables from a results folder
 
@@ -19,6 +20,7 @@ Data lives in --data (default /tmp/voxcast-bench) and is deleted with --clean.
 import argparse
 import datetime
 import json
+import math
 import os
 import platform
 import shutil
@@ -759,11 +761,188 @@ def fig_xl(ctx, kind="ct", tf="bone"):
         shutil.rmtree(ds, ignore_errors=True)
 
 
+def orbit_chord(dims, size, distance, elevation, azimuths):
+    """Mean length, in finest voxels, of the rays that hit the volume box over the orbit's frames
+    (the camera of docs/conventions.md, unit spacing): the step for ~500 samples per ray is
+    this / 500, the thesis's "one average ray represents about 500 samples"."""
+    import math
+    w, h = size
+    ext = [d - 1 for d in dims]
+    m = max(ext)
+    half = [e / m / 2 for e in ext]
+    t = math.tan(math.radians(35.0) / 2)
+    total, hits = 0.0, 0
+    for az in azimuths:
+        a, el = math.radians(az), math.radians(elevation)
+        eye = [distance * math.cos(el) * math.cos(a), distance * math.cos(el) * math.sin(a), distance * math.sin(el)]
+        f = [-c / distance for c in eye]
+        r = [f[1], -f[0], 0.0]
+        rn = math.hypot(r[0], r[1])
+        r = [c / rn for c in r]
+        u = [r[1] * f[2] - r[2] * f[1], r[2] * f[0] - r[0] * f[2], r[0] * f[1] - r[1] * f[0]]
+        for py in range(0, h, 2):
+            v = (1 - 2 * (py + 0.5) / h) * t
+            for px in range(0, w, 2):
+                uu = (2 * (px + 0.5) / w - 1) * t * (w / h)
+                d = [f[i] + uu * r[i] + v * u[i] for i in range(3)]
+                n = math.sqrt(sum(c * c for c in d))
+                t0, t1 = 0.0, float("inf")
+                for i in range(3):
+                    di = d[i] / n
+                    if abs(di) < 1e-12:
+                        if abs(eye[i]) > half[i]:
+                            t1 = -1
+                        continue
+                    a0, a1 = (-half[i] - eye[i]) / di, (half[i] - eye[i]) / di
+                    t0, t1 = max(t0, min(a0, a1)), min(t1, max(a0, a1))
+                if t1 > t0:
+                    total += (t1 - t0) * m
+                    hits += 1
+    return total / max(1, hits)
+
+
+def mse_of(db):
+    return 0.0 if db == float("inf") else 255.0 ** 2 / 10 ** (db / 10)
+
+
+def db_of(mse):
+    return float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
+
+
+THESIS_FRAMES = 10
+THESIS_CASES = [
+    ("both q1", ["--quality", 1]), ("both q0.5", ["--quality", 0.5]), ("both q0.25", ["--quality", 0.25]),
+    ("opacity q1", ["--lod-rule", "opacity", "--quality", 1]),
+    ("opacity q0.5", ["--lod-rule", "opacity", "--quality", 0.5]),
+    ("opacity q0.25", ["--lod-rule", "opacity", "--quality", 0.25]),
+    ("footprint b0", ["--lod-rule", "footprint"]), ("footprint b1", ["--lod-rule", "footprint", "--lod-bias", 1]),
+    ("level 1", ["--level", 1]), ("level 2", ["--level", 2]),
+]
+
+
+def orbit(ctx, ds, base, extra, tag, ref_tag=None, warm=True, warm_limit_s=300):
+    """The thesis's measurement: 10 frames turning about the vertical axis (36 degrees apart),
+    each a new process; `cold` evicts the dataset first and runs the orbit, `warm` runs it again
+    at once (skipped when the cold orbit took over `warm_limit_s`). PSNR per frame against the
+    `ref_tag` orbit's frame at the same azimuth, pooled as the PSNR of the mean squared error."""
+    data_file = Path(ds) / "data.vxd"
+
+    def one_pass():
+        frames = []
+        for k in range(THESIS_FRAMES):
+            img = ctx.data / f"thesis-{tag}-{k}.png"
+            st = render(ds, *base, *extra, "--azimuth", 30 + 36 * k, "-o", img)
+            frames.append({k2: st[k2] for k2 in ("time_s", "samples", "rays", "bytes_touched", "bricks_touched",
+                                                 "mean_level", "prefetch_s", "threads") if k2 in st})
+        return {"frames": frames, "time_s": sum(f["time_s"] for f in frames),
+                "samples": sum(f["samples"] for f in frames), "bytes_touched": sum(f["bytes_touched"] for f in frames)}
+
+    evict(data_file)
+    res = {"cold": one_pass()}
+    res["working_set_bytes"] = resident(data_file)
+    if warm and res["cold"]["time_s"] <= warm_limit_s:
+        res["warm"] = one_pass()
+    if ref_tag:
+        dbs = [psnr(ctx.data / f"thesis-{ref_tag}-{k}.png", ctx.data / f"thesis-{tag}-{k}.png")
+               for k in range(THESIS_FRAMES)]
+        res["psnr_frames"] = dbs
+        res["psnr"] = db_of(sum(mse_of(x) for x in dbs) / len(dbs))
+        res["psnr_min"] = min(dbs)
+    res["load_after"] = os.getloadavg()
+    w = res.get("warm", {}).get("time_s", float("nan"))
+    log(f"  {tag}: cold {res['cold']['time_s']:.1f} s, warm {w:.1f} s, {res['cold']['samples'] / 1e6:.1f} M samples, "
+        f"{res['cold']['bytes_touched'] / 2**30:.2f} GiB touched, working set {res['working_set_bytes'] / 2**30:.2f} GiB"
+        + (f", {res['psnr']:.1f} dB (min {res['psnr_min']:.1f})" if ref_tag else ""))
+    return res
+
+
+def fig_thesis(ctx, kind="ct", tf="bone", bricks=(32, 64, 128)):
+    """Issue 15 item 6, the thesis's own method (chapter 6, "Metodika"): 256x256, 10 frames turning
+    about the vertical axis, the volume filling the view (distance 1.2), the step chosen so the
+    average ray through the box is about 500 samples, all cores, every optimisation on, lossless
+    against near-lossless LOD, each with its fastest brick size, cold and warm; on the volume
+    larger than RAM (2048x2048x3200 u16, 26.8 GB raw). Then ours: 512x512 at the default step,
+    one frame cold and warm, lossless against the defaults. Unbudgeted except the default frame
+    that says so. The raw file is generated, converted once per brick size and deleted."""
+    dims = LARGE
+    name = f"thesis-{kind}"
+    out = ctx.out / f"{name}.json"
+    res = json.loads(out.read_text()) if out.exists() else {"dims": dims, "kind": kind, "tf": tf}
+    size, distance, elevation = (256, 256), 1.2, 20.0
+    if "chord_voxels" not in res:
+        res["chord_voxels"] = orbit_chord(dims, size, distance, elevation, [30 + 36 * k for k in range(THESIS_FRAMES)])
+        res["step"] = round(res["chord_voxels"] / 500, 3)
+        log(f"mean chord {res['chord_voxels']:.0f} voxels: step {res['step']}")
+    step = res["step"]
+    base = ["--size", "256x256", "--tf", tf, "--distance", distance, "--elevation", elevation, "--step", step,
+            "--budget", "none"]
+    sets = {}
+    for b in bricks:
+        ds = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-b{b}.vxc"
+        sets[b] = ds
+        key = f"convert-b{b}"
+        if key not in res:
+            raw = ensure_raw(ctx.data, kind, dims, "u16")
+            evict(raw)
+            res[key] = measure_convert(ds, [raw, "--dims", ",".join(map(str, dims)), "--dtype", "u16", "--brick", b,
+                                            "--no-space-check"], raw.stat().st_size, label=f"{name} b{b}")
+            out.write_text(json.dumps(res, indent=1))
+    raw = ctx.data / f"{kind}-{'x'.join(map(str, dims))}-u16.raw"
+    if raw.exists():
+        raw.unlink()
+    res.setdefault("orbits", {})
+    ss_ds = sets[64] if 64 in sets else next(iter(sets.values()))
+    if ctx.supersample and "lossless ss4" not in res["orbits"]:
+        # What a pixel should show (#15 item 5): lossless, 4 x 4 rays per pixel, cold only.
+        res["orbits"]["lossless ss4"] = orbit(ctx, ss_ds, base, ["--lossless", "--supersample", 4], "ss4", warm=False)
+        out.write_text(json.dumps(res, indent=1))
+    for b, ds in sets.items():
+        cases = [("lossless", ["--lossless"])] + (THESIS_CASES if b == 64 else
+                                                   [c for c in THESIS_CASES if c[0] in ("both q1", "opacity q1")])
+        for label, extra in cases:
+            key = f"b{b} {label}"
+            if key in res["orbits"]:
+                continue
+            res["orbits"][key] = orbit(ctx, ds, base, extra, key.replace(" ", "-"),
+                                       None if label == "lossless" else f"b{b}-lossless",
+                                       warm=label != "lossless" or kind != "em")
+            if "lossless ss4" in res["orbits"]:
+                fr = res["orbits"][key]
+                dbs = [psnr(ctx.data / f"thesis-ss4-{k}.png", ctx.data / f"thesis-{key.replace(' ', '-')}-{k}.png")
+                       for k in range(THESIS_FRAMES)]
+                fr["psnr_vs_ss_frames"] = dbs
+                fr["psnr_vs_ss"] = db_of(sum(mse_of(x) for x in dbs) / len(dbs))
+                log(f"    {key}: {fr['psnr_vs_ss']:.1f} dB against the 4x4 supersampled lossless orbit")
+            out.write_text(json.dumps(res, indent=1))
+    ds = sets[64] if 64 in sets else next(iter(sets.values()))
+    ours = res.setdefault("ours", {})
+    obase = ["--size", "512x512", "--tf", tf, "--distance", distance, "--elevation", elevation]
+    ref = ctx.data / f"{name}-ours-lossless.png"
+    for label, extra in [("lossless", ["--lossless", "--budget", "none"]), ("default, no budget", ["--budget", "none"]),
+                         ("default", [])]:
+        if label in ours:
+            continue
+        img = ctx.data / f"{name}-ours-{label.replace(' ', '').replace(',', '')}.png"
+        if label == "lossless":
+            img = ref
+        fr = frame_pair(ds, obase + extra + ["-o", img], [Path(ds) / "data.vxd"], warm_runs=1)
+        if label != "lossless":
+            fr["psnr"] = psnr(ref, img)
+        ours[label] = fr
+        log(f"  ours {label}: cold {fr['cold']['time_s']:.1f} s, warm {fr['warm']['time_s']:.2f} s"
+            + (f", {fr['psnr']:.1f} dB" if "psnr" in fr else ""))
+        out.write_text(json.dumps(res, indent=1))
+    if not ctx.keep:
+        for ds in sets.values():
+            shutil.rmtree(ds, ignore_errors=True)
+
+
 LARGE = [2048, 2048, 3200]
 
 FIGURES = {"limits": fig_limits, "convert": fig_convert, "bricks": fig_bricks, "volumes": fig_volumes,
            "lod": fig_lod, "lod-rules": fig_lod_rules, "scans": fig_scans, "fidelity": fig_fidelity, "large": fig_large, "large-bricks": fig_large_bricks, "large-raw": fig_large_raw, "prefetch": fig_prefetch, "large-em": fig_large_em, "memory": fig_memory, "xl": fig_xl,
-           "xl-em": lambda ctx: fig_xl(ctx, "em", "em")}
+           "xl-em": lambda ctx: fig_xl(ctx, "em", "em"), "thesis": fig_thesis,
+           "thesis-em": lambda ctx: fig_thesis(ctx, "em", "em", bricks=(64,))}
 
 
 def main():
@@ -777,6 +956,8 @@ def main():
     ap.add_argument("--large", action="store_true", help="add a volume larger than RAM (2048x2048x3200 u16)")
     ap.add_argument("--clean", action="store_true", help="delete --data afterwards")
     ap.add_argument("--keep", action="store_true", help="large: keep the 25 GiB raw file and dataset")
+    ap.add_argument("--supersample", action="store_true",
+                    help="thesis: also a 4x4 supersampled lossless orbit, the reference of what a pixel should show")
     ap.add_argument("--cgroup", help="memory: a cgroup-v1 memory directory to create the limited group in")
     ap.add_argument("--voxcast", type=Path, help="the voxcast binary (default: target/release/voxcast)")
     ap.add_argument("--baseline", type=Path, help="prefetch: an older voxcast binary to compare against")
@@ -797,6 +978,7 @@ def main():
     out = a.out or ROOT / "bench" / "results" / f"{stamp}-{socket.gethostname()}"
     out.mkdir(parents=True, exist_ok=True)
     ctx = argparse.Namespace(data=a.data, out=out, runs=a.runs, size=a.size, keep=a.keep, cgroup=a.cgroup,
+                             supersample=a.supersample,
                              baseline=a.baseline,
                              mid=[int(v) for v in a.mid.split(",")],
                              large_sizes=[[2048, 2048, 3200]] if a.large else [])
@@ -804,7 +986,7 @@ def main():
             "cpu": next((l.split(":")[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "?"),
             "cores": os.cpu_count(), "mem_gib": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30,
             "args": vars(a) | {"data": str(a.data), "out": str(out)}}
-    names = [n for n in FIGURES if n not in ("large", "large-bricks", "large-raw", "prefetch", "large-em", "memory", "xl", "xl-em")] if "all" in a.figures else a.figures
+    names = [n for n in FIGURES if n not in ("large", "large-bricks", "large-raw", "prefetch", "large-em", "memory", "xl", "xl-em", "thesis", "thesis-em")] if "all" in a.figures else a.figures
     # One machine file per run's figures, so a later run does not overwrite an earlier one's record.
     meta_name = "machine.json" if "all" in a.figures else f"machine-{'-'.join(names)}.json"
     (out / meta_name).write_text(json.dumps(meta, indent=1, default=str))

@@ -18,6 +18,11 @@ pub fn convert(_a: crate::cmd_convert::Args) -> Result<()> {
     anyhow::bail!(NO_MPI)
 }
 
+#[cfg(not(feature = "mpi"))]
+pub fn view(_a: crate::cmd_view::Args) -> Result<()> {
+    anyhow::bail!(NO_MPI)
+}
+
 /// An error's cause chain in one line, as main prints it.
 #[cfg(feature = "mpi")]
 fn one_line(e: &anyhow::Error) -> String {
@@ -163,4 +168,203 @@ pub fn render(a: Args) -> Result<()> {
             t.end_job_with(Some(&one_line(&e)))
         }
     }
+}
+
+/// One viewer frame as rank 0 orders it: the page's request, as received, and the pass.
+#[cfg(feature = "mpi")]
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ViewOrder {
+    request: String,
+    scale: f64,
+    is_final: bool,
+    /// `auto`, `none` or a byte count (a refinement frame's budget).
+    budget: String,
+}
+
+/// Render `order` on every rank: each parses the request as the viewer did and takes the same
+/// pass, so every rank holds the same settings without sending them.
+#[cfg(feature = "mpi")]
+fn view_frame<T: voxcast_mpi::Transport>(
+    t: &T,
+    vol: &voxcast_volume::TreeVolume,
+    order: &ViewOrder,
+) -> Result<Option<(voxcast_render::Image, voxcast_render::RenderStats)>> {
+    use voxcast_view::session::{pass_settings, Pass};
+    let levels = vol.geometry().level_count();
+    let job = voxcast_view::protocol::parse_message(&order.request, levels, 1)?;
+    let pass = Pass {
+        scale: order.scale,
+        is_final: order.is_final,
+    };
+    let mut settings = pass_settings(&job.settings, pass);
+    // The page's thread count, like `--threads` of `render --mpi`, is per rank.
+    settings.budget = order.budget.parse().map_err(|e: String| anyhow::anyhow!(e))?;
+    let frame = voxcast_mpi::render_opened(t, Ok(vol), &job.camera, &job.tf, &settings)?;
+    Ok(frame.map(|(img, stats, _)| (img, stats)))
+}
+
+/// Why rank 0 will not send a request to the other ranks (the page shows the line), if it will not.
+#[cfg(feature = "mpi")]
+fn refused(job: &voxcast_view::protocol::Job) -> Option<String> {
+    use voxcast_render::Mode;
+    if matches!(job.settings.mode, Mode::Mip | Mode::MinIp) {
+        return Some(
+            "view --mpi composites DVR and isosurfaces; MIP and MinIP need a maximum across ranks, which it does not do yet: view them without --mpi"
+                .into(),
+        );
+    }
+    (!job.layers.is_empty()).then(|| "view --mpi shows one channel".to_string())
+}
+
+#[cfg(feature = "mpi")]
+const ORDER_FRAME: u8 = b'f';
+#[cfg(feature = "mpi")]
+const ORDER_ALIVE: u8 = b'a';
+#[cfg(feature = "mpi")]
+const ORDER_STOP: u8 = b's';
+
+/// `voxcast view --mpi`: rank 0 serves the page on other threads and, on its main thread (the
+/// only one that calls MPI), sends each frame to every rank and renders its own part; the other
+/// ranks wait for orders. Between frames rank 0 sends a keep-alive every quarter of the timeout,
+/// so a rank that hears nothing for a whole timeout knows rank 0 is gone and ends the job. A
+/// frame that fails on any rank ends the job with one line from rank 0.
+#[cfg(feature = "mpi")]
+pub fn view(a: crate::cmd_view::Args) -> Result<()> {
+    use crate::paths::{self, Input};
+    use anyhow::{bail, Context};
+    use std::sync::mpsc;
+    use std::sync::{Arc, Mutex};
+    use std::time::Duration;
+    use voxcast_mpi::mpi_transport::MpiTransport;
+    use voxcast_mpi::transport::tag;
+    use voxcast_mpi::Transport;
+    use voxcast_volume::{Access, TreeVolume};
+
+    if !(a.mpi_timeout.is_finite() && a.mpi_timeout > 0.0) {
+        bail!("--mpi-timeout {} must be a positive number of seconds", a.mpi_timeout);
+    }
+    let Some(t) = MpiTransport::init_viewer(Duration::from_secs_f64(a.mpi_timeout)) else {
+        bail!("cannot start MPI for the viewer: it is already initialized in this process, or the MPI library has no thread support");
+    };
+    let rank = t.rank();
+    // The same checks on every rank (same arguments); a failure ends the job with one line.
+    let opened = (|| -> Result<TreeVolume> {
+        let what = paths::classify(&a.dataset);
+        if !matches!(what, Input::Dataset) {
+            bail!(
+                "--mpi views datasets: {}",
+                paths::not_a_dataset(&a.dataset, &what, false)
+            );
+        }
+        if !a.overlay.is_empty() {
+            bail!("--mpi shows one dataset; view --overlay without --mpi");
+        }
+        let access = if a.no_mmap { Access::Read } else { Access::Mmap };
+        let vol = TreeVolume::open_with(&a.dataset, access)
+            .with_context(|| format!("cannot open dataset {}", a.dataset.display()))?;
+        if vol.channel_count() > 1 {
+            bail!("--mpi shows single-channel datasets; view several channels without --mpi");
+        }
+        Ok(vol)
+    })();
+    let vol = match opened {
+        Ok(v) => v,
+        Err(e) => t.end_job_with(Some(&one_line(&e))),
+    };
+    let alive_every = t.timeout() / 4;
+    if rank != 0 {
+        loop {
+            let order = match t.exchange(tag::VIEW, Vec::new(), &[0]) {
+                Ok(mut m) => m.remove(0),
+                Err(e) => t.end_job_with(Some(&format!("rank {rank} heard nothing from rank 0: {e}"))),
+            };
+            match order.split_first() {
+                Some((&ORDER_ALIVE, _)) => {}
+                Some((&ORDER_STOP, _)) => return Ok(()),
+                Some((&ORDER_FRAME, body)) => {
+                    let done = serde_json::from_slice::<ViewOrder>(body)
+                        .map_err(anyhow::Error::from)
+                        .and_then(|o| view_frame(&t, &vol, &o));
+                    if let Err(e) = done {
+                        t.end_job_with(Some(&one_line(&e)));
+                    }
+                }
+                _ => t.end_job_with(Some(&format!("rank {rank} got an order it does not know"))),
+            }
+        }
+    }
+    type Reply = mpsc::Sender<Result<(voxcast_render::Image, voxcast_render::RenderStats), String>>;
+    let (orders, inbox) = mpsc::channel::<(ViewOrder, Reply)>();
+    let orders = Mutex::new(orders);
+    let render = move |job: &voxcast_view::protocol::Job,
+                       pass: voxcast_view::session::Pass,
+                       s: &voxcast_render::RenderSettings| {
+        if let Some(why) = refused(job) {
+            return Err(why);
+        }
+        let budget = match s.budget {
+            voxcast_render::Budget::Auto => "auto".to_string(),
+            voxcast_render::Budget::Unlimited => "none".to_string(),
+            voxcast_render::Budget::Bytes(n) => n.to_string(),
+        };
+        let order = ViewOrder {
+            request: job.request.to_string(),
+            scale: pass.scale,
+            is_final: pass.is_final,
+            budget,
+        };
+        let (reply, answer) = mpsc::channel();
+        orders
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .send((order, reply))
+            .map_err(|_| "the MPI frame loop has ended".to_string())?;
+        answer.recv().map_err(|_| "the MPI frame loop has ended".to_string())?
+    };
+    let frames = voxcast_view::FrameSource {
+        render: Arc::new(render),
+        note: format!(
+            "frames: rendered by all {} MPI ranks (sort-last, docs/mpi.md); a frame that fails on any rank ends the job",
+            t.size()
+        ),
+    };
+    let server = std::thread::Builder::new()
+        .name("voxcast-view-mpi".into())
+        .spawn(move || crate::cmd_view::serve(a, Some(frames)))
+        .context("cannot start the viewer's thread")?;
+    let everyone = |what: Vec<u8>| (1..t.size()).map(|r| (r, what.clone())).collect::<Vec<_>>();
+    loop {
+        match inbox.recv_timeout(alive_every) {
+            Ok((order, reply)) => {
+                let mut msg = vec![ORDER_FRAME];
+                msg.extend(serde_json::to_vec(&order)?);
+                if let Err(e) = t.exchange(tag::VIEW, everyone(msg), &[]) {
+                    t.end_job(&e);
+                }
+                match view_frame(&t, &vol, &order) {
+                    Ok(frame) => {
+                        let _ = reply.send(frame.ok_or_else(|| "rank 0 got no image".to_string()));
+                    }
+                    Err(e) => t.end_job_with(Some(&one_line(&e))),
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                if let Err(e) = t.exchange(tag::VIEW, everyone(vec![ORDER_ALIVE]), &[]) {
+                    t.end_job(&e);
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+    }
+    // The server has stopped (Ctrl-C without a launcher, or it failed): the others stop too.
+    let served = server
+        .join()
+        .unwrap_or_else(|_| Err(anyhow::anyhow!("the viewer's thread panicked")));
+    if let Err(e) = &served {
+        t.end_job_with(Some(&one_line(e)));
+    }
+    if let Err(e) = t.exchange(tag::VIEW, everyone(vec![ORDER_STOP]), &[]) {
+        t.end_job(&e);
+    }
+    served
 }

@@ -34,9 +34,26 @@ pub struct Args {
     /// segmentation (label dataset) over its scan. Repeatable.
     #[arg(long, value_name = "DATASET")]
     pub overlay: Vec<PathBuf>,
+    /// Render every frame on all the ranks of an MPI job (run under mpirun or srun): rank 0
+    /// serves the page. Single-channel datasets; needs a build with --features mpi; see
+    /// docs/mpi.md.
+    #[arg(long)]
+    pub mpi: bool,
+    /// With --mpi: the longest a rank waits for another at one step of a frame, and the longest
+    /// the other ranks wait to hear from rank 0 (it sends a keep-alive four times as often).
+    #[arg(long, value_name = "SECONDS", default_value_t = 60.0, requires = "mpi")]
+    pub mpi_timeout: f64,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.mpi {
+        return crate::cmd_mpi::view(args);
+    }
+    serve(args, None)
+}
+
+/// Serve the viewer; with `frames`, every frame is rendered through it (`view --mpi`).
+pub fn serve(args: Args, frames: Option<voxcast_view::FrameSource>) -> anyhow::Result<()> {
     crate::paths::set_s3_endpoint(args.s3_endpoint.clone());
     let config = ViewerConfig {
         bind: SocketAddr::new(args.bind, args.port),
@@ -47,6 +64,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             voxcast_volume::Access::Mmap
         },
         overlays: args.overlay.clone(),
+        frames,
         ..Default::default()
     };
     // An OME-Zarr image is read in place; anything else must be a dataset (one line if not),

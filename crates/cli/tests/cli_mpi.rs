@@ -405,3 +405,198 @@ fn a_conversion_rank_that_dies_or_cannot_read_the_input_publishes_nothing() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+/// A `voxcast view` job started by `mpirun` (or alone with `n == 0`), its address and token read
+/// from its first lines.
+struct ViewJob {
+    child: std::process::Child,
+    addr: std::net::SocketAddr,
+    token: String,
+    stderr: std::thread::JoinHandle<String>,
+}
+
+fn view_job(n: usize, extra: &[&str], env: &[(&str, &str)], d: &Path) -> ViewJob {
+    use std::io::{BufRead, BufReader, Read};
+    use std::process::Stdio;
+    let mut cmd = if n == 0 {
+        Command::new(env!("CARGO_BIN_EXE_voxcast"))
+    } else {
+        let mut c = Command::new("mpirun");
+        c.args(["--oversubscribe", "--allow-run-as-root", "-np", &n.to_string()])
+            .arg(env!("CARGO_BIN_EXE_voxcast"))
+            .env("OMPI_MCA_btl", "self,vader");
+        c
+    };
+    let mut child = cmd
+        .args(["view", "ct.vxc", "--no-browser", "--port", "0"])
+        .args(extra)
+        .envs(env.iter().copied())
+        .env_remove("BROWSER")
+        .current_dir(d)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cannot start the viewer");
+    let mut err = child.stderr.take().unwrap();
+    let stderr = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = err.read_to_string(&mut s);
+        s
+    });
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let url = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|l| l.trim().strip_prefix("http://").map(str::to_string))
+        .expect("the viewer printed no URL");
+    // Keep draining stdout so the viewer never blocks on a full pipe.
+    std::thread::spawn(move || lines.for_each(drop));
+    let (host, query) = url.split_once("/?token=").expect("URL with a token");
+    ViewJob {
+        child,
+        addr: host.parse().unwrap(),
+        token: query.to_string(),
+        stderr,
+    }
+}
+
+/// The final PNG frame a viewer client gets for one lossless request of `w` x `h`.
+fn view_frame(job: &ViewJob, w: u32, h: u32) -> Result<Vec<u8>, String> {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    use tokio_tungstenite::tungstenite::http::HeaderValue;
+    use tokio_tungstenite::tungstenite::Message;
+    use voxcast_view::protocol::{ClientMessage, Controls, LodChoice, RenderRequest, TfPoints, View};
+    let msg = ClientMessage::Render(RenderRequest {
+        seq: 1,
+        interactive: false,
+        width: w,
+        height: h,
+        view: View::default(),
+        settings: Controls {
+            lod: LodChoice::Lossless,
+            ..Controls::default()
+        },
+        tf: TfPoints::from_tf(&voxcast_render::TransferFunction::preset("bone").unwrap()),
+        channels: Vec::new(),
+    });
+    let text = serde_json::to_string(&msg).unwrap();
+    let addr = job.addr;
+    let cookie = format!("{}={}", voxcast_view::security::cookie_name(addr.port()), job.token);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async move {
+        let mut req = format!("ws://{addr}/ws").into_client_request().unwrap();
+        req.headers_mut()
+            .insert("Cookie", HeaderValue::from_str(&cookie).unwrap());
+        req.headers_mut()
+            .insert("Origin", HeaderValue::from_str(&format!("http://{addr}")).unwrap());
+        let stream = tokio::net::TcpStream::connect(addr).await.map_err(|e| e.to_string())?;
+        let (mut s, _) = tokio_tungstenite::client_async(req, stream)
+            .await
+            .map_err(|e| e.to_string())?;
+        s.send(Message::text(text)).await.map_err(|e| e.to_string())?;
+        let mut meta: Option<serde_json::Value> = None;
+        loop {
+            let m = tokio::time::timeout(Duration::from_secs(60), s.next())
+                .await
+                .map_err(|_| "no message in 60 s".to_string())?
+                .ok_or("the viewer closed the socket")?
+                .map_err(|e| e.to_string())?;
+            match m {
+                Message::Text(t) => {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                    if v["type"] != "frame" {
+                        return Err(format!("the viewer answered {v}"));
+                    }
+                    meta = Some(v);
+                }
+                Message::Binary(b) if meta.as_ref().is_some_and(|v| v["final"] == true) => return Ok(b.to_vec()),
+                Message::Binary(_) => meta = None,
+                _ => {}
+            }
+        }
+    })
+}
+
+/// Stop a viewer as Ctrl-C would, and return its exit status and stderr (within `bound`).
+fn stop(mut job: ViewJob, bound: Duration) -> (std::process::ExitStatus, String) {
+    // SAFETY: kill(2) on our own child's pid, which has not been waited for yet.
+    unsafe { libc::kill(job.child.id() as libc::pid_t, libc::SIGINT) };
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = job.child.try_wait().unwrap() {
+            break s;
+        }
+        if start.elapsed() > bound {
+            let _ = job.child.kill();
+            panic!("the viewer did not stop within {bound:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    (status, job.stderr.join().unwrap())
+}
+
+/// Issue 18 item 4: `voxcast view --mpi`. Two and three ranks draw the single-process viewer's
+/// lossless frame (at the `render --mpi` threshold), after an idle spell longer than the timeout
+/// (the keep-alives hold the job together); a rank killed, or hanging, mid-frame ends the job
+/// with one line from rank 0 in bounded time.
+#[test]
+fn view_on_several_ranks_draws_the_single_process_frame_and_fails_cleanly() {
+    if !have_mpirun() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    dataset(d);
+    let alone = view_job(0, &[], &[], d);
+    std::fs::write(d.join("one.png"), view_frame(&alone, 96, 64).unwrap()).unwrap();
+    stop(alone, Duration::from_secs(20));
+    let want = Image::read_png(&d.join("one.png")).unwrap();
+    for n in [2, 3] {
+        let job = view_job(n, &["--mpi", "--mpi-timeout", "2"], &[], d);
+        std::thread::sleep(Duration::from_secs(5));
+        std::fs::write(d.join("par.png"), view_frame(&job, 96, 64).unwrap()).unwrap();
+        let got = Image::read_png(&d.join("par.png")).unwrap();
+        let p = psnr(&want, &got).unwrap();
+        eprintln!("view --mpi, {n} ranks: {p:.1} dB against one process");
+        assert!(p >= 50.0, "view --mpi on {n} ranks: {p:.1} dB");
+        let (status, err) = stop(job, Duration::from_secs(20));
+        assert!(!status.success(), "{err}");
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("voxcast: error:")).collect();
+        assert!(
+            lines.len() <= 1 && lines.iter().all(|l| l.contains("viewer stopped")),
+            "{err}"
+        );
+    }
+    for (fault, expect) in [
+        ("die:1", "ended by its launcher"),
+        ("hang:1", "did not answer within 3 s"),
+    ] {
+        let start = Instant::now();
+        let mut job = view_job(2, &["--mpi", "--mpi-timeout", "3"], &[("VOXCAST_MPI_FAULT", fault)], d);
+        assert!(view_frame(&job, 64, 48).is_err(), "{fault}: a frame came back");
+        let status = loop {
+            if let Some(s) = job.child.try_wait().unwrap() {
+                break s;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(40),
+                "{fault}: the job is still up"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let err = job.stderr.join().unwrap();
+        assert!(!status.success(), "{fault}: {err}");
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("voxcast: error:")).collect();
+        // OpenMPI 4.1 sometimes drops rank 0's last line when the launcher ends the job (see
+        // `fails`): at most one line, and when there is one it names the cause.
+        assert!(lines.len() <= 1, "{fault}: {err}");
+        assert!(lines.iter().all(|l| l.contains(expect)), "{fault}: {err}");
+        if fault == "hang:1" {
+            assert_eq!(lines.len(), 1, "{fault}: {err}");
+        }
+    }
+}

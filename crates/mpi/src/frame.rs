@@ -172,10 +172,34 @@ pub fn render<T: Transport>(
     settings: &RenderSettings,
 ) -> Result<Option<(Image, RenderStats, MpiStats)>, MpiError> {
     let start = Instant::now();
+    let vol = open();
+    frame(t, vol.as_ref().map_err(|e| e.as_str()), camera, tf, settings, start)
+}
+
+/// [`render`] of a dataset every rank already has open (or failed to open, with the reason):
+/// one frame of a series, as `voxcast view --mpi` renders them. The wall time counts from the
+/// call.
+pub fn render_opened<T: Transport>(
+    t: &T,
+    vol: Result<&TreeVolume, &str>,
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+) -> Result<Option<(Image, RenderStats, MpiStats)>, MpiError> {
+    frame(t, vol, camera, tf, settings, Instant::now())
+}
+
+fn frame<T: Transport>(
+    t: &T,
+    vol: Result<&TreeVolume, &str>,
+    camera: &Camera,
+    tf: &TransferFunction,
+    settings: &RenderSettings,
+    start: Instant,
+) -> Result<Option<(Image, RenderStats, MpiStats)>, MpiError> {
     let (rank, n) = (t.rank(), t.size());
     let others: Vec<usize> = (1..n).collect();
     // Status check: every rank has the dataset open, and the same one.
-    let vol = open();
     let status = match &vol {
         Ok(v) => {
             let h = v.header();
@@ -220,24 +244,24 @@ pub fn render<T: Transport>(
         t.exchange(tag::STATUS, vec![(0, status.clone().into_bytes())], &[])?;
         let verdict = t.exchange(tag::VERDICT, Vec::new(), &[0])?;
         if let Err(e) = vol {
-            return Err(MpiError::Local(e));
+            return Err(MpiError::Local(e.to_string()));
         }
         if !verdict[0].is_empty() {
             return Err(MpiError::CalledOff);
         }
     }
-    let vol = vol.map_err(MpiError::Local)?;
+    let vol = vol.map_err(|e| MpiError::Local(e.to_string()))?;
     // Every rank cuts the same boxes from the same data: no message needed.
     let g = vol.geometry();
-    let weights = brick_weights(&vol, camera, tf, settings);
+    let weights = brick_weights(vol, camera, tf, settings);
     let dec = Decomposition::new(g.dims(), g.brick(), g.level(0).bricks, &weights, n);
-    let order = dec.visibility_order(camera, index_from_world(&vol));
+    let order = dec.visibility_order(camera, index_from_world(vol));
     let part_start = Instant::now();
     let ss = settings.supersample.max(1);
     let (part, stats) = match dec.boxes[rank] {
-        Some(region) => render_premultiplied(&vol, camera, tf, settings, region).map_err(|e| fail(t, e.to_string()))?,
+        Some(region) => render_premultiplied(vol, camera, tf, settings, region).map_err(|e| fail(t, e.to_string()))?,
         // No bricks for this rank: an empty box renders like a crop that removes everything.
-        None => render_premultiplied(&vol, camera, tf, settings, [[-2.0; 3], [-1.0; 3]])
+        None => render_premultiplied(vol, camera, tf, settings, [[-2.0; 3], [-1.0; 3]])
             .map_err(|e| fail(t, e.to_string()))?,
     };
     if let Some(e) = vol.read_error() {

@@ -21,5 +21,5 @@ pub mod transport;
 pub use convert::convert;
 pub use decompose::Decomposition;
 pub use error::MpiError;
-pub use frame::{render, MpiStats};
+pub use frame::{render, render_opened, MpiStats};
 pub use transport::{LocalGroup, Transport};

@@ -22,17 +22,25 @@ static REPORTED: AtomicBool = AtomicBool::new(false);
 /// Set when the job is a conversion (the launcher's line then says nothing was published).
 static CONVERTING: AtomicBool = AtomicBool::new(false);
 
+/// Set when the job serves the viewer (the launcher's line then says the viewer stopped).
+static VIEWING: AtomicBool = AtomicBool::new(false);
+
 /// The line rank 0 writes when the launcher ends the job (a rank died or was killed).
 const ENDED_LINE: &[u8] =
     b"voxcast: error: the MPI job was ended by its launcher (a rank died, was killed or aborted); no image written\n";
 /// [`ENDED_LINE`] of a conversion.
 const ENDED_CONVERT_LINE: &[u8] =
     b"voxcast: error: the MPI job was ended by its launcher (a rank died, was killed or aborted); nothing published\n";
+/// [`ENDED_LINE`] of the viewer (Ctrl-C on `mpirun` ends it the same way).
+const ENDED_VIEW_LINE: &[u8] =
+    b"voxcast: error: the MPI job was ended by its launcher (Ctrl-C, or a rank died, was killed or aborted); the viewer stopped\n";
 
 extern "C" fn on_terminate(_sig: libc::c_int) {
     if !REPORTED.swap(true, Ordering::SeqCst) {
         let line = if CONVERTING.load(Ordering::SeqCst) {
             ENDED_CONVERT_LINE
+        } else if VIEWING.load(Ordering::SeqCst) {
+            ENDED_VIEW_LINE
         } else {
             ENDED_LINE
         };
@@ -57,7 +65,23 @@ impl MpiTransport {
     /// Initialize MPI (once per process; `None` when it already was). Rank 0 prints one line and
     /// exits 1 when the launcher ends the job with SIGTERM or SIGINT.
     pub fn init(timeout: Duration) -> Option<MpiTransport> {
-        let universe = mpi::initialize()?;
+        Some(Self::start(mpi::initialize()?, timeout))
+    }
+
+    /// [`MpiTransport::init`] for the viewer: MPI at the `MPI_THREAD_FUNNELED` level (the
+    /// server's threads run beside the main thread, which alone calls MPI), and the launcher's
+    /// end of the job is reported as the viewer stopping. `None` when MPI already was
+    /// initialized, or the library offers no thread support at all.
+    pub fn init_viewer(timeout: Duration) -> Option<MpiTransport> {
+        let (universe, level) = mpi::initialize_with_threading(mpi::Threading::Funneled)?;
+        if level == mpi::Threading::Single {
+            return None;
+        }
+        VIEWING.store(true, Ordering::SeqCst);
+        Some(Self::start(universe, timeout))
+    }
+
+    fn start(universe: Universe, timeout: Duration) -> MpiTransport {
         let world = universe.world();
         if world.rank() == 0 {
             for sig in [libc::SIGTERM, libc::SIGINT] {
@@ -65,11 +89,11 @@ impl MpiTransport {
                 unsafe { libc::signal(sig, on_terminate as *const () as libc::sighandler_t) };
             }
         }
-        Some(MpiTransport {
+        MpiTransport {
             world,
             timeout,
             _universe: universe,
-        })
+        }
     }
 
     /// This job converts a dataset: a launcher's end of it is reported as "nothing published"

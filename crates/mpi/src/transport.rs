@@ -20,6 +20,8 @@ pub mod tag {
     pub const GATHER: i32 = 4;
     /// The steps of a parallel conversion (each an exchange among all ranks).
     pub const CONVERT: i32 = 5;
+    /// The viewer's orders from rank 0 (`voxcast view --mpi`): a frame, a keep-alive or the end.
+    pub const VIEW: i32 = 6;
     /// Compositing round `r` uses `ROUND + r`.
     pub const ROUND: i32 = 16;
 }

@@ -158,11 +158,6 @@ impl BudgetState {
         self.on_demand.store(on, Ordering::Relaxed);
     }
 
-    /// The bricks the frame may read.
-    pub fn allowed(&self) -> &NodeSet {
-        &self.allowed
-    }
-
     /// May lanes go below node (`l`, `b`)? Records demand (`weight` = their summed
     /// transmittance) when not; refines on demand when budget is left.
     #[inline]

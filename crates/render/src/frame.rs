@@ -31,6 +31,9 @@ pub(crate) struct Frame<'a> {
     pub budget: Option<&'a BudgetState>,
     /// `1 / (hi - lo)` of the value range mapped to TF keys (for the error estimate).
     pub inv_range: f32,
+    /// Where a ray records the bricks it asks the kernel for, whole, on first meeting them out of
+    /// memory (an LOD frame, whose plan prefetches only what it saw; `None`: no asking).
+    pub ask: Option<&'a NodeSet>,
 }
 
 /// The index space a frame of a volume with header `h` traces: the voxel grid scaled by its
@@ -75,6 +78,21 @@ impl<'a> Frame<'a> {
             ix_fits: crate::kernel::indexer_fits(vol.indexer(), vol.geometry().brick() as usize),
             budget: None,
             inv_range: (1.0 / (range[1] - range[0])) as f32,
+            ask: None,
+        }
+    }
+
+    /// A ray is about to read node `i`'s brick: count it, and on the frame's first read of a
+    /// brick not in memory ask the kernel for all of it, so it arrives in one request and not
+    /// page by page as the ray's loads fault.
+    #[inline]
+    pub fn touch(&self, i: usize) {
+        if self.touched.insert(i) {
+            if let Some(ask) = self.ask {
+                if !self.vol.is_resident(i) && ask.insert(i) {
+                    self.vol.prefetch(i);
+                }
+            }
         }
     }
 }

@@ -277,6 +277,8 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     } else {
         0
     });
+    // The bricks an LOD frame asked for: its plan's, then those its rays met out of memory.
+    let asked = NodeSet::new(if settings.prefetch { vol.node_count() } else { 0 });
     let (w, hgt) = (settings.width, settings.height);
     // Rays are traced at the supersampled resolution.
     let ss = settings.supersample;
@@ -374,6 +376,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
         };
         let frame = Frame {
             budget: budget_state.as_ref(),
+            ask: (budget_state.is_some() && settings.prefetch).then_some(&asked),
             ..unbudgeted
         };
         // Probe rays count their bricks apart: the stats report what the frame's own rays read
@@ -414,12 +417,17 @@ fn render_typed<T: Voxel, O: FrameOutput>(
                     )
                 };
                 let new = bs.refine_by_demand(vol, &tables);
-                // A plan made only to prefetch stops where the data is already in memory.
+                // A plan made only to prefetch stops where the data is already in memory (a
+                // warm frame pays one probe round); the rays ask for the rest as they meet it.
                 if new.is_empty() || (!binds && new.iter().all(|&i| vol.is_resident(i))) {
                     break;
                 }
                 if settings.prefetch {
-                    vol.prefetch_nodes(&new);
+                    let cold: Vec<usize> = new.into_iter().filter(|&i| !vol.is_resident(i)).collect();
+                    vol.prefetch_nodes(&cold);
+                    for &i in &cold {
+                        asked.insert(i);
+                    }
                 }
             }
             bs.set_on_demand(true);
@@ -429,16 +437,15 @@ fn render_typed<T: Voxel, O: FrameOutput>(
         } else {
             0.0
         };
-        // Prefetch what the frame will read: the plan's allowed bricks (asked for round by round
-        // above), or every candidate.
-        let prefetched: Vec<usize> = match (&budget_state, settings.prefetch) {
-            (_, false) => Vec::new(),
-            (Some(bs), true) => bs.allowed().iter().collect(),
+        // Prefetch what the frame will read: every candidate, or (LOD) the plan's bricks not yet
+        // in memory, asked for round by round above, and then the rest as the rays meet them.
+        let prefetched = match (&budget_state, settings.prefetch) {
             (None, true) => {
                 let all: Vec<usize> = candidates.iter().collect();
                 vol.prefetch_nodes(&all);
-                all
+                Some(all)
             }
+            _ => None,
         };
         let prefetch_s = prefetch_start.elapsed().as_secs_f64();
         let c = &settings.cancel;
@@ -463,6 +470,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     // Per-level brick and byte counts from the set of touched nodes.
     let mut per_level = stats::level_stats(&cn, levels);
     stats::count_touched(&mut per_level, vol, &touched);
+    let prefetched = prefetched.unwrap_or_else(|| asked.iter().collect());
     let prefetched_bricks = prefetched.len() as u64;
     let plan_only: Vec<usize> = probed.iter().filter(|&i| !touched.contains(i)).collect();
     let mut stats = finish_stats(

@@ -88,7 +88,8 @@ pub struct RenderStats {
     pub estimated_psnr_db: Option<f64>,
     /// The uncalibrated error proxy behind the estimate, in dB (see [`fidelity`]).
     pub error_proxy_db: Option<f64>,
-    /// Bricks the prefetch pass asked the kernel for.
+    /// Bricks the frame asked the kernel for: every brick the collect pass found (lossless and
+    /// level frames), or (LOD) those of the plan and of the rays that were not in memory yet.
     pub prefetched_bricks: u64,
     /// Their bytes.
     pub prefetched_bytes: u64,

@@ -193,7 +193,7 @@ pub(crate) fn visit<T: Voxel, const N: usize, const W: usize>(
             cn.homogeneous += 1;
             homogeneous(f, pk, node.brick_min as f32, &ta, &tb, here);
         } else {
-            f.touched.insert(node_index);
+            f.touch(node_index);
             let origin = lo;
             let brick = f.vol.brick::<T>(node_index);
             integrate::<T, N, W>(f, pk, brick, origin, l, &ta, &tb, here, cn);

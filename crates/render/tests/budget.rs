@@ -206,3 +206,35 @@ fn identical_frames_report_identical_counts_cold_and_warm() {
         (b.samples, b.bricks_touched, b.bytes_touched, &b.levels)
     );
 }
+
+/// Issue 15: an LOD frame from a new view, after a frame that read the coarse bricks, asks for the
+/// finer bricks the new view needs that are not in memory. Its plan stops at its first round,
+/// whose coarse bricks are all resident; the rays used to fault the rest in page by page (a cold
+/// 10-frame orbit took 2x the lossless orbit's time) and now ask for each such brick whole when
+/// they first meet it. Everything asked for is read by the frame; the same frame again asks for
+/// nothing.
+#[test]
+fn a_new_view_prefetches_the_bricks_the_last_frame_did_not_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = ct(dir.path());
+    let vol = TreeVolume::open_with(&path, Access::Read).unwrap();
+    let tf = TransferFunction::preset("bone").unwrap();
+    let s = RenderSettings {
+        prefetch: true,
+        ..settings(Lod::Quality(1.0), Budget::Unlimited, RendererKind::Simd, 2)
+    };
+    let view = |az: f64| Camera::orbit(az, 20.0, 2.2, [0.0; 3], 35.0);
+    let (_, first) = render(&vol, &view(30.0), &tf, &s).unwrap();
+    assert!(first.prefetched_bricks > 0, "{first:?}");
+    let before = vol.resident_bytes();
+    let (_, turned) = render(&vol, &view(210.0), &tf, &s).unwrap();
+    let read = vol.resident_bytes() - before;
+    assert!(read > 0, "the other side needs bricks the first view did not read");
+    assert!(
+        turned.prefetched_bricks > 0 && turned.prefetched_bytes <= read,
+        "the plan asked for {} bytes; the frame read {read} new ones",
+        turned.prefetched_bytes
+    );
+    let (_, again) = render(&vol, &view(210.0), &tf, &s).unwrap();
+    assert_eq!(again.prefetched_bricks, 0, "{again:?}");
+}

@@ -64,6 +64,34 @@ pub enum ViewError {
     Protocol(String),
 }
 
+/// One frame rendered somewhere other than this process's render pool: given the job and the
+/// pass's settings (size, step, LOD and budget already set), the image and its stats, or the
+/// line to show. `voxcast view --mpi` renders every frame on all the ranks of an MPI job.
+pub type RenderFrame = dyn Fn(
+        &protocol::Job,
+        session::Pass,
+        &voxcast_render::RenderSettings,
+    ) -> Result<(voxcast_render::Image, voxcast_render::RenderStats), String>
+    + Send
+    + Sync;
+
+/// Where the viewer's frames are rendered (see [`RenderFrame`]).
+#[derive(Clone)]
+pub struct FrameSource {
+    /// The renderer.
+    pub render: Arc<RenderFrame>,
+    /// What the viewer says about it at start (one line, e.g. "frames: 4 MPI ranks").
+    pub note: String,
+}
+
+impl std::fmt::Debug for FrameSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FrameSource")
+            .field("note", &self.note)
+            .finish_non_exhaustive()
+    }
+}
+
 /// How the viewer listens.
 #[derive(Debug, Clone)]
 pub struct ViewerConfig {
@@ -86,6 +114,9 @@ pub struct ViewerConfig {
     /// Datasets on the same grid shown as extra layers after the channels (`--overlay`),
     /// typically a segmentation over its scan; each single-channel.
     pub overlays: Vec<PathBuf>,
+    /// Render frames elsewhere (`None`: on this process's pools). A frame so rendered is not
+    /// cancelled by a newer request; it is dropped when it ends.
+    pub frames: Option<FrameSource>,
 }
 
 impl Default for ViewerConfig {
@@ -99,6 +130,7 @@ impl Default for ViewerConfig {
             header_timeout: Duration::from_secs(10),
             max_connections: None,
             overlays: Vec::new(),
+            frames: None,
         }
     }
 }
@@ -247,6 +279,9 @@ impl Viewer {
             "Through SSH: ssh -L {port}:{target}:{port} THIS-HOST, then open http://127.0.0.1:{port}/?token={}",
             self.state.token.as_str()
         ));
+        if let Some(f) = &self.state.config.frames {
+            notes.push(f.note.clone());
+        }
         notes
     }
 

@@ -323,6 +323,9 @@ pub struct Job {
     /// with `tf` and `settings.range`. One visible channel is a single-channel frame
     /// (`tf` and `settings.range` are then its own).
     pub layers: Vec<JobLayer>,
+    /// The message this job was parsed from: a [`crate::FrameSource`] that renders elsewhere
+    /// sends it on, and the other side parses it again with [`parse_message`].
+    pub request: std::sync::Arc<str>,
 }
 
 /// One visible channel of a [`Job`].
@@ -485,6 +488,7 @@ pub fn parse_message(text: &str, levels: usize, channel_count: u32) -> Result<Jo
         tf,
         settings,
         layers,
+        request: text.into(),
     })
 }
 

@@ -459,9 +459,10 @@ async fn session(mut socket: WebSocket, slot: SessionSlot) {
     // The worker owns the slot: the session counts against the cap until its last pass ends.
     let worker = {
         let (vol, mb, sc) = (st.volumes.clone(), mailbox.clone(), st.scheduler.clone());
+        let source = st.config.frames.clone();
         std::thread::Builder::new()
             .name("voxcast-view-session".into())
-            .spawn(move || run_worker(vol, mb, tx, sc, slot))
+            .spawn(move || run_worker(vol, source, mb, tx, sc, slot))
     };
     if worker.is_err() {
         let _ = send(&mut socket, Message::Text(error_json("cannot start a render worker"))).await;

@@ -12,6 +12,7 @@
 
 use crate::protocol::Job;
 use crate::schedule::Scheduler;
+use crate::FrameSource;
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, RwLock};
@@ -356,10 +357,11 @@ fn evict_between_passes(vols: &Volumes) {
 }
 
 /// Run one session's worker until its mailbox closes. Each pass waits for its turn from the
-/// shared `scheduler` and renders on the session's own pool. `slot` (what counts the session
+/// shared `scheduler` and renders on the session's own pool, or through `source`. `slot` (what counts the session
 /// against the server's cap) is dropped when the worker ends, not when the socket closes.
 pub fn run_worker<S: Send>(
     vols: Volumes,
+    source: Option<FrameSource>,
     mailbox: Arc<Mailbox>,
     frames: watch::Sender<Option<Arc<Outgoing>>>,
     scheduler: Arc<Scheduler>,
@@ -406,7 +408,9 @@ pub fn run_worker<S: Send>(
             // A newer request cancels the render in flight: nothing is sent for it.
             evict_between_passes(&vols);
             let read = vols.read().unwrap_or_else(|e| e.into_inner());
-            let Some(out) = threads.install(|| render_pass(&read, &pooled, pass, &mut pacer, Some(cancel))) else {
+            let Some(out) =
+                threads.install(|| render_pass(&read, source.as_ref(), &pooled, pass, &mut pacer, Some(cancel)))
+            else {
                 break;
             };
             drop(read);
@@ -465,21 +469,37 @@ fn render_job(
     }
 }
 
-/// Render and encode one pass; `None` when `cancel` stopped it.
+/// Render and encode one pass, here or through `source`; `None` when `cancel` stopped it (a
+/// frame from `source` runs to its end and is then dropped).
 pub fn render_pass(
     vols: &[TreeVolume],
+    source: Option<&FrameSource>,
     job: &Job,
     pass: Pass,
     pacer: &mut Pacer,
     cancel: Option<Cancel>,
 ) -> Option<Outgoing> {
     let mut settings = pass_settings(&job.settings, pass);
-    settings.cancel = cancel;
     let t0 = Instant::now();
-    let (img, stats) = match render_job(vols, job, &settings) {
+    let rendered = match source {
+        Some(s) => {
+            let r = (s.render)(job, pass, &settings);
+            if cancel.as_ref().is_some_and(|c| c.is_cancelled()) {
+                return None;
+            }
+            r
+        }
+        None => {
+            settings.cancel = cancel;
+            match render_job(vols, job, &settings) {
+                Err(RenderError::Cancelled) => return None,
+                r => r.map_err(|e| e.to_string()),
+            }
+        }
+    };
+    let (img, stats) = match rendered {
         Ok(r) => r,
-        Err(RenderError::Cancelled) => return None,
-        Err(e) => return Some(Outgoing::Error(e.to_string())),
+        Err(e) => return Some(Outgoing::Error(e)),
     };
     // A brick that failed its checksum (or could not be read) was drawn as zeros: no frame.
     if let Some(e) = vols.iter().find_map(|v| v.read_error()) {
@@ -536,6 +556,7 @@ mod tests {
                 ..Default::default()
             },
             layers: Vec::new(),
+            request: "".into(),
         }
     }
 
@@ -583,7 +604,7 @@ mod tests {
         let mut pacer = Pacer::default();
         let mut budgets = vec![];
         let last = loop {
-            let out = render_pass(std::slice::from_ref(&vol), &j, pass, &mut pacer, None).unwrap();
+            let out = render_pass(std::slice::from_ref(&vol), None, &j, pass, &mut pacer, None).unwrap();
             let Outgoing::Frame {
                 meta,
                 bytes,
@@ -786,7 +807,7 @@ mod tests {
         let (tx, mut rx) = watch::channel::<Option<Arc<Outgoing>>>(None);
         let worker = {
             let (vol, mb) = (vol.clone(), mailbox.clone());
-            std::thread::spawn(move || run_worker(vol, mb, tx, Arc::new(Scheduler::default()), ()))
+            std::thread::spawn(move || run_worker(vol, None, mb, tx, Arc::new(Scheduler::default()), ()))
         };
         let mut j = job(false, 32, 32);
         j.settings.budget = Budget::Bytes(0);
@@ -834,7 +855,7 @@ mod tests {
         let blocker = scheduler.turn(false, || false).unwrap();
         let worker = {
             let (vol, mb, sc, slot) = (vol.clone(), mailbox.clone(), scheduler.clone(), Slot(count.clone()));
-            std::thread::spawn(move || run_worker(vol, mb, tx, sc, slot))
+            std::thread::spawn(move || run_worker(vol, None, mb, tx, sc, slot))
         };
         mailbox.post(job(false, 16, 16));
         while scheduler.waiting() == 0 {
