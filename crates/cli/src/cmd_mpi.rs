@@ -196,8 +196,9 @@ fn view_frame<T: voxcast_mpi::Transport>(
         scale: order.scale,
         is_final: order.is_final,
     };
+    // The page's thread count stays in the settings: like `--threads` of `render --mpi`, it is
+    // per rank. The budget is the pass's (a refinement frame's grows).
     let mut settings = pass_settings(&job.settings, pass);
-    // The page's thread count, like `--threads` of `render --mpi`, is per rank.
     settings.budget = order.budget.parse().map_err(|e: String| anyhow::anyhow!(e))?;
     let frame = voxcast_mpi::render_opened(t, Ok(vol), &job.camera, &job.tf, &settings)?;
     Ok(frame.map(|(img, stats, _)| (img, stats)))
