@@ -1,6 +1,7 @@
 """Per-stage share of `perf record` samples of `voxcast convert`: each user-space sample's inline
 chain (addr2line -i) is searched innermost first for a function that names a converter stage.
-Usage: perf record -F 1999 -o P.data voxcast convert ... --threads 1; python3 bench/perf_stages.py P.data VOXCAST_BINARY"""
+Usage: perf record -F 1999 -o P.data voxcast convert ... --threads 1; python3 bench/perf_stages.py P.data VOXCAST_BINARY [-v]
+(-v: print the inline chain of every sample no rule names, to stderr)"""
 import subprocess, sys, collections
 data, binary = sys.argv[1], sys.argv[2]
 out = subprocess.run(["perf", "script", "--no-demangle", "-i", data, "-F", "ip,sym,symoff,dso"], capture_output=True, text=True).stdout
@@ -28,7 +29,9 @@ while i < len(a2l):
     if l.startswith("0x"):
         cur = "%x" % int(l, 16); chains[cur] = []; i += 1; continue
     chains[cur].append((l, a2l[i + 1] if i + 1 < len(a2l) else "")); i += 2
-rules = [("make_brick", "Morton scatter (make_brick)"), ("value_range", "min/max/constant/CRC (finish_brick)"),
+rules = [("morton_from_rows", "Morton scatter (make_brick)"), ("rows_from_morton", "level read-back (LevelReader)"),
+         ("row_errors", "stored brick error (brick_errors)"), ("x_pass", "pyramid filter (CoarseReader)"),
+         ("make_brick", "Morton scatter (make_brick)"), ("value_range", "min/max/constant/CRC (finish_brick)"),
          ("finish_brick", "min/max/constant/CRC (finish_brick)"), ("crc32c", "min/max/constant/CRC (finish_brick)"),
          ("brick_errors", "stored brick error (brick_errors)"), ("int_errors", "stored brick error (brick_errors)"), ("LevelReader", "level read-back (LevelReader)"),
          ("filter_", "pyramid filter (CoarseReader)"), ("tap3", "pyramid filter (CoarseReader)"),
@@ -46,6 +49,7 @@ def stage(ip, rest):
     for fn, _ in chains.get(key, []):
         for pat, name in rules:
             if pat in fn: return name
+    if "-v" in sys.argv: print("other:", chains.get(key, [])[:3], file=sys.stderr)
     return "other user"
 c = collections.Counter(stage(ip, rest) for ip, rest in samples)
 n = sum(c.values())

@@ -9,7 +9,12 @@
 //! before; constant bricks take no space), so the output is byte for byte the same for every
 //! thread count and memory budget. Each coarser level is then filtered
 //! from the finer level's bricks, read back from the temporary data file, the same way. The
-//! octree stays in memory and is written last.
+//! octree stays in memory and is written last. The writes of each tile are handed to the disk
+//! at once (`sync_file_range`), so it writes while the converter computes.
+//!
+//! The per-voxel loops of 8- and 16-bit volumes (filter, stored error, Morton reorder) are in
+//! integers in `kernels`, compiled for the portable target and for AVX2, with the same bits on
+//! both; the stored error walks a whole row of bricks per finer row, in memory order.
 //!
 //! # Memory
 //! With `t` worker threads, brick edge `B`, voxel size `s` bytes and a tile of `X*Y*Z` voxels
@@ -41,8 +46,12 @@
 //! every brick lands at the offset [`convert`] gives it, and rank 0 writes the metadata and
 //! publishes (docs/mpi.md).
 
+mod kernels;
+
+use crate::isa::Isa;
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
+use kernels::{ErrorFrame, SmallInt, XTaps};
 use rayon::prelude::*;
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::FileExt;
@@ -611,9 +620,10 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
             chunks.push((bz, head));
             rest = tail;
         }
+        let isa = Isa::from_env();
         chunks.into_par_iter().try_for_each(|(bz, chunk)| {
             let (z0, z1) = owned(2, bz);
-            let mut scratch: Vec<T> = Vec::new();
+            let (mut scratch, mut rows): (Vec<T>, Vec<T>) = (Vec::new(), Vec::new());
             for by in range(1) {
                 let (y0, y1) = owned(1, by);
                 for bx in range(0) {
@@ -647,22 +657,23 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                         }
                     }
                     let (n, u0) = ((x1 - x0 + 1) as usize, (x0 - bo[0]) as usize);
-                    let rows_contiguous = !ix.is_full() || ix.layout() == Layout::Linear;
+                    // Row-major in the brick (an edge brick, or the linear layout), or made so:
+                    // then every row is a slice of it.
+                    let [ex, ey, _] = ix.extent().map(|e| e as usize);
+                    let (bricked, row_at): (&[T], &dyn Fn(usize, usize) -> usize) =
+                        if !ix.is_full() || ix.layout() == Layout::Linear {
+                            (&scratch, &|y, z| (ix.z()[z] + ix.y()[y]) as usize)
+                        } else {
+                            rows.resize(ix.voxels(), T::default());
+                            kernels::rows_from_morton(isa, &scratch, ix, &mut rows);
+                            (&rows, &|y, z| (z * ey + y) * ex)
+                        };
                     for z in z0..=z1 {
-                        let iz = ix.z()[(z - bo[2]) as usize];
                         for y in y0..=y1 {
-                            let iyz = (iz + ix.y()[(y - bo[1]) as usize]) as usize;
+                            let src = row_at((y - bo[1]) as usize, (z - bo[2]) as usize);
                             let row = (((z - z0) * size[1] + (y - origin[1])) * size[0]) as usize;
                             let dst = &mut chunk[row + (x0 - origin[0]) as usize..][..n];
-                            if rows_contiguous {
-                                // Row-major in the brick: the row is a slice of it.
-                                dst.copy_from_slice(&scratch[iyz + u0..][..n]);
-                            } else {
-                                let tx = &ix.x()[u0..u0 + n];
-                                for (d, &t) in dst.iter_mut().zip(tx) {
-                                    *d = scratch[iyz + t as usize];
-                                }
-                            }
+                            dst.copy_from_slice(&bricked[src + u0..][..n]);
                         }
                     }
                 }
@@ -681,8 +692,28 @@ struct CoarseReader<'a, T> {
     coarse: voxcast_format::LevelGeometry,
     /// Per coarse brick read so far: (node index, max and RMS of the direct error).
     errors: std::sync::Mutex<Vec<(usize, f32, f32)>>,
+    /// Finer boxes' buffers kept for the next read: a fresh one each time costs a page fault
+    /// and a zeroed page per 4 KiB (a quarter of the converter's time once its loops were fast).
+    spare: std::sync::Mutex<Spare<T>>,
     /// A label volume: the mode instead of the filter, and the label error.
     labels: bool,
+}
+
+/// The buffers a [`CoarseReader`] keeps: one for the tiles' finer boxes (one tile is read at a
+/// time) and at most one per thread plus one for single bricks' (read by the workers), so what
+/// it holds stays within the memory bound of the module docs.
+struct Spare<T> {
+    tile: Option<Vec<T>>,
+    bricks: Vec<Vec<T>>,
+}
+
+impl<T> Default for Spare<T> {
+    fn default() -> Self {
+        Spare {
+            tile: None,
+            bricks: Vec::new(),
+        }
+    }
 }
 
 /// Local fine taps (2j-1, 2j, 2j+1 clamped) for coarse indices `o .. o+n`, relative to `fine_lo`.
@@ -709,6 +740,8 @@ struct FilterShape<'a> {
     fine: [usize; 2],
     /// One task per coarse z-plane on the rayon pool, or all on the caller's thread.
     parallel: bool,
+    /// The instruction set of the integer loops ([`Isa::from_env`] but in tests).
+    isa: Isa,
 }
 
 /// `body(state, (k, plane k of out))` for every plane of `plane` elements of `out`: on the rayon
@@ -774,48 +807,12 @@ fn filter_axes_box<T: Voxel>(
         coarse: [size[0] as usize, size[1] as usize],
         fine: [fsize[0] as usize, fsize[1] as usize],
         parallel: false,
+        isa: Isa::from_env(),
     };
     if labels {
         mode_box(fine, out, &shape);
     } else {
         filter_box(fine, out, &shape);
-    }
-}
-
-/// Voxel types whose filter sums fit an `i32` (at most 64 times the largest magnitude): for
-/// them the filter runs in integers, which is exact, so it gives bit for bit what the f64 filter
-/// gives (every partial sum of the f64 filter is exact too: a multiple of 1/64 below 2^23).
-trait SmallInt: bytemuck::Pod + Send + Sync {
-    fn widen(self) -> i32;
-    /// `v` is in range (a weighted mean of values of this type).
-    fn narrow(v: i32) -> Self;
-}
-
-macro_rules! small_int {
-    ($($t:ty),*) => {$(
-        impl SmallInt for $t {
-            #[inline(always)]
-            fn widen(self) -> i32 {
-                self as i32
-            }
-            #[inline(always)]
-            fn narrow(v: i32) -> Self {
-                v as $t
-            }
-        }
-    )*};
-}
-small_int!(u8, i8, u16, i16);
-
-/// `s / 64` rounded to nearest, ties away from zero: what `T::from_f64` does with the f64 filter's
-/// (exact) value `s / 64`.
-#[inline(always)]
-fn div64_round(s: i32) -> i32 {
-    let m = (s.unsigned_abs() + 32) >> 6;
-    if s < 0 {
-        -(m as i32)
-    } else {
-        m as i32
     }
 }
 
@@ -841,42 +838,22 @@ fn filter_int<P: SmallInt>(fine: &[P], out: &mut [P], shape: &FilterShape<'_>) {
     let [tx, ty, tz] = shape.taps;
     let [cx, cy] = shape.coarse;
     let [fx, fy] = shape.fine;
+    let x = XTaps::new(tx);
+    let isa = shape.isa;
     planes(
         out,
         cx * cy,
         shape.parallel,
-        || (vec![0i32; fy * cx], vec![0i32; cx * cy], vec![0i32; cx * cy]),
-        |(xpass, plane, acc), (k, dst)| {
-            for (t, &fz) in tz[k].iter().enumerate() {
-                let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
-                // Along x, every fine row of this fine plane.
-                for (row, xp) in fplane.chunks_exact(fx).zip(xpass.chunks_exact_mut(cx)) {
-                    for (o, tp) in xp.iter_mut().zip(tx) {
-                        *o = row[tp[0]].widen() + 2 * row[tp[1]].widen() + row[tp[2]].widen();
-                    }
-                }
-                // Along y: whole rows at once.
-                for (p, tp) in plane.chunks_exact_mut(cx).zip(ty) {
-                    let (a, b, c) = (
-                        &xpass[tp[0] * cx..][..cx],
-                        &xpass[tp[1] * cx..][..cx],
-                        &xpass[tp[2] * cx..][..cx],
-                    );
-                    for i in 0..cx {
-                        p[i] = a[i] + 2 * b[i] + c[i];
-                    }
-                }
-                // Along z.
-                let w = if t == 1 { 2 } else { 1 };
-                if t == 0 {
-                    acc.copy_from_slice(plane);
-                } else {
-                    acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += w * p);
-                }
-            }
-            for (d, &a) in dst.iter_mut().zip(acc.iter()) {
-                *d = P::narrow(div64_round(a));
-            }
+        || {
+            (
+                vec![0i32; fy * cx],
+                vec![0i32; cx * cy],
+                vec![0i32; cx * cy],
+                Vec::new(),
+            )
+        },
+        |(xpass, plane, acc, pairs), (k, dst)| {
+            kernels::filter_plane(isa, fine, &tz[k], &x, ty, [fx, fy], (xpass, plane, acc, pairs), dst);
         },
     );
 }
@@ -1016,44 +993,28 @@ pub(crate) fn fine_box(origin: [u64; 3], size: [u64; 3], fine_dims: [u64; 3]) ->
 impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
     fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
         let (flo, fsize) = fine_box(origin, size, self.fine_dims);
-        let mut fine = vec![T::default(); (fsize[0] * fsize[1] * fsize[2]) as usize];
-        self.fine.read(flo, fsize, &mut fine)?;
-        self.fine.ctx.check_cancel()?;
-        let tx = taps(origin[0], size[0], self.fine_dims[0], flo[0]);
-        let ty = taps(origin[1], size[1], self.fine_dims[1], flo[1]);
-        let tz = taps(origin[2], size[2], self.fine_dims[2], flo[2]);
-        let shape = FilterShape {
-            taps: [&tx, &ty, &tz],
-            coarse: [size[0] as usize, size[1] as usize],
-            fine: [fsize[0] as usize, fsize[1] as usize],
-            parallel: true,
+        let need = (fsize[0] * fsize[1] * fsize[2]) as usize;
+        // A box larger than one brick's is a tile's (read one at a time, by the reader thread).
+        let brick = 2 * self.fine.ctx.brick + 1;
+        let tile = need as u64 > brick * brick * brick;
+        let take = |spare: &mut Spare<T>| {
+            if tile {
+                spare.tile.take()
+            } else {
+                spare.bricks.pop()
+            }
         };
-        if self.labels {
-            mode_box(&fine, out, &shape);
-            let errs = label_errors(
-                (&fine, flo, fsize),
-                (out, origin, size),
-                self.fine_dims,
-                &self.coarse,
-                self.fine.ctx.brick - 1,
-                self.fine.ctx.geometry,
-                self.fine.level + 1,
-            );
-            self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
-            return Ok(());
+        let mut fine = take(&mut self.spare.lock().unwrap_or_else(|e| e.into_inner())).unwrap_or_default();
+        // Not cleared first: `LevelReader::read` writes every voxel.
+        fine.resize(need, T::default());
+        let r = self.filter_from(&mut fine, (flo, fsize), origin, size, out);
+        let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
+        if tile {
+            spare.tile = Some(fine);
+        } else if spare.bricks.len() <= self.fine.ctx.threads {
+            spare.bricks.push(fine);
         }
-        filter_box(&fine, out, &shape);
-        let errs = brick_errors(
-            (&fine, flo, fsize),
-            (out, origin, size),
-            self.fine_dims,
-            &self.coarse,
-            self.fine.ctx.brick - 1,
-            self.fine.ctx.geometry,
-            self.fine.level + 1,
-        );
-        self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
-        Ok(())
+        r
     }
 
     /// A coarse box is constant when the fine voxels its filter reads are all one value that the
@@ -1064,6 +1025,58 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
         let v = self.fine.constant(flo, fsize)?;
         // The mode of one id is that id.
         (self.labels || filter_constant(v).bits() == v.bits()).then_some(v)
+    }
+}
+
+impl<T: Voxel> CoarseReader<'_, T> {
+    /// [`BoxReader::read`] with the finer box's buffer `fine` given.
+    fn filter_from(
+        &self,
+        fine: &mut [T],
+        (flo, fsize): ([u64; 3], [u64; 3]),
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [T],
+    ) -> Result<(), VolumeError> {
+        self.fine.read(flo, fsize, fine)?;
+        self.fine.ctx.check_cancel()?;
+        let fine: &[T] = fine;
+        let tx = taps(origin[0], size[0], self.fine_dims[0], flo[0]);
+        let ty = taps(origin[1], size[1], self.fine_dims[1], flo[1]);
+        let tz = taps(origin[2], size[2], self.fine_dims[2], flo[2]);
+        let shape = FilterShape {
+            taps: [&tx, &ty, &tz],
+            coarse: [size[0] as usize, size[1] as usize],
+            fine: [fsize[0] as usize, fsize[1] as usize],
+            parallel: true,
+            isa: Isa::from_env(),
+        };
+        if self.labels {
+            mode_box(fine, out, &shape);
+            let errs = label_errors(
+                (fine, flo, fsize),
+                (out, origin, size),
+                self.fine_dims,
+                &self.coarse,
+                self.fine.ctx.brick - 1,
+                self.fine.ctx.geometry,
+                self.fine.level + 1,
+            );
+            self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
+            return Ok(());
+        }
+        filter_box(fine, out, &shape);
+        let errs = brick_errors(
+            (fine, flo, fsize),
+            (out, origin, size),
+            self.fine_dims,
+            &self.coarse,
+            self.fine.ctx.brick - 1,
+            self.fine.ctx.geometry,
+            self.fine.level + 1,
+        );
+        self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
+        Ok(())
     }
 }
 
@@ -1191,171 +1204,115 @@ fn brick_errors<T: Voxel>(
     level: usize,
 ) -> Vec<(usize, f32, f32)> {
     let list = bricks_starting_in(co, csize, lg, c);
-    let (cx, cy) = (csize[0] as usize, csize[1] as usize);
-    let (fx, fy) = (fsize[0] as usize, fsize[1] as usize);
-    list.par_iter()
-        .map(|&bi| {
-            // The brick's coarse voxels and the finer voxels under them, per axis.
-            let clo = [0, 1, 2].map(|a| bi[a] * c);
-            let chi_b = [0, 1, 2].map(|a| (clo[a] + c).min(lg.dims[a] - 1));
-            let fhi = [0, 1, 2].map(|a| (2 * chi_b[a]).min(fine_dims[a] - 1));
-            // Coarse taps (box-relative) and weight of the second tap for a finer voxel f.
-            let tap = |a: usize, f: u64| -> (usize, usize, f64) {
-                let j = (f / 2 - co[a]) as usize;
-                if f.is_multiple_of(2) {
-                    (j, j, 0.0)
-                } else {
-                    (j, j + 1, 0.5)
-                }
-            };
-            let frame = ErrorFrame {
-                flo,
-                fsize,
-                co,
-                csize,
-                clo,
-                chi: chi_b,
-                fhi,
-            };
+    let frame = |bi: [u64; 3]| error_frame(bi, c, lg.dims, fine_dims, (flo, fsize), (co, csize));
+    // 8- and 16-bit types: exact integers, a row of bricks (along x) at a time so the finer
+    // rows stream through once; `None` where the f64 loop must decide.
+    let isa = Isa::from_env();
+    let rows: Vec<&[[u64; 3]]> = list.chunk_by(|a, b| a[1] == b[1] && a[2] == b[2]).collect();
+    let exact: Vec<Option<(f64, f64, u64)>> = rows
+        .par_iter()
+        .flat_map_iter(|row| {
             use bytemuck::cast_slice;
-            let exact = match T::DTYPE {
-                DType::U8 => int_errors::<u8>(cast_slice(fine), cast_slice(coarse), &frame),
-                DType::I8 => int_errors::<i8>(cast_slice(fine), cast_slice(coarse), &frame),
-                DType::U16 => int_errors::<u16>(cast_slice(fine), cast_slice(coarse), &frame),
-                DType::I16 => int_errors::<i16>(cast_slice(fine), cast_slice(coarse), &frame),
-                DType::U32 | DType::F32 => None,
-            };
-            let sat = |v: f64| v.min(f32::MAX as f64) as f32;
-            if let Some((emax, sum2, n)) = exact {
-                let rms = if n > 0 { (sum2 / n as f64).sqrt() } else { 0.0 };
-                return (g.node_index(level, bi) as usize, sat(emax), sat(rms));
+            let frames: Vec<ErrorFrame> = row.iter().map(|&bi| frame(bi)).collect();
+            match T::DTYPE {
+                DType::U8 => kernels::int_errors::<u8>(isa, cast_slice(fine), cast_slice(coarse), &frames),
+                DType::I8 => kernels::int_errors::<i8>(isa, cast_slice(fine), cast_slice(coarse), &frames),
+                DType::U16 => kernels::int_errors::<u16>(isa, cast_slice(fine), cast_slice(coarse), &frames),
+                DType::I16 => kernels::int_errors::<i16>(isa, cast_slice(fine), cast_slice(coarse), &frames),
+                DType::U32 | DType::F32 => vec![None; frames.len()],
             }
-            let (mut emax, mut sum2, mut n) = (0f64, 0f64, 0u64);
-            let mut row = vec![0f64; (chi_b[0] - clo[0] + 1) as usize];
-            let mut recon: Vec<f64> = Vec::with_capacity(2 * row.len());
-            for z in 2 * clo[2]..=fhi[2] {
-                let (z0, z1, wz) = tap(2, z);
-                for y in 2 * clo[1]..=fhi[1] {
-                    let (y0, y1, wy) = tap(1, y);
-                    // The coarse row at this (y, z): bilinear in y and z.
-                    let at = |zz: usize, yy: usize, i: usize| coarse[(zz * cy + yy) * cx + i].to_f64();
-                    for (k, r) in row.iter_mut().enumerate() {
-                        let i = (clo[0] - co[0]) as usize + k;
-                        let a = at(z0, y0, i) * (1.0 - wy) + at(z0, y1, i) * wy;
-                        let b = at(z1, y0, i) * (1.0 - wy) + at(z1, y1, i) * wy;
-                        *r = a * (1.0 - wz) + b * wz;
-                    }
-                    let frow = ((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx;
-                    let fr = &fine[frow + (2 * clo[0] - flo[0]) as usize..=frow + (fhi[0] - flo[0]) as usize];
-                    // The reconstruction at each finer x: a coarse voxel (even) or the mean of two.
-                    recon.clear();
-                    recon.extend((0..fr.len()).map(|d| {
-                        if d % 2 == 0 {
-                            row[d / 2]
-                        } else {
-                            0.5 * (row[d / 2] + row[d / 2 + 1])
-                        }
-                    }));
-                    // The same terms in the same order as ever, so the sums are bit for bit too.
-                    for (f, r) in fr.iter().zip(&recon) {
-                        let e = (f.to_f64() - r).abs();
-                        // Only floats can be NaN; the test folds away for integers.
-                        if T::DTYPE.is_float() && e.is_nan() {
-                            continue;
-                        }
-                        emax = emax.max(e);
-                        sum2 += e * e;
-                        n += 1;
-                    }
-                }
-            }
+        })
+        .collect();
+    list.par_iter()
+        .zip(exact)
+        .map(|(&bi, exact)| {
+            let (emax, sum2, n) = exact.unwrap_or_else(|| f64_errors(fine, coarse, &frame(bi)));
             let rms = if n > 0 { (sum2 / n as f64).sqrt() } else { 0.0 };
             // Saturate: f32 data spanning +-f32::MAX has an error f32 cannot hold.
+            let sat = |v: f64| v.min(f32::MAX as f64) as f32;
             (g.node_index(level, bi) as usize, sat(emax), sat(rms))
         })
         .collect()
 }
 
-/// One coarse brick's place in the boxes of [`brick_errors`] (absolute voxel indices): the fine
-/// and coarse boxes, the brick's first and last coarse voxel and last finer voxel.
-struct ErrorFrame {
-    flo: [u64; 3],
-    fsize: [u64; 3],
-    co: [u64; 3],
-    csize: [u64; 3],
-    clo: [u64; 3],
-    chi: [u64; 3],
-    fhi: [u64; 3],
+/// Where coarse brick `bi` (edge `c + 1`, shared borders) lies in the boxes of [`brick_errors`]:
+/// its coarse voxels and the finer voxels under them, per axis.
+fn error_frame(
+    bi: [u64; 3],
+    c: u64,
+    coarse_dims: [u64; 3],
+    fine_dims: [u64; 3],
+    (flo, fsize): ([u64; 3], [u64; 3]),
+    (co, csize): ([u64; 3], [u64; 3]),
+) -> ErrorFrame {
+    let clo = [0, 1, 2].map(|a| bi[a] * c);
+    let chi = [0, 1, 2].map(|a| (clo[a] + c).min(coarse_dims[a] - 1));
+    let fhi = [0, 1, 2].map(|a| (2 * chi[a]).min(fine_dims[a] - 1));
+    ErrorFrame {
+        flo,
+        fsize,
+        co,
+        csize,
+        clo,
+        chi,
+        fhi,
+    }
 }
 
-/// [`brick_errors`]' f64 loop for 8- and 16-bit types, in integers: every term of that loop is
-/// a multiple of 1/64 (the reconstruction of 1/8, its square of 1/64), so with everything scaled
-/// by 8 the errors are exact integers. The f64 loop adds the squares in order; while their exact
-/// sum stays below 2^53 / 64 every partial sum is exact too, so the integer sum is bit for bit
-/// the f64 loop's. Returns (max, sum of squares, count) as the f64 loop would, or `None` when
-/// the sum is too large to be sure (the caller then runs the f64 loop).
-fn int_errors<P: SmallInt>(fine: &[P], coarse: &[P], f: &ErrorFrame) -> Option<(f64, f64, u64)> {
+/// One brick's (max, sum of squares, count) of [`brick_errors`] in f64, every term in a fixed
+/// order (so the sums are the same bits on every run).
+fn f64_errors<T: Voxel>(fine: &[T], coarse: &[T], f: &ErrorFrame) -> (f64, f64, u64) {
     let (cx, cy) = (f.csize[0] as usize, f.csize[1] as usize);
     let (fx, fy) = (f.fsize[0] as usize, f.fsize[1] as usize);
-    // Coarse taps (box-relative) of a finer voxel and whether it lies between two of them.
-    let tap = |a: usize, v: u64| -> (usize, usize, bool) {
-        let j = (v / 2 - f.co[a]) as usize;
-        if v.is_multiple_of(2) {
-            (j, j, false)
+    let (clo, chi, fhi, co, flo) = (f.clo, f.chi, f.fhi, f.co, f.flo);
+    // Coarse taps (box-relative) and weight of the second tap for a finer voxel f.
+    let tap = |a: usize, f: u64| -> (usize, usize, f64) {
+        let j = (f / 2 - co[a]) as usize;
+        if f.is_multiple_of(2) {
+            (j, j, 0.0)
         } else {
-            (j, j + 1, true)
+            (j, j + 1, 0.5)
         }
     };
-    let ncx = (f.chi[0] - f.clo[0] + 1) as usize;
-    let i0 = (f.clo[0] - f.co[0]) as usize;
-    let mut row4 = vec![0i32; ncx];
-    let mut recon8: Vec<i32> = Vec::with_capacity(2 * ncx);
-    let (mut emax, mut sum, mut n) = (0i32, 0u128, 0u64);
-    for z in 2 * f.clo[2]..=f.fhi[2] {
-        let (z0, z1, hz) = tap(2, z);
-        for y in 2 * f.clo[1]..=f.fhi[1] {
-            let (y0, y1, hy) = tap(1, y);
-            // 4 x the coarse row's bilinear value at this (y, z).
-            let at = |zz: usize, yy: usize| &coarse[(zz * cy + yy) * cx + i0..][..ncx];
-            let (a0, a1, b0, b1) = (at(z0, y0), at(z0, y1), at(z1, y0), at(z1, y1));
-            for k in 0..ncx {
-                let a = if hy {
-                    a0[k].widen() + a1[k].widen()
-                } else {
-                    2 * a0[k].widen()
-                };
-                let b = if hy {
-                    b0[k].widen() + b1[k].widen()
-                } else {
-                    2 * b0[k].widen()
-                };
-                row4[k] = if hz { a + b } else { 2 * a };
+    let (mut emax, mut sum2, mut n) = (0f64, 0f64, 0u64);
+    let mut row = vec![0f64; (chi[0] - clo[0] + 1) as usize];
+    let mut recon: Vec<f64> = Vec::with_capacity(2 * row.len());
+    for z in 2 * clo[2]..=fhi[2] {
+        let (z0, z1, wz) = tap(2, z);
+        for y in 2 * clo[1]..=fhi[1] {
+            let (y0, y1, wy) = tap(1, y);
+            // The coarse row at this (y, z): bilinear in y and z.
+            let at = |zz: usize, yy: usize, i: usize| coarse[(zz * cy + yy) * cx + i].to_f64();
+            for (k, r) in row.iter_mut().enumerate() {
+                let i = (clo[0] - co[0]) as usize + k;
+                let a = at(z0, y0, i) * (1.0 - wy) + at(z0, y1, i) * wy;
+                let b = at(z1, y0, i) * (1.0 - wy) + at(z1, y1, i) * wy;
+                *r = a * (1.0 - wz) + b * wz;
             }
-            let frow = ((z - f.flo[2]) as usize * fy + (y - f.flo[1]) as usize) * fx;
-            let fr = &fine[frow + (2 * f.clo[0] - f.flo[0]) as usize..=frow + (f.fhi[0] - f.flo[0]) as usize];
-            // 8 x the reconstruction at each finer x: a coarse voxel (even) or the mean of two.
-            recon8.clear();
-            recon8.extend((0..fr.len()).map(|d| {
+            let frow = ((z - flo[2]) as usize * fy + (y - flo[1]) as usize) * fx;
+            let fr = &fine[frow + (2 * clo[0] - flo[0]) as usize..=frow + (fhi[0] - flo[0]) as usize];
+            // The reconstruction at each finer x: a coarse voxel (even) or the mean of two.
+            recon.clear();
+            recon.extend((0..fr.len()).map(|d| {
                 if d % 2 == 0 {
-                    2 * row4[d / 2]
+                    row[d / 2]
                 } else {
-                    row4[d / 2] + row4[d / 2 + 1]
+                    0.5 * (row[d / 2] + row[d / 2 + 1])
                 }
             }));
-            // |8 fine - 8 recon| < 2^20, its square < 2^40: a row's sum fits an u64.
-            let (mut rmax, mut rsum) = (0i32, 0u64);
-            for (v, r) in fr.iter().zip(&recon8) {
-                let e = (8 * v.widen() - r).abs();
-                rmax = rmax.max(e);
-                rsum += (e as i64 * e as i64) as u64;
+            for (f, r) in fr.iter().zip(&recon) {
+                let e = (f.to_f64() - r).abs();
+                // Only floats can be NaN; the test folds away for integers.
+                if T::DTYPE.is_float() && e.is_nan() {
+                    continue;
+                }
+                emax = emax.max(e);
+                sum2 += e * e;
+                n += 1;
             }
-            emax = emax.max(rmax);
-            sum += rsum as u128;
-            n += fr.len() as u64;
         }
     }
-    // The f64 loop's values: max e = emax / 8, sum of e^2 = sum / 64, both exact here.
-    (sum < 1u128 << 53).then(|| (emax as f64 / 8.0, sum as f64 / 64.0, n))
+    (emax, sum2, n)
 }
 
 /// A tile: a box of bricks at one level.
@@ -1428,10 +1385,10 @@ fn make_brick<T: Voxel>(
 ) {
     out.clear();
     out.resize(ix.voxels(), T::default());
-    let [ex, ey, ez] = ix.extent().map(|e| e as usize);
+    let [ex, ey, _] = ix.extent().map(|e| e as usize);
     let at = |a: usize, i: usize| (brick_lo[a] - box_lo[a]) as usize + i;
     let (sx, sy) = (box_size[0] as usize, box_size[1] as usize);
-    let row = |v: usize, w: usize| &data[(at(2, w) * sy + at(1, v)) * sx + at(0, 0)..][..ex];
+    let row = |v: usize, w: usize| -> &[T] { &data[(at(2, w) * sy + at(1, v)) * sx + at(0, 0)..][..ex] };
     if !ix.is_full() || ix.layout() == Layout::Linear {
         // Row-major in the brick (an edge brick, or the linear layout): rows are contiguous.
         for (i, dst) in out.chunks_exact_mut(ex).enumerate() {
@@ -1439,27 +1396,7 @@ fn make_brick<T: Voxel>(
         }
         return;
     }
-    // A full Morton brick: each 2x2x2 block of voxels is 8 consecutive entries (x is bit 0,
-    // y bit 1, z bit 2 of the index), so it is written at once from four rows.
-    for w in (0..ez).step_by(2) {
-        for v in (0..ey).step_by(2) {
-            let (r00, r10, r01, r11) = (row(v, w), row(v + 1, w), row(v, w + 1), row(v + 1, w + 1));
-            let base = ix.y()[v] + ix.z()[w];
-            for u in (0..ex).step_by(2) {
-                let o = (base + ix.x()[u]) as usize;
-                out[o..o + 8].copy_from_slice(&[
-                    r00[u],
-                    r00[u + 1],
-                    r10[u],
-                    r10[u + 1],
-                    r01[u],
-                    r01[u + 1],
-                    r11[u],
-                    r11[u + 1],
-                ]);
-            }
-        }
-    }
+    kernels::morton_from_rows(Isa::from_env(), &row, ix, out);
 }
 
 /// Min/max/constant test and CRC of a finished brick (over its valid voxels, which are all it
@@ -1601,6 +1538,27 @@ fn write_bricks<T: Voxel>(
     Ok(())
 }
 
+/// Start writing `[from, to)` of `file` to the disk now, so the disk works while the converter
+/// computes instead of all at the final fsync (which waited 0.4 s of a 1.2 s conversion of
+/// 268 MB). Linux only; a hint: its errors are left to that fsync, which reports them.
+fn start_writeback(file: &File, from: u64, to: u64) {
+    #[cfg(target_os = "linux")]
+    if to > from {
+        use std::os::fd::AsRawFd;
+        // SAFETY: a system call on a descriptor `file` keeps open; no memory is passed.
+        unsafe {
+            libc::sync_file_range(
+                file.as_raw_fd(),
+                from as i64,
+                (to - from) as i64,
+                libc::SYNC_FILE_RANGE_WRITE,
+            )
+        };
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (file, from, to);
+}
+
 fn write_error(path: &Path, e: std::io::Error) -> VolumeError {
     if e.raw_os_error() == Some(libc::ENOSPC) {
         VolumeError::Invalid(format!("{}: disk full while writing the dataset", path.display()))
@@ -1682,6 +1640,7 @@ fn build_level<T: Voxel>(
     let whole_slabs = tb[0] == lg.bricks[0] && tb[1] == lg.bricks[1];
     let carry = carry_planes && whole_slabs;
     let stop = AtomicBool::new(false);
+    let mut written_back = ctx.next_offset.load(Ordering::Relaxed);
     std::thread::scope(|s| -> Result<(), VolumeError> {
         type Full<T> = Result<(Tile, TileData<T>), VolumeError>;
         let (full_tx, full_rx) = mpsc::sync_channel::<Full<T>>(2);
@@ -1843,6 +1802,9 @@ fn build_level<T: Voxel>(
                     end - start
                 });
                 ctx.progress.advance(own[0] * own[1] * own[2] * vs);
+                let end = ctx.next_offset.load(Ordering::Relaxed);
+                start_writeback(ctx.data, written_back, end);
+                written_back = end;
             }
             Ok(())
         })();
@@ -2189,6 +2151,7 @@ fn run_level<T: Voxel>(
             fine_dims: geometry.level(level - 1).dims,
             coarse: *geometry.level(level),
             errors: Default::default(),
+            spare: Default::default(),
             labels,
         };
         let known = build_level::<T>(ctx, pool_ref, level, &reader, tb, false, layers, out)?;
@@ -2908,19 +2871,43 @@ mod tests {
             }
         }
         let t = [0, 1, 2].map(|a| taps(origin[a], size[a], fd[a], flo[a]));
-        let shape = FilterShape {
-            taps: [&t[0], &t[1], &t[2]],
-            coarse: [size[0] as usize, size[1] as usize],
-            fine: [fsize[0] as usize, fsize[1] as usize],
-            parallel: true,
-        };
-        let mut got = vec![T::default(); size.iter().product::<u64>() as usize];
-        filter_box(&fine, &mut got, &shape);
         let want = brute(&all, fd, origin, size);
+        for isa in runnable_isas() {
+            let shape = FilterShape {
+                taps: [&t[0], &t[1], &t[2]],
+                coarse: [size[0] as usize, size[1] as usize],
+                fine: [fsize[0] as usize, fsize[1] as usize],
+                parallel: true,
+                isa,
+            };
+            let mut got = vec![T::default(); size.iter().product::<u64>() as usize];
+            filter_box(&fine, &mut got, &shape);
+            compare(&fine, &got, &want, isa, (fd, origin, size));
+        }
+    }
+
+    /// The instruction sets of the converter's loops this CPU runs (saying which it skips).
+    fn runnable_isas() -> Vec<Isa> {
+        if !Isa::Avx2.supported() {
+            eprintln!("skipped: the converter's AVX2 loops (this CPU lacks AVX2)");
+        }
+        [Isa::Portable, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect()
+    }
+
+    fn compare<T: Voxel>(
+        fine: &[T],
+        got: &[T],
+        want: &[T],
+        isa: Isa,
+        (fd, origin, size): ([u64; 3], [u64; 3], [u64; 3]),
+    ) {
         // f32: both sums are f64 with different orders, so they differ by a few f64 roundings of
         // the largest term (which matters when terms cancel), then by one rounding to f32.
         let big = fine.iter().map(|v| v.to_f64().abs()).fold(0.0, f64::max);
-        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
             let ok = if T::DTYPE.is_float() {
                 let (g, w) = (g.to_f64(), w.to_f64());
                 let ulp = (w.abs() as f32).max(f32::MIN_POSITIVE) as f64 * f32::EPSILON as f64;
@@ -2930,9 +2917,66 @@ mod tests {
             };
             assert!(
                 ok,
-                "{:?} voxel {i}: got {g:?}, want {w:?} (fine {fd:?}, box {origin:?}+{size:?})",
+                "{:?} on {isa:?}, voxel {i}: got {g:?}, want {w:?} (fine {fd:?}, box {origin:?}+{size:?})",
                 T::DTYPE
             );
+        }
+    }
+
+    /// The integer stored-error loop (a row of bricks at a time, on every instruction set this
+    /// CPU runs) against the f64 loop brick by brick: the same max, sum of squares and count.
+    fn check_errors<P: Voxel + SmallInt>(fd: [u64; 3], c: u64, seed: u64, gen: impl Fn(u64) -> P) {
+        let mut state = seed | 1;
+        let fine: Vec<P> = (0..fd.iter().product::<u64>())
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                gen(state)
+            })
+            .collect();
+        let cd = fd.map(|n| n.div_ceil(2));
+        let (flo, fsize) = fine_box([0; 3], cd, fd);
+        assert_eq!((flo, fsize), ([0; 3], fd));
+        let coarse = brute(&fine, fd, [0; 3], cd);
+        let bricks = |a: usize| {
+            (0u64..)
+                .take_while(|&i| i * c < cd[a] - 1 || (cd[a] == 1 && i == 0))
+                .count() as u64
+        };
+        for isa in runnable_isas() {
+            for bz in 0..bricks(2) {
+                for by in 0..bricks(1) {
+                    let frames: Vec<ErrorFrame> = (0..bricks(0))
+                        .map(|bx| error_frame([bx, by, bz], c, cd, fd, (flo, fsize), ([0; 3], cd)))
+                        .collect();
+                    let got = kernels::int_errors::<P>(isa, &fine, &coarse, &frames);
+                    for (bx, (g, f)) in got.iter().zip(&frames).enumerate() {
+                        let want = f64_errors(&fine, &coarse, f);
+                        assert_eq!(
+                            *g,
+                            Some(want),
+                            "{:?} on {isa:?}: brick {bx},{by},{bz} of fine {fd:?}, c {c}",
+                            P::DTYPE
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+        #[test]
+        fn integer_errors_match_the_f64_loop(
+            fd in prop::array::uniform3(1u64..40), c in prop::sample::select(vec![1u64, 3, 7, 15]),
+            seed in any::<u64>(), narrow in any::<bool>(),
+        ) {
+            let m = |r: u64| if narrow { r % 8 } else { r };
+            check_errors::<u8>(fd, c, seed, |r| m(r) as u8);
+            check_errors::<i8>(fd, c, seed, |r| m(r) as i8);
+            check_errors::<u16>(fd, c, seed, |r| m(r) as u16);
+            check_errors::<i16>(fd, c, seed, |r| m(r) as i16);
         }
     }
 

@@ -66,9 +66,9 @@ impl Isa {
         self.min(Isa::detect())
     }
 
-    /// The instruction set for the samplers of [`crate::simd`]: `VOXCAST_SIMD=portable|avx2|avx512`
-    /// (`scalar` is read as `portable`) if set, capped at what the CPU supports, else
-    /// [`Isa::detect`]. Read once per process.
+    /// The instruction set for the samplers of [`crate::simd`] and the converter's integer loops:
+    /// `VOXCAST_SIMD=portable|avx2|avx512` (`scalar` is read as `portable`) if set, capped at what
+    /// the CPU supports, else [`Isa::detect`]. Read once per process.
     pub fn from_env() -> Isa {
         use std::sync::OnceLock;
         static LEVEL: OnceLock<Isa> = OnceLock::new();

@@ -1,0 +1,476 @@
+//! The converter's per-voxel loops for 8- and 16-bit voxels: the pyramid filter's passes, the
+//! stored brick error and the Morton reorder both ways.
+//!
+//! Each loop is written once, as an `#[inline(always)]` body in integers, and compiled twice:
+//! for the portable target and inside an entry point that enables exactly
+//! [`crate::isa::AVX2_FEATURES`], where the compiler vectorizes it 8 or 16 lanes wide. The
+//! public-in-crate wrappers take an [`Isa`] and cap it at what the CPU has, so no caller can
+//! run an instruction the CPU lacks. Integer arithmetic gives the same bits on both paths.
+
+use crate::isa::Isa;
+use voxcast_format::BrickIndexer;
+
+/// Voxel types whose filter sums fit an `i32` (at most 64 times the largest magnitude): for
+/// them the filter runs in integers, which is exact, so it gives bit for bit what the f64 filter
+/// gives (every partial sum of the f64 filter is exact too: a multiple of 1/64 below 2^23).
+pub(super) trait SmallInt: bytemuck::Pod + Send + Sync {
+    fn widen(self) -> i32;
+    /// `v` is in range (a weighted mean of values of this type).
+    fn narrow(v: i32) -> Self;
+}
+
+macro_rules! small_int {
+    ($($t:ty),*) => {$(
+        impl SmallInt for $t {
+            #[inline(always)]
+            fn widen(self) -> i32 {
+                self as i32
+            }
+            #[inline(always)]
+            fn narrow(v: i32) -> Self {
+                v as $t
+            }
+        }
+    )*};
+}
+small_int!(u8, i8, u16, i16);
+
+/// Runs `$body` on the AVX2 entry point `$avx2` when `$isa` (capped at the CPU's) allows it.
+macro_rules! dispatch {
+    ($isa:expr, $avx2:ident, $body:ident, ($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        if $isa.capped() >= Isa::Avx2 {
+            // SAFETY: `capped` is at most `Isa::detect()`, which checked every feature of
+            // AVX2_FEATURES, the list the entry point enables.
+            return unsafe { $avx2($($arg),*) };
+        }
+        let _ = $isa;
+        $body($($arg),*)
+    }};
+}
+
+/// Declares the AVX2 entry point `$avx2` of the body `$body`.
+macro_rules! avx2_entry {
+    ($avx2:ident, $body:ident, <$($g:ident: $b:path),*>, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+        unsafe fn $avx2<$($g: $b),*>($($arg: $ty),*) -> $ret {
+            $body($($arg),*)
+        }
+    };
+}
+
+/// `s / 64` rounded to nearest, ties away from zero: what `T::from_f64` does with the f64 filter's
+/// (exact) value `s / 64`.
+#[inline(always)]
+pub(super) fn div64_round(s: i32) -> i32 {
+    let m = (s.unsigned_abs() + 32) >> 6;
+    if s < 0 {
+        -(m as i32)
+    } else {
+        m as i32
+    }
+}
+
+/// The filter's taps along x for every coarse voxel of a row: a table, and the run where the
+/// taps are regular (`2j - 1, 2j, 2j + 1` shifted by a constant, no clamping), which the x pass
+/// computes without the table.
+pub(super) struct XTaps<'a> {
+    pub table: &'a [[usize; 3]],
+    /// `(lo, hi, first)`: coarse voxels `lo..hi` read fine voxels `first + 2 (j - lo) + {0, 1, 2}`.
+    regular: Option<(usize, usize, usize)>,
+}
+
+impl<'a> XTaps<'a> {
+    pub fn new(table: &'a [[usize; 3]]) -> XTaps<'a> {
+        let is_regular = |j: usize, first: usize, lo: usize| {
+            let t = first + 2 * (j - lo);
+            table[j] == [t, t + 1, t + 2]
+        };
+        // Only the first and last taps can be clamped (at the volume's faces).
+        let lo = usize::from(table.len() > 1 && table[0][0] == table[0][1]);
+        let mut hi = table.len();
+        if hi > lo + 1 && table[hi - 1][1] == table[hi - 1][2] {
+            hi -= 1;
+        }
+        let regular = (lo < hi)
+            .then(|| table[lo][0])
+            .filter(|&first| (lo..hi).all(|j| is_regular(j, first, lo)))
+            .map(|first| (lo, hi, first));
+        XTaps { table, regular }
+    }
+}
+
+/// The x pass of [`filter_plane`]: `out[j] = row[t0] + 2 row[t1] + row[t2]` for each coarse
+/// voxel's taps, over every row of a fine plane.
+#[inline(always)]
+fn x_pass_body<P: SmallInt>(plane: &[P], fx: usize, taps: &XTaps<'_>, out: &mut [i32], pairs: &mut Vec<i32>) {
+    let cx = taps.table.len();
+    for (row, xp) in plane.chunks_exact(fx).zip(out.chunks_exact_mut(cx)) {
+        let table_tap = |t: &[usize; 3]| row[t[0]].widen() + 2 * row[t[1]].widen() + row[t[2]].widen();
+        match taps.regular {
+            Some((lo, hi, first)) => {
+                // Sums of neighbours, then sums of neighbouring pairs of them:
+                // (a + b) + (b + c) = a + 2b + c.
+                let src = &row[first..first + 2 * (hi - lo) + 1];
+                pairs.clear();
+                pairs.extend(src.iter().zip(&src[1..]).map(|(a, b)| a.widen() + b.widen()));
+                for (o, p) in xp[lo..hi].iter_mut().zip(pairs.chunks_exact(2)) {
+                    *o = p[0] + p[1];
+                }
+                for j in (0..lo).chain(hi..cx) {
+                    xp[j] = table_tap(&taps.table[j]);
+                }
+            }
+            None => {
+                for (o, t) in xp.iter_mut().zip(taps.table) {
+                    *o = table_tap(t);
+                }
+            }
+        }
+    }
+}
+
+/// One coarse plane of the separable 1-2-1 filter, from the fine planes `fz` (its z taps):
+/// x pass into `xpass` (`fy * cx`), y pass into `plane` (`cx * cy`), weighted sum over z in
+/// `acc`, rounded once into `dst`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn filter_plane_body<P: SmallInt>(
+    fine: &[P],
+    fz: &[usize; 3],
+    x: &XTaps<'_>,
+    ty: &[[usize; 3]],
+    [fx, fy]: [usize; 2],
+    (xpass, plane, acc, pairs): (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>),
+    dst: &mut [P],
+) {
+    let cx = x.table.len();
+    for (t, &z) in fz.iter().enumerate() {
+        x_pass_body(&fine[z * fx * fy..(z + 1) * fx * fy], fx, x, xpass, pairs);
+        // Along y: whole rows at once.
+        for (p, tp) in plane.chunks_exact_mut(cx).zip(ty) {
+            let (a, b, c) = (
+                &xpass[tp[0] * cx..][..cx],
+                &xpass[tp[1] * cx..][..cx],
+                &xpass[tp[2] * cx..][..cx],
+            );
+            for (i, o) in p.iter_mut().enumerate() {
+                *o = a[i] + 2 * b[i] + c[i];
+            }
+        }
+        // Along z.
+        match t {
+            0 => acc.copy_from_slice(plane),
+            1 => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += 2 * p),
+            _ => acc.iter_mut().zip(plane.iter()).for_each(|(a, p)| *a += p),
+        }
+    }
+    for (d, &a) in dst.iter_mut().zip(acc.iter()) {
+        *d = P::narrow(div64_round(a));
+    }
+}
+
+avx2_entry!(filter_plane_avx2, filter_plane_body, <P: SmallInt>,
+    (fine: &[P], fz: &[usize; 3], x: &XTaps<'_>, ty: &[[usize; 3]], f: [usize; 2],
+     s: (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>), dst: &mut [P]) -> ());
+
+/// [`filter_plane_body`] on `isa` (capped at the CPU's).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn filter_plane<P: SmallInt>(
+    isa: Isa,
+    fine: &[P],
+    fz: &[usize; 3],
+    x: &XTaps<'_>,
+    ty: &[[usize; 3]],
+    f: [usize; 2],
+    s: (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>),
+    dst: &mut [P],
+) {
+    dispatch!(isa, filter_plane_avx2, filter_plane_body, (fine, fz, x, ty, f, s, dst))
+}
+
+/// One coarse brick's place in the boxes of the stored-error loop (absolute voxel indices): the
+/// fine and coarse boxes, the brick's first and last coarse voxel and last finer voxel.
+pub(super) struct ErrorFrame {
+    pub flo: [u64; 3],
+    pub fsize: [u64; 3],
+    pub co: [u64; 3],
+    pub csize: [u64; 3],
+    pub clo: [u64; 3],
+    pub chi: [u64; 3],
+    pub fhi: [u64; 3],
+}
+
+/// One fine row against 4 x its coarse row (`row4`): the largest `|8 fine - 8 recon|` and the
+/// sum of their squares. Even fine voxels sit on a coarse voxel (8 recon = 2 row4[k]), odd ones
+/// halfway between two (row4[k] + row4[k + 1]).
+#[inline(always)]
+fn row_errors<P: SmallInt>(fine: &[P], row4: &[i32]) -> (u32, u64) {
+    let pairs = fine.len() / 2;
+    let (mut m, mut s) = (0u32, 0u64);
+    let here = &row4[..pairs];
+    let next = &row4[1..=pairs];
+    for ((f, &a), &b) in fine.chunks_exact(2).zip(here).zip(next) {
+        let e0 = (8 * f[0].widen() - 2 * a).unsigned_abs();
+        let e1 = (8 * f[1].widen() - a - b).unsigned_abs();
+        m = m.max(e0).max(e1);
+        // |e| < 2^20: each square fits 40 bits, a row's sum an u64.
+        s += e0 as u64 * e0 as u64 + e1 as u64 * e1 as u64;
+    }
+    if fine.len() % 2 == 1 {
+        let e = (8 * fine[2 * pairs].widen() - 2 * row4[pairs]).unsigned_abs();
+        m = m.max(e);
+        s += e as u64 * e as u64;
+    }
+    (m, s)
+}
+
+/// The stored-error loop for 8- and 16-bit types, in integers, for a row of bricks (`frames`:
+/// consecutive along x, one y and z): every term of the f64 loop is a multiple of 1/64 (the
+/// reconstruction of 1/8, its square of 1/64), so with everything scaled by 8 the errors are
+/// exact integers, and so is their sum while it stays below 2^53 / 64, in any order: then it is
+/// bit for bit the f64 loop's. Returns per brick (max, sum of squares, count) as the f64 loop
+/// would, or `None` when the sum is too large to be sure (the caller then runs the f64 loop).
+/// Each finer row is read once for the whole row of bricks, in memory order.
+#[inline(always)]
+fn int_errors_body<P: SmallInt>(fine: &[P], coarse: &[P], frames: &[ErrorFrame]) -> Vec<Option<(f64, f64, u64)>> {
+    let (Some(f), Some(last)) = (frames.first(), frames.last()) else {
+        return Vec::new();
+    };
+    debug_assert!(frames
+        .iter()
+        .all(|b| (b.clo[1], b.clo[2], b.fhi[1], b.fhi[2]) == (f.clo[1], f.clo[2], f.fhi[1], f.fhi[2])));
+    let (cx, cy) = (f.csize[0] as usize, f.csize[1] as usize);
+    let (fx, fy) = (f.fsize[0] as usize, f.fsize[1] as usize);
+    // The two coarse taps (box-relative) of a finer voxel: the same one twice on a coarse voxel.
+    let tap = |a: usize, v: u64| -> (usize, usize) {
+        let j = (v / 2 - f.co[a]) as usize;
+        (j, j + (v % 2) as usize)
+    };
+    // The coarse x span of the row of bricks.
+    let x_lo = f.clo[0];
+    let ncx = (last.chi[0] - x_lo + 1) as usize;
+    let i0 = (x_lo - f.co[0]) as usize;
+    let mut row4 = vec![0i32; ncx];
+    let mut acc = vec![(0u32, 0u128, 0u64); frames.len()];
+    for z in 2 * f.clo[2]..=f.fhi[2] {
+        let (z0, z1) = tap(2, z);
+        for y in 2 * f.clo[1]..=f.fhi[1] {
+            let (y0, y1) = tap(1, y);
+            // 4 x the coarse row's bilinear value at this (y, z).
+            let at = |zz: usize, yy: usize| &coarse[(zz * cy + yy) * cx + i0..][..ncx];
+            let (a0, a1, b0, b1) = (at(z0, y0), at(z0, y1), at(z1, y0), at(z1, y1));
+            for (k, r) in row4.iter_mut().enumerate() {
+                *r = a0[k].widen() + a1[k].widen() + b0[k].widen() + b1[k].widen();
+            }
+            let frow = ((z - f.flo[2]) as usize * fy + (y - f.flo[1]) as usize) * fx;
+            for (b, (emax, sum, n)) in frames.iter().zip(acc.iter_mut()) {
+                let fr = &fine[frow + (2 * b.clo[0] - f.flo[0]) as usize..=frow + (b.fhi[0] - f.flo[0]) as usize];
+                let r4 = &row4[(b.clo[0] - x_lo) as usize..=(b.chi[0] - x_lo) as usize];
+                let (rmax, rsum) = row_errors(fr, r4);
+                *emax = (*emax).max(rmax);
+                *sum += rsum as u128;
+                *n += fr.len() as u64;
+            }
+        }
+    }
+    // The f64 loop's values: max e = emax / 8, sum of e^2 = sum / 64, both exact here.
+    acc.into_iter()
+        .map(|(emax, sum, n)| (sum < 1u128 << 53).then(|| (emax as f64 / 8.0, sum as f64 / 64.0, n)))
+        .collect()
+}
+
+avx2_entry!(int_errors_avx2, int_errors_body, <P: SmallInt>,
+    (fine: &[P], coarse: &[P], frames: &[ErrorFrame]) -> Vec<Option<(f64, f64, u64)>>);
+
+/// [`int_errors_body`] on `isa` (capped at the CPU's).
+pub(super) fn int_errors<P: SmallInt>(
+    isa: Isa,
+    fine: &[P],
+    coarse: &[P],
+    frames: &[ErrorFrame],
+) -> Vec<Option<(f64, f64, u64)>> {
+    dispatch!(isa, int_errors_avx2, int_errors_body, (fine, coarse, frames))
+}
+
+/// A full Morton brick's voxels (`ix`, even extents) into row-major order, x fastest: each 2x2x2
+/// block is 8 consecutive entries (x is bit 0, y bit 1, z bit 2 of the index, x's next bit is
+/// bit 3), so four voxels along x of four rows are 16 consecutive entries, a transpose of 4 x 4
+/// pairs. The inverse of [`morton_from_rows`].
+#[inline(always)]
+fn rows_from_morton_body<T: bytemuck::Pod>(brick: &[T], ix: &BrickIndexer, out: &mut [T]) {
+    let [ex, ey, ez] = ix.extent().map(|e| e as usize);
+    let (txs, tys, tzs) = (ix.x(), ix.y(), ix.z());
+    let quads = ex - ex % 4;
+    for w in (0..ez).step_by(2) {
+        for v in (0..ey).step_by(2) {
+            let base = (tys[v] + tzs[w]) as usize;
+            let (top, bottom) = out[(w * ey + v) * ex..].split_at_mut(ey * ex);
+            let (r00, r10) = top.split_at_mut(ex);
+            let (r01, r11) = bottom.split_at_mut(ex);
+            let (r10, r11) = (&mut r10[..ex], &mut r11[..ex]);
+            for u in (0..quads).step_by(4) {
+                let o = base + txs[u] as usize;
+                let b: &[T; 16] = brick[o..o + 16].try_into().expect("16 entries");
+                r00[u..u + 4].copy_from_slice(&[b[0], b[1], b[8], b[9]]);
+                r10[u..u + 4].copy_from_slice(&[b[2], b[3], b[10], b[11]]);
+                r01[u..u + 4].copy_from_slice(&[b[4], b[5], b[12], b[13]]);
+                r11[u..u + 4].copy_from_slice(&[b[6], b[7], b[14], b[15]]);
+            }
+            for u in (quads..ex).step_by(2) {
+                let o = base + txs[u] as usize;
+                let b = &brick[o..o + 8];
+                (r00[u], r00[u + 1], r10[u], r10[u + 1]) = (b[0], b[1], b[2], b[3]);
+                (r01[u], r01[u + 1], r11[u], r11[u + 1]) = (b[4], b[5], b[6], b[7]);
+            }
+        }
+    }
+}
+
+avx2_entry!(rows_from_morton_avx2, rows_from_morton_body, <T: bytemuck::Pod>,
+    (brick: &[T], ix: &BrickIndexer, out: &mut [T]) -> ());
+
+/// [`rows_from_morton_body`] on `isa` (capped at the CPU's). `out` holds the brick's voxels.
+pub(super) fn rows_from_morton<T: bytemuck::Pod>(isa: Isa, brick: &[T], ix: &BrickIndexer, out: &mut [T]) {
+    assert!(ix.is_full() && ix.extent().iter().all(|e| e % 2 == 0) && out.len() == ix.voxels());
+    dispatch!(isa, rows_from_morton_avx2, rows_from_morton_body, (brick, ix, out))
+}
+
+/// A full Morton brick (`ix`, even extents) from a row-major box: `row(v, w)` is the box's row
+/// of the brick's `y = v`, `z = w` (its `ex` voxels). The inverse of [`rows_from_morton`].
+#[inline(always)]
+fn morton_from_rows_body<'a, T: bytemuck::Pod>(
+    row: &dyn Fn(usize, usize) -> &'a [T],
+    ix: &BrickIndexer,
+    out: &mut [T],
+) {
+    let [ex, ey, ez] = ix.extent().map(|e| e as usize);
+    let quads = ex - ex % 4;
+    for w in (0..ez).step_by(2) {
+        for v in (0..ey).step_by(2) {
+            let (r00, r10, r01, r11) = (row(v, w), row(v + 1, w), row(v, w + 1), row(v + 1, w + 1));
+            let (r00, r10, r01, r11) = (&r00[..ex], &r10[..ex], &r01[..ex], &r11[..ex]);
+            let base = ix.y()[v] + ix.z()[w];
+            for u in (0..quads).step_by(4) {
+                let o = (base + ix.x()[u]) as usize;
+                let (a, b, c, d) = (&r00[u..u + 4], &r10[u..u + 4], &r01[u..u + 4], &r11[u..u + 4]);
+                out[o..o + 16].copy_from_slice(&[
+                    a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1], a[2], a[3], b[2], b[3], c[2], c[3], d[2], d[3],
+                ]);
+            }
+            for u in (quads..ex).step_by(2) {
+                let o = (base + ix.x()[u]) as usize;
+                out[o..o + 8].copy_from_slice(&[
+                    r00[u],
+                    r00[u + 1],
+                    r10[u],
+                    r10[u + 1],
+                    r01[u],
+                    r01[u + 1],
+                    r11[u],
+                    r11[u + 1],
+                ]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,bmi1,bmi2")]
+unsafe fn morton_from_rows_avx2<'a, T: bytemuck::Pod>(
+    row: &dyn Fn(usize, usize) -> &'a [T],
+    ix: &BrickIndexer,
+    out: &mut [T],
+) {
+    morton_from_rows_body(row, ix, out)
+}
+
+/// [`morton_from_rows_body`] on `isa` (capped at the CPU's). `out` holds the brick's voxels.
+pub(super) fn morton_from_rows<'a, T: bytemuck::Pod>(
+    isa: Isa,
+    row: &dyn Fn(usize, usize) -> &'a [T],
+    ix: &BrickIndexer,
+    out: &mut [T],
+) {
+    assert!(ix.is_full() && ix.extent().iter().all(|e| e % 2 == 0) && out.len() == ix.voxels());
+    dispatch!(isa, morton_from_rows_avx2, morton_from_rows_body, (row, ix, out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use voxcast_format::Layout;
+
+    /// Both Morton reorders on every instruction set this CPU runs, against the indexer's
+    /// tables voxel by voxel, and each the inverse of the other.
+    #[test]
+    fn the_morton_reorders_follow_the_indexer_and_invert_each_other() {
+        if !Isa::Avx2.supported() {
+            eprintln!("skipped: the converter's AVX2 loops (this CPU lacks AVX2)");
+        }
+        for edge in [16u32, 32, 64] {
+            let ix = BrickIndexer::new(edge, Layout::Morton);
+            let e = edge as usize;
+            let rows: Vec<u16> = (0..e * e * e)
+                .map(|i| (i as u16).wrapping_mul(40503) ^ (i >> 16) as u16)
+                .collect();
+            for isa in [Isa::Portable, Isa::Avx2].into_iter().filter(|i| i.supported()) {
+                let mut brick = vec![0u16; ix.voxels()];
+                let row = |v: usize, w: usize| -> &[u16] { &rows[(w * e + v) * e..][..e] };
+                morton_from_rows(isa, &row, &ix, &mut brick);
+                for w in 0..e {
+                    for v in 0..e {
+                        for u in 0..e {
+                            let at = (ix.x()[u] + ix.y()[v] + ix.z()[w]) as usize;
+                            assert_eq!(
+                                brick[at],
+                                rows[(w * e + v) * e + u],
+                                "{isa:?} edge {edge} at {u},{v},{w}"
+                            );
+                        }
+                    }
+                }
+                let mut back = vec![0u16; ix.voxels()];
+                rows_from_morton(isa, &brick, &ix, &mut back);
+                assert!(
+                    back == rows,
+                    "{isa:?} edge {edge}: rows_from_morton does not invert morton_from_rows"
+                );
+            }
+        }
+    }
+
+    /// The x pass finds the regular run of a tap table (clamped ends excluded) and gives the
+    /// table's sums with or without it.
+    #[test]
+    fn the_regular_x_taps_give_the_tables_sums() {
+        // Coarse voxels 0..5 of a fine row of 9, clamped at both faces: taps 2j-1, 2j, 2j+1.
+        let table: Vec<[usize; 3]> = (0..5i64)
+            .map(|j| [-1i64, 0, 1].map(|d| (2 * j + d).clamp(0, 8) as usize))
+            .collect();
+        let x = XTaps::new(&table);
+        assert_eq!(x.regular, Some((1, 4, 1)));
+        let row: Vec<u16> = vec![5, 900, 7, 65535, 0, 13, 40000, 2, 9];
+        let sums = |taps: &XTaps<'_>| {
+            let mut out = vec![0i32; 5];
+            x_pass_body(&row, 9, taps, &mut out, &mut Vec::new());
+            out
+        };
+        let want: Vec<i32> = table
+            .iter()
+            .map(|t| row[t[0]] as i32 + 2 * row[t[1]] as i32 + row[t[2]] as i32)
+            .collect();
+        assert_eq!(sums(&x), want);
+        assert_eq!(
+            sums(&XTaps {
+                table: &table,
+                regular: None
+            }),
+            want
+        );
+        // A table that is not the filter's (an axis not halved) has no regular run.
+        let same: Vec<[usize; 3]> = (0..4).map(|j| [j; 3]).collect();
+        assert_eq!(XTaps::new(&same).regular, None);
+    }
+}
