@@ -209,6 +209,7 @@ pub fn convert<'py>(
             .map(|m| bytes_arg(m, "max_temp"))
             .transpose()?
             .unwrap_or(u64::MAX),
+        forward: None,
     };
     let import_given = import.format.is_some()
         || import.array.is_some()

@@ -99,8 +99,10 @@ pub struct Args {
     pub import: ImportArgs,
 }
 
-/// The input's source; `channel` overrides `--channel`.
-fn open_source(a: &Args, channel: Option<u64>) -> anyhow::Result<Box<dyn VolumeSource>> {
+/// The input's source; `channel` overrides `--channel`. `forward`: this process converts the
+/// whole volume in order, so a gzip stream may be read as it decompresses (no temporary copy)
+/// where the converter's whole slabs fit `--memory`.
+fn open_source(a: &Args, channel: Option<u64>, forward: bool) -> anyhow::Result<Box<dyn VolumeSource>> {
     if let Some(kind) = a.generate {
         let (Some(dims), Some(dtype)) = (a.dims, a.dtype) else {
             bail!("--generate needs --dims W,H,D and --dtype");
@@ -121,6 +123,10 @@ fn open_source(a: &Args, channel: Option<u64>) -> anyhow::Result<Box<dyn VolumeS
     }
     let mut opts = a.import.options();
     opts.channel = channel.or(opts.channel);
+    opts.forward = forward.then_some(voxcast_io::SlabBudget {
+        brick: a.brick,
+        budget: a.memory,
+    });
     match voxcast_io::open(input, &opts)? {
         Some(src) => {
             if a.spacing.is_some() || a.header_bytes != 0 || a.dims.is_some() || a.dtype.is_some() {
@@ -155,12 +161,12 @@ fn open_sources(a: &Args) -> anyhow::Result<Vec<Box<dyn VolumeSource>>> {
         if count > 1 {
             let mut all = Vec::with_capacity(count as usize);
             for c in 0..count {
-                all.push(open_source(a, Some(c))?);
+                all.push(open_source(a, Some(c), true)?);
             }
             return Ok(all);
         }
     }
-    Ok(vec![open_source(a, None)?])
+    Ok(vec![open_source(a, None, true)?])
 }
 
 /// Before any reading: `out` can become a dataset (its folder exists; nothing there, an empty
@@ -197,7 +203,8 @@ fn check_args(a: &Args, output: bool) -> anyhow::Result<()> {
 #[cfg_attr(not(feature = "mpi"), allow(dead_code))]
 pub fn checked_source(a: &Args, output: bool) -> anyhow::Result<Box<dyn VolumeSource>> {
     check_args(a, output)?;
-    open_source(a, None)
+    // Each rank reads its own slabs: random access.
+    open_source(a, None, false)
 }
 
 /// The checks before reading and the opened input: one source per channel of an input with a

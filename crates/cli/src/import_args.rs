@@ -33,7 +33,8 @@ pub struct ImportArgs {
     /// Apply or keep value scaling (slope/intercept).
     #[arg(long, value_enum, default_value_t = RescaleArg::Apply)]
     pub rescale: RescaleArg,
-    /// Folder for the temporary copy of a gzip-compressed NRRD/NIfTI (default: $TMPDIR).
+    /// Folder for the temporary copy of a gzip-compressed NRRD/NIfTI (default: $TMPDIR); none is
+    /// made when `convert` can read the stream as it decompresses (whole slabs fit --memory).
     #[arg(long, value_name = "DIR")]
     pub temp_dir: Option<PathBuf>,
     /// Largest temporary copy allowed, in bytes (K/M/G/T suffixes).
@@ -56,6 +57,7 @@ impl ImportArgs {
             },
             temp_dir: self.temp_dir.clone(),
             max_temp_bytes: self.max_temp.unwrap_or(u64::MAX),
+            forward: None,
         }
     }
 }

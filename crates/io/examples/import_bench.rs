@@ -1,7 +1,10 @@
 //! Read an importable volume the way the converter does (whole z-slabs of at most 64 slices, in
 //! increasing z) and report the time to open, the read throughput and the peak resident memory.
 //!
-//! `cargo run --release -p voxcast-io --example import_bench -- INPUT [--time T] [--channel C]`
+//! `cargo run --release -p voxcast-io --example import_bench -- INPUT [--time T] [--channel C] [--forward]`
+//!
+//! `--forward`: open as `voxcast convert` does (a gzip stream read as it decompresses, no
+//! temporary copy); without it, as every other reader does (the copy).
 
 use std::time::Instant;
 use voxcast_io::ImportOptions;
@@ -16,12 +19,19 @@ fn peak_rss_kib() -> i64 {
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let Some(input) = args.first() else {
-        eprintln!("usage: import_bench INPUT [--time T] [--channel C]");
+        eprintln!("usage: import_bench INPUT [--time T] [--channel C] [--forward]");
         std::process::exit(2);
     };
     let mut opts = ImportOptions::default();
     let mut it = args.iter().skip(1);
     while let Some(a) = it.next() {
+        if a == "--forward" {
+            opts.forward = Some(voxcast_io::SlabBudget {
+                brick: 64,
+                budget: u64::MAX,
+            });
+            continue;
+        }
         let v = it.next().and_then(|v| v.parse().ok());
         match a.as_str() {
             "--time" => opts.time = v,

@@ -1,7 +1,8 @@
-//! Compressed single streams (gzip NRRD and NIfTI) cannot be read at random, so they are
-//! decompressed once, at open, into an unnamed temporary file (deleted when the source is
-//! dropped) in the temporary directory of [`ImportOptions`]; the volume is then served from it
-//! with random access. Only the bytes the header declares are decompressed (a decompression bomb
+//! Compressed single streams (gzip NRRD and NIfTI) cannot be read at random. For a converter
+//! that reads in order ([`ImportOptions::forward`]) they are decompressed as they are read;
+//! otherwise they are decompressed once, at open, into an unnamed temporary file (deleted when
+//! the source is dropped) in the temporary directory of [`ImportOptions`], and the volume is
+//! then served from it with random access. Only the bytes the header declares are decompressed (a decompression bomb
 //! stops there), and they must fit both the cap `max_temp_bytes` and the free space of the disk.
 
 use crate::error::ImportError;

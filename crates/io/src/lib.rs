@@ -108,6 +108,28 @@ pub struct ImportOptions {
     pub temp_dir: Option<PathBuf>,
     /// Largest temporary file a decompressed stream may take.
     pub max_temp_bytes: u64,
+    /// For a converter that reads whole z-slabs in order: a gzip NRRD or NIfTI whose slabs of
+    /// these bricks fit this budget is decompressed as it is read, forward only
+    /// ([`voxcast_volume::VolumeSource::sequential`]), with no temporary copy. `None` (or a
+    /// layout that is not x-then-y-then-z in the file): the temporary copy, which reads at random.
+    pub forward: Option<SlabBudget>,
+}
+
+/// The converter's brick size and memory budget, for [`ImportOptions::forward`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SlabBudget {
+    pub brick: u64,
+    pub budget: u64,
+}
+
+impl ImportOptions {
+    /// Whether a volume of `dims` voxels of `dtype` may be read forward only (see
+    /// [`ImportOptions::forward`]).
+    pub fn reads_forward(&self, dims: [u64; 3], dtype: voxcast_format::DType) -> bool {
+        self.forward.is_some_and(|f| {
+            voxcast_volume::convert::whole_slab_bytes(dims, dtype, f.brick).is_some_and(|need| need <= f.budget)
+        })
+    }
 }
 
 impl Default for ImportOptions {
@@ -121,6 +143,7 @@ impl Default for ImportOptions {
             rescale: RescaleMode::Apply,
             temp_dir: None,
             max_temp_bytes: u64::MAX,
+            forward: None,
         }
     }
 }

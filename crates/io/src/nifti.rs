@@ -366,6 +366,11 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     if data_gz {
         let f = File::open(&data_path).map_err(ImportError::io(&data_path))?;
         let r = flate2::read::MultiGzDecoder::new(BufReader::with_capacity(gunzip::READ_BUFFER, f));
+        if layout.forward() && opts.reads_forward(layout.dims, decode.out) {
+            layout.offset = h.vox_offset;
+            let src = RegionSource::forward(Box::new(r), &data_path, layout, decode, spacing, h.origin)?;
+            return Ok(Box::new(src.with_orientation(affine, labels)));
+        }
         let tmp = gunzip::to_temp(&data_path, r, h.vox_offset, total, opts)?;
         return Ok(Box::new(
             RegionSource::new(tmp, &data_path, layout, decode, spacing, h.origin)?.with_orientation(affine, labels),

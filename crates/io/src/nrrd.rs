@@ -422,6 +422,11 @@ pub fn open(path: &Path, opts: &ImportOptions) -> Result<Box<dyn VolumeSource>, 
     let mut raw = BufReader::with_capacity(gunzip::READ_BUFFER, data);
     raw.seek(SeekFrom::Start(start)).map_err(ImportError::io(&data_path))?;
     let gz = flate2::bufread::MultiGzDecoder::new(raw);
+    if layout.forward() && opts.reads_forward(layout.dims, decode.out) {
+        layout.offset = h.byte_skip as u64;
+        let src = RegionSource::forward(Box::new(gz), &data_path, layout, decode, spacing, origin)?;
+        return Ok(Box::new(src.with_orientation(affine, false)));
+    }
     let tmp = gunzip::to_temp(&data_path, gz, h.byte_skip as u64, total_elems, opts)?;
     Ok(Box::new(
         RegionSource::new(tmp, &data_path, layout, decode, spacing, origin)?.with_orientation(affine, false),

@@ -44,6 +44,7 @@ fn converted_fixtures_equal_converted_raw() {
         ..Default::default()
     };
     let mut failures = vec![];
+    let mut forward = 0;
     let cases = cases(&dir);
     for (i, c) in cases.iter().enumerate() {
         let src = match voxcast_io::open(&c.input, &c.opts) {
@@ -128,12 +129,77 @@ fn converted_fixtures_equal_converted_raw() {
         if c.dims.iter().product::<u64>() <= 1 << 20 && samples(&ta) != samples(&tb) {
             failures.push(format!("{}: level-0 samples differ", c.name));
         }
+        match forward_gives_the_same_dataset(c, &opts, &a, &tmp.path().join(format!("{i}-forward"))) {
+            Ok(read) => forward += read as usize,
+            Err(e) => failures.push(format!("{}: {e}", c.name)),
+        }
     }
-    eprintln!("{} fixtures converted", cases.len());
+    eprintln!(
+        "{} fixtures converted, {forward} of them also read forward",
+        cases.len()
+    );
+    assert!(forward > 0 || cases.is_empty(), "no fixture was read forward");
     assert!(
         failures.is_empty(),
         "{} failures:\n{}",
         failures.len(),
         failures.join("\n")
     );
+}
+
+/// An input that needs a temporary copy (a gzip NRRD or NIfTI: a one-byte cap on the copy
+/// refuses it), opened for a converter that reads in order, is read as it decompresses:
+/// sequential, no copy at all under the same cap, and the dataset byte for byte the one
+/// converted through the copy (`via_copy`). Other inputs are left as they are.
+fn forward_gives_the_same_dataset(
+    c: &common::Case,
+    opts: &ConvertOptions,
+    via_copy: &std::path::Path,
+    out: &std::path::Path,
+) -> Result<bool, String> {
+    let copy = voxcast_io::ImportOptions {
+        max_temp_bytes: 1,
+        ..c.opts.clone()
+    };
+    match voxcast_io::open(&c.input, &copy) {
+        Err(e) if e.to_string().contains("temporary space") => {}
+        _ => return Ok(false),
+    }
+    let forward = voxcast_io::ImportOptions {
+        forward: Some(voxcast_io::SlabBudget {
+            brick: opts.brick,
+            budget: opts.memory_budget,
+        }),
+        ..copy
+    };
+    let src = match voxcast_io::open(&c.input, &forward) {
+        Ok(Some(s)) => s,
+        other => return Err(format!("read forward: {:?}", other.err().map(|e| e.to_string()))),
+    };
+    if !src.sequential() {
+        return Err("read forward, but not sequential".into());
+    }
+    convert(src.as_ref(), out, opts, &NoProgress).map_err(|e| format!("converting as read forward: {e}"))?;
+    for f in ["data.vxd", "meta.vxm"] {
+        if std::fs::read(out.join(f)).ok() != std::fs::read(via_copy.join(f)).ok() {
+            return Err(format!(
+                "read forward: {f} differs from the conversion through the copy"
+            ));
+        }
+    }
+    // A budget too small for whole slabs keeps the copy (refused here by the cap).
+    let small = voxcast_io::ImportOptions {
+        forward: Some(voxcast_io::SlabBudget {
+            brick: opts.brick,
+            budget: 1,
+        }),
+        ..forward
+    };
+    match voxcast_io::open(&c.input, &small) {
+        Err(e) if e.to_string().contains("temporary space") => Ok(true),
+        other => Err(format!(
+            "slabs over the budget must keep the copy: {:?}",
+            other.map(|s| s.is_some())
+        )),
+    }
 }

@@ -1346,6 +1346,22 @@ fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, th
     }
 }
 
+/// The least memory a conversion of a sequential source (read in whole z-slabs, in order) of
+/// `dims` voxels of `dtype` with `brick`-voxel bricks needs for level 0: one slab of bricks, one
+/// thread (see the module docs). `None` for dimensions or a brick size the format refuses.
+/// An importer uses it to choose a forward-only reader only where the converter can use one.
+pub fn whole_slab_bytes(dims: [u64; 3], dtype: DType, brick: u64) -> Option<u64> {
+    let lg = *Geometry::new(dims, brick).ok()?.level(0);
+    Some(tile_cost(
+        0,
+        [lg.bricks[0], lg.bricks[1], 1],
+        lg.dims,
+        brick,
+        dtype.size() as u64,
+        1,
+    ))
+}
+
 /// Choose a tile (bricks per axis) for `level` within the budget: whole slabs first, then fewer
 /// rows, then fewer columns; several brick layers when slabs are small.
 fn plan_tile(ctx: &Ctx<'_>, level: usize, threads: u64, whole_slabs: bool) -> Option<[u64; 3]> {
