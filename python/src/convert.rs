@@ -186,7 +186,7 @@ pub fn convert<'py>(
             out.display()
         )));
     }
-    let import = voxcast_io::ImportOptions {
+    let mut import = voxcast_io::ImportOptions {
         format: format
             .map(|f| f.parse::<voxcast_io::Format>())
             .transpose()
@@ -235,6 +235,12 @@ pub fn convert<'py>(
     if let Some(m) = memory {
         opts.memory_budget = bytes_arg(m, "memory")?;
     }
+    // The converter reads each source once, in order: a gzip file is read as it decompresses
+    // where whole slabs fit the budget (no temporary copy), as `voxcast convert` does.
+    import.forward = Some(voxcast_io::SlabBudget {
+        brick,
+        budget: opts.memory_budget,
+    });
     if let Some(p) = &progress {
         if !p.bind(py).is_callable() {
             return Err(PyTypeError::new_err(

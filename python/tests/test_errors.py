@@ -94,10 +94,19 @@ def test_messages_name_python_keywords_not_cli_options(tmp_path, ramp):
     # Issue 23: the libraries' messages name the command line's options; Python has keywords.
     src = tmp_path / "v.nii.gz"
     _nifti_gz(src, ramp)
+    # A budget too small for whole slabs: the file needs its temporary copy, which the cap refuses.
     with pytest.raises(voxcast.VoxcastError, match="max_temp=") as e:
-        voxcast.convert(src, tmp_path / "o", max_temp=1000)
+        voxcast.convert(src, tmp_path / "o", max_temp=1000, memory=1000)
     assert "--max-temp" not in str(e.value)
     assert not (tmp_path / "o").exists()
+
+
+def test_gzip_files_convert_as_they_decompress(tmp_path, ramp):
+    # Issue 16: converting reads a .nii.gz forward, so no temporary copy (a 1000-byte cap) is made.
+    src = tmp_path / "v.nii.gz"
+    _nifti_gz(src, ramp)
+    voxcast.convert(src, tmp_path / "o", brick=16, max_temp=1000)
+    assert float(voxcast.open(tmp_path / "o").sample([1, 2, 3])) == ramp[3, 2, 1]
 
 
 def test_space_check_can_be_turned_off(tmp_path, ramp):
