@@ -37,19 +37,24 @@ fn one_line(e: &anyhow::Error) -> String {
     msg
 }
 
+/// `--mpi-timeout`, checked: a positive, finite number of seconds.
+#[cfg(feature = "mpi")]
+fn timeout(seconds: f64) -> Result<std::time::Duration> {
+    if !(seconds.is_finite() && seconds > 0.0) {
+        anyhow::bail!("--mpi-timeout {seconds} must be a positive number of seconds");
+    }
+    Ok(std::time::Duration::from_secs_f64(seconds))
+}
+
 #[cfg(feature = "mpi")]
 pub fn convert(a: crate::cmd_convert::Args) -> Result<()> {
     use crate::cmd_convert::{checked_source, input_name, options, print_report};
     use anyhow::bail;
-    use std::time::Duration;
     use voxcast_mpi::mpi_transport::MpiTransport;
     use voxcast_mpi::Transport;
     use voxcast_volume::NoProgress;
 
-    if !(a.mpi_timeout.is_finite() && a.mpi_timeout > 0.0) {
-        bail!("--mpi-timeout {} must be a positive number of seconds", a.mpi_timeout);
-    }
-    let Some(t) = MpiTransport::init(Duration::from_secs_f64(a.mpi_timeout)) else {
+    let Some(t) = MpiTransport::init(timeout(a.mpi_timeout)?) else {
         bail!("MPI is already initialized in this process");
     };
     t.converting();
@@ -90,16 +95,12 @@ pub fn render(a: Args) -> Result<()> {
     use crate::cmd_render::{print_stats, IntegratorArg};
     use crate::paths::{self, Input};
     use anyhow::{bail, Context};
-    use std::time::Duration;
     use voxcast_mpi::mpi_transport::MpiTransport;
     use voxcast_mpi::{MpiError, Transport};
     use voxcast_render::{Mode, TransferFunction};
     use voxcast_volume::{Access, TreeVolume};
 
-    if !(a.mpi_timeout.is_finite() && a.mpi_timeout > 0.0) {
-        bail!("--mpi-timeout {} must be a positive number of seconds", a.mpi_timeout);
-    }
-    let Some(t) = MpiTransport::init(Duration::from_secs_f64(a.mpi_timeout)) else {
+    let Some(t) = MpiTransport::init(timeout(a.mpi_timeout)?) else {
         bail!("MPI is already initialized in this process");
     };
     let rank = t.rank();
@@ -177,8 +178,8 @@ struct ViewOrder {
     request: String,
     scale: f64,
     is_final: bool,
-    /// `auto`, `none` or a byte count (a refinement frame's budget).
-    budget: String,
+    /// The pass's budget (a refinement frame's grows).
+    budget: voxcast_render::Budget,
 }
 
 /// Render `order` on every rank: each parses the request as the viewer did and takes the same
@@ -199,7 +200,7 @@ fn view_frame<T: voxcast_mpi::Transport>(
     // The page's thread count stays in the settings: like `--threads` of `render --mpi`, it is
     // per rank. The budget is the pass's (a refinement frame's grows).
     let mut settings = pass_settings(&job.settings, pass);
-    settings.budget = order.budget.parse().map_err(|e: String| anyhow::anyhow!(e))?;
+    settings.budget = order.budget;
     let frame = voxcast_mpi::render_opened(t, Ok(vol), &job.camera, &job.tf, &settings)?;
     Ok(frame.map(|(img, stats, _)| (img, stats)))
 }
@@ -235,16 +236,12 @@ pub fn view(a: crate::cmd_view::Args) -> Result<()> {
     use anyhow::{bail, Context};
     use std::sync::mpsc;
     use std::sync::{Arc, Mutex};
-    use std::time::Duration;
     use voxcast_mpi::mpi_transport::MpiTransport;
     use voxcast_mpi::transport::tag;
     use voxcast_mpi::Transport;
     use voxcast_volume::{Access, TreeVolume};
 
-    if !(a.mpi_timeout.is_finite() && a.mpi_timeout > 0.0) {
-        bail!("--mpi-timeout {} must be a positive number of seconds", a.mpi_timeout);
-    }
-    let Some(t) = MpiTransport::init_viewer(Duration::from_secs_f64(a.mpi_timeout)) else {
+    let Some(t) = MpiTransport::init_viewer(timeout(a.mpi_timeout)?) else {
         bail!("cannot start MPI for the viewer: it is already initialized in this process, or the MPI library has no thread support");
     };
     let rank = t.rank();
@@ -303,16 +300,11 @@ pub fn view(a: crate::cmd_view::Args) -> Result<()> {
         if let Some(why) = refused(job) {
             return Err(why);
         }
-        let budget = match s.budget {
-            voxcast_render::Budget::Auto => "auto".to_string(),
-            voxcast_render::Budget::Unlimited => "none".to_string(),
-            voxcast_render::Budget::Bytes(n) => n.to_string(),
-        };
         let order = ViewOrder {
             request: job.request.to_string(),
             scale: pass.scale,
             is_final: pass.is_final,
-            budget,
+            budget: s.budget,
         };
         let (reply, answer) = mpsc::channel();
         orders

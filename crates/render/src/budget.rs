@@ -28,7 +28,7 @@ use voxcast_format::Node;
 use voxcast_volume::TreeVolume;
 
 /// How many bytes of bricks a frame may read.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Budget {
     /// Half of the memory the system reports available (`MemAvailable`) when the frame
     /// starts, at least [`MIN_AUTO_BUDGET`].
