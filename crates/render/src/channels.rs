@@ -563,7 +563,7 @@ impl Mc<'_> {
             .map(|&c| {
                 let f = &self.frames[c];
                 if !f.vol.node(ni).is_constant() {
-                    f.touched.insert(ni);
+                    f.touch(ni);
                 }
                 AnySampler::new(f, ni, edge)
             })
@@ -703,7 +703,7 @@ impl Mc<'_> {
         for c in self.each(vis) {
             let f = &self.frames[c];
             if !f.vol.node(ni).is_constant() {
-                f.touched.insert(ni);
+                f.touch(ni);
             }
             let s = AnySampler::new(f, ni, edge);
             // The grid points inside (as one channel's MIP); NaN samples never win.

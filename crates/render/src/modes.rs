@@ -106,7 +106,7 @@ impl Cx<'_, '_> {
         }
         // Sample this node's brick.
         if !node.is_constant() {
-            f.touched.insert(node_index);
+            f.touch(node_index);
         }
         let s = Sampler::new(
             f.vol.brick::<T>(node_index),
