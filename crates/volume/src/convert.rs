@@ -2888,7 +2888,7 @@ mod tests {
         }
         let t = [0, 1, 2].map(|a| taps(origin[a], size[a], fd[a], flo[a]));
         let want = brute(&all, fd, origin, size);
-        for isa in runnable_isas() {
+        for isa in kernels::tests::runnable_isas() {
             let shape = FilterShape {
                 taps: [&t[0], &t[1], &t[2]],
                 coarse: [size[0] as usize, size[1] as usize],
@@ -2900,17 +2900,6 @@ mod tests {
             filter_box(&fine, &mut got, &shape);
             compare(&fine, &got, &want, isa, (fd, origin, size));
         }
-    }
-
-    /// The instruction sets of the converter's loops this CPU runs (saying which it skips).
-    fn runnable_isas() -> Vec<Isa> {
-        if !Isa::Avx2.supported() {
-            eprintln!("skipped: the converter's AVX2 loops (this CPU lacks AVX2)");
-        }
-        [Isa::Portable, Isa::Avx2]
-            .into_iter()
-            .filter(|i| i.supported())
-            .collect()
     }
 
     fn compare<T: Voxel>(
@@ -2960,7 +2949,7 @@ mod tests {
                 .take_while(|&i| i * c < cd[a] - 1 || (cd[a] == 1 && i == 0))
                 .count() as u64
         };
-        for isa in runnable_isas() {
+        for isa in kernels::tests::runnable_isas() {
             for bz in 0..bricks(2) {
                 for by in 0..bricks(1) {
                     let frames: Vec<ErrorFrame> = (0..bricks(0))

@@ -398,24 +398,38 @@ pub(super) fn morton_from_rows<'a, T: bytemuck::Pod>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use voxcast_format::Layout;
+
+    /// The instruction sets of the converter's loops this CPU runs, saying which it skips (under
+    /// CI=true a missing one fails instead).
+    pub(in crate::convert) fn runnable_isas() -> Vec<Isa> {
+        if !Isa::Avx2.supported() {
+            let why = "the converter's AVX2 loops (this CPU lacks AVX2)";
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "not skipped under CI=true: {why}"
+            );
+            eprintln!("skipped: {why}");
+        }
+        [Isa::Portable, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.supported())
+            .collect()
+    }
 
     /// Both Morton reorders on every instruction set this CPU runs, against the indexer's
     /// tables voxel by voxel, and each the inverse of the other.
     #[test]
     fn the_morton_reorders_follow_the_indexer_and_invert_each_other() {
-        if !Isa::Avx2.supported() {
-            eprintln!("skipped: the converter's AVX2 loops (this CPU lacks AVX2)");
-        }
         for edge in [16u32, 32, 64] {
             let ix = BrickIndexer::new(edge, Layout::Morton);
             let e = edge as usize;
             let rows: Vec<u16> = (0..e * e * e)
                 .map(|i| (i as u16).wrapping_mul(40503) ^ (i >> 16) as u16)
                 .collect();
-            for isa in [Isa::Portable, Isa::Avx2].into_iter().filter(|i| i.supported()) {
+            for isa in runnable_isas() {
                 let mut brick = vec![0u16; ix.voxels()];
                 let row = |v: usize, w: usize| -> &[u16] { &rows[(w * e + v) * e..][..e] };
                 morton_from_rows(isa, &row, &ix, &mut brick);
