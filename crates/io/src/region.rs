@@ -10,7 +10,7 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use voxcast_format::DType;
-use voxcast_volume::{VolumeError, VolumeSource};
+use voxcast_volume::{PlainFile, VolumeError, VolumeSource};
 
 /// Where the elements of a 3D volume lie in a file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -262,6 +262,16 @@ impl VolumeSource for RegionSource {
     fn input_bytes(&self) -> u64 {
         self.layout.dims.iter().product::<u64>() * self.decode.src.size() as u64
     }
+    fn plain_file(&self) -> Option<PlainFile<'_>> {
+        let Backing::File(file) = &self.file else { return None };
+        let l = &self.layout;
+        let [w, h, _] = l.dims;
+        (self.decode.is_copy() && l.base == 0 && l.strides == [1, w, w * h]).then_some(PlainFile {
+            file,
+            path: &self.path,
+            offset: l.offset,
+        })
+    }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         let l = &self.layout;
         for a in 0..3 {
@@ -285,17 +295,28 @@ impl VolumeSource for RegionSource {
         } else {
             (1, nx, (nx - 1) * sx as usize + 1)
         };
-        let mut buf = vec![0u8; span * es as usize];
+        // Bytes the file stores as they are written (contiguous, little-endian, no scaling) are
+        // read straight into `out`: no staging buffer to fill and copy.
+        let direct = self.decode.is_copy() && n_elems == span;
+        let mut buf = if direct {
+            Vec::new()
+        } else {
+            vec![0u8; span * es as usize]
+        };
         let mut dst = out.chunks_exact_mut(row_out * rows_per_read);
         for z in origin[2]..origin[2] + size[2] {
             for y in (origin[1]..origin[1] + size[1]).step_by(rows_per_read) {
                 let first = l.base + z * sz + y * sy + origin[0] * sx;
                 let off = l.offset + first * es;
-                self.read_at(&mut buf, off)?;
                 let d = dst
                     .next()
                     .ok_or_else(|| VolumeError::Invalid("output buffer too small".into()))?;
-                self.decode.run(&buf, sx as usize, n_elems, d);
+                if direct {
+                    self.read_at(d, off)?;
+                } else {
+                    self.read_at(&mut buf, off)?;
+                    self.decode.run(&buf, sx as usize, n_elems, d);
+                }
             }
         }
         Ok(())

@@ -49,6 +49,7 @@
 mod kernels;
 
 use crate::isa::Isa;
+use crate::mapped::MappedRange;
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
 use kernels::{ErrorFrame, SmallInt, XTaps};
@@ -152,6 +153,9 @@ pub struct ConvertReport {
     pub threads: usize,
     /// Level-0 tile, in bricks per axis.
     pub tile_bricks: [u64; 3],
+    /// Bytes of level 0 mapped from the source's file instead of read into buffers (a raw
+    /// file, or a NIfTI or NRRD one stored as it is: docs/importers.md).
+    pub mapped_bytes: u64,
     /// Peak resident memory of this process so far (VmHWM), when the OS tells.
     pub peak_rss: Option<u64>,
     /// Whether the dataset is a label volume (asked for, or said by the source).
@@ -508,6 +512,8 @@ struct Ctx<'a> {
     progress: &'a dyn Progress,
     threads: usize,
     budget: u64,
+    /// Source bytes mapped instead of read, counted for the report.
+    mapped_bytes: AtomicU64,
 }
 
 impl Ctx<'_> {
@@ -533,6 +539,12 @@ trait BoxReader<T>: Sync {
     fn constant(&self, _origin: [u64; 3], _size: [u64; 3]) -> Option<T> {
         None
     }
+    /// The box's voxels mapped from the file instead of read (`read` would give the same
+    /// values), where the reader can: whole z-planes of a source that lies in a file as it is.
+    /// `None` also where the map fails: `read` then reads the box, or reports why it cannot.
+    fn map(&self, _origin: [u64; 3], _size: [u64; 3]) -> Option<MappedRange> {
+        None
+    }
 }
 
 /// Level 0: the user's source, with the f32 policy applied (+-Inf clamped to +-f32::MAX).
@@ -540,16 +552,36 @@ struct SourceReader<'a> {
     source: &'a dyn VolumeSource,
 }
 
+/// Level-0 voxels as the converter takes them: native byte order, +-Inf clamped.
+fn native_saturated<T: Voxel>(out: &mut [T]) {
+    if cfg!(target_endian = "big") {
+        for v in out.iter_mut() {
+            *v = T::from_le_slice(bytemuck::bytes_of(v));
+        }
+    }
+    saturate_infinite(out);
+}
+
 impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
     fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
         self.source.read_box(origin, size, bytemuck::cast_slice_mut(out))?;
-        if cfg!(target_endian = "big") {
-            for v in out.iter_mut() {
-                *v = T::from_le_slice(bytemuck::bytes_of(v));
-            }
-        }
-        saturate_infinite(out);
+        native_saturated(out);
         Ok(())
+    }
+
+    fn map(&self, origin: [u64; 3], size: [u64; 3]) -> Option<MappedRange> {
+        let plain = self.source.plain_file()?;
+        let [w, h, d] = self.source.dims();
+        let vs = T::DTYPE.size() as u64;
+        // Whole planes only, and voxels aligned for `T` (the map starts on a page).
+        if origin[..2] != [0, 0] || size[..2] != [w, h] || origin[2] + size[2] > d || plain.offset % vs != 0 {
+            return None;
+        }
+        let start = plain.offset + origin[2] * w * h * vs;
+        let len = usize::try_from(w * h * size[2] * vs).ok()?;
+        let mut m = MappedRange::new(plain.file, plain.path, start, len).ok()?;
+        native_saturated(bytemuck::cast_slice_mut::<u8, T>(m.bytes_mut()));
+        Some(m)
     }
 
     fn constant(&self, origin: [u64; 3], size: [u64; 3]) -> Option<T> {
@@ -1594,7 +1626,23 @@ enum TileData<T> {
     /// without voxels and the others read one by one.
     Bricks(Vec<Option<T>>),
     /// The tile's voxels, row-major over its box.
-    Full(Vec<T>),
+    Full(TileVoxels<T>),
+}
+
+/// A tile's voxels: read into a buffer, or mapped from the source's file (the buffer, unused,
+/// then rides along to be reused: two tiles in flight at most either way).
+struct TileVoxels<T> {
+    buf: Vec<T>,
+    map: Option<MappedRange>,
+}
+
+impl<T: Voxel> TileVoxels<T> {
+    fn get(&self) -> &[T] {
+        match &self.map {
+            Some(m) => bytemuck::cast_slice(m.bytes()),
+            None => &self.buf,
+        }
+    }
 }
 
 /// The bricks of a tile, in node order.
@@ -1699,6 +1747,19 @@ fn build_level<T: Voxel>(
                     continue;
                 }
                 let Ok(mut buf) = empty_rx.recv() else { return };
+                // A slab of a file that holds the voxels as they are is mapped, not copied into
+                // `buf` (which still travels with it: two tiles in flight at most).
+                if let Some(m) = reader.map(lo, size) {
+                    last_plane = None;
+                    ctx.mapped_bytes.fetch_add(m.bytes().len() as u64, Ordering::Relaxed);
+                    if full_tx
+                        .send(Ok((*t, TileData::Full(TileVoxels { buf, map: Some(m) }))))
+                        .is_err()
+                    {
+                        return;
+                    }
+                    continue;
+                }
                 let plane = (size[0] * size[1]) as usize;
                 buf.clear();
                 buf.resize(plane * size[2] as usize, T::default());
@@ -1731,7 +1792,11 @@ fn build_level<T: Voxel>(
                     Ok(())
                 })();
                 let failed = r.is_err();
-                if full_tx.send(r.map(|()| (*t, TileData::Full(buf)))).is_err() || failed {
+                if full_tx
+                    .send(r.map(|()| (*t, TileData::Full(TileVoxels { buf, map: None }))))
+                    .is_err()
+                    || failed
+                {
                     return;
                 }
             }
@@ -1791,7 +1856,7 @@ fn build_level<T: Voxel>(
                             &mut store,
                         )?;
                     }
-                    TileData::Full(buf) => {
+                    TileData::Full(voxels) => {
                         write_bricks(
                             ctx,
                             pool,
@@ -1799,12 +1864,12 @@ fn build_level<T: Voxel>(
                             &bricks,
                             &mut scratch,
                             |bi, ix, out| {
-                                make_brick((&buf, lo, size), g.brick_origin(bi), ix, out);
+                                make_brick((voxels.get(), lo, size), g.brick_origin(bi), ix, out);
                                 Ok(None)
                             },
                             &mut store,
                         )?;
-                        let _ = empty_tx.send(buf);
+                        let _ = empty_tx.send(voxels.buf);
                     }
                 }
                 // Progress in voxels this tile owns (the shared border counted once overall).
@@ -2325,6 +2390,7 @@ fn convert_typed<T: Voxel>(
     };
 
     let mut tile0 = [1, 1, 1];
+    let mut mapped_bytes = 0;
     // Where the next level starts in the data file.
     let mut offset = 0u64;
     for level in 0..geometry.level_count() {
@@ -2366,10 +2432,12 @@ fn convert_typed<T: Voxel>(
                 progress,
                 threads,
                 budget: opts.memory_budget,
+                mapped_bytes: AtomicU64::new(0),
             };
             let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels)?;
             if level == 0 {
                 tile0 = tb;
+                mapped_bytes = ctx.mapped_bytes.load(Ordering::Relaxed);
             }
             Ok(ctx.next_offset.load(Ordering::Relaxed))
         })();
@@ -2455,6 +2523,7 @@ fn convert_typed<T: Voxel>(
         seconds: start.elapsed().as_secs_f64(),
         threads,
         tile_bricks: tile0,
+        mapped_bytes,
         peak_rss: peak_rss(),
         labels,
         affine,
@@ -2573,6 +2642,7 @@ pub fn convert_channels(
     let mut report = parts[0].0.clone();
     report.out_dir = out_dir.to_path_buf();
     report.input_bytes = parts.iter().map(|(r, _)| r.input_bytes).sum();
+    report.mapped_bytes = parts.iter().map(|(r, _)| r.mapped_bytes).sum();
     report.meta_bytes = merged.0;
     report.data_bytes = merged.1;
     for (r, _) in &parts[1..] {

@@ -28,6 +28,6 @@ pub use dataset::{DatasetPaths, CURRENT_LINK, DATA_FILE, META_FILE};
 pub use error::VolumeError;
 pub use mapped::MappedFile;
 pub use raw::RawVolume;
-pub use source::{Endian, MemorySource, RawSource, VolumeSource};
+pub use source::{Endian, MemorySource, PlainFile, RawSource, VolumeSource};
 pub use tree::{Access, Brick, TreeVolume};
 pub use voxcast_format as format;

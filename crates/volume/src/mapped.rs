@@ -118,6 +118,66 @@ impl MappedFile {
     }
 }
 
+/// A private (copy-on-write) map of `len` bytes of a file from byte `offset`, its pages read in
+/// when it is made: the converter reads a raw input's level-0 slabs this way, so their bytes go
+/// from the page cache to the bricks without a copy into a buffer (which took a fifth of a
+/// conversion's CPU). Writes (the converter's +-Inf clamp) change only this process's pages.
+pub(crate) struct MappedRange {
+    map: memmap2::MmapMut,
+    /// Bytes from the page-aligned start of the map to `offset`.
+    skip: usize,
+}
+
+impl MappedRange {
+    /// Map `[offset, offset + len)` of `file` (named `path` in errors); `len > 0`.
+    ///
+    /// # Safety argument
+    /// As for [`MappedFile::open`]: the caller checked the file's length when it opened it, so the
+    /// range exists; a file truncated by another process while mapped kills the reader with
+    /// SIGBUS, and one modified in place may show the new bytes in pages not yet copied. Both
+    /// are documented (docs/importers.md) and cannot be prevented.
+    pub(crate) fn new(file: &File, path: &Path, offset: u64, len: usize) -> Result<MappedRange, VolumeError> {
+        let page = page_size();
+        let start = offset / page * page;
+        let skip = (offset - start) as usize;
+        let io = VolumeError::io(path);
+        // Start reading the whole range from the disk at once (asynchronous), so the faults of
+        // the populate below find it in flight instead of reading one window at a time.
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            // SAFETY: a system call on a descriptor `file` keeps open; no memory is passed.
+            unsafe { libc::posix_fadvise(file.as_raw_fd(), offset as i64, len as i64, libc::POSIX_FADV_WILLNEED) };
+        }
+        // SAFETY: see the function's documentation above.
+        let map = unsafe { MmapOptions::new().offset(start).len(skip + len).map_copy(file) }.map_err(io)?;
+        // Fault every page in now, for reading (MAP_POPULATE on a private writable map would
+        // copy each page as if written). Before Linux 5.14 this fails and pages fault on use.
+        #[cfg(target_os = "linux")]
+        let _ = map.advise(Advice::PopulateRead);
+        Ok(MappedRange { map, skip })
+    }
+
+    pub fn bytes(&self) -> &[u8] {
+        &self.map[self.skip..]
+    }
+
+    pub fn bytes_mut(&mut self) -> &mut [u8] {
+        &mut self.map[self.skip..]
+    }
+}
+
+/// The page size, which a mapping's file offset must be a multiple of.
+fn page_size() -> u64 {
+    // SAFETY: sysconf reads a constant of the system; no memory is passed.
+    let p = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    if p > 0 {
+        p as u64
+    } else {
+        4096
+    }
+}
+
 /// The first error a store met, kept for the caller to report (a frame that touched a bad
 /// brick fails instead of showing it).
 #[derive(Default)]

@@ -59,6 +59,22 @@ pub trait VolumeSource: Send + Sync {
     fn constant_box(&self, _origin: [u64; 3], _size: [u64; 3]) -> Option<Vec<u8>> {
         None
     }
+    /// Where the voxels lie in one file exactly as `read_box` gives them: little-endian
+    /// elements of `dtype()`, x fastest, then y, then z, nothing between them, from a byte
+    /// offset. The converter then maps whole z-slabs of the file instead of reading them into
+    /// a buffer. `None` (the default): read with `read_box`.
+    fn plain_file(&self) -> Option<PlainFile<'_>> {
+        None
+    }
+}
+
+/// A file that holds a source's voxels as they are (see [`VolumeSource::plain_file`]).
+pub struct PlainFile<'a> {
+    pub file: &'a File,
+    /// The file's name in messages.
+    pub path: &'a Path,
+    /// The byte of voxel (0, 0, 0).
+    pub offset: u64,
 }
 
 /// Bytes of a raw file holding `dims` voxels of `dtype` after `header` bytes, checked.
@@ -141,6 +157,13 @@ impl VolumeSource for RawSource {
     }
     fn input_bytes(&self) -> u64 {
         self.dims.iter().product::<u64>() * self.dtype.size() as u64
+    }
+    fn plain_file(&self) -> Option<PlainFile<'_>> {
+        (self.endian == Endian::Little || self.dtype.size() == 1).then_some(PlainFile {
+            file: &self.file,
+            path: &self.path,
+            offset: self.header_bytes,
+        })
     }
     fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
         let vs = self.dtype.size() as u64;

@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::format::{DType, Geometry, Layout, Voxel, NOT_STORED};
-use voxcast_volume::{Brick, MemorySource, TreeVolume, VolumeError, VolumeSource};
+use voxcast_volume::{Brick, Endian, MemorySource, RawSource, TreeVolume, VolumeError, VolumeSource};
 
 /// A deterministic pseudo-random generator (SplitMix64).
 struct Rng(u64);
@@ -497,6 +497,62 @@ fn float_infinities_are_clamped_and_nan_is_kept() {
         .iter_nodes()
         .all(|n| n.offset == NOT_STORED && n.brick_min.is_nan() && n.range_min == f64::INFINITY));
     assert_eq!(tv.header().value_min, f64::INFINITY);
+}
+
+/// Issue 16: a raw file's level-0 slabs are mapped, not read into buffers, where its voxels lie
+/// as they are; the dataset is byte for byte the one made from the same voxels in memory (read
+/// path), with +-Inf clamped in the private map only, and a header that leaves the voxels
+/// misaligned falls back to reading.
+#[test]
+fn mapped_raw_files_give_the_datasets_of_read_ones() {
+    fn case<T: Voxel>(voxels: &[T], dims: [u64; 3], header: usize, budget: u64, expect_mapped: bool) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes: &[u8] = bytemuck::cast_slice(voxels);
+        let mut file = vec![0xA5u8; header];
+        file.extend_from_slice(bytes);
+        let raw = dir.path().join("in.raw");
+        std::fs::write(&raw, &file).unwrap();
+        let opts = ConvertOptions {
+            brick: 16,
+            threads: Some(2),
+            memory_budget: budget,
+            ..Default::default()
+        };
+        let src = RawSource::open(&raw, dims, T::DTYPE, Endian::Little, header as u64).unwrap();
+        let mapped = convert(&src, &dir.path().join("m"), &opts, &NoProgress).unwrap();
+        let mem = MemorySource::from_voxels(dims, voxels);
+        let read = convert(&mem, &dir.path().join("r"), &opts, &NoProgress).unwrap();
+        let what = format!("{} header {header} budget {budget}", T::DTYPE.name());
+        assert_eq!(read.mapped_bytes, 0, "{what}");
+        if expect_mapped {
+            assert!(
+                mapped.mapped_bytes >= bytes.len() as u64,
+                "{what}: level 0 not all mapped"
+            );
+        } else {
+            assert_eq!(mapped.mapped_bytes, 0, "{what}: a misaligned map");
+        }
+        for f in ["data.vxd", "meta.vxm"] {
+            let a = std::fs::read(dir.path().join("m").join(f)).unwrap();
+            let b = std::fs::read(dir.path().join("r").join(f)).unwrap();
+            assert!(a == b, "{what}: {f} differs between the mapped and the read conversion");
+        }
+        // The clamp wrote to this process's pages only: the user's file is as it was.
+        assert!(std::fs::read(&raw).unwrap() == file, "{what}: the input file changed");
+    }
+    let dims = [90, 61, 47];
+    let v: Vec<u16> = make_volume(dims, 5, false);
+    // Whole slabs (1 GiB) and tiles of a few rows of bricks (300 kB: read, not mapped).
+    case(&v, dims, 0, 1 << 30, true);
+    case(&v, dims, 6, 1 << 30, true);
+    case(&v, dims, 1, 1 << 30, false);
+    case(&v, dims, 6, 300_000, false);
+    let mut f: Vec<f32> = make_volume(dims, 9, true);
+    f[0] = f32::INFINITY;
+    f[12345] = f32::NEG_INFINITY;
+    case(&f, dims, 4100, 1 << 30, true);
+    let b: Vec<u8> = make_volume(dims, 3, false);
+    case(&b, dims, 3, 1 << 30, true);
 }
 
 /// A source that must be read forward in whole slabs, and records every read.
