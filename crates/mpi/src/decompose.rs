@@ -6,7 +6,7 @@
 //! ray of a frame: at each cut, the side with the eye (perspective) or the side the view
 //! direction leaves (orthographic) comes first.
 
-use voxcast_render::{value_range, Camera, Projection, RenderSettings, TransferFunction};
+use voxcast_render::{value_range, Camera, Projection, RenderSettings, TransferFunction, WorldMap};
 use voxcast_volume::TreeVolume;
 
 /// The weight of a level-0 brick the view does not reach (constant, empty for the TF or
@@ -47,7 +47,9 @@ pub fn brick_weights(vol: &TreeVolume, camera: &Camera, tf: &TransferFunction, s
     let h = vol.header();
     let range = value_range(settings, tf, h.dtype, (h.value_min, h.value_max));
     let key = |v: f64| (v - range[0]) / (range[1] - range[0]);
-    let to_world = world_from_index(vol);
+    // The world the frame traces (`--world`), so a rotated volume's bricks are seen where they are.
+    let map = WorldMap::new(h, settings);
+    let to_world = |i| map.to_world(i);
     let aspect = settings.width as f64 / settings.height.max(1) as f64;
     let nb = g.level(0).bricks;
     let mut w = Vec::with_capacity((nb[0] * nb[1] * nb[2]) as usize);
@@ -139,26 +141,6 @@ pub(crate) fn view_share(
         }
         Projection::Orthographic => voxels * seen,
     }
-}
-
-/// The index-to-world map of a volume (DESIGN.md: world = (index * spacing - E/2) / max(E)).
-pub(crate) fn world_from_index(vol: &TreeVolume) -> impl Fn([f64; 3]) -> [f64; 3] {
-    let (extent, max, spacing) = world_axes(vol);
-    move |i| std::array::from_fn(|a| (i[a] * spacing[a] - extent[a] / 2.0) / max)
-}
-
-/// The world-to-index map of a volume, the inverse of [`world_from_index`].
-pub(crate) fn index_from_world(vol: &TreeVolume) -> impl Fn([f64; 3]) -> [f64; 3] {
-    let (extent, max, spacing) = world_axes(vol);
-    move |w| std::array::from_fn(|a| (w[a] * max + extent[a] / 2.0) / spacing[a])
-}
-
-/// The volume's world extent `E` per axis, `max(E)` and its spacing.
-fn world_axes(vol: &TreeVolume) -> ([f64; 3], f64, [f64; 3]) {
-    let h = vol.header();
-    let extent: [f64; 3] = std::array::from_fn(|a| (h.dims[a].saturating_sub(1)) as f64 * h.spacing[a]);
-    let max = extent.iter().cloned().fold(0.0, f64::max).max(1e-300);
-    (extent, max, h.spacing)
 }
 
 impl Decomposition {

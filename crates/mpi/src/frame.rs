@@ -2,7 +2,7 @@
 //! gather of the image and the stats at rank 0.
 
 use crate::composite::{self, composite, decode, encode, final_region};
-use crate::decompose::{brick_weights, index_from_world, Decomposition};
+use crate::decompose::{brick_weights, Decomposition};
 use crate::error::MpiError;
 use crate::transport::{tag, Transport};
 use std::time::Instant;
@@ -255,7 +255,8 @@ fn frame<T: Transport>(
     let g = vol.geometry();
     let weights = brick_weights(vol, camera, tf, settings);
     let dec = Decomposition::new(g.dims(), g.brick(), g.level(0).bricks, &weights, n);
-    let order = dec.visibility_order(camera, index_from_world(vol));
+    let map = voxcast_render::WorldMap::new(vol.header(), settings);
+    let order = dec.visibility_order(camera, |w| map.to_index(w));
     let part_start = Instant::now();
     let ss = settings.supersample.max(1);
     let (part, stats) = match dec.boxes[rank] {

@@ -5,10 +5,12 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 use voxcast_format::{DType, Layout};
 use voxcast_mpi::{render, LocalGroup, MpiError, Transport};
-use voxcast_render::{psnr, Camera, Clip, Image, Lod, Mode, RenderSettings, RenderStats, Shading, TransferFunction};
+use voxcast_render::{
+    psnr, Camera, Clip, Image, Lod, Mode, RenderSettings, RenderStats, Shading, TransferFunction, World,
+};
 use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
 use voxcast_volume::generate::{Generator, Kind};
-use voxcast_volume::TreeVolume;
+use voxcast_volume::{TreeVolume, VolumeError, VolumeSource};
 
 /// A CT-like volume in 16^3 bricks.
 fn ct(dir: &Path) -> PathBuf {
@@ -154,6 +156,67 @@ fn options_survive_the_split() {
             assert!(p >= floor, "{s:?} on {n} ranks: {p:.1} dB");
         }
     }
+}
+
+/// The generator's voxels with an affine that turns the volume (a quarter turn about z, z
+/// flipped, anisotropic), so `--world physical` draws it differently from the index world.
+struct Turned(Generator);
+
+impl VolumeSource for Turned {
+    fn dims(&self) -> [u64; 3] {
+        self.0.dims()
+    }
+    fn dtype(&self) -> DType {
+        self.0.dtype()
+    }
+    fn affine(&self) -> Option<[[f64; 4]; 3]> {
+        Some([[0.0, -1.2, 0.0, 4.0], [0.8, 0.0, 0.0, -2.0], [0.0, 0.0, -1.0, 9.0]])
+    }
+    fn input_bytes(&self) -> u64 {
+        self.0.input_bytes()
+    }
+    fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+        self.0.read_box(origin, size, out)
+    }
+}
+
+/// With `--world physical` the ranks' boxes are ordered in the world the frame traces: a turned
+/// volume seen from every side composites like one process (the index world's order put the
+/// boxes back to front from some of these eyes).
+#[test]
+fn a_turned_volume_in_the_physical_world_composites_in_order() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("turned");
+    let g = Generator::new(Kind::Ct, [80, 72, 64], DType::U16, 5).unwrap();
+    let opts = ConvertOptions {
+        brick: 16,
+        threads: Some(2),
+        ..Default::default()
+    };
+    convert(&Turned(g), &dir, &opts, &NoProgress).unwrap();
+    let tf = TransferFunction::preset("gray").unwrap();
+    let s = RenderSettings {
+        world: World::Physical,
+        termination: 0.0,
+        ..settings(Lod::Lossless)
+    };
+    let mut worst = f64::INFINITY;
+    for (az, el) in [(30.0, 20.0), (120.0, -35.0), (210.0, 60.0), (300.0, 5.0)] {
+        let cam = Camera::orbit(az, el, 2.2, [0.0; 3], 35.0);
+        let (want, _) = single(&dir, &cam, &tf, &s);
+        let drawn = want.pixels.chunks(3).filter(|p| p.iter().any(|&c| c > 8)).count();
+        assert!(
+            drawn * 20 > want.pixels.len() / 3,
+            "eye at {az}/{el}: only {drawn} pixels drawn"
+        );
+        for n in [2, 4] {
+            let (got, _) = parallel(n, &dir, &cam, &tf, &s);
+            let p = psnr(&want, &got).unwrap();
+            eprintln!("physical world, eye at {az}/{el} degrees, {n} ranks: {p:.1} dB against one process ({drawn} pixels drawn)");
+            worst = worst.min(p);
+        }
+    }
+    assert!(worst >= 50.0, "worst {worst:.1} dB");
 }
 
 #[test]

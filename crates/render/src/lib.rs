@@ -188,6 +188,29 @@ pub(crate) fn label_tables(
     Ok(([tables.lo, tables.hi], tables))
 }
 
+/// The maps between world and level-0 index coordinates that the frames of a volume with header
+/// `h` trace under `settings` (`settings.world`: the index grid scaled by its spacing, or the
+/// dataset's affine; DESIGN.md section 2). A sort-last renderer orders and weighs its boxes by
+/// them.
+#[derive(Debug, Clone, Copy)]
+pub struct WorldMap(space::Space);
+
+impl WorldMap {
+    pub fn new(h: &voxcast_format::Header, settings: &RenderSettings) -> WorldMap {
+        WorldMap(frame::frame_space(h, settings))
+    }
+
+    /// The level-0 index point at world point `w`.
+    pub fn to_index(&self, w: [f64; 3]) -> [f64; 3] {
+        self.0.index_point(w)
+    }
+
+    /// The world point at level-0 index point `i`.
+    pub fn to_world(&self, i: [f64; 3]) -> [f64; 3] {
+        self.0.world_point(i)
+    }
+}
+
 /// Render the part of a tree volume inside the level-0 index box `region` (`[lo, hi]`, voxel
 /// units) as a [`Premultiplied`] frame at ray resolution, for sort-last compositing: the rays are
 /// clipped to the box like a crop box (intersected with the settings' own), on the same sample

@@ -104,6 +104,28 @@ impl Space {
         });
         space
     }
+    /// The level-0 index point at world point `w`.
+    pub(crate) fn index_point(&self, w: [f64; 3]) -> [f64; 3] {
+        if let Some(ob) = &self.oblique {
+            let (lin, off) = &ob.index_from_world;
+            let i = mat_vec(lin, w);
+            return std::array::from_fn(|a| i[a] + off[a]);
+        }
+        std::array::from_fn(|a| (w[a] * self.max_extent + self.half[a]) / self.spacing[a])
+    }
+
+    /// The world point at level-0 index point `i` (the inverse of [`Space::index_point`]).
+    pub(crate) fn world_point(&self, i: [f64; 3]) -> [f64; 3] {
+        if let Some(ob) = &self.oblique {
+            let (lin, off) = &ob.world_from_index;
+            let w = mat_vec(lin, i);
+            return std::array::from_fn(|a| w[a] + off[a]);
+        }
+        // A volume of one voxel has no extent: its one point is the world's centre.
+        let m = if self.max_extent > 0.0 { self.max_extent } else { 1.0 };
+        std::array::from_fn(|a| (i[a] * self.spacing[a] - self.half[a]) / m)
+    }
+
     /// The ray in index space (`t` stays world length).
     pub(crate) fn index_ray(&self, r: &Ray) -> ([f32; 3], [f32; 3]) {
         if let Some(ob) = &self.oblique {
@@ -155,5 +177,29 @@ mod tests {
             assert!((oa[k] - ob2[k]).abs() < 1e-4 && (da[k] - db[k]).abs() < 1e-4);
         }
         assert!((a.dt - b.dt).abs() < 1e-9);
+    }
+
+    /// The point maps (what MPI orders its boxes by) agree with the rays and invert each other,
+    /// in both worlds.
+    #[test]
+    fn point_maps_follow_the_rays_and_round_trip() {
+        let (c, s) = (0.5f64.cos(), 0.5f64.sin());
+        let affine = [[2.0 * c, -s, 0.1, 5.0], [2.0 * s, c, 0.0, -3.0], [0.0, 0.0, -1.5, 7.0]];
+        let ray = Ray {
+            origin: [0.3, -1.2, 0.7],
+            dir: [0.6, 0.64, -0.48],
+        };
+        for sp in [
+            Space::physical([40, 30, 20], &affine, 0.5),
+            Space::new([40, 30, 20], [1.0, 0.5, 2.0], 0.5),
+        ] {
+            let (o, _) = sp.index_ray(&ray);
+            let i = sp.index_point(ray.origin);
+            let back = sp.world_point(i);
+            for a in 0..3 {
+                assert!((i[a] - o[a] as f64).abs() < 1e-4, "{i:?} vs {o:?}");
+                assert!((back[a] - ray.origin[a]).abs() < 1e-12, "{back:?}");
+            }
+        }
     }
 }
