@@ -1452,9 +1452,7 @@ fn make_brick<T: Voxel>(
 /// which sets the offset.
 fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
     let first = brick[0];
-    let fb = first.bits();
-    let constant = brick.iter().all(|v| v.bits() == fb);
-    if constant {
+    if all_bits_equal(brick, first.bits()) {
         return constant_brick(node, first);
     }
     let (lo, hi) = value_range(brick);
@@ -1482,6 +1480,16 @@ fn finish_brick<T: Voxel>(node: usize, brick: &mut [T]) -> BrickResult<T> {
         },
         value: T::default(),
     }
+}
+
+/// Whether every voxel has the bits `fb`: blocks of 64 voxels with no branch inside, so the test
+/// vectorizes (an early exit at every voxel did not, and took a tenth of a sparse scan's
+/// conversion), and a brick that is not constant usually stops in its first block.
+fn all_bits_equal<T: Voxel>(brick: &[T], fb: u32) -> bool {
+    let differs = |block: &[T]| block.iter().fold(0, |acc, v| acc | (v.bits() ^ fb)) != 0;
+    let blocks = brick.chunks_exact(64);
+    let rest = blocks.remainder();
+    !(blocks.into_iter().any(differs) || differs(rest))
 }
 
 /// The smallest and largest value of a brick that is not constant; NaN is ignored. Integers are
@@ -2845,6 +2853,27 @@ fn write_metadata<T: Voxel>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The blocked constant test against the per-voxel one: one differing voxel anywhere, in
+    /// lengths around the 64-voxel block, and bits, not values (-0.0 is not 0.0, NaN is NaN).
+    #[test]
+    fn all_bits_equal_finds_any_differing_voxel() {
+        for n in [1usize, 2, 63, 64, 65, 127, 128, 129, 4096] {
+            let v = vec![7u16; n];
+            assert!(all_bits_equal(&v, 7u16.bits()));
+            for at in 0..n {
+                let mut w = v.clone();
+                w[at] = 8;
+                assert!(!all_bits_equal(&w, 7u16.bits()), "n {n}, voxel {at}");
+            }
+        }
+        let f = [0.0f32; 100];
+        assert!(all_bits_equal(&f, 0.0f32.bits()));
+        let mut g = f;
+        g[99] = -0.0;
+        assert!(!all_bits_equal(&g, 0.0f32.bits()));
+        assert!(all_bits_equal(&[f32::NAN; 70], f32::NAN.bits()));
+    }
 
     /// The space check's bound: every brick a sparse conversion stores is among the nodes whose
     /// region the source cannot say is constant, and those are a small part of the octree; a
