@@ -265,8 +265,7 @@ impl VolumeSource for RegionSource {
     fn plain_file(&self) -> Option<PlainFile<'_>> {
         let Backing::File(file) = &self.file else { return None };
         let l = &self.layout;
-        let [w, h, _] = l.dims;
-        (self.decode.is_copy() && l.base == 0 && l.strides == [1, w, w * h]).then_some(PlainFile {
+        (self.decode.is_copy() && *l == Strided::contiguous(l.dims, l.offset)).then_some(PlainFile {
             file,
             path: &self.path,
             offset: l.offset,
@@ -345,11 +344,11 @@ mod tests {
         assert!(!s.forward());
     }
 
-    fn u16_stream(bytes: Vec<u8>, dims: [u64; 3]) -> RegionSource {
+    fn u16_stream(stream: impl Read + Send + 'static, dims: [u64; 3]) -> RegionSource {
         let decode = Decode::new(SrcType::U16, Endian::Little, None, RescaleMode::Apply, None).unwrap();
         let layout = Strided::contiguous(dims, 4);
         RegionSource::forward(
-            Box::new(std::io::Cursor::new(bytes)),
+            Box::new(stream),
             Path::new("s.nii.gz"),
             layout,
             decode,
@@ -367,7 +366,7 @@ mod tests {
         let voxels: Vec<u16> = (0..24).map(|i| 1000 + i).collect();
         let mut bytes = vec![9u8; 4];
         bytes.extend(voxels.iter().flat_map(|v| v.to_le_bytes()));
-        let src = u16_stream(bytes.clone(), dims);
+        let src = u16_stream(std::io::Cursor::new(bytes.clone()), dims);
         assert!(src.sequential());
         let mut out = vec![0u8; 2 * 6 * 2];
         src.read_box([0, 0, 1], [3, 2, 2], &mut out).unwrap();
@@ -385,16 +384,7 @@ mod tests {
         let mut gz = gz.finish().unwrap();
         let crc_at = gz.len() - 8;
         gz[crc_at] ^= 1;
-        let decode = Decode::new(SrcType::U16, Endian::Little, None, RescaleMode::Apply, None).unwrap();
-        let bad = RegionSource::forward(
-            Box::new(flate2::read::MultiGzDecoder::new(std::io::Cursor::new(gz))),
-            Path::new("s.nii.gz"),
-            Strided::contiguous(dims, 4),
-            decode,
-            [1.0; 3],
-            [0.0; 3],
-        )
-        .unwrap();
+        let bad = u16_stream(flate2::read::MultiGzDecoder::new(std::io::Cursor::new(gz)), dims);
         bad.read_box([0, 0, 0], [3, 2, 2], &mut out).unwrap();
         bad.read_box([0, 0, 2], [3, 2, 1], &mut out[..12]).unwrap();
         let e = bad
@@ -402,7 +392,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("corrupt after the data"), "{e}");
-        let short = u16_stream(bytes[..bytes.len() - 1].to_vec(), dims);
+        let short = u16_stream(std::io::Cursor::new(bytes[..bytes.len() - 1].to_vec()), dims);
         let e = short
             .read_box([0, 0, 0], [3, 2, 4], &mut [0u8; 48])
             .unwrap_err()

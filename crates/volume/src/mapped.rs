@@ -129,14 +129,22 @@ pub(crate) struct MappedRange {
 }
 
 impl MappedRange {
-    /// Map `[offset, offset + len)` of `file` (named `path` in errors); `len > 0`.
+    /// Map `[offset, offset + len)` of `file` (named `path` in errors); `len > 0`. A range past
+    /// the file's end is an error (its pages would kill the reader with SIGBUS).
     ///
     /// # Safety argument
-    /// As for [`MappedFile::open`]: the caller checked the file's length when it opened it, so the
-    /// range exists; a file truncated by another process while mapped kills the reader with
-    /// SIGBUS, and one modified in place may show the new bytes in pages not yet copied. Both
-    /// are documented (docs/importers.md) and cannot be prevented.
+    /// As for [`MappedFile::open`]: the range is checked against the file's length here; a file
+    /// truncated by another process while mapped kills the reader with SIGBUS, and one modified
+    /// in place may show the new bytes in pages not yet copied. Both are documented
+    /// (docs/importers.md) and cannot be prevented.
     pub(crate) fn new(file: &File, path: &Path, offset: u64, len: usize) -> Result<MappedRange, VolumeError> {
+        let file_len = file.metadata().map_err(VolumeError::io(path))?.len();
+        if offset.checked_add(len as u64).is_none_or(|end| end > file_len) {
+            return Err(VolumeError::Invalid(format!(
+                "{}: bytes {offset}..+{len} lie past its end ({file_len} bytes)",
+                path.display()
+            )));
+        }
         let page = page_size();
         let start = offset / page * page;
         let skip = (offset - start) as usize;

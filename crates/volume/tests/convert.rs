@@ -553,6 +553,60 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
     case(&f, dims, 4100, 1 << 30, true);
     let b: Vec<u8> = make_volume(dims, 3, false);
     case(&b, dims, 3, 1 << 30, true);
+
+    // A source whose file is shorter than it says: nothing past the file's end is mapped (its
+    // pages would kill the converter), the voxels are read, and the dataset is the same.
+    struct ShortFile {
+        inner: MemorySource,
+        file: std::fs::File,
+        path: std::path::PathBuf,
+    }
+    impl VolumeSource for ShortFile {
+        fn dims(&self) -> [u64; 3] {
+            self.inner.dims()
+        }
+        fn dtype(&self) -> DType {
+            self.inner.dtype()
+        }
+        fn input_bytes(&self) -> u64 {
+            self.inner.input_bytes()
+        }
+        fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+            self.inner.read_box(origin, size, out)
+        }
+        fn plain_file(&self) -> Option<voxcast_volume::PlainFile<'_>> {
+            Some(voxcast_volume::PlainFile {
+                file: &self.file,
+                path: &self.path,
+                offset: 0,
+            })
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("short.raw");
+    std::fs::write(&path, &bytemuck::cast_slice::<u16, u8>(&v)[..4096]).unwrap();
+    let short = ShortFile {
+        inner: MemorySource::from_voxels(dims, &v),
+        file: std::fs::File::open(&path).unwrap(),
+        path,
+    };
+    let opts = ConvertOptions {
+        brick: 16,
+        ..Default::default()
+    };
+    let got = convert(&short, &dir.path().join("s"), &opts, &NoProgress).unwrap();
+    let want = convert(&short.inner, &dir.path().join("w"), &opts, &NoProgress).unwrap();
+    assert!(
+        got.mapped_bytes < 4096,
+        "mapped {} bytes of a 4096-byte file",
+        got.mapped_bytes
+    );
+    assert_eq!(want.mapped_bytes, 0);
+    for f in ["data.vxd", "meta.vxm"] {
+        let a = std::fs::read(dir.path().join("s").join(f)).unwrap();
+        let b = std::fs::read(dir.path().join("w").join(f)).unwrap();
+        assert!(a == b, "{f} differs");
+    }
 }
 
 /// A source that must be read forward in whole slabs, and records every read.
