@@ -7,6 +7,9 @@ frame, PNG), the frame's time from --stats-json (rank 0, open to image), the com
 bytes, the ranks' part times, CPU time of the command and its children, and the load average.
 
     python3 bench/mpi.py --voxcast target/release/voxcast --out bench/results/2026-12-15-vm/mpi.json
+
+Several builds side by side: `--voxcast base=/tmp/vx-before --voxcast new=target/release/voxcast`
+runs every configuration of every build once per round (the dataset converted by the first).
 """
 
 import argparse
@@ -44,22 +47,27 @@ def run(cmd, cwd):
         "composite_s": mpi.get("composite_s", 0.0),
         "bytes_exchanged": mpi.get("bytes_exchanged", 0),
         "part_s": mpi.get("render_s", []),
+        "part_samples": mpi.get("samples", []),
     }
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--voxcast", required=True)
+    ap.add_argument("--voxcast", required=True, action="append", help="PATH or NAME=PATH, repeatable")
     ap.add_argument("--out", required=True)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--dims", default="256,256,256")
     a = ap.parse_args()
-    vx = os.path.abspath(a.voxcast)
+    builds = {}
+    for v in a.voxcast:
+        name, _, path = v.rpartition("=")
+        builds[name or ("" if len(a.voxcast) == 1 else path)] = os.path.abspath(path)
+    vx = next(iter(builds.values()))
     with tempfile.TemporaryDirectory() as d:
         subprocess.run([vx, "convert", "--generate", "ct", "--dims", a.dims, "--dtype", "u16", "--brick", "32", "-o", "ct.vxc"],
                        cwd=d, check=True, capture_output=True)
 
-        def render(n, threads, size, lod):
+        def render(vx, n, threads, size, lod):
             base = [vx, "render", "ct.vxc", "-o", "out.png", "--size", f"{size},{size}", "--threads", str(threads),
                     "--stats-json", lod]
             if n == 0:
@@ -67,12 +75,14 @@ def main():
             return ["mpirun", "--oversubscribe", "-np", str(n)] + base + ["--mpi"]
 
         configs = {}
-        for lod in ["--lossless", "--quality=1"]:
-            # n = 0: the plain single-process command, the baseline.
-            for n, threads in [(0, 1), (1, 1), (2, 1), (0, 2), (2, 2), (3, 2)]:
-                configs[f"scaling {lod} ranks={n or 'none'} threads={threads} 512"] = render(n, threads, 512, lod)
-        for size in [128, 256, 512, 1024]:
-            configs[f"compositing --lossless ranks=2 threads=1 {size}"] = render(2, 1, size, "--lossless")
+        for name, vx in builds.items():
+            tag = f"{name} " if name else ""
+            for lod in ["--lossless", "--quality=1"]:
+                # n = 0: the plain single-process command, the baseline.
+                for n, threads in [(0, 1), (1, 1), (2, 1), (0, 2), (2, 2), (3, 2)]:
+                    configs[f"{tag}scaling {lod} ranks={n or 'none'} threads={threads} 512"] = render(vx, n, threads, 512, lod)
+            for size in [128, 256, 512, 1024]:
+                configs[f"{tag}compositing --lossless ranks=2 threads=1 {size}"] = render(vx, 2, 1, size, "--lossless")
         runs = {k: [] for k in configs}
         for r in range(a.rounds):
             for k, cmd in configs.items():
@@ -83,10 +93,12 @@ def main():
         for k, v in runs.items()
     }
     with open(a.out, "w") as f:
-        json.dump({"dims": a.dims, "brick": 32, "rounds": a.rounds, "medians": med, "runs": runs}, f, indent=1)
+        json.dump({"dims": a.dims, "brick": 32, "rounds": a.rounds, "builds": builds, "medians": med, "runs": runs}, f, indent=1)
     for k, m in med.items():
-        print(f"{k:55s} wall {m['wall_s']:.3f} frame {m['frame_s']:.3f} cpu {m['cpu_s']:.3f} "
-              f"comp {m['composite_s']:.4f} load {m['load1']:.1f}")
+        parts = runs[k][0]["part_samples"]
+        balance = f" largest/mean part {max(parts) * len(parts) / sum(parts):.3f}" if parts else ""
+        print(f"{k:60s} wall {m['wall_s']:.3f} frame {m['frame_s']:.3f} cpu {m['cpu_s']:.3f} "
+              f"comp {m['composite_s']:.4f} load {m['load1']:.1f} samples {runs[k][0]['samples']}{balance}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 //! The split of a volume into one box per rank ([`Decomposition`]): a kd tree over the level-0
-//! brick grid, cut along brick boundaries (so every octree node's level-0 bricks lie in one box)
-//! and balanced by the work the view will do there, and the boxes' visibility order for a camera.
+//! voxel grid, balanced by the work the view will do in each level-0 brick, cut on a brick
+//! boundary where one balances well enough (so no brick is read by two ranks) and through a
+//! layer of bricks where none does, and the boxes' visibility order for a camera.
 //!
 //! Boxes from a kd tree are convex and separated by axis planes, so one order is valid for every
 //! ray of a frame: at each cut, the side with the eye (perspective) or the side the view
@@ -30,7 +31,7 @@ enum Kd {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decomposition {
     /// Per rank, `Some([lo, hi])` in level-0 index space (voxel units, both ends included), or
-    /// `None` when there were fewer bricks than ranks.
+    /// `None` when there were fewer cells than ranks.
     pub boxes: Vec<Option<[[f64; 3]; 2]>>,
     /// Per rank, the work weight of its box (see [`brick_weights`]).
     pub weights: Vec<f64>,
@@ -147,8 +148,9 @@ impl Decomposition {
     /// Cut a grid of `bricks` level-0 bricks of `brick` voxels (neighbours share a voxel, so a
     /// brick spans `brick - 1` cells) in a volume of `dims` voxels into `ranks` boxes, with
     /// `weights` per brick (x fastest). Each cut halves the ranks (the lower half gets
-    /// `ranks / 2`), along the box's longest axis, at the brick boundary that best matches the
-    /// weight to the ranks on each side.
+    /// `ranks / 2`) at the voxel plane that best matches the weight to the ranks on each side: a
+    /// brick boundary when one comes within [`BRICK_CUT_SLACK`] of the wanted share, otherwise
+    /// a plane through a layer of bricks (a brick's weight spread evenly over its cells).
     pub fn new(dims: [u64; 3], brick: u64, bricks: [u64; 3], weights: &[f64], ranks: usize) -> Decomposition {
         assert_eq!(weights.len() as u64, bricks[0] * bricks[1] * bricks[2]);
         let mut boxes = vec![None; ranks.max(1)];
@@ -159,7 +161,8 @@ impl Decomposition {
             bricks,
             weights,
         };
-        let tree = cut.split([0; 3], bricks, 0, ranks.max(1), &mut boxes, &mut box_weights);
+        let end = dims.map(|d| d.saturating_sub(1));
+        let tree = cut.split([0; 3], end, 0, ranks.max(1), &mut boxes, &mut box_weights);
         Decomposition {
             boxes,
             weights: box_weights,
@@ -208,25 +211,50 @@ struct Cutter<'a> {
     weights: &'a [f64],
 }
 
+/// How far (a share of the box's weight) a cut on a brick boundary may miss the wanted split
+/// and still be taken over a better plane through bricks: a boundary keeps each level-0 brick
+/// in one box, so no brick is read by two ranks.
+pub const BRICK_CUT_SLACK: f64 = 0.01;
+
 impl Cutter<'_> {
+    /// The cells `[a, b]` (voxel planes) that brick layer `c` spans on `axis`.
+    fn span(&self, axis: usize, c: u64) -> (u64, u64) {
+        let end = self.dims[axis].saturating_sub(1);
+        ((c * self.cells).min(end), ((c + 1) * self.cells).min(end))
+    }
+
+    /// The bricks on `axis` that the planes `[lo, hi]` overlap, each with the part of its cells
+    /// inside (a volume one voxel thin on the axis: its one brick, whole).
+    fn overlaps(&self, axis: usize, lo: u64, hi: u64) -> Vec<(u64, f64)> {
+        if hi <= lo {
+            return vec![(0, 1.0)];
+        }
+        let last = ((hi - 1) / self.cells).min(self.bricks[axis] - 1);
+        (lo / self.cells..=last)
+            .filter_map(|c| {
+                let (a, b) = self.span(axis, c);
+                let inside = hi.min(b).saturating_sub(lo.max(a));
+                (inside > 0).then(|| (c, inside as f64 / (b - a) as f64))
+            })
+            .collect()
+    }
+
+    /// The weight inside the box of voxel planes `[lo, hi]`.
     fn weight(&self, lo: [u64; 3], hi: [u64; 3]) -> f64 {
+        let [xs, ys, zs] = [0, 1, 2].map(|a| self.overlaps(a, lo[a], hi[a]));
         let mut s = 0.0;
-        for z in lo[2]..hi[2] {
-            for y in lo[1]..hi[1] {
-                for x in lo[0]..hi[0] {
-                    s += self.weights[((z * self.bricks[1] + y) * self.bricks[0] + x) as usize];
+        for &(z, fz) in &zs {
+            for &(y, fy) in &ys {
+                let row = ((z * self.bricks[1] + y) * self.bricks[0]) as usize;
+                for &(x, fx) in &xs {
+                    s += self.weights[row + x as usize] * fx * fy * fz;
                 }
             }
         }
         s
     }
 
-    /// The voxel coordinate of brick boundary `c` on `axis`.
-    fn plane(&self, axis: usize, c: u64) -> f64 {
-        (c * self.cells).min(self.dims[axis] - 1) as f64
-    }
-
-    /// Cut bricks `[lo, hi)` among `ranks` ranks numbered from `first`.
+    /// Cut the box of voxel planes `[lo, hi]` among `ranks` ranks numbered from `first`.
     fn split(
         &self,
         lo: [u64; 3],
@@ -237,19 +265,16 @@ impl Cutter<'_> {
         weights: &mut [f64],
     ) -> Kd {
         if ranks == 1 {
-            boxes[first] = Some([
-                std::array::from_fn(|a| self.plane(a, lo[a])),
-                std::array::from_fn(|a| self.plane(a, hi[a])),
-            ]);
+            boxes[first] = Some([lo.map(|v| v as f64), hi.map(|v| v as f64)]);
             weights[first] = self.weight(lo, hi);
             return Kd::Leaf(first);
         }
         let below_ranks = ranks / 2;
-        // Axes that still have two bricks to cut between, longest first (in voxels).
+        // Axes with two cells to cut between, longest first.
         let mut axes: Vec<usize> = (0..3).filter(|&a| hi[a] - lo[a] >= 2).collect();
         axes.sort_by(|&a, &b| (hi[b] - lo[b]).cmp(&(hi[a] - lo[a])).then(a.cmp(&b)));
         if axes.is_empty() {
-            // One brick left: the first rank takes it, the others get nothing.
+            // One cell left: the first rank takes it, the others get nothing.
             let kd = self.split(lo, hi, first, 1, boxes, weights);
             weights[first + 1..first + ranks].fill(0.0);
             return (first + 1..first + ranks).fold(kd, |kd, r| Kd::Cut {
@@ -259,39 +284,61 @@ impl Cutter<'_> {
                 above: Box::new(Kd::Leaf(r)),
             });
         }
-        // On each axis, the weight per slab and the brick boundary nearest the wanted share; the
-        // axis whose cut misses it least wins (the longest of those that miss alike: a coarse
-        // grid cuts better across than along).
-        let mut best: Option<(f64, usize, u64)> = None;
+        // On each axis, walk the layers of bricks: every brick boundary inside the box is a
+        // candidate, and so is the plane inside the layer where the wanted share falls. The
+        // candidate that misses the share least wins (the longest axis of equals: a coarse grid
+        // cuts better across than along), a brick boundary if it is within the slack.
+        let total = self.weight(lo, hi).max(1e-300);
+        let want = total * below_ranks as f64 / ranks as f64;
+        let mut on_boundary: Option<(f64, usize, u64)> = None;
+        let mut anywhere: Option<(f64, usize, u64)> = None;
+        let better = |best: &Option<(f64, usize, u64)>, miss: f64| best.is_none_or(|(m, _, _)| miss < m - 1e-9);
         for &axis in &axes {
-            let slabs: Vec<f64> = (lo[axis]..hi[axis])
-                .map(|c| {
-                    let (mut a, mut b) = (lo, hi);
-                    a[axis] = c;
-                    b[axis] = c + 1;
-                    self.weight(a, b)
-                })
-                .collect();
-            let total: f64 = slabs.iter().sum();
-            let want = total * below_ranks as f64 / ranks as f64;
             let mut acc = 0.0;
-            for (i, s) in slabs.iter().enumerate().take(slabs.len() - 1) {
-                acc += s;
-                let miss = (acc - want).abs() / total.max(1e-300);
-                if best.is_none_or(|(m, _, _)| miss < m - 1e-9) {
-                    best = Some((miss, axis, lo[axis] + i as u64 + 1));
+            for (c, _) in self.overlaps(axis, lo[axis], hi[axis]) {
+                let (a, b) = self.span(axis, c);
+                let (a, b) = (a.max(lo[axis]), b.min(hi[axis]));
+                let (mut l, mut h) = (lo, hi);
+                (l[axis], h[axis]) = (a, b);
+                let slab = self.weight(l, h);
+                if want >= acc && want < acc + slab {
+                    let p = a + ((want - acc) / slab * (b - a) as f64).round() as u64;
+                    let p = p.clamp(lo[axis] + 1, hi[axis] - 1);
+                    let miss = (acc + slab * (p - a) as f64 / (b - a) as f64 - want).abs() / total;
+                    if better(&anywhere, miss) {
+                        anywhere = Some((miss, axis, p));
+                    }
+                }
+                acc += slab;
+                if b < hi[axis] {
+                    let miss = (acc - want).abs() / total;
+                    if better(&on_boundary, miss) {
+                        on_boundary = Some((miss, axis, b));
+                    }
+                    if better(&anywhere, miss) {
+                        anywhere = Some((miss, axis, b));
+                    }
                 }
             }
         }
-        let (_, axis, c) = best.expect("an axis with two bricks");
+        let (_, axis, p) = match (on_boundary, anywhere) {
+            (Some(b), _) if b.0 <= BRICK_CUT_SLACK => b,
+            (_, Some(a)) => a,
+            (Some(b), None) => b,
+            (None, None) => {
+                // No weight at all on the box (every weight 0): halve the longest axis.
+                let axis = axes[0];
+                (0.0, axis, lo[axis] + (hi[axis] - lo[axis]) / 2)
+            }
+        };
         let (mut below_hi, mut above_lo) = (hi, lo);
-        below_hi[axis] = c;
-        above_lo[axis] = c;
+        below_hi[axis] = p;
+        above_lo[axis] = p;
         let below = self.split(lo, below_hi, first, below_ranks, boxes, weights);
         let above = self.split(above_lo, hi, first + below_ranks, ranks - below_ranks, boxes, weights);
         Kd::Cut {
             axis,
-            plane: self.plane(axis, c),
+            plane: p as f64,
             below: Box::new(below),
             above: Box::new(above),
         }
@@ -307,7 +354,7 @@ mod tests {
     }
 
     #[test]
-    fn boxes_partition_the_volume_along_brick_boundaries() {
+    fn boxes_partition_the_volume() {
         // 4 x 2 x 1 bricks of 16 voxels: 61 x 31 x 16 voxels (the top bricks clipped).
         let dims = [61, 31, 16];
         let w = vec![1.0; 8];
@@ -319,18 +366,25 @@ mod tests {
                 .map(|b| (0..3).map(|a| b[1][a] - b[0][a]).product::<f64>())
                 .sum();
             assert_eq!(volume, 60.0 * 30.0 * 15.0, "{n} ranks: {boxes:?}");
-            for b in &boxes {
-                for a in 0..3 {
-                    for v in [b[0][a], b[1][a]] {
-                        assert!(
-                            (v as u64).is_multiple_of(15) || v as u64 == dims[a] - 1,
-                            "{v} on axis {a}"
-                        );
+            // Even weights split evenly on brick boundaries when the ranks halve evenly.
+            if n.is_power_of_two() {
+                for b in &boxes {
+                    for a in 0..3 {
+                        for v in [b[0][a], b[1][a]] {
+                            assert!(
+                                (v as u64).is_multiple_of(15) || v as u64 == dims[a] - 1,
+                                "{v} on axis {a}"
+                            );
+                        }
                     }
                 }
             }
             let total: f64 = d.weights.iter().sum();
-            assert_eq!(total, 8.0);
+            assert!((total - 8.0).abs() < 1e-9, "{total}");
+            let mean = total / n as f64;
+            for w in &d.weights {
+                assert!((w / mean - 1.0).abs() < 0.05, "{n} ranks: {:?}", d.weights);
+            }
         }
     }
 
@@ -343,6 +397,15 @@ mod tests {
         let d = Decomposition::new([121, 16, 16], 16, [8, 1, 1], &w, 2);
         assert_eq!(d.boxes[0].unwrap()[1][0], 15.0);
         assert!(d.weights[0] > 0.99 && d.weights[1] > 0.99);
+        // Three bricks of work: no brick boundary halves it, so the cut goes through the middle
+        // brick, at the plane nearest half its cells (15 + 7.5, rounded).
+        w[2] = 1.0;
+        let d = Decomposition::new([121, 16, 16], 16, [8, 1, 1], &w, 2);
+        assert_eq!(d.boxes[0].unwrap()[1][0], 23.0);
+        assert_eq!(d.boxes[1].unwrap()[0][0], 23.0);
+        let (a, b) = (d.weights[0], d.weights[1]);
+        assert!((a - (1.0 + 8.0 / 15.0)).abs() < 1e-9, "{a}");
+        assert!((a - b).abs() < 1.0 / 15.0 + 0.01, "{a} {b}");
     }
 
     /// A brick's share of a frame's samples (issue 18): volume over the squared depth for
@@ -387,13 +450,23 @@ mod tests {
     }
 
     #[test]
-    fn more_ranks_than_bricks_leave_some_empty() {
+    fn more_ranks_than_cells_leave_some_empty() {
+        // One brick is cut among the ranks like any box.
         let d = Decomposition::new([16, 16, 16], 16, [1, 1, 1], &[1.0], 3);
+        assert!(d.boxes.iter().all(|b| b.is_some()), "{:?}", d.boxes);
+        // One cell cannot be.
+        let d = Decomposition::new([2, 2, 2], 16, [1, 1, 1], &[1.0], 3);
         assert!(d.boxes[0].is_some() && d.boxes[1].is_none() && d.boxes[2].is_none());
         let cam = Camera::default();
         let mut order = d.visibility_order(&cam, |p| p);
         order.sort();
         assert_eq!(order, vec![0, 1, 2]);
+        // A volume one voxel thin on an axis.
+        let d = Decomposition::new([31, 1, 16], 16, [2, 1, 1], &[1.0, 1.0], 2);
+        assert_eq!(
+            ranks_boxes(&d),
+            vec![[[0.0; 3], [15.0, 0.0, 15.0]], [[15.0, 0.0, 0.0], [30.0, 0.0, 15.0]]]
+        );
     }
 
     #[test]

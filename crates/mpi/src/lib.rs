@@ -1,6 +1,6 @@
 //! Sort-last parallel rendering over MPI. The principal function is [`render`]: every rank of a
 //! job renders the part of the volume in its own box of a [`Decomposition`] (a kd split along
-//! brick boundaries, balanced by the bricks the view reaches), then the ranks composite their
+//! voxel planes, brick boundaries where they balance, weighed by the bricks the view reaches), then the ranks composite their
 //! premultiplied parts in visibility order (binary swap for powers of two, radix-k over the
 //! prime factors of any other count) and rank 0 assembles the image and the summed stats.
 //!

@@ -135,10 +135,16 @@ impl Camera {
 
     /// [`Camera::ray`] with a precomputed [`Frame`].
     pub fn ray_with(&self, f: &Frame, px: u32, py: u32, w: u32, h: u32) -> Ray {
+        self.ray_through(f, px as f64 + 0.5, py as f64 + 0.5, w, h)
+    }
+
+    /// The ray through image point `(x, y)` of a `w` x `h` image, in pixel units from its top
+    /// left corner (pixel `(px, py)`'s centre is `(px + 0.5, py + 0.5)`).
+    pub fn ray_through(&self, f: &Frame, x: f64, y: f64, w: u32, h: u32) -> Ray {
         let t = (self.fov_deg.to_radians() * 0.5).tan();
         let aspect = w as f64 / h as f64;
-        let u = (2.0 * (px as f64 + 0.5) / w as f64 - 1.0) * t * aspect;
-        let v = (1.0 - 2.0 * (py as f64 + 0.5) / h as f64) * t;
+        let u = (2.0 * x / w as f64 - 1.0) * t * aspect;
+        let v = (1.0 - 2.0 * y / h as f64) * t;
         match self.projection {
             Projection::Perspective => Ray {
                 origin: self.eye,

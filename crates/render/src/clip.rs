@@ -103,6 +103,23 @@ impl IndexClip {
         self.crop.is_none() && self.planes.is_empty()
     }
 
+    /// Whether the clip keeps some of the index-space box `[lo, hi]` (false only when the crop
+    /// box or a plane removes all of it).
+    pub fn keeps_some_of(&self, lo: [f64; 3], hi: [f64; 3]) -> bool {
+        if let Some((clo, chi)) = self.crop {
+            if (0..3).any(|a| hi[a] < clo[a] as f64 || lo[a] > chi[a] as f64) {
+                return false;
+            }
+        }
+        self.planes.iter().all(|&(n, c)| {
+            // The box's corner furthest along the plane's normal.
+            let far: f64 = (0..3)
+                .map(|a| n[a] as f64 * if n[a] > 0.0 { hi[a] } else { lo[a] })
+                .sum();
+            far + c as f64 >= -1e-6 * (1.0 + (c as f64).abs())
+        })
+    }
+
     /// Narrow lane `i`'s visible interval `[v0, v1]`.
     pub fn apply<const N: usize>(&self, pk: &mut Packet<N>, i: usize) {
         let o: [f32; 3] = std::array::from_fn(|a| pk.o[a][i]);

@@ -25,6 +25,7 @@ pub mod budget;
 pub mod camera;
 pub mod channels;
 pub mod clip;
+mod cone;
 mod error;
 pub mod fidelity;
 mod frame;
@@ -82,6 +83,10 @@ pub const LOD_ERROR_ALLOWANCE: f32 = 0.002;
 /// The budget plan traces one probe ray per `PROBE_STRIDE^2` pixels.
 const PROBE_STRIDE: u32 = 4;
 
+/// The edge in rays of the tiles the collect pass tests nodes against (see `cone`): larger
+/// tiles test fewer times, and keep more bricks beside their rays at the tile's edges.
+const COLLECT_TILE: u32 = 32;
+
 /// A frame's worker threads: the settings' choice, else all cores; but a volume whose rays wait
 /// on the network while they fill bricks (a remote store) gets at least as many threads as it
 /// fills bricks at once, so the core of a thread waiting on a request goes to another thread.
@@ -108,6 +113,23 @@ fn set_lane<const N: usize>(
     if !clip.is_none() {
         clip.apply(pk, k);
     }
+}
+
+/// The collect pass of a fixed-level frame of `w` x `h` rays: into `set`, every stored brick its
+/// rays could read if they stayed transparent (see [`trace::collect`]), in tiles of
+/// [`COLLECT_TILE`] rays on the caller's rayon pool.
+fn collect(f: &Frame, camera: &Camera, space: &space::Space, clip: &clip::IndexClip, [w, h]: [u32; 2], set: &NodeSet) {
+    use rayon::prelude::*;
+    let (tx, ty) = (w.div_ceil(COLLECT_TILE), h.div_ceil(COLLECT_TILE));
+    (0..tx * ty).into_par_iter().for_each(|i| {
+        if cancelled(&f.settings.cancel) {
+            return;
+        }
+        let (x, y) = ((i % tx) * COLLECT_TILE, (i / tx) * COLLECT_TILE);
+        let tile = [x, y, (x + COLLECT_TILE).min(w), (y + COLLECT_TILE).min(h)];
+        let cone = cone::TileCone::new(camera, space, tile, w, h);
+        trace::collect(f, &cone, clip, f.top, [0; 3], set);
+    });
 }
 
 /// Whether a frame is an LOD DVR frame (planned, see [`budget`]).
@@ -215,7 +237,7 @@ impl WorldMap {
 /// units) as a [`Premultiplied`] frame at ray resolution, for sort-last compositing: the rays are
 /// clipped to the box like a crop box (intersected with the settings' own), on the same sample
 /// grid as the whole frame, and the background is left out. Boxes that partition the volume
-/// along brick boundaries composite with [`partial::over`] in visibility order into the whole
+/// along axis planes composite with [`partial::over`] in visibility order into the whole
 /// frame; see `docs/mpi.md` for what differs (early termination and the opacity part of LOD
 /// start afresh in each box).
 pub fn render_premultiplied(
@@ -309,6 +331,16 @@ fn render_typed<T: Voxel, O: FrameOutput>(
     let unbudgeted = Frame::new(vol, &tables, range, settings, isa, &space, camera, rh, &touched);
     let cam_frame = camera.frame();
     let empty = space.max_extent <= 0.0;
+    // Rays outside the pixels that can see the volume box (within the crop box) stay unset:
+    // transparent, as if set and missing (a part of a sort-last frame sees a part of the image).
+    let seen = {
+        let (mut lo, mut hi): ([f64; 3], [f64; 3]) = ([0.0; 3], space.hi.map(|v| v as f64));
+        if let Some([clo, chi]) = settings.clip.crop {
+            lo = std::array::from_fn(|a| lo[a].max(clo[a]));
+            hi = std::array::from_fn(|a| hi[a].min(chi[a]));
+        }
+        cone::pixel_rect(camera, &space, [lo, hi], rw, rh)
+    };
     // `stride` > 1 traces one probe ray per stride x stride rays (the budget plan).
     let setup = |pk_set: &mut dyn FnMut(usize, [f32; 3], [f32; 3]), pixels: &[(u32, u32)], stride: u32| {
         let (pw, ph) = (rw.div_ceil(stride), rh.div_ceil(stride));
@@ -318,6 +350,9 @@ fn render_typed<T: Voxel, O: FrameOutput>(
                     (x * stride + stride / 2).min(rw - 1),
                     (y * stride + stride / 2).min(rh - 1),
                 );
+                if px < seen[0] || px >= seen[2] || py < seen[1] || py >= seen[3] {
+                    continue;
+                }
                 let (o, d) = space.index_ray(&camera.ray_with(&cam_frame, px, py, rw, rh));
                 pk_set(k, o, d);
             }
@@ -369,20 +404,7 @@ fn render_typed<T: Voxel, O: FrameOutput>(
         let prefetch_start = Instant::now();
         let candidates = NodeSet::new(if run_collect { vol.node_count() } else { 0 });
         if run_collect {
-            // 8x8 tiles of rays: a node is visited once per tile, not once per row of it.
-            let _ = run_tiles(rw, rh, 1, 8, 8, levels, &settings.cancel, |pixels, _colors, _cn| {
-                let mut pk = Packet::<64>::new();
-                setup(&mut |k, o, d| set_lane(&mut pk, &clip, k, o, d, space.hi), pixels, 1);
-                let mut left = pk.live_mask();
-                while left != 0 {
-                    let sign = pk.sign(left.trailing_zeros() as usize);
-                    let group = (0..64)
-                        .filter(|&i| left >> i & 1 != 0 && pk.sign(i) == sign)
-                        .fold(0u64, |m, i| m | 1 << i);
-                    trace::collect(&unbudgeted, &pk, unbudgeted.top, [0; 3], group, sign, &candidates);
-                    left &= !group;
-                }
-            });
+            collect(&unbudgeted, camera, &space, &clip, [rw, rh], &candidates);
         }
         let need: u64 = candidates.iter().map(|i| vol.stored_bytes(i)).sum();
         // An LOD frame's need is not known before it runs (coarse bricks may come on top of fine
@@ -548,5 +570,112 @@ pub fn render_raw(
         DType::I16 => raw::render::<i16>(vol, spacing, camera, tf, settings),
         DType::U32 => raw::render::<u32>(vol, spacing, camera, tf, settings),
         DType::F32 => raw::render::<f32>(vol, spacing, camera, tf, settings),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use voxcast_volume::convert::{convert, ConvertOptions, NoProgress};
+    use voxcast_volume::generate::{Generator, Kind};
+
+    /// The collect pass keeps every stored level-0 brick that a ray of the frame meets inside
+    /// its visible part (brute force: every ray against every brick's box), for perspective and
+    /// orthographic views, an eye inside the volume, a crop box with a clip plane, and image
+    /// sizes that leave part tiles; and it keeps few bricks beside them.
+    #[test]
+    fn collect_keeps_every_brick_a_ray_meets() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("ct");
+        let g = Generator::new(Kind::Ct, [96, 80, 72], DType::U16, 5).unwrap();
+        let opts = ConvertOptions {
+            brick: 16,
+            threads: Some(1),
+            ..Default::default()
+        };
+        convert(&g, &out, &opts, &NoProgress).unwrap();
+        let vol = TreeVolume::open(&out).unwrap();
+        let tf = TransferFunction::preset("bone").unwrap();
+        let cameras = [
+            Camera::orbit(30.0, 20.0, 2.2, [0.0; 3], 35.0),
+            Camera::orbit(200.0, -50.0, 1.3, [0.1, 0.0, 0.0], 60.0),
+            Camera {
+                projection: Projection::Orthographic,
+                ..Camera::orbit(110.0, 35.0, 2.0, [0.0; 3], 35.0)
+            },
+            Camera {
+                eye: [0.1, -0.15, 0.05],
+                target: [0.4, 0.3, -0.2],
+                ..Camera::default()
+            },
+        ];
+        let clips = [
+            Clip::default(),
+            Clip {
+                crop: Some([[10.0, 20.5, 0.0], [70.0, 75.0, 60.0]]),
+                planes: vec![[0.3, -1.0, 0.2, 0.05]],
+            },
+        ];
+        let geometry = vol.geometry();
+        let nb = geometry.level(0).bricks;
+        for (c, cam) in cameras.iter().enumerate() {
+            for clip_settings in &clips {
+                for (w, h) in [(64, 64), (77, 45)] {
+                    let settings = RenderSettings {
+                        width: w,
+                        height: h,
+                        lod: Lod::Lossless,
+                        clip: clip_settings.clone(),
+                        ..Default::default()
+                    };
+                    let hd = vol.header();
+                    let range = value_range(&settings, &tf, hd.dtype, vol.value_range());
+                    let tables = TfTables::new(&tf, range[0], range[1], settings.preintegration);
+                    let space = frame::frame_space(hd, &settings);
+                    let clip = clip::IndexClip::new(&settings.clip, &space);
+                    let touched = NodeSet::new(vol.node_count());
+                    let f = Frame::new(&vol, &tables, range, &settings, Isa::detect(), &space, cam, h, &touched);
+                    let set = NodeSet::new(vol.node_count());
+                    collect(&f, cam, &space, &clip, [w, h], &set);
+                    let cf = cam.frame();
+                    let mut met = std::collections::BTreeSet::new();
+                    for py in 0..h {
+                        for px in 0..w {
+                            let (o, d) = space.index_ray(&cam.ray_with(&cf, px, py, w, h));
+                            let mut pk = Packet::<1>::new();
+                            set_lane(&mut pk, &clip, 0, o, d, space.hi);
+                            for z in 0..nb[2] {
+                                for y in 0..nb[1] {
+                                    for x in 0..nb[0] {
+                                        let i = geometry.node_index(0, [x, y, z]) as usize;
+                                        let node = vol.node(i);
+                                        let (lo, hi) = geometry.brick_box(0, [x, y, z]);
+                                        let (a, b) = pk.interval(0, lo.map(|v| v as f32), hi.map(|v| v as f32));
+                                        if a < b
+                                            && !node.is_constant()
+                                            && !node.is_homogeneous()
+                                            && tables.max_sigma(node.range_min, node.range_max) > 0.0
+                                        {
+                                            met.insert(i);
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    let what = format!("camera {c}, {clip_settings:?}, {w}x{h}");
+                    assert!(met.len() > 4, "{what}: the view must meet bricks");
+                    for i in &met {
+                        assert!(set.contains(*i), "{what}: brick node {i} was met but not collected");
+                    }
+                    let kept = set.iter().count();
+                    assert!(
+                        kept <= met.len() * 5 / 4 + 4,
+                        "{what}: {kept} collected for {} met",
+                        met.len()
+                    );
+                }
+            }
+        }
     }
 }

@@ -128,14 +128,20 @@ impl Space {
 
     /// The ray in index space (`t` stays world length).
     pub(crate) fn index_ray(&self, r: &Ray) -> ([f32; 3], [f32; 3]) {
+        let (o, d) = self.index_ray_f64(r);
+        (o.map(|v| v as f32), d.map(|v| v as f32))
+    }
+
+    /// [`Space::index_ray`] before rounding to `f32`.
+    pub(crate) fn index_ray_f64(&self, r: &Ray) -> ([f64; 3], [f64; 3]) {
         if let Some(ob) = &self.oblique {
             let (lin, off) = &ob.index_from_world;
             let o = mat_vec(lin, r.origin);
             let d = mat_vec(lin, r.dir);
-            return (std::array::from_fn(|a| (o[a] + off[a]) as f32), d.map(|v| v as f32));
+            return (std::array::from_fn(|a| o[a] + off[a]), d);
         }
-        let o = std::array::from_fn(|a| ((r.origin[a] * self.max_extent + self.half[a]) / self.spacing[a]) as f32);
-        let d = std::array::from_fn(|a| (r.dir[a] * self.max_extent / self.spacing[a]) as f32);
+        let o = std::array::from_fn(|a| (r.origin[a] * self.max_extent + self.half[a]) / self.spacing[a]);
+        let d = std::array::from_fn(|a| r.dir[a] * self.max_extent / self.spacing[a]);
         (o, d)
     }
 }

@@ -11,6 +11,8 @@
 //! skipping a node whose TF is zero on its value range is exact (the pre-integration segment
 //! restarts at the next node's entry).
 
+use crate::clip::IndexClip;
+use crate::cone::TileCone;
 use crate::frame::Frame;
 use crate::kernel::{self, BrickArgs};
 use crate::lanes::{exp_neg, Isa};
@@ -398,26 +400,19 @@ pub(crate) fn trace<T: Voxel, const N: usize, const W: usize>(f: &Frame, pk: &mu
     }
 }
 
-/// The collect pass: the same traversal without sampling, assuming every ray stays fully
-/// transparent (so it never terminates early and, with `--quality`, wants level 0). Collects the
-/// stored bricks the rays could touch into `set`: an upper bound of what the frame reads.
-pub(crate) fn collect<const N: usize>(
-    f: &Frame,
-    pk: &Packet<N>,
-    l: usize,
-    b: [u64; 3],
-    mask: u64,
-    sign: u8,
-    set: &NodeSet,
-) {
+/// The collect pass: the traversal without rays, for a tile of them at once, assuming every ray
+/// stays fully transparent (so it never terminates early and, with `--quality`, wants level 0).
+/// Collects into `set` the stored bricks of nodes that meet the tile's `cone` and that `clip`
+/// keeps some of: every brick the tile's rays could touch (and some beside them, at the tile's
+/// edges), an upper bound of what the frame reads.
+pub(crate) fn collect(f: &Frame, cone: &TileCone, clip: &IndexClip, l: usize, b: [u64; 3], set: &NodeSet) {
     let g = f.vol.geometry();
     let node_index = g.node_index(l, b) as usize;
     let node = f.vol.node(node_index);
     let (lo, hi) = g.brick_box(l, b);
-    let mut ta = [0f32; N];
-    let mut tb = [0f32; N];
-    let active = intervals(pk, lo.map(|v| v as f32), hi.map(|v| v as f32), mask, &mut ta, &mut tb);
-    if active == 0
+    let (lo, hi) = (lo.map(|v| v as f64), hi.map(|v| v as f64));
+    if !cone.may_meet(lo, hi)
+        || !clip.keeps_some_of(lo, hi)
         || (f.settings.skip_empty && f.tables.max_sigma(node.range_min, node.range_max) == 0.0)
         || (f.settings.homogeneous && node.is_homogeneous())
     {
@@ -430,8 +425,8 @@ pub(crate) fn collect<const N: usize>(
         return;
     }
     for c in 0..8u8 {
-        if let Some(child) = g.child(l, b, c ^ sign) {
-            collect(f, pk, l - 1, child, active, sign, set);
+        if let Some(child) = g.child(l, b, c) {
+            collect(f, cone, clip, l - 1, child, set);
         }
     }
 }
