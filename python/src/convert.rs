@@ -116,6 +116,7 @@ fn report_dict<'py>(py: Python<'py>, r: &ConvertReport) -> PyResult<Bound<'py, P
     d.set_item("mb_per_s", r.mb_per_s())?;
     d.set_item("threads", r.threads)?;
     d.set_item("tile_bricks", zyx(r.tile_bricks))?;
+    d.set_item("mapped_bytes", r.mapped_bytes)?;
     d.set_item("peak_rss", r.peak_rss)?;
     d.set_item("channels", r.channels)?;
     let levels = PyList::empty(py);
