@@ -153,6 +153,10 @@ impl Decomposition {
     /// a plane through a layer of bricks (a brick's weight spread evenly over its cells).
     pub fn new(dims: [u64; 3], brick: u64, bricks: [u64; 3], weights: &[f64], ranks: usize) -> Decomposition {
         assert_eq!(weights.len() as u64, bricks[0] * bricks[1] * bricks[2]);
+        assert!(
+            brick >= 2 && bricks.iter().all(|&b| b >= 1),
+            "a grid of at least one brick of at least one cell (brick {brick}, bricks {bricks:?})"
+        );
         let mut boxes = vec![None; ranks.max(1)];
         let mut box_weights = vec![0.0; ranks.max(1)];
         let cut = Cutter {
@@ -384,6 +388,72 @@ mod tests {
             let mean = total / n as f64;
             for w in &d.weights {
                 assert!((w / mean - 1.0).abs() < 0.05, "{n} ranks: {:?}", d.weights);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        /// Any grid, weights and rank count: the boxes tile the volume without overlap (every
+        /// cell centre in exactly one box), their weights add up to the grid's, and with two
+        /// ranks the heavier box holds at most half the weight plus one cell layer's worth.
+        #[test]
+        fn boxes_tile_the_volume_and_balance(
+            dims in proptest::array::uniform3(1u64..90),
+            brick in proptest::sample::select(vec![16u64, 32]),
+            seed in 0u64..1000,
+            ranks in 1usize..9,
+        ) {
+            let cells = brick - 1;
+            let bricks = dims.map(|d| (d.max(2) - 1).div_ceil(cells).max(1));
+            let n = (bricks[0] * bricks[1] * bricks[2]) as usize;
+            let w: Vec<f64> = (0..n)
+                .map(|i| {
+                    let h = (i as u64 ^ seed).wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 40;
+                    if h.is_multiple_of(3) { IDLE_WEIGHT } else { (h % 1000) as f64 / 100.0 }
+                })
+                .collect();
+            let d = Decomposition::new(dims, brick, bricks, &w, ranks);
+            let total: f64 = w.iter().sum();
+            let sum: f64 = d.weights.iter().sum();
+            proptest::prop_assert!((sum - total).abs() <= 1e-9 * total.max(1.0), "{sum} vs {total}");
+            let boxes: Vec<_> = d.boxes.iter().flatten().collect();
+            proptest::prop_assert!(!boxes.is_empty());
+            // Cell centres (a thin axis: its one plane) fall in exactly one box.
+            let centres = |a: usize| -> Vec<f64> {
+                if dims[a] == 1 { vec![0.0] } else { (0..dims[a] - 1).map(|c| c as f64 + 0.5).collect() }
+            };
+            for &z in &centres(2) {
+                for &y in &centres(1) {
+                    for &x in &centres(0) {
+                        let p = [x, y, z];
+                        let holders = boxes
+                            .iter()
+                            .filter(|b| (0..3).all(|a| b[0][a] <= p[a] && p[a] <= b[1][a]))
+                            .count();
+                        proptest::prop_assert_eq!(holders, 1, "cell {:?} in {} boxes: {:?}", p, holders, d.boxes);
+                    }
+                }
+            }
+            if ranks == 2 && d.boxes.iter().all(|b| b.is_some()) {
+                // The cut misses half by at most the slack, or by one cell layer's weight on
+                // some axis (it rounds to the nearest plane of the axis that misses least).
+                let cut = Cutter { dims, cells, bricks, weights: &w };
+                let end = dims.map(|d| d - 1);
+                let layer = (0..3)
+                    .filter(|&a| end[a] >= 2)
+                    .map(|a| {
+                        (0..end[a])
+                            .map(|c| {
+                                let (mut lo, mut hi) = ([0; 3], end);
+                                (lo[a], hi[a]) = (c, c + 1);
+                                cut.weight(lo, hi)
+                            })
+                            .fold(0.0, f64::max)
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                let heavy = d.weights.iter().cloned().fold(0.0, f64::max);
+                let bound = total / 2.0 + layer.max(BRICK_CUT_SLACK * total) + 1e-9 * total;
+                proptest::prop_assert!(heavy <= bound, "{:?} of {}: bound {}", d.weights, total, bound);
             }
         }
     }
