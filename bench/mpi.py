@@ -2,9 +2,10 @@
 """Strong scaling and compositing cost of `voxcast render --mpi` (issue 18, docs/mpi.md).
 
 Runs every configuration once per round, side by side, for several rounds, and writes the raw
-runs and their medians as JSON. Each run records wall time (the whole command: launch, open,
-frame, PNG), the frame's time from --stats-json (rank 0, open to image), the compositing time and
-bytes, the ranks' part times, CPU time of the command and its children, and the load average.
+runs, their medians and each MPI frame's PSNR against the single-process frame as JSON. Each run
+records wall time (the whole command: launch, open, frame, PNG), the frame's time from
+--stats-json (rank 0, open to image), the compositing time and bytes, the ranks' part times and
+samples, CPU time of the command and its children, and the load average.
 
     python3 bench/mpi.py --voxcast target/release/voxcast --out bench/results/2026-12-15-vm/mpi.json
 
@@ -68,7 +69,8 @@ def main():
                        cwd=d, check=True, capture_output=True)
 
         def render(vx, n, threads, size, lod):
-            base = [vx, "render", "ct.vxc", "-o", "out.png", "--size", f"{size},{size}", "--threads", str(threads),
+            png = f"{abs(hash((vx, n, threads, size, lod))):x}.png"
+            base = [vx, "render", "ct.vxc", "-o", png, "--size", f"{size},{size}", "--threads", str(threads),
                     "--stats-json", lod]
             if n == 0:
                 return base
@@ -88,17 +90,28 @@ def main():
             for k, cmd in configs.items():
                 runs[k].append(run(cmd, d))
             print(f"round {r + 1}/{a.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
+        # Each MPI frame against the same build's single-process frame (same LOD and size).
+        psnr = {}
+        for k, cmd in configs.items():
+            ref = k.split(" ranks=")[0] + " ranks=none threads=1 " + k.rsplit(" ", 1)[1]
+            if cmd[0] != "mpirun" or ref not in configs:
+                continue
+            out = subprocess.run([vx, "compare", configs[ref][configs[ref].index("-o") + 1], cmd[cmd.index("-o") + 1]],
+                                 cwd=d, capture_output=True, text=True, check=True).stdout
+            psnr[k] = out.split()[1]
     med = {
         k: {f: statistics.median(x[f] for x in v) for f in ["wall_s", "cpu_s", "load1", "frame_s", "composite_s", "bytes_exchanged"]}
         for k, v in runs.items()
     }
     with open(a.out, "w") as f:
-        json.dump({"dims": a.dims, "brick": 32, "rounds": a.rounds, "builds": builds, "medians": med, "runs": runs}, f, indent=1)
+        json.dump({"dims": a.dims, "brick": 32, "rounds": a.rounds, "builds": builds, "psnr_db": psnr, "medians": med,
+                   "runs": runs}, f, indent=1)
     for k, m in med.items():
         parts = runs[k][0]["part_samples"]
         balance = f" largest/mean part {max(parts) * len(parts) / sum(parts):.3f}" if parts else ""
         print(f"{k:60s} wall {m['wall_s']:.3f} frame {m['frame_s']:.3f} cpu {m['cpu_s']:.3f} "
-              f"comp {m['composite_s']:.4f} load {m['load1']:.1f} samples {runs[k][0]['samples']}{balance}")
+              f"comp {m['composite_s']:.4f} load {m['load1']:.1f} samples {runs[k][0]['samples']}{balance}"
+              + (f" {psnr[k]} dB vs one process" if k in psnr else ""))
 
 
 if __name__ == "__main__":
