@@ -552,13 +552,18 @@ struct SourceReader<'a> {
     source: &'a dyn VolumeSource,
 }
 
-/// Level-0 voxels as the converter takes them: native byte order, +-Inf clamped.
-fn native_saturated<T: Voxel>(out: &mut [T]) {
+/// Little-endian voxels (as files and sources hold them) to native byte order, in place.
+fn native_order<T: Voxel>(out: &mut [T]) {
     if cfg!(target_endian = "big") {
         for v in out.iter_mut() {
             *v = T::from_le_slice(bytemuck::bytes_of(v));
         }
     }
+}
+
+/// Level-0 voxels as the converter takes them: native byte order, +-Inf clamped.
+fn native_saturated<T: Voxel>(out: &mut [T]) {
+    native_order(out);
     saturate_infinite(out);
 }
 
@@ -683,11 +688,7 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                         .read
                         .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
                         .map_err(VolumeError::io(self.ctx.data_path))?;
-                    if cfg!(target_endian = "big") {
-                        for v in scratch.iter_mut() {
-                            *v = T::from_le_slice(bytemuck::bytes_of(v));
-                        }
-                    }
+                    native_order(&mut scratch);
                     let (n, u0) = ((x1 - x0 + 1) as usize, (x0 - bo[0]) as usize);
                     // Row-major in the brick (an edge brick, or the linear layout), or made so:
                     // then every row is a slice of it.
