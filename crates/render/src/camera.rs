@@ -5,8 +5,11 @@ use serde::{Deserialize, Serialize};
 /// A 3-vector in f64 (camera math is done in double precision, rays are handed out in f32).
 pub type Vec3 = [f64; 3];
 
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
+pub(crate) fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+pub(crate) fn dot(a: Vec3, b: Vec3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn add(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
@@ -14,7 +17,7 @@ fn add(a: Vec3, b: Vec3) -> Vec3 {
 fn scale(a: Vec3, s: f64) -> Vec3 {
     [a[0] * s, a[1] * s, a[2] * s]
 }
-fn cross(a: Vec3, b: Vec3) -> Vec3 {
+pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
     [
         a[1] * b[2] - a[2] * b[1],
         a[2] * b[0] - a[0] * b[2],
@@ -22,7 +25,7 @@ fn cross(a: Vec3, b: Vec3) -> Vec3 {
     ]
 }
 fn norm(a: Vec3) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
+    dot(a, a).sqrt()
 }
 fn normalize(a: Vec3) -> Vec3 {
     let n = norm(a);
@@ -159,6 +162,27 @@ impl Camera {
             }
         }
     }
+
+    /// The image point `(x, y)` of a `w` x `h` image (pixel units, as [`Camera::ray_through`]
+    /// takes them) whose ray passes through world point `p`: its inverse. `None` for a point at
+    /// or behind the eye (perspective), whose ray does not exist.
+    pub fn image_point(&self, f: &Frame, p: Vec3, w: u32, h: u32) -> Option<[f64; 2]> {
+        let t = (self.fov_deg.to_radians() * 0.5).tan();
+        let aspect = w as f64 / h as f64;
+        let d = sub(p, self.eye);
+        let depth = match self.projection {
+            Projection::Perspective => dot(d, f.forward),
+            Projection::Orthographic => norm(sub(self.target, self.eye)),
+        };
+        // NaN (a degenerate camera) counts as behind.
+        if depth.is_nan() || depth <= 1e-9 {
+            return None;
+        }
+        Some([
+            (dot(d, f.right) / (depth * t * aspect) + 1.0) * w as f64 * 0.5,
+            (1.0 - dot(d, f.up) / (depth * t)) * h as f64 * 0.5,
+        ])
+    }
 }
 
 #[cfg(test)]
@@ -167,6 +191,35 @@ mod tests {
 
     fn close(a: Vec3, b: Vec3) -> bool {
         (0..3).all(|i| (a[i] - b[i]).abs() < 1e-12)
+    }
+
+    /// `image_point` inverts `ray_through`: a point along the ray through an image point maps
+    /// back to it; a point behind a perspective eye has no image point.
+    #[test]
+    fn image_point_inverts_ray_through() {
+        for projection in [Projection::Perspective, Projection::Orthographic] {
+            let c = Camera {
+                projection,
+                ..Camera::orbit(40.0, 25.0, 2.5, [0.1, -0.2, 0.05], 50.0)
+            };
+            let f = c.frame();
+            for (x, y) in [(0.0, 0.0), (13.25, 40.5), (95.9, 63.1)] {
+                let r = c.ray_through(&f, x, y, 96, 64);
+                for t in [0.5, 2.0, 4.0] {
+                    let p = add(r.origin, scale(r.dir, t));
+                    let [px, py] = c.image_point(&f, p, 96, 64).unwrap();
+                    assert!(
+                        (px - x).abs() < 1e-9 && (py - y).abs() < 1e-9,
+                        "{projection:?}: {px},{py}"
+                    );
+                }
+            }
+            let behind = sub(c.eye, f.forward);
+            assert_eq!(
+                c.image_point(&f, behind, 96, 64).is_none(),
+                projection == Projection::Perspective
+            );
+        }
     }
 
     #[test]

@@ -5,29 +5,13 @@
 //! the pixels whose rays may meet a box ([`pixel_rect`]), so a frame of part of a volume sets up
 //! no ray that misses it. A leaf module.
 
-use crate::camera::{Camera, Projection};
+use crate::camera::{cross, dot, sub, Camera, Projection};
 use crate::space::Space;
 
 /// A tile's rays as the intersection of half-spaces `n . p + c >= 0` (index space).
 #[derive(Debug, Clone)]
 pub(crate) struct TileCone {
     planes: Vec<([f64; 3], f64)>,
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 impl TileCone {
@@ -91,24 +75,12 @@ impl TileCone {
 pub(crate) fn pixel_rect(camera: &Camera, space: &Space, [lo, hi]: [[f64; 3]; 2], w: u32, h: u32) -> [u32; 4] {
     let whole = [0, 0, w, h];
     let f = camera.frame();
-    let t = (camera.fov_deg.to_radians() * 0.5).tan();
-    let aspect = w as f64 / h as f64;
-    let dist = dot(sub(camera.target, camera.eye), sub(camera.target, camera.eye)).sqrt();
     let (mut xs, mut ys) = ([f64::INFINITY, f64::NEG_INFINITY], [f64::INFINITY, f64::NEG_INFINITY]);
     for corner in 0..8 {
         let c = std::array::from_fn(|a| if corner >> a & 1 == 0 { lo[a] } else { hi[a] });
-        let d = sub(space.world_point(c), camera.eye);
-        let depth = match camera.projection {
-            Projection::Perspective => dot(d, f.forward),
-            Projection::Orthographic => dist,
-        };
-        // NaN (a degenerate camera) counts as behind.
-        if depth.is_nan() || depth <= 1e-9 {
+        let Some([x, y]) = camera.image_point(&f, space.world_point(c), w, h) else {
             return whole;
-        }
-        // The image point whose ray passes through the corner (inverse of `ray_through`).
-        let x = (dot(d, f.right) / (depth * t * aspect) + 1.0) * w as f64 * 0.5;
-        let y = (1.0 - dot(d, f.up) / (depth * t)) * h as f64 * 0.5;
+        };
         xs = [xs[0].min(x), xs[1].max(x)];
         ys = [ys[0].min(y), ys[1].max(y)];
     }
