@@ -21,11 +21,12 @@
 //! (border included), the converter holds at most
 //!
 //! * level 0: `2*X*Y*Z*s` (two tile buffers: one being read, one being bricked) + `X*Y*s` (the
-//!   shared z-plane carried between full slabs) + `2*t*B^3*s` (two bricks per worker waiting
-//!   for their offsets);
+//!   shared z-plane carried between full slabs) + `2*t*K*B^3*s` (two runs of `K` bricks per
+//!   worker waiting for their offsets; a worker makes up to `K` bricks side by side along x
+//!   together, `K*B^3*s` at most 8 MiB or one brick);
 //! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
-//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + 3*B^3*s)` (filter planes in f64, or i32 for 8- and
-//!   16-bit types, a read-back brick and two waiting bricks per worker);
+//!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + B^3*s)` (filter planes in f64, or i32 for 8- and
+//!   16-bit types, and a read-back brick per worker) + the waiting runs as for level 0;
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
 //! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
@@ -1368,8 +1369,8 @@ fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, th
     let s = [0, 1, 2].map(|a| (tb[a] * c + 1).min(dims[a]));
     let vox = s[0] * s[1] * s[2];
     let brick_scratch = brick * brick * brick * vs;
-    // Bricks waiting for their offsets: two per worker (`write_bricks`).
-    let waiting = 2 * threads * brick_scratch;
+    // Bricks waiting for their offsets: two runs per worker (`write_bricks`).
+    let waiting = 2 * threads * run_length(tb[0], brick, vs) * brick_scratch;
     if level == 0 {
         2 * vox * vs + s[0] * s[1] * vs + waiting
     } else {
@@ -1378,6 +1379,17 @@ fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, th
         2 * (vox + fvox) * vs + threads * (4 * s[0] * (2 * s[1] + 1) * 8 + brick_scratch) + waiting
     }
 }
+
+/// Bricks a worker makes together along x (`write_bricks`): as many as fit in [`RUN_BYTES`],
+/// at most the `row` bricks of a tile's row, at least one.
+fn run_length(row: u64, brick: u64, vs: u64) -> u64 {
+    (RUN_BYTES / (brick * brick * brick * vs)).clamp(1, row.max(1))
+}
+
+/// The bytes of a run of bricks ([`run_length`]): 16 bricks of 64^3 u16. A microbenchmark of the
+/// Morton scatter from a 1024-voxel-wide slab on this project's 2-vCPU VM took 0.79 ns a voxel
+/// brick by brick, 0.71 with 4 bricks together, 0.57 with 8 and 0.43 with 16.
+const RUN_BYTES: u64 = 8 << 20;
 
 /// The least memory a conversion of a sequential source (read in whole z-slabs, in order) of
 /// `dims` voxels of `dtype` with `brick`-voxel bricks needs for level 0: one slab of bricks, one
@@ -1424,28 +1436,53 @@ fn plan_tile(ctx: &Ctx<'_>, level: usize, threads: u64, whole_slabs: bool) -> Op
     Some(tb)
 }
 
-/// Turn a row-major box of a level's voxels into one brick: its valid voxels (`ix.extent()`
-/// per axis from `brick_lo`) in the brick's layout, `ix.voxels()` of them in `out`.
-fn make_brick<T: Voxel>(
+/// Turn a row-major box of a level's voxels into bricks: brick `i` (origin `bricks[i].0`,
+/// indexer `bricks[i].1`) gets its valid voxels (`ix.extent()` per axis) in its layout,
+/// `ix.voxels()` of them in `outs[i]`. The full Morton bricks are made together, a pair of rows of
+/// each at a time ([`kernels::morton_from_rows`]), so a row of bricks reads the box in long runs.
+fn make_bricks<T: Voxel>(
     (data, box_lo, box_size): (&[T], [u64; 3], [u64; 3]),
-    brick_lo: [u64; 3],
-    ix: &BrickIndexer,
-    out: &mut Vec<T>,
+    bricks: &[([u64; 3], &BrickIndexer)],
+    outs: &mut [Vec<T>],
 ) {
-    out.clear();
-    out.resize(ix.voxels(), T::default());
-    let [ex, ey, _] = ix.extent().map(|e| e as usize);
-    let at = |a: usize, i: usize| (brick_lo[a] - box_lo[a]) as usize + i;
     let (sx, sy) = (box_size[0] as usize, box_size[1] as usize);
-    let row = |v: usize, w: usize| -> &[T] { &data[(at(2, w) * sy + at(1, v)) * sx + at(0, 0)..][..ex] };
-    if !ix.is_full() || ix.layout() == Layout::Linear {
-        // Row-major in the brick (an edge brick, or the linear layout): rows are contiguous.
-        for (i, dst) in out.chunks_exact_mut(ex).enumerate() {
-            dst.copy_from_slice(row(i % ey, i / ey));
+    // Offset in the box of brick `lo`'s voxel (0, 0, 0).
+    let start = |lo: [u64; 3]| {
+        let at = |a: usize| (lo[a] - box_lo[a]) as usize;
+        (at(2) * sy + at(1)) * sx + at(0)
+    };
+    let mut starts = Vec::new();
+    let mut morton: Vec<&mut [T]> = Vec::new();
+    let mut ix_m: Option<&BrickIndexer> = None;
+    for (&(lo, ix), out) in bricks.iter().zip(outs.iter_mut()) {
+        // Every voxel is written below, so a buffer of the right length is not cleared first.
+        if out.len() != ix.voxels() {
+            out.clear();
+            out.resize(ix.voxels(), T::default());
         }
-        return;
+        let [ex, ey, _] = ix.extent().map(|e| e as usize);
+        if !ix.is_full() || ix.layout() == Layout::Linear {
+            // Row-major in the brick (an edge brick, or the linear layout): rows are contiguous.
+            for (i, dst) in out.chunks_exact_mut(ex).enumerate() {
+                let s = start(lo) + (i / ey) * sx * sy + (i % ey) * sx;
+                dst.copy_from_slice(&data[s..][..ex]);
+            }
+        } else {
+            // Every full Morton brick of a dataset has the same indexer.
+            ix_m = Some(ix);
+            starts.push(start(lo));
+            morton.push(out.as_mut_slice());
+        }
     }
-    kernels::morton_from_rows(Isa::from_env(), &row, ix, out);
+    if let Some(ix) = ix_m {
+        let src = kernels::RowBox {
+            data,
+            row: sx,
+            plane: sx * sy,
+            starts: &starts,
+        };
+        kernels::morton_from_rows(Isa::from_env(), &src, ix, &mut morton);
+    }
 }
 
 /// Min/max/constant test and CRC of a finished brick (over its valid voxels, which are all it
@@ -1545,34 +1582,75 @@ fn constant_brick<T: Voxel>(node: usize, value: T) -> BrickResult<T> {
 }
 
 /// Make, check and write `bricks` (of `level`, in node order): workers build and check up to
-/// `scratch.len()` bricks at once, then their offsets are assigned in node order and they are
-/// written in parallel. So the data file is the same for any thread count and any tiling.
+/// `scratch.len()` bricks at once, each worker a run of up to `run` bricks side by side along x
+/// (`make` gets the run and a buffer per brick), then their offsets are assigned in node order
+/// and they are written in parallel. So the data file is the same for any thread count, any
+/// tiling and any run length.
+#[allow(clippy::too_many_arguments)]
 fn write_bricks<T: Voxel>(
     ctx: &Ctx<'_>,
     pool: &rayon::ThreadPool,
     level: usize,
     bricks: &[[u64; 3]],
+    run: usize,
     scratch: &mut [Vec<T>],
-    make: impl Fn([u64; 3], &BrickIndexer, &mut Vec<T>) -> Result<Option<T>, VolumeError> + Sync,
+    make: impl Fn(&[[u64; 3]], &mut [Vec<T>]) -> Result<Vec<Option<T>>, VolumeError> + Sync,
     sink: &mut dyn FnMut(BrickResult<T>),
 ) -> Result<(), VolumeError> {
     let g = ctx.geometry;
-    for chunk in bricks.chunks(scratch.len()) {
-        let scratch = &mut scratch[..chunk.len()];
-        let mut results: Vec<BrickResult<T>> = pool.install(|| {
-            chunk
-                .par_iter()
-                .zip(scratch.par_iter_mut())
-                .map(|(&bi, buf)| {
-                    let node = g.node_index(level, bi) as usize;
-                    // `Some`: the brick is known constant, and `buf` was left alone.
-                    Ok(match make(bi, ctx.indexer(node), buf)? {
-                        Some(v) => constant_brick(node, v),
-                        None => finish_brick(node, buf),
+    // Runs of at most `run` bricks side by side along x, made by one worker.
+    let runs: Vec<&[[u64; 3]]> = bricks
+        .chunk_by(|a, b| (a[1], a[2], a[0] + 1) == (b[1], b[2], b[0]))
+        .flat_map(|row| row.chunks(run.max(1)))
+        .collect();
+    let mut rest = &runs[..];
+    while !rest.is_empty() {
+        // As many runs as the scratch holds (at least one).
+        let mut n = 0;
+        let take = rest
+            .iter()
+            .take_while(|r| {
+                n += r.len();
+                n <= scratch.len().max(rest[0].len())
+            })
+            .count()
+            .max(1);
+        let (batch, tail) = rest.split_at(take);
+        rest = tail;
+        let total: usize = batch.iter().map(|r| r.len()).sum();
+        let scratch = &mut scratch[..total];
+        let mut parts: Vec<&mut [Vec<T>]> = Vec::with_capacity(batch.len());
+        let mut free = &mut *scratch;
+        for r in batch {
+            let (head, tail) = free.split_at_mut(r.len());
+            parts.push(head);
+            free = tail;
+        }
+        let mut results: Vec<BrickResult<T>> = pool
+            .install(|| {
+                batch
+                    .par_iter()
+                    .zip(parts.into_par_iter())
+                    .map(|(&r, bufs)| {
+                        // `Some`: the brick is known constant, and its buffer was left alone.
+                        let known = make(r, bufs)?;
+                        Ok(r.iter()
+                            .zip(known)
+                            .zip(bufs.iter_mut())
+                            .map(|((&bi, k), buf)| {
+                                let node = g.node_index(level, bi) as usize;
+                                match k {
+                                    Some(v) => constant_brick(node, v),
+                                    None => finish_brick(node, buf),
+                                }
+                            })
+                            .collect::<Vec<_>>())
                     })
-                })
-                .collect::<Result<_, VolumeError>>()
-        })?;
+                    .collect::<Result<Vec<Vec<_>>, VolumeError>>()
+            })?
+            .into_iter()
+            .flatten()
+            .collect();
         for r in results.iter_mut().filter(|r| r.node_rec.offset != NOT_STORED) {
             let len = (ctx.indexer(r.node).voxels() * T::DTYPE.size()) as u64;
             let offset = ctx.next_offset.load(Ordering::Relaxed);
@@ -1810,8 +1888,11 @@ fn build_level<T: Voxel>(
                 }
             }
         });
-        // Two bricks per worker between offset assignments, so no worker waits on one brick.
-        let mut scratch: Vec<Vec<T>> = (0..2 * pool.current_num_threads()).map(|_| Vec::new()).collect();
+        // Two runs of bricks per worker between offset assignments, so no worker waits on one.
+        let run = run_length(tb[0], ctx.brick, vs);
+        let mut scratch: Vec<Vec<T>> = (0..2 * pool.current_num_threads() * run as usize)
+            .map(|_| Vec::new())
+            .collect();
         let result = (|| {
             for _ in 0..tiles.len() {
                 let msg = full_rx.recv().map_err(|_| VolumeError::Cancelled)?;
@@ -1845,22 +1926,26 @@ fn build_level<T: Voxel>(
                         }
                         let index_of =
                             |bi: [u64; 3]| (g.node_index(level, bi) - g.node_index(level, bricks[0])) as usize;
+                        // One brick per worker: each reads its own voxels.
                         write_bricks(
                             ctx,
                             pool,
                             level,
                             &bricks,
+                            1,
                             &mut scratch,
-                            |bi, ix, out| {
+                            |run, outs| {
+                                let bi = run[0];
                                 if let Some(v) = hints[index_of(bi)] {
-                                    return Ok(Some(v));
+                                    return Ok(vec![Some(v)]);
                                 }
                                 // Read only this brick's voxels.
                                 let (o, e) = brick_box(g, level, bi);
                                 let mut vox = vec![T::default(); (e[0] * e[1] * e[2]) as usize];
                                 reader.read(o, e, &mut vox)?;
-                                make_brick((&vox, o, e), o, ix, out);
-                                Ok(None)
+                                let ix = ctx.indexer(g.node_index(level, bi) as usize);
+                                make_bricks((&vox, o, e), &[(o, ix)], outs);
+                                Ok(vec![None])
                             },
                             &mut store,
                         )?;
@@ -1871,10 +1956,15 @@ fn build_level<T: Voxel>(
                             pool,
                             level,
                             &bricks,
+                            run as usize,
                             &mut scratch,
-                            |bi, ix, out| {
-                                make_brick((voxels.get(), lo, size), g.brick_origin(bi), ix, out);
-                                Ok(None)
+                            |run, outs| {
+                                let list: Vec<([u64; 3], &BrickIndexer)> = run
+                                    .iter()
+                                    .map(|&bi| (g.brick_origin(bi), ctx.indexer(g.node_index(level, bi) as usize)))
+                                    .collect();
+                                make_bricks((voxels.get(), lo, size), &list, outs);
+                                Ok(vec![None; run.len()])
                             },
                             &mut store,
                         )?;

@@ -418,6 +418,14 @@ fn every_brick_size_and_layout() {
     }
 }
 
+/// A worker makes the full Morton bricks of a run side by side together (at most 8 MiB of
+/// bricks: two of 128^3 u16), so a row of three bricks is made as a run of two full bricks and a
+/// run of one edge brick; either way every voxel is the source's.
+#[test]
+fn bricks_made_in_runs_along_x() {
+    check_dtype(DType::U16, [260, 128, 128], 3, 128, Layout::Morton, 2, 1 << 30);
+}
+
 #[test]
 fn small_budget_tiles_match_whole_slabs() {
     // Level-0 slabs of this volume need about 1 MB; 300 kB forces tiles of a few rows of bricks,

@@ -337,64 +337,73 @@ pub(super) fn rows_from_morton<T: bytemuck::Pod>(isa: Isa, brick: &[T], ix: &Bri
     dispatch!(isa, rows_from_morton_avx2, rows_from_morton_body, (brick, ix, out))
 }
 
-/// A full Morton brick (`ix`, even extents) from a row-major box: `row(v, w)` is the box's row
-/// of the brick's `y = v`, `z = w` (its `ex` voxels). The inverse of [`rows_from_morton`].
+/// Where [`morton_from_rows`] reads: a row-major box `data` with rows `row` voxels apart and
+/// planes `plane` apart, and per brick the offset of its voxel (0, 0, 0) in it.
+pub(super) struct RowBox<'a, T> {
+    pub data: &'a [T],
+    pub row: usize,
+    pub plane: usize,
+    pub starts: &'a [usize],
+}
+
+/// Full Morton bricks (`ix`, even extents) from a row-major box: `outs[b]` gets the brick at
+/// `src.starts[b]`. A pair of rows of every brick at a time, so bricks side by side along x read
+/// the box's rows in long runs (the hardware prefetcher follows them; brick by brick, each
+/// brick's rows are short and far apart, and the loads wait on memory). The inverse of
+/// [`rows_from_morton`].
 #[inline(always)]
-fn morton_from_rows_body<'a, T: bytemuck::Pod>(
-    row: &dyn Fn(usize, usize) -> &'a [T],
-    ix: &BrickIndexer,
-    out: &mut [T],
-) {
+fn morton_from_rows_body<T: bytemuck::Pod>(src: &RowBox<'_, T>, ix: &BrickIndexer, outs: &mut [&mut [T]]) {
     let [ex, ey, ez] = ix.extent().map(|e| e as usize);
     let quads = ex - ex % 4;
+    let row = |b: usize, v: usize, w: usize| &src.data[src.starts[b] + w * src.plane + v * src.row..][..ex];
     for w in (0..ez).step_by(2) {
         for v in (0..ey).step_by(2) {
-            let (r00, r10, r01, r11) = (row(v, w), row(v + 1, w), row(v, w + 1), row(v + 1, w + 1));
-            let (r00, r10, r01, r11) = (&r00[..ex], &r10[..ex], &r01[..ex], &r11[..ex]);
             let base = ix.y()[v] + ix.z()[w];
-            for u in (0..quads).step_by(4) {
-                let o = (base + ix.x()[u]) as usize;
-                let (a, b, c, d) = (&r00[u..u + 4], &r10[u..u + 4], &r01[u..u + 4], &r11[u..u + 4]);
-                out[o..o + 16].copy_from_slice(&[
-                    a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1], a[2], a[3], b[2], b[3], c[2], c[3], d[2], d[3],
-                ]);
-            }
-            for u in (quads..ex).step_by(2) {
-                let o = (base + ix.x()[u]) as usize;
-                out[o..o + 8].copy_from_slice(&[
-                    r00[u],
-                    r00[u + 1],
-                    r10[u],
-                    r10[u + 1],
-                    r01[u],
-                    r01[u + 1],
-                    r11[u],
-                    r11[u + 1],
-                ]);
+            for (b, out) in outs.iter_mut().enumerate() {
+                let (r00, r10, r01, r11) = (row(b, v, w), row(b, v + 1, w), row(b, v, w + 1), row(b, v + 1, w + 1));
+                for u in (0..quads).step_by(4) {
+                    let o = (base + ix.x()[u]) as usize;
+                    let (a, b, c, d) = (&r00[u..u + 4], &r10[u..u + 4], &r01[u..u + 4], &r11[u..u + 4]);
+                    out[o..o + 16].copy_from_slice(&[
+                        a[0], a[1], b[0], b[1], c[0], c[1], d[0], d[1], a[2], a[3], b[2], b[3], c[2], c[3], d[2], d[3],
+                    ]);
+                }
+                for u in (quads..ex).step_by(2) {
+                    let o = (base + ix.x()[u]) as usize;
+                    out[o..o + 8].copy_from_slice(&[
+                        r00[u],
+                        r00[u + 1],
+                        r10[u],
+                        r10[u + 1],
+                        r01[u],
+                        r01[u + 1],
+                        r11[u],
+                        r11[u + 1],
+                    ]);
+                }
             }
         }
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma,bmi1,bmi2")]
-unsafe fn morton_from_rows_avx2<'a, T: bytemuck::Pod>(
-    row: &dyn Fn(usize, usize) -> &'a [T],
-    ix: &BrickIndexer,
-    out: &mut [T],
-) {
-    morton_from_rows_body(row, ix, out)
-}
+avx2_entry!(morton_from_rows_avx2, morton_from_rows_body, <T: bytemuck::Pod>,
+    (src: &RowBox<'_, T>, ix: &BrickIndexer, outs: &mut [&mut [T]]) -> ());
 
-/// [`morton_from_rows_body`] on `isa` (capped at the CPU's). `out` holds the brick's voxels.
-pub(super) fn morton_from_rows<'a, T: bytemuck::Pod>(
+/// [`morton_from_rows_body`] on `isa` (capped at the CPU's). `outs` holds one brick per start
+/// of `src`, each `ix.voxels()` long.
+pub(super) fn morton_from_rows<T: bytemuck::Pod>(
     isa: Isa,
-    row: &dyn Fn(usize, usize) -> &'a [T],
+    src: &RowBox<'_, T>,
     ix: &BrickIndexer,
-    out: &mut [T],
+    outs: &mut [&mut [T]],
 ) {
-    assert!(ix.is_full() && ix.extent().iter().all(|e| e % 2 == 0) && out.len() == ix.voxels());
-    dispatch!(isa, morton_from_rows_avx2, morton_from_rows_body, (row, ix, out))
+    assert!(
+        ix.is_full()
+            && ix.extent().iter().all(|e| e % 2 == 0)
+            && outs.len() == src.starts.len()
+            && outs.iter().all(|o| o.len() == ix.voxels())
+    );
+    dispatch!(isa, morton_from_rows_avx2, morton_from_rows_body, (src, ix, outs))
 }
 
 #[cfg(test)]
@@ -430,9 +439,30 @@ pub(super) mod tests {
                 .map(|i| (i as u16).wrapping_mul(40503) ^ (i >> 16) as u16)
                 .collect();
             for isa in runnable_isas() {
-                let mut brick = vec![0u16; ix.voxels()];
-                let row = |v: usize, w: usize| -> &[u16] { &rows[(w * e + v) * e..][..e] };
-                morton_from_rows(isa, &row, &ix, &mut brick);
+                // Three bricks side by side in one box (3e wide), each brick's voxels the same
+                // rows shifted by its index.
+                let mut wide = vec![0u16; 3 * e * e * e];
+                for (i, v) in rows.iter().enumerate() {
+                    for b in 0..3 {
+                        wide[(i / e) * 3 * e + b * e + i % e] = v ^ b as u16;
+                    }
+                }
+                let src = RowBox {
+                    data: &wide,
+                    row: 3 * e,
+                    plane: 3 * e * e,
+                    starts: &[0, e, 2 * e],
+                };
+                let mut bricks = vec![vec![0u16; ix.voxels()]; 3];
+                let mut outs: Vec<&mut [u16]> = bricks.iter_mut().map(|b| b.as_mut_slice()).collect();
+                morton_from_rows(isa, &src, &ix, &mut outs);
+                for (b, other) in bricks.iter().enumerate().skip(1) {
+                    assert!(
+                        other.iter().zip(&bricks[0]).all(|(x, y)| *x == y ^ b as u16),
+                        "{isa:?} edge {edge}: brick {b} of a row differs from the first"
+                    );
+                }
+                let brick = &bricks[0];
                 for w in 0..e {
                     for v in 0..e {
                         for u in 0..e {
@@ -446,7 +476,7 @@ pub(super) mod tests {
                     }
                 }
                 let mut back = vec![0u16; ix.voxels()];
-                rows_from_morton(isa, &brick, &ix, &mut back);
+                rows_from_morton(isa, brick, &ix, &mut back);
                 assert!(
                     back == rows,
                     "{isa:?} edge {edge}: rows_from_morton does not invert morton_from_rows"
