@@ -683,8 +683,11 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
                     // An edge brick stores only its valid voxels, so its length and layout
                     // come from its shape.
                     let ix = self.ctx.indexer(ni);
-                    scratch.clear();
-                    scratch.resize(ix.voxels(), T::default());
+                    // The read fills it: cleared only when its length changes.
+                    if scratch.len() != ix.voxels() {
+                        scratch.clear();
+                        scratch.resize(ix.voxels(), T::default());
+                    }
                     self.ctx
                         .read
                         .read_exact_at(bytemuck::cast_slice_mut(&mut scratch), node.offset)
@@ -878,16 +881,10 @@ fn filter_int<P: SmallInt>(fine: &[P], out: &mut [P], shape: &FilterShape<'_>) {
         out,
         cx * cy,
         shape.parallel,
-        || {
-            (
-                vec![0i32; fy * cx],
-                vec![0i32; cx * cy],
-                vec![0i32; cx * cy],
-                Vec::new(),
-            )
-        },
-        |(xpass, plane, acc, pairs), (k, dst)| {
-            kernels::filter_plane(isa, fine, &tz[k], &x, ty, [fx, fy], (xpass, plane, acc, pairs), dst);
+        // One scratch per task: a task filters consecutive coarse planes, which share fine planes.
+        || kernels::FilterScratch::new(fy, cx, cy),
+        |scratch, (k, dst)| {
+            kernels::filter_plane(isa, fine, &tz[k], &x, ty, [fx, fy], scratch, dst);
         },
     );
 }
@@ -1598,10 +1595,11 @@ fn write_bricks<T: Voxel>(
     sink: &mut dyn FnMut(BrickResult<T>),
 ) -> Result<(), VolumeError> {
     let g = ctx.geometry;
-    // Runs of at most `run` bricks side by side along x, made by one worker.
+    // Runs of at most `run` bricks side by side along x, made by one worker; a row is split into
+    // runs of about equal length, so no worker waits on a long run beside a short one.
     let runs: Vec<&[[u64; 3]]> = bricks
         .chunk_by(|a, b| (a[1], a[2], a[0] + 1) == (b[1], b[2], b[0]))
-        .flat_map(|row| row.chunks(run.max(1)))
+        .flat_map(|row| row.chunks(row.len().div_ceil(row.len().div_ceil(run.max(1)))))
         .collect();
     let mut rest = &runs[..];
     while !rest.is_empty() {

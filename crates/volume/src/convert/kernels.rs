@@ -131,10 +131,34 @@ fn x_pass_body<P: SmallInt>(plane: &[P], fx: usize, taps: &XTaps<'_>, out: &mut 
     }
 }
 
-/// One coarse plane of the separable 1-2-1 filter, from the fine planes `fz` (its z taps):
-/// x pass into `xpass` (`fy * cx`), y pass into `plane` (`cx * cy`), weighted sum over z in
-/// `acc`, rounded once into `dst`.
-#[allow(clippy::too_many_arguments)]
+/// The buffers of [`filter_plane`]: the x pass (`fy * cx`), the y pass (`cx * cy`) of the fine
+/// plane `held`, the sum over z (`cx * cy`) and the x pass's pair sums. `held` lets the next
+/// coarse plane reuse its first fine plane, the last of the plane before (2k + 1 is a tap of
+/// both k and k + 1), so each fine plane is filtered along x and y once instead of 1.5 times.
+pub(super) struct FilterScratch {
+    pub xpass: Vec<i32>,
+    pub plane: Vec<i32>,
+    pub acc: Vec<i32>,
+    pub pairs: Vec<i32>,
+    pub held: Option<usize>,
+}
+
+impl FilterScratch {
+    /// For fine planes of `fy` rows and coarse planes of `cx * cy` voxels.
+    pub fn new(fy: usize, cx: usize, cy: usize) -> FilterScratch {
+        FilterScratch {
+            xpass: vec![0; fy * cx],
+            plane: vec![0; cx * cy],
+            acc: vec![0; cx * cy],
+            pairs: Vec::new(),
+            held: None,
+        }
+    }
+}
+
+/// One coarse plane of the separable 1-2-1 filter, from the fine planes `fz` (its z taps): x pass
+/// and y pass of each fine plane (unless `s` holds it already), weighted sum over z, rounded
+/// once into `dst`. One `s` serves one fine box only.
 #[inline(always)]
 fn filter_plane_body<P: SmallInt>(
     fine: &[P],
@@ -142,22 +166,32 @@ fn filter_plane_body<P: SmallInt>(
     x: &XTaps<'_>,
     ty: &[[usize; 3]],
     [fx, fy]: [usize; 2],
-    (xpass, plane, acc, pairs): (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>),
+    s: &mut FilterScratch,
     dst: &mut [P],
 ) {
     let cx = x.table.len();
+    let FilterScratch {
+        xpass,
+        plane,
+        acc,
+        pairs,
+        held,
+    } = s;
     for (t, &z) in fz.iter().enumerate() {
-        x_pass_body(&fine[z * fx * fy..(z + 1) * fx * fy], fx, x, xpass, pairs);
-        // Along y: whole rows at once.
-        for (p, tp) in plane.chunks_exact_mut(cx).zip(ty) {
-            let (a, b, c) = (
-                &xpass[tp[0] * cx..][..cx],
-                &xpass[tp[1] * cx..][..cx],
-                &xpass[tp[2] * cx..][..cx],
-            );
-            for (i, o) in p.iter_mut().enumerate() {
-                *o = a[i] + 2 * b[i] + c[i];
+        if *held != Some(z) {
+            x_pass_body(&fine[z * fx * fy..(z + 1) * fx * fy], fx, x, xpass, pairs);
+            // Along y: whole rows at once.
+            for (p, tp) in plane.chunks_exact_mut(cx).zip(ty) {
+                let (a, b, c) = (
+                    &xpass[tp[0] * cx..][..cx],
+                    &xpass[tp[1] * cx..][..cx],
+                    &xpass[tp[2] * cx..][..cx],
+                );
+                for (i, o) in p.iter_mut().enumerate() {
+                    *o = a[i] + 2 * b[i] + c[i];
+                }
             }
+            *held = Some(z);
         }
         // Along z.
         match t {
@@ -173,7 +207,7 @@ fn filter_plane_body<P: SmallInt>(
 
 avx2_entry!(filter_plane_avx2, filter_plane_body, <P: SmallInt>,
     (fine: &[P], fz: &[usize; 3], x: &XTaps<'_>, ty: &[[usize; 3]], f: [usize; 2],
-     s: (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>), dst: &mut [P]) -> ());
+     s: &mut FilterScratch, dst: &mut [P]) -> ());
 
 /// [`filter_plane_body`] on `isa` (capped at the CPU's).
 #[allow(clippy::too_many_arguments)]
@@ -184,7 +218,7 @@ pub(super) fn filter_plane<P: SmallInt>(
     x: &XTaps<'_>,
     ty: &[[usize; 3]],
     f: [usize; 2],
-    s: (&mut [i32], &mut [i32], &mut [i32], &mut Vec<i32>),
+    s: &mut FilterScratch,
     dst: &mut [P],
 ) {
     dispatch!(isa, filter_plane_avx2, filter_plane_body, (fine, fz, x, ty, f, s, dst))
