@@ -292,7 +292,8 @@ def real_scan_datasets(ctx):
     """(name, dataset, TF) of the real scans scripts/fetch-real-scans.sh fetched, converted once."""
     scans = Path(os.environ.get("VOXCAST_REAL_SCANS", "/tmp/voxcast-real-scans"))
     sets = []
-    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone")]:
+    # aal is a label volume (its NIfTI intent says so: converted as labels).
+    for name, tf in [("ch2better.nii.gz", "gray"), ("lung2_image.nrrd", "bone"), ("aal.nii.gz", "gray")]:
         if (scans / name).exists():
             ds = ctx.data / f"{name.split('.')[0]}.vxc"
             if not ds.exists():
@@ -894,7 +895,8 @@ def fig_thesis(ctx, kind="ct", tf="bone", bricks=(32, 64, 128)):
     ss_ds = sets[64] if 64 in sets else next(iter(sets.values()))
     if ctx.supersample and "lossless ss4" not in res["orbits"]:
         # What a pixel should show (#15 item 5): lossless, 4 x 4 rays per pixel, cold only.
-        res["orbits"]["lossless ss4"] = orbit(ctx, ss_ds, base, ["--lossless", "--supersample", 4], "ss4", warm=False)
+        res["orbits"]["lossless ss4"] = orbit(ctx, ss_ds, base, ["--lossless", "--supersample", 4], f"{kind}-ss4",
+                                              warm=False)
         out.write_text(json.dumps(res, indent=1))
     for b, ds in sets.items():
         cases = [("lossless", ["--lossless"])] + (THESIS_CASES if b == 64 else
@@ -903,12 +905,14 @@ def fig_thesis(ctx, kind="ct", tf="bone", bricks=(32, 64, 128)):
             key = f"b{b} {label}"
             if key in res["orbits"]:
                 continue
-            res["orbits"][key] = orbit(ctx, ds, base, extra, key.replace(" ", "-"),
-                                       None if label == "lossless" else f"b{b}-lossless",
+            # Frames are named by dataset kind too: the ct and em figures share ctx.data.
+            res["orbits"][key] = orbit(ctx, ds, base, extra, f"{kind}-{key.replace(' ', '-')}",
+                                       None if label == "lossless" else f"{kind}-b{b}-lossless",
                                        warm=label != "lossless" or kind != "em")
             if "lossless ss4" in res["orbits"]:
                 fr = res["orbits"][key]
-                dbs = [psnr(ctx.data / f"thesis-ss4-{k}.png", ctx.data / f"thesis-{key.replace(' ', '-')}-{k}.png")
+                dbs = [psnr(ctx.data / f"thesis-{kind}-ss4-{k}.png",
+                            ctx.data / f"thesis-{kind}-{key.replace(' ', '-')}-{k}.png")
                        for k in range(THESIS_FRAMES)]
                 fr["psnr_vs_ss_frames"] = dbs
                 fr["psnr_vs_ss"] = db_of(sum(mse_of(x) for x in dbs) / len(dbs))

@@ -3,6 +3,7 @@
 # None of their bytes are committed. Usage: scripts/fetch-real-scans.sh [DIR]
 # (default $VOXCAST_REAL_SCANS, else /tmp/voxcast-real-scans). Prints the folder on success.
 #   ch2better.nii.gz  Debian package mricron-data: 301x370x316 T1 MRI template (NIfTI-1, gzip)
+#   aal.nii.gz        the same package: 181x217x181 u8 AAL atlas, a label volume (116 regions)
 #   lung2_image.nrrd  pyradiomics 3.1.0 source distribution: 512x512x61 int16 chest CT (NRRD)
 set -euo pipefail
 DIR=${1:-${VOXCAST_REAL_SCANS:-/tmp/voxcast-real-scans}}
@@ -11,7 +12,7 @@ DIR=$(cd "$DIR" && pwd)
 WORK=$(mktemp -d)
 trap 'rm -rf "$WORK"' EXIT
 
-if [ ! -s "$DIR/ch2better.nii.gz" ]; then
+if [ ! -s "$DIR/ch2better.nii.gz" ] || [ ! -s "$DIR/aal.nii.gz" ]; then
     # apt-get download needs no install and no root beyond a readable package list.
     if ! apt-cache policy mricron-data 2>/dev/null | grep -q Candidate; then
         apt-get update -qq
@@ -21,6 +22,9 @@ if [ ! -s "$DIR/ch2better.nii.gz" ]; then
     found=$(find "$WORK/deb" -name ch2better.nii.gz | head -1)
     [ -n "$found" ] || { echo "ch2better.nii.gz not found in mricron-data" >&2; exit 1; }
     cp "$found" "$DIR/ch2better.nii.gz"
+    found=$(find "$WORK/deb" -name aal.nii.gz | head -1)
+    [ -n "$found" ] || { echo "aal.nii.gz not found in mricron-data" >&2; exit 1; }
+    cp "$found" "$DIR/aal.nii.gz"
 fi
 
 if [ ! -s "$DIR/lung2_image.nrrd" ]; then

@@ -897,22 +897,28 @@ fn filter_f64<T: Voxel>(fine: &[T], out: &mut [T], shape: &FilterShape<'_>) {
         out,
         cx * cy,
         shape.parallel,
-        || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy]),
-        |(xpass, plane, acc), (k, dst)| {
+        // `held`: the fine plane whose x and y passes `plane` holds, reused by the next coarse
+        // plane (as in the integer filter).
+        || (vec![0f64; fy * cx], vec![0f64; cx * cy], vec![0f64; cx * cy], None),
+        |(xpass, plane, acc, held), (k, dst)| {
             for (t, &fz) in tz[k].iter().enumerate() {
-                let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
-                // Filter along x every fine row of this fine plane.
-                for y in 0..fy {
-                    let row = &fplane[y * fx..(y + 1) * fx];
-                    for (i, tp) in tx.iter().enumerate() {
-                        xpass[y * cx + i] = tap3(row[tp[0]].to_f64(), row[tp[1]].to_f64(), row[tp[2]].to_f64());
+                if *held != Some(fz) {
+                    let fplane = &fine[fz * fx * fy..(fz + 1) * fx * fy];
+                    // Filter along x every fine row of this fine plane.
+                    for y in 0..fy {
+                        let row = &fplane[y * fx..(y + 1) * fx];
+                        for (i, tp) in tx.iter().enumerate() {
+                            xpass[y * cx + i] = tap3(row[tp[0]].to_f64(), row[tp[1]].to_f64(), row[tp[2]].to_f64());
+                        }
                     }
-                }
-                // Then along y.
-                for (j, tp) in ty.iter().enumerate() {
-                    for i in 0..cx {
-                        plane[j * cx + i] = tap3(xpass[tp[0] * cx + i], xpass[tp[1] * cx + i], xpass[tp[2] * cx + i]);
+                    // Then along y.
+                    for (j, tp) in ty.iter().enumerate() {
+                        for i in 0..cx {
+                            plane[j * cx + i] =
+                                tap3(xpass[tp[0] * cx + i], xpass[tp[1] * cx + i], xpass[tp[2] * cx + i]);
+                        }
                     }
+                    *held = Some(fz);
                 }
                 // Then along z, accumulated in the same order as `tap3`.
                 match t {
