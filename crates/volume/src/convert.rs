@@ -1601,6 +1601,7 @@ fn write_bricks<T: Voxel>(
     sink: &mut dyn FnMut(BrickResult<T>),
 ) -> Result<(), VolumeError> {
     let g = ctx.geometry;
+    assert!(run.max(1) <= scratch.len(), "a run of bricks needs a buffer per brick");
     // Runs of at most `run` bricks side by side along x, made by one worker; a row is split into
     // runs of about equal length, so no worker waits on a long run beside a short one.
     let runs: Vec<&[[u64; 3]]> = bricks
@@ -1609,16 +1610,15 @@ fn write_bricks<T: Voxel>(
         .collect();
     let mut rest = &runs[..];
     while !rest.is_empty() {
-        // As many runs as the scratch holds (at least one).
+        // As many runs as the scratch holds (at least the first: no run is longer than it).
         let mut n = 0;
         let take = rest
             .iter()
             .take_while(|r| {
                 n += r.len();
-                n <= scratch.len().max(rest[0].len())
+                n <= scratch.len()
             })
-            .count()
-            .max(1);
+            .count();
         let (batch, tail) = rest.split_at(take);
         rest = tail;
         let total: usize = batch.iter().map(|r| r.len()).sum();
