@@ -1466,8 +1466,9 @@ fn make_bricks<T: Voxel>(
         let [ex, ey, _] = ix.extent().map(|e| e as usize);
         if !ix.is_full() || ix.layout() == Layout::Linear {
             // Row-major in the brick (an edge brick, or the linear layout): rows are contiguous.
+            let s0 = start(lo);
             for (i, dst) in out.chunks_exact_mut(ex).enumerate() {
-                let s = start(lo) + (i / ey) * sx * sy + (i % ey) * sx;
+                let s = s0 + (i / ey) * sx * sy + (i % ey) * sx;
                 dst.copy_from_slice(&data[s..][..ex]);
             }
         } else {
@@ -1586,7 +1587,7 @@ fn constant_brick<T: Voxel>(node: usize, value: T) -> BrickResult<T> {
 
 /// Make, check and write `bricks` (of `level`, in node order): workers build and check up to
 /// `scratch.len()` bricks at once, each worker a run of up to `run` bricks side by side along x
-/// (`make` gets the run and a buffer per brick), then their offsets are assigned in node order
+/// (`make` gets the run's bricks with their indexers and a buffer per brick), then their offsets are assigned in node order
 /// and they are written in parallel. So the data file is the same for any thread count, any
 /// tiling and any run length.
 #[allow(clippy::too_many_arguments)]
@@ -1597,7 +1598,7 @@ fn write_bricks<T: Voxel>(
     bricks: &[[u64; 3]],
     run: usize,
     scratch: &mut [Vec<T>],
-    make: impl Fn(&[[u64; 3]], &mut [Vec<T>]) -> Result<Vec<Option<T>>, VolumeError> + Sync,
+    make: impl Fn(&[([u64; 3], &BrickIndexer)], &mut [Vec<T>]) -> Result<Vec<Option<T>>, VolumeError> + Sync,
     sink: &mut dyn FnMut(BrickResult<T>),
 ) -> Result<(), VolumeError> {
     let g = ctx.geometry;
@@ -1636,8 +1637,12 @@ fn write_bricks<T: Voxel>(
                     .par_iter()
                     .zip(parts.into_par_iter())
                     .map(|(&r, bufs)| {
+                        let list: Vec<([u64; 3], &BrickIndexer)> = r
+                            .iter()
+                            .map(|&bi| (bi, ctx.indexer(g.node_index(level, bi) as usize)))
+                            .collect();
                         // `Some`: the brick is known constant, and its buffer was left alone.
-                        let known = make(r, bufs)?;
+                        let known = make(&list, bufs)?;
                         Ok(r.iter()
                             .zip(known)
                             .zip(bufs.iter_mut())
@@ -1939,7 +1944,7 @@ fn build_level<T: Voxel>(
                             1,
                             &mut scratch,
                             |run, outs| {
-                                let bi = run[0];
+                                let (bi, ix) = run[0];
                                 if let Some(v) = hints[index_of(bi)] {
                                     return Ok(vec![Some(v)]);
                                 }
@@ -1947,7 +1952,6 @@ fn build_level<T: Voxel>(
                                 let (o, e) = brick_box(g, level, bi);
                                 let mut vox = vec![T::default(); (e[0] * e[1] * e[2]) as usize];
                                 reader.read(o, e, &mut vox)?;
-                                let ix = ctx.indexer(g.node_index(level, bi) as usize);
                                 make_bricks((&vox, o, e), &[(o, ix)], outs);
                                 Ok(vec![None])
                             },
@@ -1963,11 +1967,9 @@ fn build_level<T: Voxel>(
                             run as usize,
                             &mut scratch,
                             |run, outs| {
-                                let list: Vec<([u64; 3], &BrickIndexer)> = run
-                                    .iter()
-                                    .map(|&bi| (g.brick_origin(bi), ctx.indexer(g.node_index(level, bi) as usize)))
-                                    .collect();
-                                make_bricks((voxels.get(), lo, size), &list, outs);
+                                let at: Vec<([u64; 3], &BrickIndexer)> =
+                                    run.iter().map(|&(bi, ix)| (g.brick_origin(bi), ix)).collect();
+                                make_bricks((voxels.get(), lo, size), &at, outs);
                                 Ok(vec![None; run.len()])
                             },
                             &mut store,
