@@ -8,7 +8,9 @@
 //! voxels. Offsets are assigned in node order (each brick at the page-rounded end of the one
 //! before; constant bricks take no space), so the output is byte for byte the same for every
 //! thread count and memory budget. Each coarser level is then filtered
-//! from the finer level's bricks, read back from the temporary data file, the same way. The
+//! from the finer level's bricks, read back from the temporary data file, the same way; level 1
+//! of a source that lies in a file as it is (a raw file) is filtered from that file, mapped again,
+//! instead: level 0 is the source, and no brick then needs to be read back and un-Mortoned. The
 //! octree stays in memory and is written last. The writes of each tile are handed to the disk
 //! at once (`sync_file_range`), so it writes while the converter computes.
 //!
@@ -27,6 +29,8 @@
 //! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
 //!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + B^3*s)` (filter planes in f64, or i32 for 8- and
 //!   16-bit types, and a read-back brick per worker) + the waiting runs as for level 0;
+//! * level 1 of a mapped source: `2*X*Y*Z*s + F` (one finer box mapped at a time, by the reader)
+//!   + `(t+1)*(2B+1)^3*s` (single bricks' finer boxes, still read back) + the rest as above;
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
 //! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
@@ -154,8 +158,9 @@ pub struct ConvertReport {
     pub threads: usize,
     /// Level-0 tile, in bricks per axis.
     pub tile_bricks: [u64; 3],
-    /// Bytes of level 0 mapped from the source's file instead of read into buffers (a raw
-    /// file, or a NIfTI or NRRD one stored as it is: docs/importers.md).
+    /// Bytes of the source's file mapped instead of read into buffers (a raw file, or a NIfTI
+    /// or NRRD one stored as it is: docs/importers.md): level 0's slabs, and the finer boxes
+    /// level 1 is filtered from (each voxel about twice in all).
     pub mapped_bytes: u64,
     /// Peak resident memory of this process so far (VmHWM), when the OS tells.
     pub peak_rss: Option<u64>,
@@ -724,6 +729,9 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
 /// It also measures each coarse brick's direct error (see [`brick_errors`]).
 struct CoarseReader<'a, T> {
     fine: LevelReader<'a, T>,
+    /// Level 1 of a source that lies in a file as it is: the finer boxes of whole slabs are
+    /// mapped from the source (level 0 itself) instead of read back from the written bricks.
+    source: Option<SourceReader<'a>>,
     fine_dims: [u64; 3],
     /// The coarse level's geometry.
     coarse: voxcast_format::LevelGeometry,
@@ -1041,6 +1049,15 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
                 spare.bricks.pop()
             }
         };
+        if let Some(m) = self.source.as_ref().and_then(|s| BoxReader::<T>::map(s, flo, fsize)) {
+            self.fine
+                .ctx
+                .mapped_bytes
+                .fetch_add(m.bytes().len() as u64, Ordering::Relaxed);
+            self.fine.ctx.check_cancel()?;
+            self.filter_fine(bytemuck::cast_slice(m.bytes()), (flo, fsize), origin, size, out);
+            return Ok(());
+        }
         let mut fine = take(&mut self.spare.lock().unwrap_or_else(|e| e.into_inner())).unwrap_or_default();
         // Not cleared first: `LevelReader::read` writes every voxel.
         fine.resize(need, T::default());
@@ -1077,7 +1094,19 @@ impl<T: Voxel> CoarseReader<'_, T> {
     ) -> Result<(), VolumeError> {
         self.fine.read(flo, fsize, fine)?;
         self.fine.ctx.check_cancel()?;
-        let fine: &[T] = fine;
+        self.filter_fine(fine, (flo, fsize), origin, size, out);
+        Ok(())
+    }
+
+    /// Filters the finer box `fine` into `out` and records the coarse bricks' direct errors.
+    fn filter_fine(
+        &self,
+        fine: &[T],
+        (flo, fsize): ([u64; 3], [u64; 3]),
+        origin: [u64; 3],
+        size: [u64; 3],
+        out: &mut [T],
+    ) {
         let tx = taps(origin[0], size[0], self.fine_dims[0], flo[0]);
         let ty = taps(origin[1], size[1], self.fine_dims[1], flo[1]);
         let tz = taps(origin[2], size[2], self.fine_dims[2], flo[2]);
@@ -1100,7 +1129,7 @@ impl<T: Voxel> CoarseReader<'_, T> {
                 self.fine.level + 1,
             );
             self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
-            return Ok(());
+            return;
         }
         filter_box(fine, out, &shape);
         let errs = brick_errors(
@@ -1113,7 +1142,6 @@ impl<T: Voxel> CoarseReader<'_, T> {
             self.fine.level + 1,
         );
         self.errors.lock().unwrap_or_else(|e| e.into_inner()).extend(errs);
-        Ok(())
     }
 }
 
@@ -1366,20 +1394,33 @@ fn tile_box(t: &Tile, dims: [u64; 3], c: u64) -> ([u64; 3], [u64; 3]) {
     (lo, [0, 1, 2].map(|a| hi[a] - lo[a] + 1))
 }
 
-/// Bytes a tile of `tb` bricks per axis costs at `level` (see the module docs).
-fn tile_cost(level: usize, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, threads: u64) -> u64 {
+/// Where a level's tiles come from, which sets what a tile costs (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TileFrom {
+    /// Level 0: the source.
+    Source,
+    /// A coarser level filtered from the finer level's bricks, read back into a buffer.
+    FinerRead,
+    /// Level 1 filtered from the source's file mapped, one finer box at a time and no buffer.
+    FinerMapped,
+}
+
+/// Bytes a tile of `tb` bricks per axis costs (see the module docs).
+fn tile_cost(from: TileFrom, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, threads: u64) -> u64 {
     let c = brick - 1;
     let s = [0, 1, 2].map(|a| (tb[a] * c + 1).min(dims[a]));
     let vox = s[0] * s[1] * s[2];
     let brick_scratch = brick * brick * brick * vs;
     // Bricks waiting for their offsets: two runs per worker (`write_bricks`).
     let waiting = 2 * threads * run_length(tb[0], brick, vs) * brick_scratch;
-    if level == 0 {
-        2 * vox * vs + s[0] * s[1] * vs + waiting
-    } else {
-        let fine = [0, 1, 2].map(|a| 2 * s[a] + 1);
-        let fvox = fine[0] * fine[1] * fine[2];
-        2 * (vox + fvox) * vs + threads * (4 * s[0] * (2 * s[1] + 1) * 8 + brick_scratch) + waiting
+    let fine = [0, 1, 2].map(|a| 2 * s[a] + 1);
+    let fvox = fine[0] * fine[1] * fine[2];
+    let filter = threads * (4 * s[0] * (2 * s[1] + 1) * 8 + brick_scratch);
+    match from {
+        TileFrom::Source => 2 * vox * vs + s[0] * s[1] * vs + waiting,
+        TileFrom::FinerRead => 2 * (vox + fvox) * vs + filter + waiting,
+        // The workers' single bricks (tiles known constant in part) are still read back.
+        TileFrom::FinerMapped => (2 * vox + fvox + (threads + 1) * (2 * brick + 1).pow(3)) * vs + filter + waiting,
     }
 }
 
@@ -1401,7 +1442,7 @@ const RUN_BYTES: u64 = 8 << 20;
 pub fn whole_slab_bytes(dims: [u64; 3], dtype: DType, brick: u64) -> Option<u64> {
     let lg = *Geometry::new(dims, brick).ok()?.level(0);
     Some(tile_cost(
-        0,
+        TileFrom::Source,
         [lg.bricks[0], lg.bricks[1], 1],
         lg.dims,
         brick,
@@ -1412,10 +1453,10 @@ pub fn whole_slab_bytes(dims: [u64; 3], dtype: DType, brick: u64) -> Option<u64>
 
 /// Choose a tile (bricks per axis) for `level` within the budget: whole slabs first, then fewer
 /// rows, then fewer columns; several brick layers when slabs are small.
-fn plan_tile(ctx: &Ctx<'_>, level: usize, threads: u64, whole_slabs: bool) -> Option<[u64; 3]> {
+fn plan_tile(ctx: &Ctx<'_>, level: usize, from: TileFrom, threads: u64, whole_slabs: bool) -> Option<[u64; 3]> {
     let lg = ctx.geometry.level(level);
     let vs = (ctx.brick_bytes / (ctx.brick * ctx.brick * ctx.brick)).max(1);
-    let cost = |tb: [u64; 3]| tile_cost(level, tb, lg.dims, ctx.brick, vs, threads);
+    let cost = |tb: [u64; 3]| tile_cost(from, tb, lg.dims, ctx.brick, vs, threads);
     let mut tb = [lg.bricks[0], lg.bricks[1], 1];
     while cost(tb) > ctx.budget {
         if whole_slabs {
@@ -2269,11 +2310,18 @@ fn run_level<T: Voxel>(
 ) -> Result<[u64; 3], VolumeError> {
     let geometry = ctx.geometry;
     let whole_slabs = level == 0 && source.sequential();
+    let vs = T::DTYPE.size() as u64;
+    let from = match level {
+        0 => TileFrom::Source,
+        // Level 1 is level 0, which a plain file holds as it is: mapped again, not read back.
+        1 if source.plain_file().is_some_and(|p| p.offset % vs == 0) => TileFrom::FinerMapped,
+        _ => TileFrom::FinerRead,
+    };
     // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
     let mut plan = None;
     let mut t = ctx.threads as u64;
     while plan.is_none() && t >= 1 {
-        plan = plan_tile(ctx, level, t, whole_slabs);
+        plan = plan_tile(ctx, level, from, t, whole_slabs);
         if plan.is_none() {
             t /= 2;
         }
@@ -2281,7 +2329,7 @@ fn run_level<T: Voxel>(
     let Some(tb) = plan else {
         let lg = geometry.level(level);
         let need = tile_cost(
-            level,
+            from,
             if whole_slabs {
                 [lg.bricks[0], lg.bricks[1], 1]
             } else {
@@ -2289,7 +2337,7 @@ fn run_level<T: Voxel>(
             },
             lg.dims,
             ctx.brick,
-            T::DTYPE.size() as u64,
+            vs,
             1,
         );
         return Err(VolumeError::Invalid(format!(
@@ -2334,6 +2382,7 @@ fn run_level<T: Voxel>(
                 nodes: finer_nodes,
                 consts: finer_consts,
             },
+            source: (from == TileFrom::FinerMapped).then_some(SourceReader { source }),
             fine_dims: geometry.level(level - 1).dims,
             coarse: *geometry.level(level),
             errors: Default::default(),
@@ -2542,8 +2591,8 @@ fn convert_typed<T: Voxel>(
             let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels)?;
             if level == 0 {
                 tile0 = tb;
-                mapped_bytes = ctx.mapped_bytes.load(Ordering::Relaxed);
             }
+            mapped_bytes += ctx.mapped_bytes.load(Ordering::Relaxed);
             Ok(ctx.next_offset.load(Ordering::Relaxed))
         })();
         let (Some(g), Some((part_file, part_path))) = (group, &part) else {

@@ -508,9 +508,10 @@ fn float_infinities_are_clamped_and_nan_is_kept() {
 }
 
 /// Issue 16: a raw file's level-0 slabs are mapped, not read into buffers, where its voxels lie
-/// as they are; the dataset is byte for byte the one made from the same voxels in memory (read
-/// path), with +-Inf clamped in the private map only, and a header that leaves the voxels
-/// misaligned falls back to reading.
+/// as they are, and level 1 is filtered from the mapped file instead of the level-0 bricks read
+/// back; the dataset is byte for byte the one made from the same voxels in memory (read path),
+/// with +-Inf clamped in the private map only, and a header that leaves the voxels misaligned
+/// falls back to reading.
 #[test]
 fn mapped_raw_files_give_the_datasets_of_read_ones() {
     fn case<T: Voxel>(voxels: &[T], dims: [u64; 3], header: usize, budget: u64, expect_mapped: bool) {
@@ -533,9 +534,11 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
         let what = format!("{} header {header} budget {budget}", T::DTYPE.name());
         assert_eq!(read.mapped_bytes, 0, "{what}");
         if expect_mapped {
+            // Level 0 maps every voxel once, and level 1's finer boxes every voxel again.
             assert!(
-                mapped.mapped_bytes >= bytes.len() as u64,
-                "{what}: level 0 not all mapped"
+                mapped.mapped_bytes >= 2 * bytes.len() as u64,
+                "{what}: {} bytes mapped, levels 0 and 1 not all mapped",
+                mapped.mapped_bytes
             );
         } else {
             assert_eq!(mapped.mapped_bytes, 0, "{what}: a misaligned map");
