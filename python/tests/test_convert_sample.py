@@ -180,8 +180,9 @@ def test_raw_file_path(tmp_path, ramp):
     raw = tmp_path / "v.raw"
     raw.write_bytes(b"\0" * 16 + ramp.tobytes())
     report = voxcast.convert(str(raw), tmp_path / "r", brick=16, shape=ramp.shape, dtype="uint16", header_bytes=16)
-    # A raw file's level 0 is mapped, not read (docs/importers.md); an array is read.
-    assert report["mapped_bytes"] == ramp.nbytes
+    # A raw file is mapped, not read (docs/importers.md): level 0, then again the finer box that
+    # level 1 is filtered from (one slab here: every voxel twice); an array is read.
+    assert report["mapped_bytes"] == 2 * ramp.nbytes
     assert voxcast.convert(ramp, tmp_path / "a", brick=16)["mapped_bytes"] == 0
     big = tmp_path / "be.raw"
     big.write_bytes(ramp.astype(">u2").tobytes())

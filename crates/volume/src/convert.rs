@@ -9,8 +9,9 @@
 //! before; constant bricks take no space), so the output is byte for byte the same for every
 //! thread count and memory budget. Each coarser level is then filtered
 //! from the finer level's bricks, read back from the temporary data file, the same way; level 1
-//! of a source that lies in a file as it is (a raw file) is filtered from that file, mapped again,
-//! instead: level 0 is the source, and no brick then needs to be read back and un-Mortoned. The
+//! of a source that lies in a file as it is (a raw file) is filtered from that file instead,
+//! mapped again (whole slabs) or read by rows, wherever the page cache holds the part it needs:
+//! level 0 is the source, and no brick then needs to be read back and un-Mortoned. The
 //! octree stays in memory and is written last. The writes of each tile are handed to the disk
 //! at once (`sync_file_range`), so it writes while the converter computes.
 //!
@@ -54,7 +55,7 @@
 mod kernels;
 
 use crate::isa::Isa;
-use crate::mapped::MappedRange;
+use crate::mapped::{MappedFile, MappedRange};
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
 use kernels::{ErrorFrame, SmallInt, XTaps};
@@ -584,7 +585,9 @@ impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
         let plain = self.source.plain_file()?;
         let [w, h, d] = self.source.dims();
         let vs = T::DTYPE.size() as u64;
-        // Whole planes only, and voxels aligned for `T` (the map starts on a page).
+        // Whole planes only (a map of some rows of each plane would, on Linux 6.18's large
+        // page-cache folios, map up to a folio more at each end: +55 % resident at 2048^2, see
+        // docs/benchmarks.md), and voxels aligned for `T` (the map starts on a page).
         if origin[..2] != [0, 0] || size[..2] != [w, h] || origin[2] + size[2] > d || plain.offset % vs != 0 {
             return None;
         }
@@ -729,9 +732,10 @@ impl<T: Voxel> BoxReader<T> for LevelReader<'_, T> {
 /// It also measures each coarse brick's direct error (see [`brick_errors`]).
 struct CoarseReader<'a, T> {
     fine: LevelReader<'a, T>,
-    /// Level 1 of a source that lies in a file as it is: the finer boxes of whole slabs are
-    /// mapped from the source (level 0 itself) instead of read back from the written bricks.
-    source: Option<SourceReader<'a>>,
+    /// Level 1 of a source that lies in a file as it is: the finer boxes of tiles are mapped
+    /// (whole slabs) or read (whole rows) from the file, level 0 itself, instead of read back
+    /// from the written bricks, where the page cache holds them ([`Self::cached_in_file`]).
+    source: Option<FileLevel0<'a>>,
     fine_dims: [u64; 3],
     /// The coarse level's geometry.
     coarse: voxcast_format::LevelGeometry,
@@ -742,6 +746,15 @@ struct CoarseReader<'a, T> {
     spare: std::sync::Mutex<Spare<T>>,
     /// A label volume: the mode instead of the filter, and the label error.
     labels: bool,
+}
+
+/// Level 0 as a source's file holds it, for level 1 (see [`CoarseReader`]).
+struct FileLevel0<'a> {
+    reader: SourceReader<'a>,
+    /// The whole file mapped, nothing read in: which of its pages the page cache holds.
+    pages: MappedFile,
+    /// The byte of voxel (0, 0, 0).
+    offset: u64,
 }
 
 /// The buffers a [`CoarseReader`] keeps: one for the tiles' finer boxes (one tile is read at a
@@ -1049,7 +1062,16 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
                 spare.bricks.pop()
             }
         };
-        if let Some(m) = self.source.as_ref().and_then(|s| BoxReader::<T>::map(s, flo, fsize)) {
+        // Whole rows of the file are one read per plane (or one map); a single brick's box is
+        // read back.
+        let rows = tile && flo[0] == 0 && fsize[0] == self.fine_dims[0];
+        let file = self
+            .source
+            .as_ref()
+            .filter(|f| rows && self.cached_in_file(f, flo, fsize));
+        if let Some(m) = file.and_then(|f| BoxReader::<T>::map(&f.reader, flo, fsize)) {
+            // The map takes the place of the finer box's buffer in the memory bound.
+            self.spare.lock().unwrap_or_else(|e| e.into_inner()).tile = None;
             self.fine
                 .ctx
                 .mapped_bytes
@@ -1061,7 +1083,7 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
         let mut fine = take(&mut self.spare.lock().unwrap_or_else(|e| e.into_inner())).unwrap_or_default();
         // Not cleared first: `LevelReader::read` writes every voxel.
         fine.resize(need, T::default());
-        let r = self.filter_from(&mut fine, (flo, fsize), origin, size, out);
+        let r = self.filter_from(file.map(|f| &f.reader), &mut fine, (flo, fsize), origin, size, out);
         let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
         if tile {
             spare.tile = Some(fine);
@@ -1083,16 +1105,35 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
 }
 
 impl<T: Voxel> CoarseReader<'_, T> {
-    /// [`BoxReader::read`] with the finer box's buffer `fine` given.
+    /// Whether the finer box of whole rows `(flo, fsize)` is read from the file rather than back
+    /// from level 0's bricks: where the page cache holds all of it. A file larger than memory
+    /// reads back where it was evicted: read again from the disk, a sparse scan's file cost
+    /// 12-15 % more time than its bricks (docs/benchmarks.md).
+    fn cached_in_file(&self, f: &FileLevel0<'_>, flo: [u64; 3], fsize: [u64; 3]) -> bool {
+        let [w, h, _] = self.fine_dims;
+        let vs = T::DTYPE.size() as u64;
+        let len = fsize[1] * w * vs;
+        (flo[2]..flo[2] + fsize[2]).all(|z| {
+            let at = f.offset + (z * h + flo[1]) * w * vs;
+            f.pages.resident_bytes(at, len) >= len
+        })
+    }
+
+    /// [`BoxReader::read`] with the finer box's buffer `fine` given, read from `source` or back
+    /// from the finer level's bricks.
     fn filter_from(
         &self,
+        source: Option<&SourceReader<'_>>,
         fine: &mut [T],
         (flo, fsize): ([u64; 3], [u64; 3]),
         origin: [u64; 3],
         size: [u64; 3],
         out: &mut [T],
     ) -> Result<(), VolumeError> {
-        self.fine.read(flo, fsize, fine)?;
+        match source {
+            Some(s) => s.read(flo, fsize, fine)?,
+            None => self.fine.read(flo, fsize, fine)?,
+        }
         self.fine.ctx.check_cancel()?;
         self.filter_fine(fine, (flo, fsize), origin, size, out);
         Ok(())
@@ -2311,10 +2352,29 @@ fn run_level<T: Voxel>(
     let geometry = ctx.geometry;
     let whole_slabs = level == 0 && source.sequential();
     let vs = T::DTYPE.size() as u64;
+    // Level 1 is level 0, which a plain file holds as it is: mapped again where a slab's finer
+    // box fits the budget, else read from the file, instead of read back from the bricks.
+    let level0_file = (level == 1)
+        .then(|| source.plain_file())
+        .flatten()
+        .filter(|p| p.offset % vs == 0)
+        .and_then(|p| {
+            Some(FileLevel0 {
+                reader: SourceReader { source },
+                pages: MappedFile::open_file(p.file, p.path).ok()?,
+                offset: p.offset,
+            })
+        });
+    let from_file = level0_file.is_some();
+    let lg = geometry.level(level);
+    let slab = [lg.bricks[0], lg.bricks[1], 1];
     let from = match level {
         0 => TileFrom::Source,
-        // Level 1 is level 0, which a plain file holds as it is: mapped again, not read back.
-        1 if source.plain_file().is_some_and(|p| p.offset % vs == 0) => TileFrom::FinerMapped,
+        _ if from_file
+            && tile_cost(TileFrom::FinerMapped, slab, lg.dims, ctx.brick, vs, ctx.threads as u64) <= ctx.budget =>
+        {
+            TileFrom::FinerMapped
+        }
         _ => TileFrom::FinerRead,
     };
     // Reduce the thread count when the budget cannot hold a one-brick tile per thread.
@@ -2327,14 +2387,9 @@ fn run_level<T: Voxel>(
         }
     }
     let Some(tb) = plan else {
-        let lg = geometry.level(level);
         let need = tile_cost(
             from,
-            if whole_slabs {
-                [lg.bricks[0], lg.bricks[1], 1]
-            } else {
-                [1, 1, 1]
-            },
+            if whole_slabs { slab } else { [1, 1, 1] },
             lg.dims,
             ctx.brick,
             vs,
@@ -2366,7 +2421,6 @@ fn run_level<T: Voxel>(
         pool
     };
     // This level's nodes are written while the finer ones are read.
-    let lg = *geometry.level(level);
     let (first, end) = (lg.first_node as usize, (lg.first_node + lg.brick_count()) as usize);
     let (finer_nodes, rest_nodes) = tree.nodes.split_at_mut(first);
     let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
@@ -2382,7 +2436,7 @@ fn run_level<T: Voxel>(
                 nodes: finer_nodes,
                 consts: finer_consts,
             },
-            source: (from == TileFrom::FinerMapped).then_some(SourceReader { source }),
+            source: level0_file,
             fine_dims: geometry.level(level - 1).dims,
             coarse: *geometry.level(level),
             errors: Default::default(),

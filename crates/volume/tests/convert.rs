@@ -508,13 +508,45 @@ fn float_infinities_are_clamped_and_nan_is_kept() {
 }
 
 /// Issue 16: a raw file's level-0 slabs are mapped, not read into buffers, where its voxels lie
-/// as they are, and level 1 is filtered from the mapped file instead of the level-0 bricks read
-/// back; the dataset is byte for byte the one made from the same voxels in memory (read path),
-/// with +-Inf clamped in the private map only, and a header that leaves the voxels misaligned
-/// falls back to reading.
+/// as they are, and level 1 is filtered from the file (mapped, or read where a slab does not fit
+/// the budget) instead of the level-0 bricks read back; the dataset is byte for byte the one made
+/// from the same voxels in memory (read path), with +-Inf clamped in the private map only, and a
+/// header that leaves the voxels misaligned falls back to reading level 0 and reading back.
 #[test]
 fn mapped_raw_files_give_the_datasets_of_read_ones() {
-    fn case<T: Voxel>(voxels: &[T], dims: [u64; 3], header: usize, budget: u64, expect_mapped: bool) {
+    /// A raw file that counts the bytes read from it.
+    struct Counted {
+        raw: RawSource,
+        read: AtomicU64,
+    }
+    impl VolumeSource for Counted {
+        fn dims(&self) -> [u64; 3] {
+            self.raw.dims()
+        }
+        fn dtype(&self) -> DType {
+            self.raw.dtype()
+        }
+        fn input_bytes(&self) -> u64 {
+            self.raw.input_bytes()
+        }
+        fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
+            self.read.fetch_add(out.len() as u64, Ordering::Relaxed);
+            self.raw.read_box(origin, size, out)
+        }
+        fn plain_file(&self) -> Option<voxcast_volume::PlainFile<'_>> {
+            self.raw.plain_file()
+        }
+    }
+    #[derive(PartialEq)]
+    enum Expect {
+        /// Levels 0 and 1 mapped.
+        Mapped,
+        /// Level 1 read from the file (level 0 mapped or read).
+        Read,
+        /// Level 0 read, level 1 read back (a misaligned file, or single bricks).
+        ReadBack,
+    }
+    fn case<T: Voxel>(voxels: &[T], dims: [u64; 3], header: usize, budget: u64, expect: Expect) {
         let dir = tempfile::tempdir().unwrap();
         let bytes: &[u8] = bytemuck::cast_slice(voxels);
         let mut file = vec![0xA5u8; header];
@@ -527,21 +559,35 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
             memory_budget: budget,
             ..Default::default()
         };
-        let src = RawSource::open(&raw, dims, T::DTYPE, Endian::Little, header as u64).unwrap();
+        let src = Counted {
+            raw: RawSource::open(&raw, dims, T::DTYPE, Endian::Little, header as u64).unwrap(),
+            read: AtomicU64::new(0),
+        };
         let mapped = convert(&src, &dir.path().join("m"), &opts, &NoProgress).unwrap();
+        let read_bytes = src.read.load(Ordering::Relaxed);
         let mem = MemorySource::from_voxels(dims, voxels);
         let read = convert(&mem, &dir.path().join("r"), &opts, &NoProgress).unwrap();
         let what = format!("{} header {header} budget {budget}", T::DTYPE.name());
         assert_eq!(read.mapped_bytes, 0, "{what}");
-        if expect_mapped {
-            // Level 0 maps every voxel once, and level 1's finer boxes every voxel again.
-            assert!(
-                mapped.mapped_bytes >= 2 * bytes.len() as u64,
+        // Level 0 takes every voxel from the file once, and level 1's finer boxes every voxel
+        // again; reading back instead, level 1 takes none.
+        let twice = 2 * bytes.len() as u64;
+        match expect {
+            Expect::Mapped => assert!(
+                mapped.mapped_bytes >= twice,
                 "{what}: {} bytes mapped, levels 0 and 1 not all mapped",
                 mapped.mapped_bytes
-            );
-        } else {
-            assert_eq!(mapped.mapped_bytes, 0, "{what}: a misaligned map");
+            ),
+            Expect::Read => assert!(
+                mapped.mapped_bytes < twice && mapped.mapped_bytes + read_bytes >= twice,
+                "{what}: {} bytes mapped and {read_bytes} read, level 1 not all read",
+                mapped.mapped_bytes
+            ),
+            Expect::ReadBack => assert!(
+                mapped.mapped_bytes == 0 && read_bytes < twice,
+                "{what}: {} bytes mapped and {read_bytes} read, level 1 not read back",
+                mapped.mapped_bytes
+            ),
         }
         for f in ["data.vxd", "meta.vxm"] {
             let a = std::fs::read(dir.path().join("m").join(f)).unwrap();
@@ -553,17 +599,20 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
     }
     let dims = [90, 61, 47];
     let v: Vec<u16> = make_volume(dims, 5, false);
-    // Whole slabs (1 GiB) and tiles of a few rows of bricks (300 kB: read, not mapped).
-    case(&v, dims, 0, 1 << 30, true);
-    case(&v, dims, 6, 1 << 30, true);
-    case(&v, dims, 1, 1 << 30, false);
-    case(&v, dims, 6, 300_000, false);
+    // Whole slabs (1 GiB) and tiles of single bricks (300 kB: read, and level 1 read back).
+    case(&v, dims, 0, 1 << 30, Expect::Mapped);
+    case(&v, dims, 6, 1 << 30, Expect::Mapped);
+    case(&v, dims, 1, 1 << 30, Expect::ReadBack);
+    case(&v, dims, 6, 300_000, Expect::ReadBack);
+    // A slab of level 0 fits, a slab of level 1 and its finer box do not: rows of slabs.
+    case(&v, dims, 6, 800_000, Expect::Read);
     let mut f: Vec<f32> = make_volume(dims, 9, true);
     f[0] = f32::INFINITY;
     f[12345] = f32::NEG_INFINITY;
-    case(&f, dims, 4100, 1 << 30, true);
+    case(&f, dims, 4100, 1 << 30, Expect::Mapped);
+    case(&f, dims, 4100, 1_600_000, Expect::Read);
     let b: Vec<u8> = make_volume(dims, 3, false);
-    case(&b, dims, 3, 1 << 30, true);
+    case(&b, dims, 3, 1 << 30, Expect::Mapped);
 
     // A source whose file is shorter than it says: nothing past the file's end is mapped (its
     // pages would kill the converter), the voxels are read, and the dataset is the same.
