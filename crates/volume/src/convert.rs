@@ -161,7 +161,7 @@ pub struct ConvertReport {
     pub tile_bricks: [u64; 3],
     /// Bytes of the source's file mapped instead of read into buffers (a raw file, or a NIfTI
     /// or NRRD one stored as it is: docs/importers.md): level 0's slabs, and the finer boxes
-    /// level 1 is filtered from (each voxel about twice in all).
+    /// level 1 is filtered from (each voxel about twice where every slab of both was mapped).
     pub mapped_bytes: u64,
     /// Peak resident memory of this process so far (VmHWM), when the OS tells.
     pub peak_rss: Option<u64>,
@@ -1069,9 +1069,13 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
             .source
             .as_ref()
             .filter(|f| rows && self.cached_in_file(f, flo, fsize));
-        if let Some(m) = file.and_then(|f| BoxReader::<T>::map(&f.reader, flo, fsize)) {
-            // The map takes the place of the finer box's buffer in the memory bound.
+        let planes = flo[..2] == [0, 0] && fsize[..2] == self.fine_dims[..2];
+        let mapped = file.filter(|_| planes).and_then(|f| {
+            // The map takes the place of the finer box's buffer in the memory bound: freed first.
             self.spare.lock().unwrap_or_else(|e| e.into_inner()).tile = None;
+            BoxReader::<T>::map(&f.reader, flo, fsize)
+        });
+        if let Some(m) = mapped {
             self.fine
                 .ctx
                 .mapped_bytes
@@ -2365,12 +2369,11 @@ fn run_level<T: Voxel>(
                 offset: p.offset,
             })
         });
-    let from_file = level0_file.is_some();
     let lg = geometry.level(level);
     let slab = [lg.bricks[0], lg.bricks[1], 1];
     let from = match level {
         0 => TileFrom::Source,
-        _ if from_file
+        _ if level0_file.is_some()
             && tile_cost(TileFrom::FinerMapped, slab, lg.dims, ctx.brick, vs, ctx.threads as u64) <= ctx.budget =>
         {
             TileFrom::FinerMapped

@@ -514,30 +514,43 @@ fn float_infinities_are_clamped_and_nan_is_kept() {
 /// header that leaves the voxels misaligned falls back to reading level 0 and reading back.
 #[test]
 fn mapped_raw_files_give_the_datasets_of_read_ones() {
-    /// A raw file that counts the bytes read from it.
-    struct Counted {
-        raw: RawSource,
+    /// A source that counts the bytes read from it, and says its voxels lie in `file` where
+    /// one is given (else where `inner` says).
+    struct Counted<S> {
+        inner: S,
+        file: Option<(std::fs::File, std::path::PathBuf)>,
         read: AtomicU64,
     }
-    impl VolumeSource for Counted {
+    impl<S: VolumeSource> Counted<S> {
+        fn new(inner: S, file: Option<(std::fs::File, std::path::PathBuf)>) -> Self {
+            Counted {
+                inner,
+                file,
+                read: AtomicU64::new(0),
+            }
+        }
+    }
+    impl<S: VolumeSource> VolumeSource for Counted<S> {
         fn dims(&self) -> [u64; 3] {
-            self.raw.dims()
+            self.inner.dims()
         }
         fn dtype(&self) -> DType {
-            self.raw.dtype()
+            self.inner.dtype()
         }
         fn input_bytes(&self) -> u64 {
-            self.raw.input_bytes()
+            self.inner.input_bytes()
         }
         fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
             self.read.fetch_add(out.len() as u64, Ordering::Relaxed);
-            self.raw.read_box(origin, size, out)
+            self.inner.read_box(origin, size, out)
         }
         fn plain_file(&self) -> Option<voxcast_volume::PlainFile<'_>> {
-            self.raw.plain_file()
+            match &self.file {
+                Some((file, path)) => Some(voxcast_volume::PlainFile { file, path, offset: 0 }),
+                None => self.inner.plain_file(),
+            }
         }
     }
-    #[derive(PartialEq)]
     enum Expect {
         /// Levels 0 and 1 mapped.
         Mapped,
@@ -559,10 +572,10 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
             memory_budget: budget,
             ..Default::default()
         };
-        let src = Counted {
-            raw: RawSource::open(&raw, dims, T::DTYPE, Endian::Little, header as u64).unwrap(),
-            read: AtomicU64::new(0),
-        };
+        let src = Counted::new(
+            RawSource::open(&raw, dims, T::DTYPE, Endian::Little, header as u64).unwrap(),
+            None,
+        );
         let mapped = convert(&src, &dir.path().join("m"), &opts, &NoProgress).unwrap();
         let read_bytes = src.read.load(Ordering::Relaxed);
         let mem = MemorySource::from_voxels(dims, voxels);
@@ -616,40 +629,13 @@ fn mapped_raw_files_give_the_datasets_of_read_ones() {
 
     // A source whose file is shorter than it says: nothing past the file's end is mapped (its
     // pages would kill the converter), the voxels are read, and the dataset is the same.
-    struct ShortFile {
-        inner: MemorySource,
-        file: std::fs::File,
-        path: std::path::PathBuf,
-    }
-    impl VolumeSource for ShortFile {
-        fn dims(&self) -> [u64; 3] {
-            self.inner.dims()
-        }
-        fn dtype(&self) -> DType {
-            self.inner.dtype()
-        }
-        fn input_bytes(&self) -> u64 {
-            self.inner.input_bytes()
-        }
-        fn read_box(&self, origin: [u64; 3], size: [u64; 3], out: &mut [u8]) -> Result<(), VolumeError> {
-            self.inner.read_box(origin, size, out)
-        }
-        fn plain_file(&self) -> Option<voxcast_volume::PlainFile<'_>> {
-            Some(voxcast_volume::PlainFile {
-                file: &self.file,
-                path: &self.path,
-                offset: 0,
-            })
-        }
-    }
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("short.raw");
     std::fs::write(&path, &bytemuck::cast_slice::<u16, u8>(&v)[..4096]).unwrap();
-    let short = ShortFile {
-        inner: MemorySource::from_voxels(dims, &v),
-        file: std::fs::File::open(&path).unwrap(),
-        path,
-    };
+    let short = Counted::new(
+        MemorySource::from_voxels(dims, &v),
+        Some((std::fs::File::open(&path).unwrap(), path)),
+    );
     let opts = ConvertOptions {
         brick: 16,
         ..Default::default()
