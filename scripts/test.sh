@@ -20,6 +20,8 @@ fi
 TARGET=${CARGO_TARGET_DIR:-$PWD/target}
 mkdir -p "$TARGET/tmp"
 TARGET=$(cd "$TARGET" && pwd)
+# Every cargo build below uses it, the fuzz crate's (its own workspace) too, as under .ci/run.
+export CARGO_TARGET_DIR="$TARGET"
 # Every temporary file of every test (Rust's tempfile and std::env::temp_dir, mktemp, pytest)
 # lands here, and goes at the end, passed or failed.
 SUITE_TMP="$TARGET/tmp/suite-$$"
