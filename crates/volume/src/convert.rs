@@ -12,8 +12,9 @@
 //! of a source that lies in a file as it is (a raw file) is filtered from that file instead,
 //! mapped again (whole slabs) or read by rows, wherever the page cache holds the part it needs:
 //! level 0 is the source, and no brick then needs to be read back and un-Mortoned. The
-//! octree stays in memory and is written last. The writes of each tile are handed to the disk
-//! at once (`sync_file_range`), so it writes while the converter computes.
+//! octree stays in memory and is written last. One worker writes a batch of bricks while the
+//! others make the next, and the writes of each tile are handed to the disk at once
+//! (`sync_file_range`), so it writes while the converter computes.
 //!
 //! The per-voxel loops of 8- and 16-bit volumes (filter, stored error, Morton reorder) are in
 //! integers in `kernels`, compiled for the portable target and for AVX2, with the same bits on
@@ -24,8 +25,8 @@
 //! (border included), the converter holds at most
 //!
 //! * level 0: `2*X*Y*Z*s` (two tile buffers: one being read, one being bricked) + `X*Y*s` (the
-//!   shared z-plane carried between full slabs) + `2*t*K*B^3*s` (two runs of `K` bricks per
-//!   worker waiting for their offsets; a worker makes up to `K` bricks side by side along x
+//!   shared z-plane carried between full slabs) + `2*t*K*B^3*s` (per worker a run of `K` bricks
+//!   being made and one being written; a worker makes up to `K` bricks side by side along x
 //!   together, `K*B^3*s` at most 8 MiB or one brick);
 //! * coarser levels: `2*(X*Y*Z*s + F)` where `F` is the finer box behind the tile
 //!   (about `8*X*Y*Z*s`) + `t*(4*X*Y*8 + B^3*s)` (filter planes in f64, or i32 for 8- and
@@ -58,7 +59,7 @@ use crate::isa::Isa;
 use crate::mapped::{MappedFile, MappedRange};
 use crate::publish::{self, parent_and_name, Staging};
 use crate::{DatasetPaths, VolumeError, VolumeSource, DATA_FILE, META_FILE};
-use kernels::{ErrorFrame, SmallInt, XTaps};
+use kernels::{ErrorFrame, ErrorSums, SmallInt, XTaps};
 use rayon::prelude::*;
 use std::fs::{File, OpenOptions};
 use std::os::unix::fs::FileExt;
@@ -575,10 +576,32 @@ fn native_saturated<T: Voxel>(out: &mut [T]) {
 }
 
 impl<T: Voxel> BoxReader<T> for SourceReader<'_> {
+    /// A box of a plain file is read by the workers, a few z-planes each: the page-cache copies
+    /// of one thread ran at about 6 GB/s here, so the other workers waited on level 1's reads
+    /// (whose tiles are brick rows, not mapped, where planes are large). Other sources read
+    /// their box as a whole: they may be sequential, or decode chunks that span z.
     fn read(&self, origin: [u64; 3], size: [u64; 3], out: &mut [T]) -> Result<(), VolumeError> {
-        self.source.read_box(origin, size, bytemuck::cast_slice_mut(out))?;
-        native_saturated(out);
-        Ok(())
+        let plane = (size[0] * size[1]) as usize;
+        let parts = 4 * rayon::current_num_threads() as u64;
+        if self.source.plain_file().is_none() || size[2] < 2 || parts < 8 {
+            self.source.read_box(origin, size, bytemuck::cast_slice_mut(out))?;
+            native_saturated(out);
+            return Ok(());
+        }
+        let per = size[2].div_ceil(parts);
+        out.par_chunks_mut(plane * per as usize)
+            .enumerate()
+            .try_for_each(|(i, part)| {
+                let z = origin[2] + i as u64 * per;
+                let n = (part.len() / plane) as u64;
+                self.source.read_box(
+                    [origin[0], origin[1], z],
+                    [size[0], size[1], n],
+                    bytemuck::cast_slice_mut(part),
+                )?;
+                native_saturated(part);
+                Ok(())
+            })
     }
 
     fn map(&self, origin: [u64; 3], size: [u64; 3]) -> Option<MappedRange> {
@@ -1316,22 +1339,54 @@ fn brick_errors<T: Voxel>(
     let list = bricks_starting_in(co, csize, lg, c);
     let frame = |bi: [u64; 3]| error_frame(bi, c, lg.dims, fine_dims, (flo, fsize), (co, csize));
     // 8- and 16-bit types: exact integers, a row of bricks (along x) at a time so the finer
-    // rows stream through once; `None` where the f64 loop must decide.
+    // rows stream through once; `None` where the f64 loop must decide. A row's finer planes are
+    // shared among workers where there are few rows (a tile of one brick row left one worker
+    // with all of a level's error loop).
     let isa = Isa::from_env();
     let rows: Vec<&[[u64; 3]]> = list.chunk_by(|a, b| a[1] == b[1] && a[2] == b[2]).collect();
-    let exact: Vec<Option<(f64, f64, u64)>> = rows
-        .par_iter()
-        .flat_map_iter(|row| {
-            use bytemuck::cast_slice;
-            let frames: Vec<ErrorFrame> = row.iter().map(|&bi| frame(bi)).collect();
-            match T::DTYPE {
-                DType::U8 => kernels::int_errors::<u8>(isa, cast_slice(fine), cast_slice(coarse), &frames),
-                DType::I8 => kernels::int_errors::<i8>(isa, cast_slice(fine), cast_slice(coarse), &frames),
-                DType::U16 => kernels::int_errors::<u16>(isa, cast_slice(fine), cast_slice(coarse), &frames),
-                DType::I16 => kernels::int_errors::<i16>(isa, cast_slice(fine), cast_slice(coarse), &frames),
-                DType::U32 | DType::F32 => vec![None; frames.len()],
-            }
+    let frames: Vec<Vec<ErrorFrame>> = rows
+        .iter()
+        .map(|row| row.iter().map(|&bi| frame(bi)).collect())
+        .collect();
+    let pieces = (4 * rayon::current_num_threads() as u64).div_ceil(rows.len().max(1) as u64);
+    let integer = T::DTYPE.size() <= 2;
+    let parts: Vec<(usize, (u64, u64))> = frames
+        .iter()
+        .enumerate()
+        .filter(|_| integer)
+        .flat_map(|(i, fr)| {
+            let (z0, z1) = (2 * fr[0].clo[2], fr[0].fhi[2]);
+            let per = (z1 - z0 + 1).div_ceil(pieces);
+            (z0..=z1)
+                .step_by(per as usize)
+                .map(move |z| (i, (z, (z + per - 1).min(z1))))
         })
+        .collect();
+    let sums: Vec<(usize, Vec<ErrorSums>)> = parts
+        .par_iter()
+        .map(|&(i, planes)| {
+            use bytemuck::cast_slice;
+            let f = &frames[i];
+            let sums = match T::DTYPE {
+                DType::U8 => kernels::int_errors::<u8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                DType::I8 => kernels::int_errors::<i8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                DType::U16 => kernels::int_errors::<u16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                DType::I16 => kernels::int_errors::<i16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                DType::U32 | DType::F32 => unreachable!("only 8- and 16-bit types have parts"),
+            };
+            (i, sums)
+        })
+        .collect();
+    let mut per_row: Vec<Vec<ErrorSums>> = frames.iter().map(|f| vec![ErrorSums::default(); f.len()]).collect();
+    for (i, part) in sums {
+        for (acc, s) in per_row[i].iter_mut().zip(part) {
+            *acc = acc.add(s);
+        }
+    }
+    let exact: Vec<Option<(f64, f64, u64)>> = per_row
+        .into_iter()
+        .flatten()
+        .map(|s| if integer { s.exact() } else { None })
         .collect();
     list.par_iter()
         .zip(exact)
@@ -1456,7 +1511,7 @@ fn tile_cost(from: TileFrom, tb: [u64; 3], dims: [u64; 3], brick: u64, vs: u64, 
     let s = [0, 1, 2].map(|a| (tb[a] * c + 1).min(dims[a]));
     let vox = s[0] * s[1] * s[2];
     let brick_scratch = brick * brick * brick * vs;
-    // Bricks waiting for their offsets: two runs per worker (`write_bricks`).
+    // Bricks being made and being written: two runs per worker (`write_bricks`).
     let waiting = 2 * threads * run_length(tb[0], brick, vs) * brick_scratch;
     let fine = [0, 1, 2].map(|a| 2 * s[a] + 1);
     let fvox = fine[0] * fine[1] * fine[2];
@@ -1671,11 +1726,14 @@ fn constant_brick<T: Voxel>(node: usize, value: T) -> BrickResult<T> {
     }
 }
 
-/// Make, check and write `bricks` (of `level`, in node order): workers build and check up to
-/// `scratch.len()` bricks at once, each worker a run of up to `run` bricks side by side along x
-/// (`make` gets the run's bricks with their indexers and a buffer per brick), then their offsets are assigned in node order
-/// and they are written in parallel. So the data file is the same for any thread count, any
-/// tiling and any run length.
+/// Make, check and write `bricks` (of `level`, in node order): workers build and check a batch
+/// of up to half of `scratch` at once, each worker a run of up to `run` bricks side by side
+/// along x (`make` gets the run's bricks with their indexers and a buffer per brick), then their
+/// offsets are assigned in node order. So the data file is the same for any thread count, any
+/// tiling and any run length. One thread writes a batch while the others make the next one in
+/// the other half of `scratch`: writes to one file take its inode lock, so two threads writing
+/// at once only spin on it (8 % of a 2-thread conversion's CPU in perf), and writing between
+/// batches left the other workers idle (a third of level 0's time at 2048^2 planes).
 #[allow(clippy::too_many_arguments)]
 fn write_bricks<T: Voxel>(
     ctx: &Ctx<'_>,
@@ -1688,7 +1746,8 @@ fn write_bricks<T: Voxel>(
     sink: &mut dyn FnMut(BrickResult<T>),
 ) -> Result<(), VolumeError> {
     let g = ctx.geometry;
-    assert!(run.max(1) <= scratch.len(), "a run of bricks needs a buffer per brick");
+    let (mut making, mut writing) = scratch.split_at_mut(scratch.len() / 2);
+    assert!(run.max(1) <= making.len(), "a run of bricks needs a buffer per brick");
     // Runs of at most `run` bricks side by side along x, made by one worker; a row is split into
     // runs of about equal length, so no worker waits on a long run beside a short one.
     let runs: Vec<&[[u64; 3]]> = bricks
@@ -1696,76 +1755,83 @@ fn write_bricks<T: Voxel>(
         .flat_map(|row| row.chunks(row.len().div_ceil(row.len().div_ceil(run.max(1)))))
         .collect();
     let mut rest = &runs[..];
-    while !rest.is_empty() {
-        // As many runs as the scratch holds (at least the first: no run is longer than it).
+    // The batch made last: its results, with offsets, and its bricks in `writing`.
+    let mut made: Vec<BrickResult<T>> = Vec::new();
+    loop {
+        // As many runs as half the scratch holds (at least the first: no run is longer).
         let mut n = 0;
         let take = rest
             .iter()
             .take_while(|r| {
                 n += r.len();
-                n <= scratch.len()
+                n <= making.len()
             })
             .count();
         let (batch, tail) = rest.split_at(take);
         rest = tail;
         let total: usize = batch.iter().map(|r| r.len()).sum();
-        let scratch = &mut scratch[..total];
         let mut parts: Vec<&mut [Vec<T>]> = Vec::with_capacity(batch.len());
-        let mut free = &mut *scratch;
+        let mut free = &mut making[..total];
         for r in batch {
             let (head, tail) = free.split_at_mut(r.len());
             parts.push(head);
             free = tail;
         }
-        let mut results: Vec<BrickResult<T>> = pool
-            .install(|| {
-                batch
-                    .par_iter()
-                    .zip(parts.into_par_iter())
-                    .map(|(&r, bufs)| {
-                        let list: Vec<([u64; 3], &BrickIndexer)> = r
-                            .iter()
-                            .map(|&bi| (bi, ctx.indexer(g.node_index(level, bi) as usize)))
-                            .collect();
-                        // `Some`: the brick is known constant, and its buffer was left alone.
-                        let known = make(&list, bufs)?;
-                        Ok(r.iter()
-                            .zip(known)
-                            .zip(bufs.iter_mut())
-                            .map(|((&bi, k), buf)| {
-                                let node = g.node_index(level, bi) as usize;
-                                match k {
-                                    Some(v) => constant_brick(node, v),
-                                    None => finish_brick(node, buf),
-                                }
-                            })
-                            .collect::<Vec<_>>())
-                    })
-                    .collect::<Result<Vec<Vec<_>>, VolumeError>>()
-            })?
-            .into_iter()
-            .flatten()
-            .collect();
-        for r in results.iter_mut().filter(|r| r.node_rec.offset != NOT_STORED) {
+        let make_batch = || {
+            batch
+                .par_iter()
+                .zip(parts.into_par_iter())
+                .map(|(&r, bufs)| {
+                    let list: Vec<([u64; 3], &BrickIndexer)> = r
+                        .iter()
+                        .map(|&bi| (bi, ctx.indexer(g.node_index(level, bi) as usize)))
+                        .collect();
+                    // `Some`: the brick is known constant, and its buffer was left alone.
+                    let known = make(&list, bufs)?;
+                    Ok(r.iter()
+                        .zip(known)
+                        .zip(bufs.iter_mut())
+                        .map(|((&bi, k), buf)| {
+                            let node = g.node_index(level, bi) as usize;
+                            match k {
+                                Some(v) => constant_brick(node, v),
+                                None => finish_brick(node, buf),
+                            }
+                        })
+                        .collect::<Vec<_>>())
+                })
+                .collect::<Result<Vec<Vec<_>>, VolumeError>>()
+        };
+        let written = &writing[..];
+        let write_made = || -> Result<(), VolumeError> {
+            for (r, buf) in made
+                .iter()
+                .zip(written)
+                .filter(|(r, _)| r.node_rec.offset != NOT_STORED)
+            {
+                ctx.data
+                    .write_all_at(bytemuck::cast_slice(buf), r.node_rec.offset)
+                    .map_err(|e| write_error(ctx.data_path, e))?;
+            }
+            Ok(())
+        };
+        // The write first: it runs on this worker at once, the batch on the others (and on this
+        // one when its write is done).
+        let (w, m) = pool.install(|| rayon::join(write_made, make_batch));
+        w?;
+        std::mem::take(&mut made).into_iter().for_each(&mut *sink);
+        if batch.is_empty() {
+            return Ok(());
+        }
+        made = m?.into_iter().flatten().collect();
+        for r in made.iter_mut().filter(|r| r.node_rec.offset != NOT_STORED) {
             let len = (ctx.indexer(r.node).voxels() * T::DTYPE.size()) as u64;
             let offset = ctx.next_offset.load(Ordering::Relaxed);
             r.node_rec.offset = offset;
             ctx.next_offset.store(page_round(offset + len), Ordering::Relaxed);
         }
-        pool.install(|| {
-            results
-                .par_iter()
-                .zip(scratch.par_iter())
-                .filter(|(r, _)| r.node_rec.offset != NOT_STORED)
-                .try_for_each(|(r, buf)| {
-                    ctx.data
-                        .write_all_at(bytemuck::cast_slice(buf), r.node_rec.offset)
-                        .map_err(|e| write_error(ctx.data_path, e))
-                })
-        })?;
-        results.into_iter().for_each(&mut *sink);
+        std::mem::swap(&mut making, &mut writing);
     }
-    Ok(())
 }
 
 /// Start writing `[from, to)` of `file` to the disk now, so the disk works while the converter
@@ -1943,7 +2009,8 @@ fn build_level<T: Voxel>(
                     continue;
                 }
                 let plane = (size[0] * size[1]) as usize;
-                buf.clear();
+                // Not cleared first: the read writes every voxel (clearing was a memset of every
+                // tile, 3 % of a conversion at 2048^2 planes).
                 buf.resize(plane * size[2] as usize, T::default());
                 let r = (|| {
                     ctx.check_cancel()?;
@@ -1983,7 +2050,7 @@ fn build_level<T: Voxel>(
                 }
             }
         });
-        // Two runs of bricks per worker between offset assignments, so no worker waits on one.
+        // Two runs of bricks per worker: one batch being made while the one before is written.
         let run = run_length(tb[0], ctx.brick, vs);
         let mut scratch: Vec<Vec<T>> = (0..2 * pool.current_num_threads() * run as usize)
             .map(|_| Vec::new())
@@ -3257,11 +3324,18 @@ mod tests {
                     let frames: Vec<ErrorFrame> = (0..bricks(0))
                         .map(|bx| error_frame([bx, by, bz], c, cd, fd, (flo, fsize), ([0; 3], cd)))
                         .collect();
-                    let got = kernels::int_errors::<P>(isa, &fine, &coarse, &frames);
+                    // The finer planes in two parts (as workers share a row), added up.
+                    let (z0, z1) = (2 * frames[0].clo[2], frames[0].fhi[2]);
+                    let cut = z0 + (seed >> 40) % (z1 - z0 + 1);
+                    let mut got = kernels::int_errors::<P>(isa, &fine, &coarse, &frames, (z0, cut));
+                    if cut < z1 {
+                        let rest = kernels::int_errors::<P>(isa, &fine, &coarse, &frames, (cut + 1, z1));
+                        got.iter_mut().zip(rest).for_each(|(g, r)| *g = g.add(r));
+                    }
                     for (bx, (g, f)) in got.iter().zip(&frames).enumerate() {
                         let want = f64_errors(&fine, &coarse, f);
                         assert_eq!(
-                            *g,
+                            g.exact(),
                             Some(want),
                             "{:?} on {isa:?}: brick {bx},{by},{bz} of fine {fd:?}, c {c}",
                             P::DTYPE

@@ -236,45 +236,79 @@ pub(super) struct ErrorFrame {
     pub fhi: [u64; 3],
 }
 
-/// One fine row against 4 x its coarse row (`row4`): the largest `|8 fine - 8 recon|` and the
-/// sum of their squares. Even fine voxels sit on a coarse voxel (8 recon = 2 row4[k]), odd ones
-/// halfway between two (row4[k] + row4[k + 1]).
+/// One fine row against 8 x its reconstruction (`r8`, as long): the largest `|8 fine - 8 recon|`
+/// and the sum of their squares. One pass without strides (i32 lanes for the errors, u64 for
+/// the squares); the loop over pairs of fine voxels it replaced took 7 % more samples (perf, ct
+/// 2048x2048x256): the loop waits on memory more than it computes.
 #[inline(always)]
-fn row_errors<P: SmallInt>(fine: &[P], row4: &[i32]) -> (u32, u64) {
-    let pairs = fine.len() / 2;
+fn row_errors<P: SmallInt>(fine: &[P], r8: &[i32]) -> (u32, u64) {
     let (mut m, mut s) = (0u32, 0u64);
-    let here = &row4[..pairs];
-    let next = &row4[1..=pairs];
-    for ((f, &a), &b) in fine.chunks_exact(2).zip(here).zip(next) {
-        let e0 = (8 * f[0].widen() - 2 * a).unsigned_abs();
-        let e1 = (8 * f[1].widen() - a - b).unsigned_abs();
-        m = m.max(e0).max(e1);
-        // |e| < 2^20: each square fits 40 bits, a row's sum an u64.
-        s += e0 as u64 * e0 as u64 + e1 as u64 * e1 as u64;
-    }
-    if fine.len() % 2 == 1 {
-        let e = (8 * fine[2 * pairs].widen() - 2 * row4[pairs]).unsigned_abs();
+    for (f, &r) in fine.iter().zip(r8) {
+        let e = (8 * f.widen() - r).unsigned_abs();
         m = m.max(e);
+        // |e| < 2^20: each square fits 40 bits, a row's sum an u64.
         s += e as u64 * e as u64;
     }
     (m, s)
 }
 
-/// The stored-error loop for 8- and 16-bit types, in integers, for a row of bricks (`frames`:
-/// consecutive along x, one y and z): every term of the f64 loop is a multiple of 1/64 (the
-/// reconstruction of 1/8, its square of 1/64), so with everything scaled by 8 the errors are
-/// exact integers, and so is their sum while it stays below 2^53 / 64, in any order: then it is
-/// bit for bit the f64 loop's. Returns per brick (max, sum of squares, count) as the f64 loop
-/// would, or `None` when the sum is too large to be sure (the caller then runs the f64 loop).
-/// Each finer row is read once for the whole row of bricks, in memory order.
+/// 8 x the linear reconstruction at the fine voxels of a row from 4 x its coarse row (`row4`):
+/// even fine voxels sit on a coarse voxel (2 row4[k]), odd ones halfway between two
+/// (row4[k] + row4[k + 1]). `r8` holds at most `2 * row4.len() - 1` voxels.
 #[inline(always)]
-fn int_errors_body<P: SmallInt>(fine: &[P], coarse: &[P], frames: &[ErrorFrame]) -> Vec<Option<(f64, f64, u64)>> {
+fn expand_row(row4: &[i32], r8: &mut [i32]) {
+    let pairs = r8.len() / 2;
+    for ((r, &a), &b) in r8.chunks_exact_mut(2).zip(row4).zip(&row4[1..=pairs]) {
+        r[0] = 2 * a;
+        r[1] = a + b;
+    }
+    if r8.len() % 2 == 1 {
+        r8[2 * pairs] = 2 * row4[pairs];
+    }
+}
+
+/// The integer sums of the stored-error loop for one brick over some of its finer planes,
+/// scaled by 8 (see [`int_errors_body`]): they add up exactly over disjoint plane ranges.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(super) struct ErrorSums {
+    pub max: u32,
+    pub sum: u128,
+    pub n: u64,
+}
+
+impl ErrorSums {
+    pub fn add(self, o: ErrorSums) -> ErrorSums {
+        ErrorSums {
+            max: self.max.max(o.max),
+            sum: self.sum + o.sum,
+            n: self.n + o.n,
+        }
+    }
+
+    /// The f64 loop's (max, sum of squares, count): max e = max / 8, sum of e^2 = sum / 64, both
+    /// exact while the sum stays below 2^53; `None` when it does not (the caller then runs the
+    /// f64 loop).
+    pub fn exact(self) -> Option<(f64, f64, u64)> {
+        (self.sum < 1u128 << 53).then(|| (self.max as f64 / 8.0, self.sum as f64 / 64.0, self.n))
+    }
+}
+
+/// The stored-error loop for 8- and 16-bit types, in integers, for a row of bricks (`frames`:
+/// consecutive along x, one y and z) over its finer planes `planes.0 ..= planes.1` (within
+/// `2 * clo[2] ..= fhi[2]`, so workers can share a row): every term of the f64 loop is a
+/// multiple of 1/64 (the reconstruction of 1/8, its square of 1/64), so with everything scaled
+/// by 8 the errors are exact integers, and so is their sum in any order. Returns the sums per
+/// brick ([`ErrorSums::exact`] gives the f64 loop's values). Each finer row is read once for the
+/// whole row of bricks, in memory order.
+#[inline(always)]
+fn int_errors_body<P: SmallInt>(fine: &[P], coarse: &[P], frames: &[ErrorFrame], planes: (u64, u64)) -> Vec<ErrorSums> {
     let (Some(f), Some(last)) = (frames.first(), frames.last()) else {
         return Vec::new();
     };
     debug_assert!(frames
         .iter()
         .all(|b| (b.clo[1], b.clo[2], b.fhi[1], b.fhi[2]) == (f.clo[1], f.clo[2], f.fhi[1], f.fhi[2])));
+    debug_assert!(2 * f.clo[2] <= planes.0 && planes.1 <= f.fhi[2]);
     let (cx, cy) = (f.csize[0] as usize, f.csize[1] as usize);
     let (fx, fy) = (f.fsize[0] as usize, f.fsize[1] as usize);
     // The two coarse taps (box-relative) of a finer voxel: the same one twice on a coarse voxel.
@@ -287,8 +321,9 @@ fn int_errors_body<P: SmallInt>(fine: &[P], coarse: &[P], frames: &[ErrorFrame])
     let ncx = (last.chi[0] - x_lo + 1) as usize;
     let i0 = (x_lo - f.co[0]) as usize;
     let mut row4 = vec![0i32; ncx];
-    let mut acc = vec![(0u32, 0u128, 0u64); frames.len()];
-    for z in 2 * f.clo[2]..=f.fhi[2] {
+    let mut r8 = vec![0i32; (last.fhi[0] - 2 * x_lo + 1) as usize];
+    let mut acc = vec![ErrorSums::default(); frames.len()];
+    for z in planes.0..=planes.1 {
         let (z0, z1) = tap(2, z);
         for y in 2 * f.clo[1]..=f.fhi[1] {
             let (y0, y1) = tap(1, y);
@@ -298,25 +333,25 @@ fn int_errors_body<P: SmallInt>(fine: &[P], coarse: &[P], frames: &[ErrorFrame])
             for (k, r) in row4.iter_mut().enumerate() {
                 *r = a0[k].widen() + a1[k].widen() + b0[k].widen() + b1[k].widen();
             }
+            expand_row(&row4, &mut r8);
             let frow = ((z - f.flo[2]) as usize * fy + (y - f.flo[1]) as usize) * fx;
-            for (b, (emax, sum, n)) in frames.iter().zip(acc.iter_mut()) {
+            for (b, a) in frames.iter().zip(acc.iter_mut()) {
                 let fr = &fine[frow + (2 * b.clo[0] - f.flo[0]) as usize..=frow + (b.fhi[0] - f.flo[0]) as usize];
-                let r4 = &row4[(b.clo[0] - x_lo) as usize..=(b.chi[0] - x_lo) as usize];
-                let (rmax, rsum) = row_errors(fr, r4);
-                *emax = (*emax).max(rmax);
-                *sum += rsum as u128;
-                *n += fr.len() as u64;
+                let rr = &r8[(2 * (b.clo[0] - x_lo)) as usize..=(b.fhi[0] - 2 * x_lo) as usize];
+                let (rmax, rsum) = row_errors(fr, rr);
+                *a = a.add(ErrorSums {
+                    max: rmax,
+                    sum: rsum as u128,
+                    n: fr.len() as u64,
+                });
             }
         }
     }
-    // The f64 loop's values: max e = emax / 8, sum of e^2 = sum / 64, both exact here.
-    acc.into_iter()
-        .map(|(emax, sum, n)| (sum < 1u128 << 53).then(|| (emax as f64 / 8.0, sum as f64 / 64.0, n)))
-        .collect()
+    acc
 }
 
 avx2_entry!(int_errors_avx2, int_errors_body, <P: SmallInt>,
-    (fine: &[P], coarse: &[P], frames: &[ErrorFrame]) -> Vec<Option<(f64, f64, u64)>>);
+    (fine: &[P], coarse: &[P], frames: &[ErrorFrame], planes: (u64, u64)) -> Vec<ErrorSums>);
 
 /// [`int_errors_body`] on `isa` (capped at the CPU's).
 pub(super) fn int_errors<P: SmallInt>(
@@ -324,8 +359,9 @@ pub(super) fn int_errors<P: SmallInt>(
     fine: &[P],
     coarse: &[P],
     frames: &[ErrorFrame],
-) -> Vec<Option<(f64, f64, u64)>> {
-    dispatch!(isa, int_errors_avx2, int_errors_body, (fine, coarse, frames))
+    planes: (u64, u64),
+) -> Vec<ErrorSums> {
+    dispatch!(isa, int_errors_avx2, int_errors_body, (fine, coarse, frames, planes))
 }
 
 /// A full Morton brick's voxels (`ix`, even extents) into row-major order, x fastest: each 2x2x2
