@@ -76,7 +76,10 @@ fn main() {
                 msg = format!("{msg}: {cause}");
             }
         }
-        eprintln!("voxcast: error: {msg}");
+        // One write: `eprintln!` writes its pieces one by one, and under mpirun the launcher's
+        // own report came in between them (CI, session 18: "voxcast: error: -----...").
+        let line = format!("voxcast: error: {msg}\n");
+        let _ = std::io::Write::write_all(&mut std::io::stderr().lock(), line.as_bytes());
         std::process::exit(1);
     }
 }

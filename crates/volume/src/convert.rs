@@ -35,7 +35,10 @@
 //!   + `(t+1)*(2B+1)^3*s` (single bricks' finer boxes, still read back) + the rest as above;
 //!
 //! and the tile is chosen as large as this fits in [`ConvertOptions::memory_budget`] (whole
-//! slabs first, then fewer rows, then fewer columns). The octree adds 56 bytes per brick while
+//! slabs first, then fewer rows, then fewer columns). The tile buffers and the finer box are
+//! kept from one level to the next, which cuts them to its sizes as it takes them, so their pages
+//! are not touched afresh; one the next level does not take is freed when that level ends, so
+//! until then it counts within the bound of the level that used it. The octree adds 56 bytes per brick while
 //! converting and 56 more while its bytes are encoded; that part grows with the volume (1/7 of
 //! a brick count) and is not counted against the budget. When even a one-brick tile does not
 //! fit, the thread count is reduced, and then [`convert`] refuses with the numbers.
@@ -767,6 +770,8 @@ struct CoarseReader<'a, T> {
     /// Finer boxes' buffers kept for the next read: a fresh one each time costs a page fault
     /// and a zeroed page per 4 KiB (a quarter of the converter's time once its loops were fast).
     spare: std::sync::Mutex<Spare<T>>,
+    /// Where a tile's first finer box comes from, and its buffer goes when the level ends.
+    buffers: &'a Buffers<T>,
     /// A label volume: the mode instead of the filter, and the label error.
     labels: bool,
 }
@@ -794,6 +799,52 @@ impl<T> Default for Spare<T> {
             tile: None,
             bricks: Vec::new(),
         }
+    }
+}
+
+/// Tile buffers and finer boxes kept from one level to the next and cut to its sizes: a page
+/// touched for the first time cost about ten times one written again here (600 MB: 0.33 s
+/// against 0.035 s), and each level used to fault in its buffers afresh. Whatever a level does
+/// not take is dropped when it ends.
+struct Buffers<T> {
+    /// Given back during this level.
+    kept: std::sync::Mutex<Vec<Vec<T>>>,
+    /// Left from the level before, for this level to take.
+    left: std::sync::Mutex<Vec<Vec<T>>>,
+}
+
+impl<T: Voxel> Buffers<T> {
+    fn new() -> Self {
+        Buffers {
+            kept: Default::default(),
+            left: Default::default(),
+        }
+    }
+
+    /// Hand what the level that ended kept to the next one, dropping what it did not take.
+    fn next_level(&self) {
+        let kept = std::mem::take(&mut *self.kept.lock().unwrap_or_else(|e| e.into_inner()));
+        *self.left.lock().unwrap_or_else(|e| e.into_inner()) = kept;
+    }
+
+    /// A buffer of `len` voxels whose values are unspecified (the caller writes them all): the
+    /// smallest left buffer that holds them, else the largest one grown, else a new one. Its
+    /// pages beyond `len` are given back.
+    fn take(&self, len: usize) -> Vec<T> {
+        let mut left = self.left.lock().unwrap_or_else(|e| e.into_inner());
+        let fits = (0..left.len())
+            .filter(|&i| left[i].capacity() >= len)
+            .min_by_key(|&i| left[i].capacity());
+        let largest = (0..left.len()).max_by_key(|&i| left[i].capacity());
+        let mut v = fits.or(largest).map(|i| left.swap_remove(i)).unwrap_or_default();
+        drop(left);
+        v.resize(len, T::default());
+        v.shrink_to(len);
+        v
+    }
+
+    fn give(&self, v: Vec<T>) {
+        self.kept.lock().unwrap_or_else(|e| e.into_inner()).push(v);
     }
 }
 
@@ -1107,9 +1158,16 @@ impl<T: Voxel> BoxReader<T> for CoarseReader<'_, T> {
             self.filter_fine(bytemuck::cast_slice(m.bytes()), (flo, fsize), origin, size, out);
             return Ok(());
         }
-        let mut fine = take(&mut self.spare.lock().unwrap_or_else(|e| e.into_inner())).unwrap_or_default();
+        let kept = take(&mut self.spare.lock().unwrap_or_else(|e| e.into_inner()));
         // Not cleared first: `LevelReader::read` writes every voxel.
-        fine.resize(need, T::default());
+        let mut fine = match kept {
+            Some(mut f) => {
+                f.resize(need, T::default());
+                f
+            }
+            None if tile => self.buffers.take(need),
+            None => vec![T::default(); need],
+        };
         let r = self.filter_from(file.map(|f| &f.reader), &mut fine, (flo, fsize), origin, size, out);
         let mut spare = self.spare.lock().unwrap_or_else(|e| e.into_inner());
         if tile {
@@ -1922,6 +1980,7 @@ fn build_level<T: Voxel>(
     pool: &rayon::ThreadPool,
     level: usize,
     reader: &dyn BoxReader<T>,
+    buffers: &Buffers<T>,
     tb: [u64; 3],
     carry_planes: bool,
     layers: (u64, u64),
@@ -1957,98 +2016,107 @@ fn build_level<T: Voxel>(
         type Full<T> = Result<(Tile, TileData<T>), VolumeError>;
         let (full_tx, full_rx) = mpsc::sync_channel::<Full<T>>(2);
         let (empty_tx, empty_rx) = mpsc::channel::<Vec<T>>();
+        // Empty until a tile is read into them (a level of constant tiles needs none).
         for _ in 0..2 {
             let _ = empty_tx.send(Vec::new());
         }
         let tiles_r = &tiles;
         let stop_r = &stop;
         // The reader: fills tile buffers in order, at most two ahead of the workers (two buffers).
-        s.spawn(move || {
-            let mut last_plane: Option<(u64, Vec<T>)> = None;
-            for t in tiles_r {
-                if stop_r.load(Ordering::Relaxed) {
-                    return;
-                }
-                let (lo, size) = tile_box(t, lg.dims, c);
-                // Known constant, whole or in part: nothing to read here.
-                let hint = match reader.constant(lo, size) {
-                    Some(v) => Some(TileData::Constant(v)),
-                    None => {
-                        let per_brick: Vec<Option<T>> = tile_bricks(t)
-                            .into_iter()
-                            .map(|bi| {
-                                let (o, e) = brick_box(g, level, bi);
-                                reader.constant(o, e)
-                            })
-                            .collect();
-                        // Brick by brick reads each shared border twice: worth it only when
-                        // most of the tile need not be read.
-                        let known = per_brick.iter().filter(|h| h.is_some()).count();
-                        (2 * known >= per_brick.len()).then_some(TileData::Bricks(per_brick))
-                    }
-                };
-                if let Some(data) = hint {
-                    last_plane = None;
-                    if full_tx.send(Ok((*t, data))).is_err() {
+        // It returns the channel of empty buffers, for the next level to take them.
+        let reader_thread = s.spawn(move || {
+            let empty_rx = empty_rx;
+            (|| {
+                let mut last_plane: Option<(u64, Vec<T>)> = None;
+                for t in tiles_r {
+                    if stop_r.load(Ordering::Relaxed) {
                         return;
                     }
-                    continue;
-                }
-                let Ok(mut buf) = empty_rx.recv() else { return };
-                // A slab of a file that holds the voxels as they are is mapped, not copied into
-                // `buf` (which still travels with it: two tiles in flight at most).
-                if let Some(m) = reader.map(lo, size) {
-                    last_plane = None;
-                    ctx.mapped_bytes.fetch_add(m.bytes().len() as u64, Ordering::Relaxed);
+                    let (lo, size) = tile_box(t, lg.dims, c);
+                    // Known constant, whole or in part: nothing to read here.
+                    let hint = match reader.constant(lo, size) {
+                        Some(v) => Some(TileData::Constant(v)),
+                        None => {
+                            let per_brick: Vec<Option<T>> = tile_bricks(t)
+                                .into_iter()
+                                .map(|bi| {
+                                    let (o, e) = brick_box(g, level, bi);
+                                    reader.constant(o, e)
+                                })
+                                .collect();
+                            // Brick by brick reads each shared border twice: worth it only when
+                            // most of the tile need not be read.
+                            let known = per_brick.iter().filter(|h| h.is_some()).count();
+                            (2 * known >= per_brick.len()).then_some(TileData::Bricks(per_brick))
+                        }
+                    };
+                    if let Some(data) = hint {
+                        last_plane = None;
+                        if full_tx.send(Ok((*t, data))).is_err() {
+                            return;
+                        }
+                        continue;
+                    }
+                    let Ok(mut buf) = empty_rx.recv() else { return };
+                    // A slab of a file that holds the voxels as they are is mapped, not copied into
+                    // `buf` (which still travels with it: two tiles in flight at most).
+                    if let Some(m) = reader.map(lo, size) {
+                        last_plane = None;
+                        ctx.mapped_bytes.fetch_add(m.bytes().len() as u64, Ordering::Relaxed);
+                        if full_tx
+                            .send(Ok((*t, TileData::Full(TileVoxels { buf, map: Some(m) }))))
+                            .is_err()
+                        {
+                            return;
+                        }
+                        continue;
+                    }
+                    let plane = (size[0] * size[1]) as usize;
+                    // Not cleared first: the read writes every voxel (clearing was a memset of every
+                    // tile, 3 % of a conversion at 2048^2 planes).
+                    if buf.capacity() == 0 {
+                        buf = buffers.take(plane * size[2] as usize);
+                    }
+                    buf.resize(plane * size[2] as usize, T::default());
+                    let r = (|| {
+                        ctx.check_cancel()?;
+                        match &last_plane {
+                            Some((z, p)) if carry && *z == lo[2] && size[2] > 1 => {
+                                // The slab shares its first plane with the previous one: reuse it, so a
+                                // sequential source is read strictly forward and nothing is read twice.
+                                buf[..plane].copy_from_slice(p);
+                                let rest = &mut buf[plane..];
+                                pool.install(|| {
+                                    reader.read([lo[0], lo[1], lo[2] + 1], [size[0], size[1], size[2] - 1], rest)
+                                })?;
+                            }
+                            _ => pool.install(|| reader.read(lo, size, &mut buf))?,
+                        }
+                        if carry {
+                            let z = lo[2] + size[2] - 1;
+                            let src = &buf[buf.len() - plane..];
+                            match &mut last_plane {
+                                Some((lz, p)) => {
+                                    *lz = z;
+                                    p.clear();
+                                    p.extend_from_slice(src);
+                                }
+                                None => last_plane = Some((z, src.to_vec())),
+                            }
+                        }
+                        Ok(())
+                    })();
+                    let failed = r.is_err();
                     if full_tx
-                        .send(Ok((*t, TileData::Full(TileVoxels { buf, map: Some(m) }))))
+                        .send(r.map(|()| (*t, TileData::Full(TileVoxels { buf, map: None }))))
                         .is_err()
+                        || failed
                     {
                         return;
                     }
-                    continue;
                 }
-                let plane = (size[0] * size[1]) as usize;
-                // Not cleared first: the read writes every voxel (clearing was a memset of every
-                // tile, 3 % of a conversion at 2048^2 planes).
-                buf.resize(plane * size[2] as usize, T::default());
-                let r = (|| {
-                    ctx.check_cancel()?;
-                    match &last_plane {
-                        Some((z, p)) if carry && *z == lo[2] && size[2] > 1 => {
-                            // The slab shares its first plane with the previous one: reuse it, so a
-                            // sequential source is read strictly forward and nothing is read twice.
-                            buf[..plane].copy_from_slice(p);
-                            let rest = &mut buf[plane..];
-                            pool.install(|| {
-                                reader.read([lo[0], lo[1], lo[2] + 1], [size[0], size[1], size[2] - 1], rest)
-                            })?;
-                        }
-                        _ => pool.install(|| reader.read(lo, size, &mut buf))?,
-                    }
-                    if carry {
-                        let z = lo[2] + size[2] - 1;
-                        let src = &buf[buf.len() - plane..];
-                        match &mut last_plane {
-                            Some((lz, p)) => {
-                                *lz = z;
-                                p.clear();
-                                p.extend_from_slice(src);
-                            }
-                            None => last_plane = Some((z, src.to_vec())),
-                        }
-                    }
-                    Ok(())
-                })();
-                let failed = r.is_err();
-                if full_tx
-                    .send(r.map(|()| (*t, TileData::Full(TileVoxels { buf, map: None }))))
-                    .is_err()
-                    || failed
-                {
-                    return;
-                }
-            }
+            })();
+            empty_rx
         });
         // Two runs of bricks per worker: one batch being made while the one before is written.
         let run = run_length(tb[0], ctx.brick, vs);
@@ -2152,6 +2220,13 @@ fn build_level<T: Voxel>(
         }
         drop(empty_tx);
         drop(full_rx);
+        match reader_thread.join() {
+            Ok(empty) => empty
+                .try_iter()
+                .filter(|b| b.capacity() > 0)
+                .for_each(|b| buffers.give(b)),
+            Err(panic) => std::panic::resume_unwind(panic),
+        }
         result
     })?;
     Ok(known)
@@ -2410,7 +2485,9 @@ fn prepare<T: Voxel>(
 }
 
 /// Plan the tile of `level`, build the level's bricks in `layers` (brick z-layers) into `tree`
-/// and set their errors. Returns the level-0 tile.
+/// and set their errors, with the buffers the level before left in `buffers`. Returns the
+/// level-0 tile.
+#[allow(clippy::too_many_arguments)]
 fn run_level<T: Voxel>(
     ctx: &Ctx<'_>,
     pool: &rayon::ThreadPool,
@@ -2419,7 +2496,9 @@ fn run_level<T: Voxel>(
     source: &dyn VolumeSource,
     tree: &mut Octree<T>,
     labels: bool,
+    buffers: &Buffers<T>,
 ) -> Result<[u64; 3], VolumeError> {
+    buffers.next_level();
     let geometry = ctx.geometry;
     let whole_slabs = level == 0 && source.sequential();
     let vs = T::DTYPE.size() as u64;
@@ -2496,7 +2575,17 @@ fn run_level<T: Voxel>(
     let (finer_consts, rest_consts) = tree.consts.split_at_mut(first);
     let out = (&mut rest_nodes[..end - first], &mut rest_consts[..end - first]);
     let errors = if level == 0 {
-        build_level::<T>(ctx, pool_ref, 0, &SourceReader { source }, tb, true, layers, out)?;
+        build_level::<T>(
+            ctx,
+            pool_ref,
+            0,
+            &SourceReader { source },
+            buffers,
+            tb,
+            true,
+            layers,
+            out,
+        )?;
         Vec::new()
     } else {
         let reader = CoarseReader {
@@ -2511,9 +2600,13 @@ fn run_level<T: Voxel>(
             coarse: *geometry.level(level),
             errors: Default::default(),
             spare: Default::default(),
+            buffers,
             labels,
         };
-        let known = build_level::<T>(ctx, pool_ref, level, &reader, tb, false, layers, out)?;
+        let known = build_level::<T>(ctx, pool_ref, level, &reader, buffers, tb, false, layers, out)?;
+        if let Some(fine) = reader.spare.lock().unwrap_or_else(|e| e.into_inner()).tile.take() {
+            buffers.give(fine);
+        }
         let mut errors = reader.errors.into_inner().unwrap_or_else(|e| e.into_inner());
         // A brick known constant from below has direct error 0 (what `read` measures there).
         errors.extend(known.into_iter().map(|ni| (ni, 0.0, 0.0)));
@@ -2649,6 +2742,7 @@ fn convert_typed<T: Voxel>(
         .sum();
     progress.set_total(total);
     let node_count = geometry.node_count() as usize;
+    let buffers = Buffers::new();
     let mut tree = Octree {
         nodes: vec![
             Node {
@@ -2712,7 +2806,7 @@ fn convert_typed<T: Voxel>(
                 budget: opts.memory_budget,
                 mapped_bytes: AtomicU64::new(0),
             };
-            let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels)?;
+            let tb = run_level::<T>(&ctx, &pool, level, layers, source, &mut tree, labels, &buffers)?;
             if level == 0 {
                 tile0 = tb;
             }
@@ -3299,6 +3393,27 @@ mod tests {
 
     /// The integer stored-error loop (a row of bricks at a time, on every instruction set this
     /// CPU runs) against the f64 loop brick by brick: the same max, sum of squares and count.
+    #[test]
+    fn kept_buffers_go_to_the_next_level_cut_to_size_and_the_rest_is_freed() {
+        let b = Buffers::<u16>::new();
+        for (value, len) in [(1, 100), (2, 50), (3, 10)] {
+            b.give(vec![value; len]);
+        }
+        // Nothing is left for the level that gave them back, only for the next.
+        assert_eq!(b.take(5), vec![0; 5]);
+        b.next_level();
+        // The smallest that holds 40, cut to 40; the largest, grown, for more than any holds.
+        let fit = b.take(40);
+        assert_eq!((fit.len(), fit.capacity(), fit[0]), (40, 40, 2));
+        let grown = b.take(200);
+        assert_eq!((grown.len(), grown[0], grown[150]), (200, 1, 0));
+        b.give(grown);
+        // The 10-voxel buffer was not taken in this level: freed when it ends.
+        b.next_level();
+        assert_eq!(b.take(8)[0], 1);
+        assert_eq!(b.take(8), vec![0; 8]);
+    }
+
     fn check_errors<P: Voxel + SmallInt>(fd: [u64; 3], c: u64, seed: u64, gen: impl Fn(u64) -> P) {
         let mut state = seed | 1;
         let fine: Vec<P> = (0..fd.iter().product::<u64>())
