@@ -426,8 +426,27 @@ fn morton_from_rows_body<T: bytemuck::Pod>(src: &RowBox<'_, T>, ix: &BrickIndexe
     let [ex, ey, ez] = ix.extent().map(|e| e as usize);
     let quads = ex - ex % 4;
     let row = |b: usize, v: usize, w: usize| &src.data[src.starts[b] + w * src.plane + v * src.row..][..ex];
+    let row_bytes = ex * std::mem::size_of::<T>();
     for w in (0..ez).step_by(2) {
         for v in (0..ey).step_by(2) {
+            // The four rows of each brick the next pair of rows reads: each is a new page of a
+            // large box, which the hardware prefetcher does not cross into.
+            let next = if v + 2 < ey {
+                Some((v + 2, w))
+            } else {
+                (w + 2 < ez).then_some((0, w + 2))
+            };
+            if let Some((nv, nw)) = next {
+                for &start in src.starts {
+                    for (dv, dw) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                        let at = start + (nw + dw) * src.plane + (nv + dv) * src.row;
+                        let p = src.data.as_ptr().wrapping_add(at).cast::<u8>();
+                        for byte in (0..row_bytes).step_by(64) {
+                            prefetch(p.wrapping_add(byte));
+                        }
+                    }
+                }
+            }
             let base = ix.y()[v] + ix.z()[w];
             for (b, out) in outs.iter_mut().enumerate() {
                 let (r00, r10, r01, r11) = (row(b, v, w), row(b, v + 1, w), row(b, v, w + 1), row(b, v + 1, w + 1));
@@ -454,6 +473,20 @@ fn morton_from_rows_body<T: bytemuck::Pod>(src: &RowBox<'_, T>, ix: &BrickIndexe
             }
         }
     }
+}
+
+/// Asks the CPU to start loading the cache line at `p`: a hint, which never faults and changes
+/// nothing a program can observe, so any address will do.
+#[inline(always)]
+fn prefetch(p: *const u8) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: PREFETCHT0 (SSE, in every x86_64 CPU) reads nothing architecturally and cannot
+    // fault, whatever `p` points to.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.cast())
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 avx2_entry!(morton_from_rows_avx2, morton_from_rows_body, <T: bytemuck::Pod>,
