@@ -1402,50 +1402,48 @@ fn brick_errors<T: Voxel>(
     // with all of a level's error loop).
     let isa = Isa::from_env();
     let rows: Vec<&[[u64; 3]]> = list.chunk_by(|a, b| a[1] == b[1] && a[2] == b[2]).collect();
-    let frames: Vec<Vec<ErrorFrame>> = rows
-        .iter()
-        .map(|row| row.iter().map(|&bi| frame(bi)).collect())
-        .collect();
-    let pieces = (4 * rayon::current_num_threads() as u64).div_ceil(rows.len().max(1) as u64);
-    let integer = T::DTYPE.size() <= 2;
-    let parts: Vec<(usize, (u64, u64))> = frames
-        .iter()
-        .enumerate()
-        .filter(|_| integer)
-        .flat_map(|(i, fr)| {
-            let (z0, z1) = (2 * fr[0].clo[2], fr[0].fhi[2]);
-            let per = (z1 - z0 + 1).div_ceil(pieces);
-            (z0..=z1)
-                .step_by(per as usize)
-                .map(move |z| (i, (z, (z + per - 1).min(z1))))
-        })
-        .collect();
-    let sums: Vec<(usize, Vec<ErrorSums>)> = parts
-        .par_iter()
-        .map(|&(i, planes)| {
-            use bytemuck::cast_slice;
-            let f = &frames[i];
-            let sums = match T::DTYPE {
-                DType::U8 => kernels::int_errors::<u8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
-                DType::I8 => kernels::int_errors::<i8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
-                DType::U16 => kernels::int_errors::<u16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
-                DType::I16 => kernels::int_errors::<i16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
-                DType::U32 | DType::F32 => unreachable!("only 8- and 16-bit types have parts"),
-            };
-            (i, sums)
-        })
-        .collect();
-    let mut per_row: Vec<Vec<ErrorSums>> = frames.iter().map(|f| vec![ErrorSums::default(); f.len()]).collect();
-    for (i, part) in sums {
-        for (acc, s) in per_row[i].iter_mut().zip(part) {
-            *acc = acc.add(s);
+    let exact: Vec<Option<(f64, f64, u64)>> = if T::DTYPE.size() > 2 {
+        vec![None; list.len()]
+    } else {
+        let frames: Vec<Vec<ErrorFrame>> = rows
+            .iter()
+            .map(|row| row.iter().map(|&bi| frame(bi)).collect())
+            .collect();
+        let pieces = (4 * rayon::current_num_threads() as u64).div_ceil(rows.len().max(1) as u64);
+        let parts: Vec<(usize, (u64, u64))> = frames
+            .iter()
+            .enumerate()
+            .flat_map(|(i, fr)| {
+                let (z0, z1) = (2 * fr[0].clo[2], fr[0].fhi[2]);
+                let per = (z1 - z0 + 1).div_ceil(pieces);
+                (z0..=z1)
+                    .step_by(per as usize)
+                    .map(move |z| (i, (z, (z + per - 1).min(z1))))
+            })
+            .collect();
+        let sums: Vec<(usize, Vec<ErrorSums>)> = parts
+            .par_iter()
+            .map(|&(i, planes)| {
+                use bytemuck::cast_slice;
+                let f = &frames[i];
+                let sums = match T::DTYPE {
+                    DType::U8 => kernels::int_errors::<u8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                    DType::I8 => kernels::int_errors::<i8>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                    DType::U16 => kernels::int_errors::<u16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                    DType::I16 => kernels::int_errors::<i16>(isa, cast_slice(fine), cast_slice(coarse), f, planes),
+                    DType::U32 | DType::F32 => unreachable!("wider types take the f64 loop"),
+                };
+                (i, sums)
+            })
+            .collect();
+        let mut per_row: Vec<Vec<ErrorSums>> = frames.iter().map(|f| vec![ErrorSums::default(); f.len()]).collect();
+        for (i, part) in sums {
+            for (acc, s) in per_row[i].iter_mut().zip(part) {
+                *acc = acc.add(s);
+            }
         }
-    }
-    let exact: Vec<Option<(f64, f64, u64)>> = per_row
-        .into_iter()
-        .flatten()
-        .map(|s| if integer { s.exact() } else { None })
-        .collect();
+        per_row.into_iter().flatten().map(ErrorSums::exact).collect()
+    };
     list.par_iter()
         .zip(exact)
         .map(|(&bi, exact)| {
@@ -3391,8 +3389,6 @@ mod tests {
         }
     }
 
-    /// The integer stored-error loop (a row of bricks at a time, on every instruction set this
-    /// CPU runs) against the f64 loop brick by brick: the same max, sum of squares and count.
     #[test]
     fn kept_buffers_go_to_the_next_level_cut_to_size_and_the_rest_is_freed() {
         let b = Buffers::<u16>::new();
@@ -3414,6 +3410,8 @@ mod tests {
         assert_eq!(b.take(8), vec![0; 8]);
     }
 
+    /// The integer stored-error loop (a row of bricks at a time, on every instruction set this
+    /// CPU runs) against the f64 loop brick by brick: the same max, sum of squares and count.
     fn check_errors<P: Voxel + SmallInt>(fd: [u64; 3], c: u64, seed: u64, gen: impl Fn(u64) -> P) {
         let mut state = seed | 1;
         let fine: Vec<P> = (0..fd.iter().product::<u64>())
